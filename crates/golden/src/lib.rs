@@ -1,0 +1,291 @@
+//! Golden-fixture harness.
+//!
+//! A fixture is `<name>.safetensors` + `<name>.json` (format: `tests/fixtures/golden/README.md`,
+//! copied from the reference set): weights under their official keys, `input.*` tensors and
+//! `output.*` expected tensors, made by the official PyTorch code. [`discover`] finds fixtures by
+//! file-name prefix; the runner the prefix names ([`runners`]) rebuilds the model from the json
+//! config and the stored weights, and [`run_fixture`] compares every output it produces with
+//! `max|actual − expected| / max|expected| ≤ tolerance` (integer outputs must match exactly).
+//! A fixture of a known prefix that cannot be run is a failure, never a skip.
+
+mod fixture;
+mod runners;
+
+pub use fixture::{Expected, Fixture};
+pub use runners::{runner_for, runners, Runner};
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Tensor};
+
+/// Prefixes the project plans runners for; fixtures with one of these but no runner in this build
+/// are reported as not yet covered (a later issue adds the model).
+pub const PLANNED_PREFIXES: [&str; 5] = ["vggt_", "pi0_", "ga_", "router_", "dhash_"];
+
+/// The repository's own fixture folder.
+pub fn repo_fixture_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/golden")
+}
+
+/// Folders listed in `$STRATA_GOLDEN_DIR` (colon-separated; empty entries ignored).
+pub fn env_fixture_dirs() -> Vec<PathBuf> {
+    std::env::var_os("STRATA_GOLDEN_DIR")
+        .map(|v| {
+            std::env::split_paths(&v)
+                .filter(|p| !p.as_os_str().is_empty())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Status of one compared output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Status {
+    Pass,
+    Fail,
+    /// Not compared: no runner for this prefix yet, or a debug output the runner does not make.
+    Skip,
+}
+
+impl fmt::Display for Status {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Status::Pass => "PASS",
+            Status::Fail => "FAIL",
+            Status::Skip => "SKIP",
+        })
+    }
+}
+
+/// One line of a report: one output of one fixture (or the whole fixture when it cannot run).
+#[derive(Debug, Clone)]
+pub struct Line {
+    pub fixture: String,
+    pub output: String,
+    pub rel_err: Option<f64>,
+    pub tolerance: Option<f64>,
+    pub status: Status,
+    pub note: String,
+}
+
+impl fmt::Display for Line {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let err = self
+            .rel_err
+            .map(|e| format!("{e:.3e}"))
+            .unwrap_or_else(|| "-".into());
+        let tol = match self.tolerance {
+            Some(0.0) => "exact".into(),
+            Some(t) => format!("{t:.1e}"),
+            None => "-".into(),
+        };
+        write!(
+            f,
+            "{:<14} {:<28} rel_err {:>10}  tol {:>7}  {}",
+            self.fixture, self.output, err, tol, self.status
+        )?;
+        if !self.note.is_empty() {
+            write!(f, "  ({})", self.note)?;
+        }
+        Ok(())
+    }
+}
+
+/// A fixture found on disk: its name and the folder it lives in.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Found {
+    pub name: String,
+    pub dir: PathBuf,
+}
+
+/// Finds fixtures (by `<name>.json` or `<name>.safetensors`) whose name starts with one of
+/// [`PLANNED_PREFIXES`], in each folder (not recursively). A folder that cannot be read is an
+/// error, so a mistyped `$STRATA_GOLDEN_DIR` entry is not silently empty.
+pub fn discover(dirs: &[PathBuf]) -> anyhow::Result<Vec<Found>> {
+    let mut found = std::collections::BTreeSet::new();
+    let mut seen_dirs = std::collections::BTreeSet::new();
+    for dir in dirs {
+        let canon = dir
+            .canonicalize()
+            .map_err(|e| anyhow::anyhow!("fixture folder {}: {e}", dir.display()))?;
+        if !seen_dirs.insert(canon.clone()) {
+            continue;
+        }
+        for entry in std::fs::read_dir(&canon)
+            .map_err(|e| anyhow::anyhow!("fixture folder {}: {e}", dir.display()))?
+        {
+            let path = entry?.path();
+            let Some(file) = path.file_name().and_then(|n| n.to_str()) else {
+                continue;
+            };
+            let stem = file
+                .strip_suffix(".json")
+                .or_else(|| file.strip_suffix(".safetensors"));
+            if let Some(stem) = stem {
+                if PLANNED_PREFIXES.iter().any(|p| stem.starts_with(p)) {
+                    found.insert(Found {
+                        name: stem.to_string(),
+                        dir: canon.clone(),
+                    });
+                }
+            }
+        }
+    }
+    Ok(found.into_iter().collect())
+}
+
+/// `max|a − e| / max|e|` (absolute when the expected tensor is all zeros).
+pub fn rel_err(actual: &Tensor, expected: &Tensor) -> anyhow::Result<f64> {
+    let a = actual.to_dtype(DType::F64)?.flatten_all()?;
+    let e = expected.to_dtype(DType::F64)?.flatten_all()?;
+    let diff = (&a - &e)?.abs()?.max(0)?.to_scalar::<f64>()?;
+    let scale = e.abs()?.max(0)?.to_scalar::<f64>()?;
+    let err = if scale > 0.0 { diff / scale } else { diff };
+    // NaN anywhere makes max() propagate or hide it: check explicitly.
+    let finite = a.sum_all()?.to_scalar::<f64>()?.is_finite();
+    Ok(if finite { err } else { f64::INFINITY })
+}
+
+fn fail_line(fixture: &str, output: &str, note: impl Into<String>) -> Line {
+    Line {
+        fixture: fixture.to_string(),
+        output: output.to_string(),
+        rel_err: None,
+        tolerance: None,
+        status: Status::Fail,
+        note: note.into(),
+    }
+}
+
+/// Runs one fixture and compares its outputs. Never panics on bad fixtures: any problem becomes a
+/// `FAIL` line that says what went wrong.
+pub fn run_fixture(found: &Found) -> Vec<Line> {
+    let name = found.name.as_str();
+    let Some(runner) = runner_for(name) else {
+        return vec![Line {
+            fixture: name.to_string(),
+            output: "*".into(),
+            rel_err: None,
+            tolerance: None,
+            status: Status::Skip,
+            note: "no runner for this prefix in this build yet".into(),
+        }];
+    };
+    let fx = match Fixture::load(&found.dir, name) {
+        Ok(fx) => fx,
+        Err(e) => return vec![fail_line(name, "*", format!("cannot load fixture: {e:#}"))],
+    };
+    let expected = match fx.expected() {
+        Ok(x) => x,
+        Err(e) => return vec![fail_line(name, "*", format!("bad fixture: {e:#}"))],
+    };
+    let mut lines = Vec::new();
+    for req in runner.required {
+        if !expected.iter().any(|x| x.name == *req) {
+            lines.push(fail_line(
+                name,
+                req,
+                format!("fixture lacks required output output.{req}"),
+            ));
+        }
+    }
+    let produced: BTreeMap<String, Tensor> = match (runner.run)(&fx) {
+        Ok(p) => p,
+        Err(e) => {
+            lines.push(fail_line(
+                name,
+                "*",
+                format!("{} failed: {e:#}", runner.model),
+            ));
+            return lines;
+        }
+    };
+    for exp in &expected {
+        let Some(actual) = produced.get(&exp.name) else {
+            let required = runner.required.contains(&exp.name.as_str());
+            lines.push(Line {
+                fixture: name.to_string(),
+                output: exp.name.clone(),
+                rel_err: None,
+                tolerance: Some(exp.tolerance),
+                status: if required { Status::Fail } else { Status::Skip },
+                note: format!("not produced by the {} runner", runner.model),
+            });
+            continue;
+        };
+        lines.push(compare(name, exp, actual));
+    }
+    if !lines.iter().any(|l| l.status == Status::Pass)
+        && !lines.iter().any(|l| l.status == Status::Fail)
+    {
+        lines.push(fail_line(name, "*", "no output was compared"));
+    }
+    lines
+}
+
+fn compare(fixture: &str, exp: &Expected, actual: &Tensor) -> Line {
+    let mut line = Line {
+        fixture: fixture.to_string(),
+        output: exp.name.clone(),
+        rel_err: None,
+        tolerance: Some(exp.tolerance),
+        status: Status::Fail,
+        note: String::new(),
+    };
+    if actual.dims() != exp.tensor.dims() {
+        line.note = format!(
+            "shape {:?}, expected {:?}",
+            actual.dims(),
+            exp.tensor.dims()
+        );
+        return line;
+    }
+    match rel_err(actual, &exp.tensor) {
+        Ok(err) => {
+            line.rel_err = Some(err);
+            if err <= exp.tolerance {
+                line.status = Status::Pass;
+            }
+        }
+        Err(e) => line.note = format!("cannot compare: {e:#}"),
+    }
+    line
+}
+
+/// Outcome of a whole run.
+#[derive(Debug, Clone, Default)]
+pub struct Report {
+    pub lines: Vec<Line>,
+}
+
+impl Report {
+    pub fn failed(&self) -> usize {
+        self.lines
+            .iter()
+            .filter(|l| l.status == Status::Fail)
+            .count()
+    }
+    pub fn passed(&self) -> usize {
+        self.lines
+            .iter()
+            .filter(|l| l.status == Status::Pass)
+            .count()
+    }
+    pub fn skipped(&self) -> usize {
+        self.lines
+            .iter()
+            .filter(|l| l.status == Status::Skip)
+            .count()
+    }
+}
+
+/// Discovers and runs every fixture in `dirs`.
+pub fn run_dirs(dirs: &[PathBuf]) -> anyhow::Result<Report> {
+    let mut report = Report::default();
+    for found in discover(dirs)? {
+        report.lines.extend(run_fixture(&found));
+    }
+    Ok(report)
+}

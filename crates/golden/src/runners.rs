@@ -1,0 +1,202 @@
+//! One runner per fixture prefix: rebuild the model from the fixture's json config and weights,
+//! run it on the fixture inputs, return the outputs by name (without `output.`).
+
+use std::collections::BTreeMap;
+
+use anyhow::{anyhow, bail, Context};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use serde_json::Value;
+use strata_models::checkpoint::check_tensors;
+use strata_models::vggt::{Aggregator, AggregatorConfig, DinoConfig};
+use strata_vla::geometry::{geometry_memory, MEMORY_STRIDE};
+use strata_vla::GeometryEncoder;
+
+use crate::Fixture;
+
+/// Runs fixtures whose name starts with `prefix`.
+pub struct Runner {
+    pub prefix: &'static str,
+    /// What is run, for reports.
+    pub model: &'static str,
+    /// Outputs the fixture must hold and the runner must produce.
+    pub required: &'static [&'static str],
+    pub run: fn(&Fixture) -> anyhow::Result<BTreeMap<String, Tensor>>,
+}
+
+static RUNNERS: &[Runner] = &[Runner {
+    prefix: "vggt_",
+    model: "VGGT aggregator",
+    required: &[
+        "dino_x_norm_patchtokens",
+        "output_list_0",
+        "output_list_last",
+        "geometry_memory",
+    ],
+    run: run_vggt,
+}];
+
+pub fn runners() -> &'static [Runner] {
+    RUNNERS
+}
+
+pub fn runner_for(fixture_name: &str) -> Option<&'static Runner> {
+    RUNNERS.iter().find(|r| fixture_name.starts_with(r.prefix))
+}
+
+fn field<'a>(obj: &'a Value, path: &str, key: &str) -> anyhow::Result<&'a Value> {
+    obj.get(key)
+        .ok_or_else(|| anyhow!("config.{path}.{key} is missing"))
+}
+
+fn usize_of(obj: &Value, path: &str, key: &str) -> anyhow::Result<usize> {
+    field(obj, path, key)?
+        .as_u64()
+        .map(|v| v as usize)
+        .ok_or_else(|| anyhow!("config.{path}.{key} is not a non-negative integer"))
+}
+
+fn f64_of(obj: &Value, path: &str, key: &str) -> anyhow::Result<f64> {
+    field(obj, path, key)?
+        .as_f64()
+        .ok_or_else(|| anyhow!("config.{path}.{key} is not a number"))
+}
+
+fn bool_of(obj: &Value, path: &str, key: &str) -> anyhow::Result<bool> {
+    field(obj, path, key)?
+        .as_bool()
+        .ok_or_else(|| anyhow!("config.{path}.{key} is not a boolean"))
+}
+
+/// `eps=<number>` inside a descriptive string such as `"LayerNorm eps=1e-6 (blocks and final norm)"`.
+fn eps_in(text: &str) -> Option<f64> {
+    let rest = &text[text.find("eps=")? + 4..];
+    let end = rest
+        .find(|c: char| !(c.is_ascii_digit() || "eE.-+".contains(c)))
+        .unwrap_or(rest.len());
+    rest[..end].parse().ok()
+}
+
+/// The aggregator config described by a `vggt_*` fixture json (`config.aggregator`,
+/// `config.dino`), which mixes numbers with prose descriptions of the official math.
+pub fn vggt_config(config: &Value) -> anyhow::Result<AggregatorConfig> {
+    let a = config
+        .get("aggregator")
+        .ok_or_else(|| anyhow!("config.aggregator is missing"))?;
+    let d = config
+        .get("dino")
+        .ok_or_else(|| anyhow!("config.dino is missing"))?;
+    let qk_norm = match field(a, "aggregator", "qk_norm")? {
+        Value::Bool(b) => *b,
+        Value::String(s) if s.starts_with("LayerNorm") => true,
+        other => bail!(
+            "config.aggregator.qk_norm: expected a boolean or a LayerNorm description, got {other}"
+        ),
+    };
+    let aa_order = field(a, "aggregator", "aa_order")?
+        .as_array()
+        .and_then(|v| {
+            v.iter()
+                .map(|s| s.as_str().map(str::to_string))
+                .collect::<Option<Vec<_>>>()
+        })
+        .ok_or_else(|| anyhow!("config.aggregator.aa_order is not a list of strings"))?;
+    let ffn = d.get("ffn_layer").and_then(Value::as_str).unwrap_or("mlp");
+    if ffn != "mlp" {
+        bail!("config.dino.ffn_layer {ffn:?} is not supported (only \"mlp\")");
+    }
+    if d.get("qk_norm").and_then(Value::as_bool).unwrap_or(false) {
+        bail!("config.dino.qk_norm = true is not supported");
+    }
+    if !d.get("rope").is_none_or(Value::is_null) {
+        bail!("config.dino.rope is not supported");
+    }
+    let dino_eps = d
+        .get("norm_layer")
+        .and_then(Value::as_str)
+        .and_then(eps_in)
+        .unwrap_or(1e-6);
+    let dino = DinoConfig {
+        embed_dim: usize_of(d, "dino", "embed_dim")?,
+        depth: usize_of(d, "dino", "depth")?,
+        num_heads: usize_of(d, "dino", "num_heads")?,
+        mlp_ratio: f64_of(d, "dino", "mlp_ratio")?,
+        qkv_bias: bool_of(d, "dino", "qkv_bias")?,
+        proj_bias: bool_of(d, "dino", "proj_bias")?,
+        ffn_bias: bool_of(d, "dino", "ffn_bias")?,
+        layer_norm_eps: dino_eps,
+    };
+    let cfg = AggregatorConfig {
+        img_size: usize_of(a, "aggregator", "img_size")?,
+        patch_size: usize_of(a, "aggregator", "patch_size")?,
+        embed_dim: usize_of(a, "aggregator", "embed_dim")?,
+        depth: usize_of(a, "aggregator", "depth")?,
+        num_heads: usize_of(a, "aggregator", "num_heads")?,
+        mlp_ratio: f64_of(a, "aggregator", "mlp_ratio")?,
+        num_register_tokens: usize_of(a, "aggregator", "num_register_tokens")?,
+        qkv_bias: bool_of(a, "aggregator", "qkv_bias")?,
+        proj_bias: bool_of(a, "aggregator", "proj_bias")?,
+        ffn_bias: bool_of(a, "aggregator", "ffn_bias")?,
+        patch_embed: "dinov2_vitl14_reg".into(),
+        aa_order,
+        aa_block_size: usize_of(a, "aggregator", "aa_block_size")?,
+        qk_norm,
+        rope_freq: f64_of(a, "aggregator", "rope_freq")?,
+        init_values: f64_of(a, "aggregator", "init_values")?,
+        dino: Some(dino),
+    };
+    if let Some(psi) = a.get("patch_start_idx").and_then(Value::as_u64) {
+        if psi as usize != cfg.patch_start_idx() {
+            bail!(
+                "config.aggregator.patch_start_idx {psi} disagrees with 1 + num_register_tokens = {}",
+                cfg.patch_start_idx()
+            );
+        }
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn run_vggt(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+    let cfg = vggt_config(fx.config()?).context("reading the fixture config")?;
+    let spec = Aggregator::param_spec(&cfg)?;
+    let infos = fx.weight_infos();
+    check_tensors(
+        &fx.json_path.display().to_string(),
+        infos.iter().map(|(n, i)| (n.as_str(), i.clone())),
+        &spec,
+        "aggregator.",
+        &[],
+    )?;
+    let vb = VarBuilder::from_tensors(fx.weights(), DType::F32, &Device::Cpu);
+    let encoder = GeometryEncoder::new(Aggregator::new(&cfg, vb.pp("aggregator"))?);
+    let images = encoder.prepare(fx.input("images")?)?;
+    let out = encoder
+        .aggregator()
+        .forward_layers(&images, &[0, cfg.depth - 1])?;
+    let last = out.last().clone();
+    let memory = geometry_memory(&last, out.patch_start_idx, out.grid, MEMORY_STRIDE)?;
+    let mut m = BTreeMap::new();
+    m.insert("dino_x_norm_patchtokens".into(), out.dino.patches.clone());
+    m.insert("dino_x_norm_clstoken".into(), out.dino.cls.clone());
+    m.insert("dino_x_norm_regtokens".into(), out.dino.registers.clone());
+    m.insert("output_list_0".into(), out.layers[&0].clone());
+    m.insert("output_list_last".into(), last);
+    m.insert("geometry_memory".into(), memory);
+    Ok(m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::eps_in;
+
+    #[test]
+    fn eps_from_description() {
+        assert_eq!(
+            eps_in("LayerNorm eps=1e-6 (blocks and final norm)"),
+            Some(1e-6)
+        );
+        assert_eq!(eps_in("torch.nn.LayerNorm, eps=1e-5"), Some(1e-5));
+        assert_eq!(eps_in("LayerNorm"), None);
+    }
+}

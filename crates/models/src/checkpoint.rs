@@ -1,0 +1,447 @@
+//! Safetensors checkpoints, loaded by official tensor name.
+//!
+//! A model's expected parameter set ([`ParamSpec`]) is derived by running the model's own
+//! constructor against a [`ShapeRecorder`] backend that hands out zero-stride views instead of
+//! real tensors, so the list of names and shapes has one source of truth (the constructor) and
+//! costs no allocation even for the full-size configs. A [`Checkpoint`] (one file, or shards with
+//! `model.safetensors.index.json`, memory-mapped) is validated against that set before any weight
+//! is read: every missing, unexpected, mis-shaped or non-float tensor is named in one error.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use candle_core::safetensors::MmapedSafetensors;
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::VarBuilder;
+
+use crate::{Error, Result};
+
+/// Parameter names (without the checkpoint prefix) and shapes a model config expects.
+pub type ParamSpec = BTreeMap<String, Vec<usize>>;
+
+/// Total number of scalar parameters in a spec.
+pub fn num_params(spec: &ParamSpec) -> usize {
+    spec.values().map(|s| s.iter().product::<usize>()).sum()
+}
+
+/// A [`SimpleBackend`] that records every requested (name, shape) and returns a zero-stride
+/// broadcast of one zero, so building a full-size model through it allocates nothing.
+#[derive(Default)]
+pub struct ShapeRecorder {
+    seen: Mutex<ParamSpec>,
+}
+
+impl SimpleBackend for ShapeRecorder {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let mut seen = self.seen.lock().unwrap();
+        if let Some(prev) = seen.get(name) {
+            if prev.as_slice() != s.dims() {
+                candle_core::bail!(
+                    "parameter {name} requested with shapes {prev:?} and {:?}",
+                    s.dims()
+                );
+            }
+        }
+        seen.insert(name.to_string(), s.dims().to_vec());
+        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
+    }
+
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("parameter {name} requested without a shape")
+    }
+
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}
+
+/// Runs `build` against a [`ShapeRecorder`] and returns the parameters it asked for.
+pub fn record_params<T>(
+    build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
+) -> Result<ParamSpec> {
+    let recorder = std::sync::Arc::new(ShapeRecorder::default());
+    struct Shared(std::sync::Arc<ShapeRecorder>);
+    impl SimpleBackend for Shared {
+        fn get(
+            &self,
+            s: Shape,
+            n: &str,
+            h: candle_nn::Init,
+            d: DType,
+            dev: &Device,
+        ) -> candle_core::Result<Tensor> {
+            self.0.get(s, n, h, d, dev)
+        }
+        fn get_unchecked(&self, n: &str, d: DType, dev: &Device) -> candle_core::Result<Tensor> {
+            self.0.get_unchecked(n, d, dev)
+        }
+        fn contains_tensor(&self, n: &str) -> bool {
+            self.0.contains_tensor(n)
+        }
+    }
+    let vb = VarBuilder::from_backend(Box::new(Shared(recorder.clone())), DType::F32, Device::Cpu);
+    build(vb)?;
+    let spec = std::mem::take(&mut *recorder.seen.lock().unwrap());
+    Ok(spec)
+}
+
+/// Everything wrong with a checkpoint relative to the parameter set a config expects.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct CheckpointError {
+    pub path: String,
+    pub missing: Vec<(String, Vec<usize>)>,
+    pub unexpected: Vec<String>,
+    /// (name, expected shape, found shape)
+    pub wrong_shape: Vec<(String, Vec<usize>, Vec<usize>)>,
+    /// (name, found dtype) for tensors that are not floating point
+    pub wrong_dtype: Vec<(String, String)>,
+    /// Problems with the files themselves (shard index pointing at a missing file or tensor, ...).
+    pub other: Vec<String>,
+}
+
+impl CheckpointError {
+    fn is_empty(&self) -> bool {
+        self.missing.is_empty()
+            && self.unexpected.is_empty()
+            && self.wrong_shape.is_empty()
+            && self.wrong_dtype.is_empty()
+            && self.other.is_empty()
+    }
+}
+
+impl std::error::Error for CheckpointError {}
+
+/// How many names each category lists before summarising the rest as a count.
+const MAX_LISTED: usize = 40;
+
+impl fmt::Display for CheckpointError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "checkpoint {} does not match the model config:",
+            self.path
+        )?;
+        fn section<T>(
+            f: &mut fmt::Formatter<'_>,
+            title: &str,
+            items: &[T],
+            show: impl Fn(&T) -> String,
+        ) -> fmt::Result {
+            if items.is_empty() {
+                return Ok(());
+            }
+            write!(f, "\n  {title} ({}):", items.len())?;
+            for it in items.iter().take(MAX_LISTED) {
+                write!(f, "\n    {}", show(it))?;
+            }
+            if items.len() > MAX_LISTED {
+                write!(f, "\n    ... and {} more", items.len() - MAX_LISTED)?;
+            }
+            Ok(())
+        }
+        section(f, "missing tensors", &self.missing, |(n, s)| {
+            format!("{n} {s:?}")
+        })?;
+        section(f, "unexpected tensors", &self.unexpected, |n| n.clone())?;
+        section(f, "wrong shape", &self.wrong_shape, |(n, e, g)| {
+            format!("{n}: expected {e:?}, found {g:?}")
+        })?;
+        section(f, "not a float tensor", &self.wrong_dtype, |(n, d)| {
+            format!("{n}: {d}")
+        })?;
+        section(f, "file problems", &self.other, |s| s.clone())
+    }
+}
+
+/// Shape and dtype of one stored tensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TensorInfo {
+    pub shape: Vec<usize>,
+    pub dtype: DType,
+}
+
+/// Checks that the stored tensors under `prefix` are exactly `expected` (float dtypes, same
+/// shapes). Tensors outside `prefix` are unexpected unless they start with one of `ignored`
+/// (e.g. a full VGGT checkpoint's `camera_head.` when only the aggregator is wanted).
+pub fn check_tensors<'a>(
+    path: &str,
+    stored: impl IntoIterator<Item = (&'a str, TensorInfo)>,
+    expected: &ParamSpec,
+    prefix: &str,
+    ignored: &[&str],
+) -> std::result::Result<(), CheckpointError> {
+    let stored: BTreeMap<&str, TensorInfo> = stored.into_iter().collect();
+    let mut err = CheckpointError {
+        path: path.to_string(),
+        ..Default::default()
+    };
+    for (name, shape) in expected {
+        let full = format!("{prefix}{name}");
+        match stored.get(full.as_str()) {
+            None => err.missing.push((full, shape.clone())),
+            Some(info) => {
+                if &info.shape != shape {
+                    err.wrong_shape
+                        .push((full.clone(), shape.clone(), info.shape.clone()));
+                }
+                if !info.dtype.is_float() {
+                    err.wrong_dtype.push((full, format!("{:?}", info.dtype)));
+                }
+            }
+        }
+    }
+    for name in stored.keys() {
+        let ours = name
+            .strip_prefix(prefix)
+            .is_some_and(|n| expected.contains_key(n));
+        if !ours && !ignored.iter().any(|i| name.starts_with(i)) {
+            err.unexpected.push(name.to_string());
+        }
+    }
+    if err.is_empty() {
+        Ok(())
+    } else {
+        Err(err)
+    }
+}
+
+/// A memory-mapped safetensors checkpoint: one file or a sharded set.
+pub struct Checkpoint {
+    path: PathBuf,
+    files: Vec<PathBuf>,
+    tensors: MmapedSafetensors,
+    infos: BTreeMap<String, TensorInfo>,
+    file_problems: Vec<String>,
+}
+
+impl fmt::Debug for Checkpoint {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Checkpoint")
+            .field("path", &self.path)
+            .field("files", &self.files)
+            .field("tensors", &self.infos.len())
+            .finish()
+    }
+}
+
+const INDEX_NAME: &str = "model.safetensors.index.json";
+const SINGLE_NAME: &str = "model.safetensors";
+
+impl Checkpoint {
+    /// Opens `path`: a `.safetensors` file, a `*.safetensors.index.json` shard index, or a
+    /// directory holding `model.safetensors.index.json` or `model.safetensors`.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let io = |source: std::io::Error| Error::Io {
+            path: path.display().to_string(),
+            source,
+        };
+        let meta = std::fs::metadata(path).map_err(io)?;
+        let target = if meta.is_dir() {
+            let index = path.join(INDEX_NAME);
+            let single = path.join(SINGLE_NAME);
+            if index.is_file() {
+                index
+            } else if single.is_file() {
+                single
+            } else {
+                return Err(Error::Io {
+                    path: path.display().to_string(),
+                    source: std::io::Error::new(
+                        std::io::ErrorKind::NotFound,
+                        format!("directory holds neither {INDEX_NAME} nor {SINGLE_NAME}"),
+                    ),
+                });
+            }
+        } else {
+            path.to_path_buf()
+        };
+        let is_index = target
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.ends_with(".json"));
+        if is_index {
+            Self::open_sharded(&target)
+        } else {
+            Self::open_files(target.clone(), vec![target], vec![])
+        }
+    }
+
+    fn open_sharded(index: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(index).map_err(|source| Error::Io {
+            path: index.display().to_string(),
+            source,
+        })?;
+        let parsed: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Io {
+            path: index.display().to_string(),
+            source: std::io::Error::new(std::io::ErrorKind::InvalidData, e),
+        })?;
+        let Some(map) = parsed.get("weight_map").and_then(|m| m.as_object()) else {
+            return Err(Error::Io {
+                path: index.display().to_string(),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    "shard index has no \"weight_map\" object",
+                ),
+            });
+        };
+        let dir = index.parent().unwrap_or(Path::new("."));
+        let mut files = BTreeSet::new();
+        let mut problems = Vec::new();
+        let mut wanted: Vec<(String, String)> = Vec::new();
+        for (name, file) in map {
+            match file.as_str() {
+                Some(f) => {
+                    files.insert(f.to_string());
+                    wanted.push((name.clone(), f.to_string()));
+                }
+                None => problems.push(format!("weight_map entry {name} is not a file name")),
+            }
+        }
+        let mut paths = Vec::new();
+        for f in &files {
+            let p = dir.join(f);
+            if p.is_file() {
+                paths.push(p);
+            } else {
+                problems.push(format!(
+                    "shard {} named in the index does not exist",
+                    p.display()
+                ));
+            }
+        }
+        let ckpt = Self::open_files(index.to_path_buf(), paths, problems)?;
+        let mut ckpt = ckpt;
+        for (name, file) in wanted {
+            if !ckpt.infos.contains_key(&name) && dir.join(&file).is_file() {
+                ckpt.file_problems.push(format!(
+                    "index puts {name} in {file}, which does not hold it"
+                ));
+            }
+        }
+        Ok(ckpt)
+    }
+
+    fn open_files(path: PathBuf, files: Vec<PathBuf>, file_problems: Vec<String>) -> Result<Self> {
+        // SAFETY: the files are mapped read-only; like every mmap user we rely on nobody
+        // truncating them while the checkpoint is open.
+        let tensors = unsafe { MmapedSafetensors::multi(&files) }.map_err(|e| Error::Io {
+            path: path.display().to_string(),
+            source: std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
+        })?;
+        let mut infos = BTreeMap::new();
+        for (name, view) in tensors.tensors() {
+            let dtype = DType::try_from(view.dtype()).map_err(|e| Error::Io {
+                path: path.display().to_string(),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!("tensor {name}: {e}"),
+                ),
+            })?;
+            infos.insert(
+                name,
+                TensorInfo {
+                    shape: view.shape().to_vec(),
+                    dtype,
+                },
+            );
+        }
+        Ok(Self {
+            path,
+            files,
+            tensors,
+            infos,
+            file_problems,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn files(&self) -> &[PathBuf] {
+        &self.files
+    }
+
+    /// Every stored tensor, by name.
+    pub fn infos(&self) -> &BTreeMap<String, TensorInfo> {
+        &self.infos
+    }
+
+    /// Checks that the tensors under `prefix` are exactly `expected` (see [`check_tensors`]).
+    pub fn validate(
+        &self,
+        expected: &ParamSpec,
+        prefix: &str,
+        ignored: &[&str],
+    ) -> std::result::Result<(), CheckpointError> {
+        let mut err = check_tensors(
+            &self.path.display().to_string(),
+            self.infos.iter().map(|(n, i)| (n.as_str(), i.clone())),
+            expected,
+            prefix,
+            ignored,
+        )
+        .err()
+        .unwrap_or_default();
+        err.path = self.path.display().to_string();
+        err.other.extend(self.file_problems.iter().cloned());
+        if err.is_empty() {
+            Ok(())
+        } else {
+            Err(err)
+        }
+    }
+
+    /// A [`VarBuilder`] reading from this checkpoint, converting each tensor to `dtype` once.
+    pub fn var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'_> {
+        VarBuilder::from_backend(Box::new(Reader(self)), dtype, device.clone())
+    }
+}
+
+/// Borrowing backend: reads a tensor straight from the mapping into its final dtype and device.
+struct Reader<'a>(&'a Checkpoint);
+
+impl SimpleBackend for Reader<'_> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let t = self.get_unchecked(name, dtype, dev)?;
+        if t.shape() != &s {
+            candle_core::bail!(
+                "tensor {name}: expected shape {:?}, found {:?}",
+                s.dims(),
+                t.dims()
+            );
+        }
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let t = self.0.tensors.load(name, dev)?;
+        if t.dtype() == dtype {
+            Ok(t)
+        } else {
+            t.to_dtype(dtype)
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.0.infos.contains_key(name)
+    }
+}
