@@ -62,6 +62,8 @@ impl fmt::Display for Status {
 /// One line of a report: one output of one fixture (or the whole fixture when it cannot run).
 #[derive(Debug, Clone)]
 pub struct Line {
+    /// Folder the fixture was found in.
+    pub dir: PathBuf,
     pub fixture: String,
     pub output: String,
     pub rel_err: Option<f64>,
@@ -148,9 +150,10 @@ pub fn rel_err(actual: &Tensor, expected: &Tensor) -> anyhow::Result<f64> {
     Ok(if finite { err } else { f64::INFINITY })
 }
 
-fn fail_line(fixture: &str, output: &str, note: impl Into<String>) -> Line {
+fn fail_line(found: &Found, output: &str, note: impl Into<String>) -> Line {
     Line {
-        fixture: fixture.to_string(),
+        dir: found.dir.clone(),
+        fixture: found.name.clone(),
         output: output.to_string(),
         rel_err: None,
         tolerance: None,
@@ -165,6 +168,7 @@ pub fn run_fixture(found: &Found) -> Vec<Line> {
     let name = found.name.as_str();
     let Some(runner) = runner_for(name) else {
         return vec![Line {
+            dir: found.dir.clone(),
             fixture: name.to_string(),
             output: "*".into(),
             rel_err: None,
@@ -175,17 +179,17 @@ pub fn run_fixture(found: &Found) -> Vec<Line> {
     };
     let fx = match Fixture::load(&found.dir, name) {
         Ok(fx) => fx,
-        Err(e) => return vec![fail_line(name, "*", format!("cannot load fixture: {e:#}"))],
+        Err(e) => return vec![fail_line(found, "*", format!("cannot load fixture: {e:#}"))],
     };
     let expected = match fx.expected() {
         Ok(x) => x,
-        Err(e) => return vec![fail_line(name, "*", format!("bad fixture: {e:#}"))],
+        Err(e) => return vec![fail_line(found, "*", format!("bad fixture: {e:#}"))],
     };
     let mut lines = Vec::new();
     for req in runner.required {
         if !expected.iter().any(|x| x.name == *req) {
             lines.push(fail_line(
-                name,
+                found,
                 req,
                 format!("fixture lacks required output output.{req}"),
             ));
@@ -195,7 +199,7 @@ pub fn run_fixture(found: &Found) -> Vec<Line> {
         Ok(p) => p,
         Err(e) => {
             lines.push(fail_line(
-                name,
+                found,
                 "*",
                 format!("{} failed: {e:#}", runner.model),
             ));
@@ -206,6 +210,7 @@ pub fn run_fixture(found: &Found) -> Vec<Line> {
         let Some(actual) = produced.get(&exp.name) else {
             let required = runner.required.contains(&exp.name.as_str());
             lines.push(Line {
+                dir: found.dir.clone(),
                 fixture: name.to_string(),
                 output: exp.name.clone(),
                 rel_err: None,
@@ -215,19 +220,20 @@ pub fn run_fixture(found: &Found) -> Vec<Line> {
             });
             continue;
         };
-        lines.push(compare(name, exp, actual));
+        lines.push(compare(found, exp, actual));
     }
     if !lines.iter().any(|l| l.status == Status::Pass)
         && !lines.iter().any(|l| l.status == Status::Fail)
     {
-        lines.push(fail_line(name, "*", "no output was compared"));
+        lines.push(fail_line(found, "*", "no output was compared"));
     }
     lines
 }
 
-fn compare(fixture: &str, exp: &Expected, actual: &Tensor) -> Line {
+fn compare(found: &Found, exp: &Expected, actual: &Tensor) -> Line {
     let mut line = Line {
-        fixture: fixture.to_string(),
+        dir: found.dir.clone(),
+        fixture: found.name.clone(),
         output: exp.name.clone(),
         rel_err: None,
         tolerance: Some(exp.tolerance),

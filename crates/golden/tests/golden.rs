@@ -9,10 +9,18 @@ fn main() {
     let mut dirs = vec![repo_fixture_dir()];
     dirs.extend(env_fixture_dirs());
     let found = discover(&dirs).expect("fixture folders must be readable");
+    let repo = repo_fixture_dir()
+        .canonicalize()
+        .expect("repository fixture folder");
     let mut trials: Vec<Trial> = found
         .into_iter()
         .map(|f| {
-            let name = format!("golden::{}", f.name);
+            // Fixtures from $STRATA_GOLDEN_DIR carry their folder so names stay unique.
+            let name = if f.dir == repo {
+                format!("golden::{}", f.name)
+            } else {
+                format!("golden::{}::{}", f.dir.display(), f.name)
+            };
             Trial::test(name, move || {
                 let lines = run_fixture(&f);
                 for l in &lines {

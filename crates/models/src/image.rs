@@ -72,9 +72,35 @@ pub fn resample_matrix(in_size: usize, out_size: usize, filter: Filter) -> Vec<f
     m
 }
 
-/// Resizes float images `[..., C, H, W]` to `[..., C, out_h, out_w]` (no clamping: bicubic
-/// overshoots slightly, as Pillow's float mode does).
+/// Resizes float images `[..., C, H, W]` to `[..., C, out_h, out_w]` like Pillow's float mode
+/// (no rounding, no clamping: bicubic overshoots slightly).
 pub fn resize(images: &Tensor, out_h: usize, out_w: usize, filter: Filter) -> Result<Tensor> {
+    resample(images, out_h, out_w, filter, false)
+}
+
+/// Resizes images that came from 8-bit frames (float in [0, 1], multiples of 1/255) like Pillow's
+/// uint8 path: width pass, round and clip to the 8-bit grid, height pass, round and clip again.
+/// This is what a PyTorch pipeline that resizes a PIL image and then calls `ToTensor` sees.
+pub fn resize_u8_grid(
+    images: &Tensor,
+    out_h: usize,
+    out_w: usize,
+    filter: Filter,
+) -> Result<Tensor> {
+    resample(images, out_h, out_w, filter, true)
+}
+
+fn to_u8_grid(x: &Tensor) -> Result<Tensor> {
+    Ok(((x * 255.0)?.round()?.clamp(0f32, 255f32)? / 255.0)?)
+}
+
+fn resample(
+    images: &Tensor,
+    out_h: usize,
+    out_w: usize,
+    filter: Filter,
+    u8_grid: bool,
+) -> Result<Tensor> {
     let dims = images.dims();
     if dims.len() < 3 {
         bail_input!("resize expects [..., C, H, W], got shape {dims:?}");
@@ -88,21 +114,32 @@ pub fn resize(images: &Tensor, out_h: usize, out_w: usize, filter: Filter) -> Re
     }
     let dev = images.device();
     let dtype = images.dtype();
-    let wy =
-        Tensor::from_vec(resample_matrix(h, out_h, filter), (out_h, h), dev)?.to_dtype(dtype)?;
-    let wx =
-        Tensor::from_vec(resample_matrix(w, out_w, filter), (out_w, w), dev)?.to_dtype(dtype)?;
     let lead: usize = dims[..dims.len() - 2].iter().product();
-    // Width first (as Pillow does), as one GEMM over all rows: [lead*h, w] · Wxᵀ.
-    let x = images
-        .reshape((lead * h, w))?
-        .matmul(&wx.t()?)?
-        .reshape((lead, h, out_w))?;
+    let mut x = images.reshape((lead, h, w))?;
+    // Width first, as Pillow does: one GEMM over all rows, [lead*h, w] · Wxᵀ.
+    if w != out_w {
+        let wx = Tensor::from_vec(resample_matrix(w, out_w, filter), (out_w, w), dev)?
+            .to_dtype(dtype)?;
+        x = x
+            .reshape((lead * h, w))?
+            .matmul(&wx.t()?)?
+            .reshape((lead, h, out_w))?;
+        if u8_grid {
+            x = to_u8_grid(&x)?;
+        }
+    }
     // Height: Wy [out_h, h] · x[i] for every image.
-    let y = wy.broadcast_left(lead)?.matmul(&x.contiguous()?)?;
+    if h != out_h {
+        let wy = Tensor::from_vec(resample_matrix(h, out_h, filter), (out_h, h), dev)?
+            .to_dtype(dtype)?;
+        x = wy.broadcast_left(lead)?.matmul(&x.contiguous()?)?;
+        if u8_grid {
+            x = to_u8_grid(&x)?;
+        }
+    }
     let mut out = dims[..dims.len() - 2].to_vec();
     out.extend([out_h, out_w]);
-    Ok(y.reshape(out)?)
+    Ok(x.reshape(out)?)
 }
 
 /// Converts camera frames to float CHW in [0, 1].

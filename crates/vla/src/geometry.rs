@@ -1,13 +1,14 @@
 //! Geometry memory (paper Eq. 1): `V3d = Flatten(Stride_2(Reshape_{h×w}(Drop_special(A_L(I)))))`.
 //!
 //! Views are resized to the aggregator's image size (518² for VGGT-1B) with Pillow-compatible
-//! bicubic resampling (what VGGT's own preprocessing uses) and clamped to [0, 1]; the last
+//! bicubic resampling (what VGGT's own `load_and_preprocess_images` uses; uint8 frames follow
+//! Pillow's 8-bit path, float views its float path, clamped to [0, 1]); the last
 //! aggregator layer (frame ‖ global, 2C channels) loses its `patch_start_idx` special tokens, is
 //! laid out on the h×w patch grid, subsampled at rows/cols 0, 2, 4, …, and flattened view-major:
 //! `[B, S·n, 2C]` with n = ⌈h/2⌉·⌈w/2⌉ (361 for 37×37).
 
-use candle_core::Tensor;
-use strata_models::image::{resize, to_float_chw, Filter};
+use candle_core::{DType, Tensor};
+use strata_models::image::{resize, resize_u8_grid, to_float_chw, Filter};
 use strata_models::vggt::Aggregator;
 use strata_models::{Error, Result};
 
@@ -93,8 +94,12 @@ impl GeometryEncoder {
         };
         let x = to_float_chw(&views)?;
         let size = self.aggregator.config().img_size;
-        let x = resize(&x, size, size, Filter::Bicubic)?;
-        Ok(x.clamp(0f32, 1f32)?)
+        if views.dtype() == DType::U8 {
+            // 8-bit frames: resize exactly as PIL would before `ToTensor`.
+            resize_u8_grid(&x, size, size, Filter::Bicubic)
+        } else {
+            Ok(resize(&x, size, size, Filter::Bicubic)?.clamp(0f32, 1f32)?)
+        }
     }
 
     /// The geometry memory `[B, S·n, 2C]` for the given views.
