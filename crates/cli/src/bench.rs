@@ -10,7 +10,7 @@ use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use strata_models::checkpoint::{num_params, random_tensors};
-use strata_models::vggt::{Aggregator, AggregatorConfig, DinoConfig};
+use strata_models::vggt::{Aggregator, AggregatorConfig};
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
@@ -76,20 +76,8 @@ fn vggt(b: VggtBench) -> anyhow::Result<()> {
     let cfg = if b.full {
         AggregatorConfig::default()
     } else {
-        let dino = DinoConfig {
-            embed_dim: b.embed_dim,
-            depth: b.dino_depth.unwrap_or(b.depth),
-            num_heads: b.heads,
-            ..DinoConfig::default()
-        };
-        AggregatorConfig {
-            img_size: b.img_size,
-            embed_dim: b.embed_dim,
-            depth: b.depth,
-            num_heads: b.heads,
-            dino: Some(dino),
-            ..AggregatorConfig::default()
-        }
+        let dino_depth = b.dino_depth.unwrap_or(b.depth);
+        AggregatorConfig::reduced(b.img_size, b.embed_dim, b.heads, dino_depth, b.depth)
     };
     let dev = Device::Cpu;
     let spec = Aggregator::param_spec(&cfg)?;

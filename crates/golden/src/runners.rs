@@ -49,23 +49,33 @@ fn field<'a>(obj: &'a Value, path: &str, key: &str) -> anyhow::Result<&'a Value>
         .ok_or_else(|| anyhow!("config.{path}.{key} is missing"))
 }
 
+/// `config.<path>.<key>` converted by `get`, or an error naming the field and the wanted `kind`.
+fn typed<T>(
+    obj: &Value,
+    path: &str,
+    key: &str,
+    get: impl Fn(&Value) -> Option<T>,
+    kind: &str,
+) -> anyhow::Result<T> {
+    get(field(obj, path, key)?).ok_or_else(|| anyhow!("config.{path}.{key} is not {kind}"))
+}
+
 fn usize_of(obj: &Value, path: &str, key: &str) -> anyhow::Result<usize> {
-    field(obj, path, key)?
-        .as_u64()
-        .map(|v| v as usize)
-        .ok_or_else(|| anyhow!("config.{path}.{key} is not a non-negative integer"))
+    typed(
+        obj,
+        path,
+        key,
+        |v| v.as_u64().map(|v| v as usize),
+        "a non-negative integer",
+    )
 }
 
 fn f64_of(obj: &Value, path: &str, key: &str) -> anyhow::Result<f64> {
-    field(obj, path, key)?
-        .as_f64()
-        .ok_or_else(|| anyhow!("config.{path}.{key} is not a number"))
+    typed(obj, path, key, Value::as_f64, "a number")
 }
 
 fn bool_of(obj: &Value, path: &str, key: &str) -> anyhow::Result<bool> {
-    field(obj, path, key)?
-        .as_bool()
-        .ok_or_else(|| anyhow!("config.{path}.{key} is not a boolean"))
+    typed(obj, path, key, Value::as_bool, "a boolean")
 }
 
 /// `eps=<number>` inside a descriptive string such as `"LayerNorm eps=1e-6 (blocks and final norm)"`.

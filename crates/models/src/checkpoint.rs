@@ -29,9 +29,16 @@ pub fn num_params(spec: &ParamSpec) -> usize {
 
 /// A [`SimpleBackend`] that records every requested (name, shape) and returns a zero-stride
 /// broadcast of one zero, so building a full-size model through it allocates nothing.
-#[derive(Default)]
+#[derive(Default, Clone)]
 pub struct ShapeRecorder {
-    seen: Mutex<ParamSpec>,
+    seen: std::sync::Arc<Mutex<ParamSpec>>,
+}
+
+impl ShapeRecorder {
+    /// What has been requested so far.
+    pub fn spec(&self) -> ParamSpec {
+        self.seen.lock().unwrap().clone()
+    }
 }
 
 impl SimpleBackend for ShapeRecorder {
@@ -69,30 +76,13 @@ impl SimpleBackend for ShapeRecorder {
 pub fn record_params<T>(
     build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
 ) -> Result<ParamSpec> {
-    let recorder = std::sync::Arc::new(ShapeRecorder::default());
-    struct Shared(std::sync::Arc<ShapeRecorder>);
-    impl SimpleBackend for Shared {
-        fn get(
-            &self,
-            s: Shape,
-            n: &str,
-            h: candle_nn::Init,
-            d: DType,
-            dev: &Device,
-        ) -> candle_core::Result<Tensor> {
-            self.0.get(s, n, h, d, dev)
-        }
-        fn get_unchecked(&self, n: &str, d: DType, dev: &Device) -> candle_core::Result<Tensor> {
-            self.0.get_unchecked(n, d, dev)
-        }
-        fn contains_tensor(&self, n: &str) -> bool {
-            self.0.contains_tensor(n)
-        }
-    }
-    let vb = VarBuilder::from_backend(Box::new(Shared(recorder.clone())), DType::F32, Device::Cpu);
-    build(vb)?;
-    let spec = std::mem::take(&mut *recorder.seen.lock().unwrap());
-    Ok(spec)
+    let recorder = ShapeRecorder::default();
+    build(VarBuilder::from_backend(
+        Box::new(recorder.clone()),
+        DType::F32,
+        Device::Cpu,
+    ))?;
+    Ok(recorder.spec())
 }
 
 /// Everything wrong with a checkpoint relative to the parameter set a config expects.
@@ -179,7 +169,7 @@ pub fn check_tensors<'a>(
     expected: &ParamSpec,
     prefix: &str,
     ignored: &[&str],
-) -> std::result::Result<(), CheckpointError> {
+) -> std::result::Result<(), Box<CheckpointError>> {
     let stored: BTreeMap<&str, TensorInfo> = stored.into_iter().collect();
     let mut err = CheckpointError {
         path: path.to_string(),
@@ -211,7 +201,7 @@ pub fn check_tensors<'a>(
     if err.is_empty() {
         Ok(())
     } else {
-        Err(err)
+        Err(Box::new(err))
     }
 }
 
@@ -384,7 +374,7 @@ impl Checkpoint {
         expected: &ParamSpec,
         prefix: &str,
         ignored: &[&str],
-    ) -> std::result::Result<(), CheckpointError> {
+    ) -> std::result::Result<(), Box<CheckpointError>> {
         let mut err = check_tensors(
             &self.path.display().to_string(),
             self.infos.iter().map(|(n, i)| (n.as_str(), i.clone())),
@@ -393,13 +383,14 @@ impl Checkpoint {
             ignored,
         )
         .err()
+        .map(|e| *e)
         .unwrap_or_default();
         err.path = self.path.display().to_string();
         err.other.extend(self.file_problems.iter().cloned());
         if err.is_empty() {
             Ok(())
         } else {
-            Err(err)
+            Err(Box::new(err))
         }
     }
 

@@ -13,7 +13,7 @@ pub enum Error {
     Config(String),
     /// A checkpoint does not hold exactly the tensors the config expects.
     #[error(transparent)]
-    Checkpoint(#[from] CheckpointError),
+    Checkpoint(#[from] Box<CheckpointError>),
     #[error("{path}: {source}")]
     Io {
         path: String,

@@ -124,6 +124,30 @@ impl DinoConfig {
 }
 
 impl AggregatorConfig {
+    /// A VGGT-1B-shaped config at reduced sizes (tests, benchmarks, demo checkpoints): DINO
+    /// shares the trunk's width and head count and has its own depth.
+    pub fn reduced(
+        img_size: usize,
+        embed_dim: usize,
+        num_heads: usize,
+        dino_depth: usize,
+        depth: usize,
+    ) -> Self {
+        Self {
+            img_size,
+            embed_dim,
+            depth,
+            num_heads,
+            dino: Some(DinoConfig {
+                embed_dim,
+                depth: dino_depth,
+                num_heads,
+                ..DinoConfig::default()
+            }),
+            ..Self::default()
+        }
+    }
+
     /// The DINO sizes in effect: the explicit override, else those of the named variant.
     pub fn dino_config(&self) -> Result<DinoConfig> {
         if let Some(d) = &self.dino {
@@ -156,27 +180,30 @@ impl AggregatorConfig {
     /// Checks the combinations the official code asserts or silently requires.
     pub fn validate(&self) -> Result<()> {
         let dino = self.dino_config()?;
-        if self.patch_size == 0 || self.img_size % self.patch_size != 0 {
+        if self.patch_size == 0 || !self.img_size.is_multiple_of(self.patch_size) {
             bail_config!(
                 "img_size {} is not a multiple of patch_size {}",
                 self.img_size,
                 self.patch_size
             );
         }
-        if self.num_heads == 0 || self.embed_dim % self.num_heads != 0 {
+        if self.num_heads == 0 || !self.embed_dim.is_multiple_of(self.num_heads) {
             bail_config!(
                 "embed_dim {} is not divisible by num_heads {}",
                 self.embed_dim,
                 self.num_heads
             );
         }
-        if self.rope_freq > 0.0 && self.head_dim() % 4 != 0 {
+        if self.rope_freq > 0.0 && !self.head_dim().is_multiple_of(4) {
             bail_config!(
                 "2D RoPE needs head_dim divisible by 4 (two halves of even size), got {}",
                 self.head_dim()
             );
         }
-        if self.depth == 0 || self.aa_block_size == 0 || self.depth % self.aa_block_size != 0 {
+        if self.depth == 0
+            || self.aa_block_size == 0
+            || !self.depth.is_multiple_of(self.aa_block_size)
+        {
             bail_config!(
                 "depth {} must be a positive multiple of aa_block_size {}",
                 self.depth,

@@ -6,26 +6,14 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use strata_models::checkpoint::{num_params, Checkpoint};
-use strata_models::vggt::{Aggregator, AggregatorConfig, DinoConfig};
+use strata_models::vggt::{Aggregator, AggregatorConfig};
 use strata_models::Error;
 
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
 
 /// The `vggt_tiny` fixture config (98², embed 64, DINO depth 2 / 4 heads, trunk depth 3 / 4 heads).
 fn tiny_config() -> AggregatorConfig {
-    AggregatorConfig {
-        img_size: 98,
-        embed_dim: 64,
-        depth: 3,
-        num_heads: 4,
-        dino: Some(DinoConfig {
-            embed_dim: 64,
-            depth: 2,
-            num_heads: 4,
-            ..DinoConfig::default()
-        }),
-        ..AggregatorConfig::default()
-    }
+    AggregatorConfig::reduced(98, 64, 4, 2, 3)
 }
 
 /// All tensors of the tiny fixture: (weights under `aggregator.*`, inputs/outputs).
