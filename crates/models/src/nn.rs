@@ -77,24 +77,26 @@ impl Module for LayerNorm {
     }
 }
 
-/// Largest score matrix (elements) one attention chunk materialises; longer query sequences are
-/// processed in query chunks so memory stays bounded (VGGT global attention over many views).
-const MAX_SCORE_ELEMS: usize = 64 << 20;
+/// Largest score block (elements) one attention step materialises: query rows are processed in
+/// chunks whose `[B, H, rows, Nk]` scores stay small enough (8 MiB in f32) for the allocator to
+/// reuse, instead of faulting in fresh pages for a full `N×N` matrix per head every call.
+const MAX_SCORE_ELEMS: usize = 2 << 20;
 
 /// `softmax(q·kᵀ·scale)·v` without a mask (PyTorch `F.scaled_dot_product_attention`), for
-/// q [B,H,Nq,D], k/v [B,H,Nk,D]. Softmax is taken in f32.
+/// q [B,H,Nq,D], k/v [B,H,Nk,D]. The scale is folded into q; softmax is taken in f32.
 pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
     let (b, h, nq, _) = q.dims4()?;
     let nk = k.dim(2)?;
+    let q = (q * scale)?;
     let kt = k.t()?;
     let rows_per_chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).max(1);
     let attend = |q: &Tensor| -> Result<Tensor> {
-        let scores = (q.matmul(&kt)? * scale)?;
+        let scores = q.matmul(&kt)?;
         let p = candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?;
         p.to_dtype(v.dtype())?.matmul(v)
     };
     if nq <= rows_per_chunk {
-        return attend(q);
+        return attend(&q);
     }
     let mut chunks = Vec::with_capacity(nq.div_ceil(rows_per_chunk));
     let mut start = 0;

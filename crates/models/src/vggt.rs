@@ -12,6 +12,7 @@
 //! [`Aggregator::forward_layers`] keeps any chosen layers.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
@@ -20,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{record_params, Checkpoint, ParamSpec};
 use crate::error::{bail_config, bail_input};
 use crate::nn::{sdpa, LayerNorm, Linear};
-use crate::Result;
+use crate::{Error, Result};
 
 /// ImageNet statistics the official aggregator normalises with (`_RESNET_MEAN` / `_RESNET_STD`).
 pub const RESNET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -233,6 +234,56 @@ impl AggregatorConfig {
             );
         }
         Ok(())
+    }
+}
+
+/// `VGGT.__init__` arguments (`vggt/models/vggt.py`), as `PyTorchModelHubMixin` writes them to
+/// the `config.json` beside `model.safetensors`. Only the aggregator part matters here.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VggtConfig {
+    pub img_size: usize,
+    pub patch_size: usize,
+    pub embed_dim: usize,
+    pub enable_camera: bool,
+    pub enable_point: bool,
+    pub enable_depth: bool,
+    pub enable_track: bool,
+}
+
+impl Default for VggtConfig {
+    fn default() -> Self {
+        Self {
+            img_size: 518,
+            patch_size: 14,
+            embed_dim: 1024,
+            enable_camera: true,
+            enable_point: true,
+            enable_depth: true,
+            enable_track: true,
+        }
+    }
+}
+
+impl VggtConfig {
+    /// Reads a VGGT `config.json`; unknown fields are an error that names them.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
+    }
+
+    /// The aggregator VGGT builds: `Aggregator(img_size, patch_size, embed_dim)` with the
+    /// remaining defaults.
+    pub fn aggregator(&self) -> AggregatorConfig {
+        AggregatorConfig {
+            img_size: self.img_size,
+            patch_size: self.patch_size,
+            embed_dim: self.embed_dim,
+            ..AggregatorConfig::default()
+        }
     }
 }
 
@@ -649,6 +700,26 @@ impl Aggregator {
         let vb = ckpt.var_builder(dtype, device);
         let vb = if prefixed { vb.pp("aggregator") } else { vb };
         Self::new(cfg, vb)
+    }
+
+    /// Loads a VGGT checkpoint as published (`model.safetensors` or a shard index, with an
+    /// optional VGGT `config.json` beside it; VGGT-1B defaults without one). `path` is the
+    /// folder or the weights file.
+    pub fn from_pretrained(path: impl AsRef<Path>, dtype: DType, device: &Device) -> Result<Self> {
+        let path = path.as_ref();
+        let ckpt = Checkpoint::open(path)?;
+        let dir = if path.is_dir() {
+            path
+        } else {
+            path.parent().unwrap_or(Path::new("."))
+        };
+        let config = dir.join("config.json");
+        let cfg = if config.is_file() {
+            VggtConfig::from_file(&config)?.aggregator()
+        } else {
+            AggregatorConfig::default()
+        };
+        Self::from_checkpoint(&cfg, &ckpt, dtype, device)
     }
 
     /// Checks `[B, S, 3, H, W]` images against what this model can take.

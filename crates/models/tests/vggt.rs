@@ -323,3 +323,36 @@ fn invalid_configs_are_rejected() {
     assert_eq!(parsed, AggregatorConfig::default());
     assert!(serde_json::from_str::<AggregatorConfig>(r#"{"embed_dims": 1024}"#).is_err());
 }
+
+#[test]
+fn pretrained_folder_reads_the_vggt_config() {
+    use strata_models::vggt::VggtConfig;
+    let dir = tempfile::tempdir().unwrap();
+    let (weights, _) = tiny_tensors();
+    save(dir.path(), "model.safetensors", &weights);
+    // VGGT's own config.json fields; the tiny weights do not fit VGGT-1B, and the error says so.
+    std::fs::write(
+        dir.path().join("config.json"),
+        r#"{"img_size": 518, "patch_size": 14, "embed_dim": 1024, "enable_track": false}"#,
+    )
+    .unwrap();
+    let err = Aggregator::from_pretrained(dir.path(), DType::F32, &Device::Cpu).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("missing tensors (1064)"), "{msg}");
+    assert!(
+        msg.contains("aggregator.frame_blocks.10.attn.k_norm.bias [64]"),
+        "{msg}"
+    );
+    assert!(msg.contains("... and 1024 more"), "{msg}");
+    assert!(msg.contains("wrong shape"), "{msg}");
+    assert_eq!(
+        VggtConfig::default().aggregator(),
+        AggregatorConfig::default()
+    );
+
+    std::fs::write(dir.path().join("config.json"), r#"{"img_sz": 518}"#).unwrap();
+    let msg = Aggregator::from_pretrained(dir.path(), DType::F32, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("unknown field `img_sz`"), "{msg}");
+}
