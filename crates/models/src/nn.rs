@@ -78,9 +78,9 @@ impl Module for LayerNorm {
 }
 
 /// Largest score block (elements) one attention step materialises: query rows are processed in
-/// chunks whose `[B, H, rows, Nk]` scores stay small enough (8 MiB in f32) for the allocator to
+/// chunks whose `[B, H, rows, Nk]` scores stay small enough (16 MiB in f32) for the allocator to
 /// reuse, instead of faulting in fresh pages for a full `N×N` matrix per head every call.
-const MAX_SCORE_ELEMS: usize = 2 << 20;
+const MAX_SCORE_ELEMS: usize = 4 << 20;
 
 /// `softmax(q·kᵀ·scale)·v` without a mask (PyTorch `F.scaled_dot_product_attention`), for
 /// q [B,H,Nq,D], k/v [B,H,Nk,D]. The scale is folded into q; softmax is taken in f32.
@@ -92,7 +92,7 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
     let rows_per_chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).max(1);
     let attend = |q: &Tensor| -> Result<Tensor> {
         let scores = q.matmul(&kt)?;
-        let p = candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?;
+        let p = softmax_last_dim_inplace(scores.to_dtype(DType::F32)?)?;
         p.to_dtype(v.dtype())?.matmul(v)
     };
     if nq <= rows_per_chunk {
@@ -106,4 +106,167 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
         start += len;
     }
     Tensor::cat(&chunks, 2)
+}
+
+/// Softmax over the last dim of a contiguous f32 CPU tensor, in place (the score blocks of
+/// [`sdpa`] are fresh, so no second buffer is needed), with a vectorised `exp`. Other dtypes and
+/// devices fall back to candle's kernel.
+pub fn softmax_last_dim_inplace(x: Tensor) -> Result<Tensor> {
+    if x.dtype() != DType::F32 || !x.device().is_cpu() || !x.is_contiguous() {
+        return candle_nn::ops::softmax_last_dim(&x);
+    }
+    x.inplace_op1(&SoftmaxInplace)?;
+    Ok(x)
+}
+
+struct SoftmaxInplace;
+
+impl candle_core::InplaceOp1 for SoftmaxInplace {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim-inplace"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &mut candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<()> {
+        use rayon::prelude::*;
+        let candle_core::CpuStorage::F32(data) = storage else {
+            candle_core::bail!("softmax-last-dim-inplace: f32 only");
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("softmax-last-dim-inplace: input must be contiguous");
+        };
+        let dim = *layout.dims().last().unwrap_or(&1);
+        if dim == 0 {
+            return Ok(());
+        }
+        #[cfg(target_arch = "x86_64")]
+        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
+        data[start..end].par_chunks_mut(dim).for_each(|row| {
+            #[cfg(target_arch = "x86_64")]
+            if avx512 {
+                // SAFETY: the CPU supports AVX-512F (checked above).
+                unsafe { softmax_row_avx512(row) };
+                return;
+            }
+            softmax_row(row);
+        });
+        Ok(())
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn softmax_row_avx512(row: &mut [f32]) {
+    softmax_row(row)
+}
+
+/// Lanes of the reductions below: independent accumulators let the compiler vectorise them.
+const LANES: usize = 16;
+
+#[inline(always)]
+fn softmax_row(row: &mut [f32]) {
+    let mut maxes = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (m, &v) in maxes.iter_mut().zip(c) {
+            *m = if v > *m { v } else { *m };
+        }
+    }
+    let mut max = chunks
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    max = maxes.iter().fold(max, |a, &b| a.max(b));
+    if max == f32::NEG_INFINITY {
+        // Every score masked: PyTorch returns NaN here; keep that behaviour visible.
+        row.fill(f32::NAN);
+        return;
+    }
+    let mut sums = [0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for (s, v) in sums.iter_mut().zip(c.iter_mut()) {
+            *v = exp_f32(*v - max);
+            *s += *v;
+        }
+    }
+    let mut sum = 0f32;
+    for v in chunks.into_remainder() {
+        *v = exp_f32(*v - max);
+        sum += *v;
+    }
+    sum += sums.iter().sum::<f32>();
+    let inv = 1.0 / sum;
+    for v in row.iter_mut() {
+        *v *= inv;
+    }
+}
+
+/// `exp(x)` for f32 (Cephes `expf`: range reduction by ln 2 and a degree-6 polynomial, about
+/// 1 ulp); branch-free so that loops over it vectorise.
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LO: f32 = -87.336_54;
+    let underflow = x < LO;
+    let x = x.clamp(LO, 88.722_83);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let z = r * r;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 5.000_000_1e-1;
+    // 2^n from the exponent bits: adding 2^23 leaves the integer n + 127 (0..=255 after the
+    // clamp) in the low mantissa bits, with no float-to-int conversion (which would not vectorise).
+    let biased = (n + (127.0 + 8_388_608.0)).to_bits() & 0xff;
+    let y = (p * z + r + 1.0) * f32::from_bits(biased << 23);
+    // Below the smallest normal result (and for -inf, a masked score) the answer is 0.
+    if underflow {
+        0.0
+    } else {
+        y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn exp_matches_std() {
+        let mut worst = 0f32;
+        for i in -8700..=0 {
+            let x = i as f32 * 0.01;
+            let rel = (exp_f32(x) - x.exp()).abs() / x.exp();
+            worst = worst.max(rel);
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn inplace_softmax_matches_candle() {
+        // Row lengths around the lane width, plus -inf entries.
+        for n in [1usize, 15, 16, 17, 100] {
+            let x = Tensor::randn(0f32, 3f32, (3, 5, n), &Device::Cpu).unwrap();
+            let want = candle_nn::ops::softmax_last_dim(&x).unwrap();
+            let got = softmax_last_dim_inplace(x.copy().unwrap()).unwrap();
+            let diff = (got - want).unwrap().abs().unwrap().flatten_all().unwrap();
+            let diff = diff.max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-6, "n={n}: {diff}");
+        }
+        let x = Tensor::new(&[[0f32, f32::NEG_INFINITY, 1.0]], &Device::Cpu).unwrap();
+        let got: Vec<f32> = softmax_last_dim_inplace(x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let e = 1f32.exp();
+        assert!((got[0] - 1.0 / (1.0 + e)).abs() < 1e-6 && got[1] == 0.0);
+    }
 }
