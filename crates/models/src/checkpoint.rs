@@ -310,8 +310,7 @@ impl Checkpoint {
                 ));
             }
         }
-        let ckpt = Self::open_files(index.to_path_buf(), paths, problems)?;
-        let mut ckpt = ckpt;
+        let mut ckpt = Self::open_files(index.to_path_buf(), paths, problems)?;
         for (name, file) in wanted {
             if !ckpt.infos.contains_key(&name) && dir.join(&file).is_file() {
                 ckpt.file_problems.push(format!(

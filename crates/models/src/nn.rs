@@ -219,7 +219,7 @@ fn exp_f32(x: f32) -> f32 {
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
-        + 5.000_000_1e-1;
+        + 0.5;
     // 2^n from the exponent bits: adding 2^23 leaves the integer n + 127 (0..=255 after the
     // clamp) in the low mantissa bits, with no float-to-int conversion (which would not vectorise).
     let biased = (n + (127.0 + 8_388_608.0)).to_bits() & 0xff;

@@ -757,6 +757,34 @@ impl Aggregator {
         Ok((b, s, h, w))
     }
 
+    /// RoPE tables for frame attention (one view, `P` tokens) and global attention (`S·P` tokens:
+    /// every view reuses the per-frame positions). Patch (r, c) sits at (r+1, c+1); the special
+    /// tokens at (0, 0).
+    fn rope_tables(
+        &self,
+        gh: usize,
+        gw: usize,
+        views: usize,
+        dev: &Device,
+        dtype: DType,
+    ) -> candle_core::Result<Option<(Rope2d, Rope2d)>> {
+        if self.cfg.rope_freq <= 0.0 {
+            return Ok(None);
+        }
+        let mut pos = vec![(0u32, 0u32); self.cfg.patch_start_idx()];
+        for r in 0..gh {
+            for c in 0..gw {
+                pos.push((r as u32 + 1, c as u32 + 1));
+            }
+        }
+        let half = self.cfg.head_dim() / 2;
+        let base = self.cfg.rope_freq;
+        let frame = Rope2d::new(&pos, half, base, dev)?.to_dtype(dtype)?;
+        let all: Vec<_> = (0..views).flat_map(|_| pos.iter().copied()).collect();
+        let global = Rope2d::new(&all, half, base, dev)?.to_dtype(dtype)?;
+        Ok(Some((frame, global)))
+    }
+
     /// Runs the aggregator on images `[B, S, 3, H, W]` in [0, 1] and keeps the last layer.
     pub fn forward(&self, images: &Tensor) -> Result<AggregatorOutput> {
         self.forward_layers(images, &[self.cfg.depth - 1])
@@ -809,22 +837,7 @@ impl Aggregator {
         let psi = self.cfg.patch_start_idx();
         let np = psi + gh * gw;
 
-        let rope = if self.cfg.rope_freq > 0.0 {
-            let mut pos = vec![(0u32, 0u32); psi];
-            for r in 0..gh {
-                for col in 0..gw {
-                    pos.push((r as u32 + 1, col as u32 + 1));
-                }
-            }
-            let half = self.cfg.head_dim() / 2;
-            let frame = Rope2d::new(&pos, half, self.cfg.rope_freq, dev)?.to_dtype(dtype)?;
-            let global_pos: Vec<_> = (0..s).flat_map(|_| pos.iter().copied()).collect();
-            let global =
-                Rope2d::new(&global_pos, half, self.cfg.rope_freq, dev)?.to_dtype(dtype)?;
-            Some((frame, global))
-        } else {
-            None
-        };
+        let rope = self.rope_tables(gh, gw, s, dev, dtype)?;
 
         // Official loop (`Aggregator.forward`): per group of `aa_block_size` layers, run the group's
         // blocks of each attention type in `aa_order`, then pair frame_i with global_i.
