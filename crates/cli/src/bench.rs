@@ -48,7 +48,7 @@ pub struct VggtBench {
     #[arg(long)]
     full: bool,
     /// Where to write the JSON result.
-    #[arg(long, default_value = "bench/results/vggt_cpu.json")]
+    #[arg(long, default_value = "bench/results/vggt_cpu_mid.json")]
     out: PathBuf,
 }
 
