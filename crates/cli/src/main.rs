@@ -1,6 +1,7 @@
 //! `strata`: the StrataVLA command-line tool.
 
 mod bench;
+mod geometry;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -29,6 +30,8 @@ enum Command {
         /// Fixture folders to run instead of the repository's own.
         dirs: Vec<PathBuf>,
     },
+    /// Compute the StrataVLA geometry memory (paper Eq. 1) of camera images with a VGGT checkpoint.
+    Geometry(geometry::GeometryArgs),
     /// Benchmarks (write JSON results).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -38,6 +41,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Golden { dirs } => golden(dirs),
+        Command::Geometry(args) => geometry::run(args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(cmd).map(|()| ExitCode::SUCCESS),
     };
     match result {

@@ -92,3 +92,88 @@ fn bench_writes_json() {
     assert_eq!(v["tokens_per_view"], 5 + 16);
     assert!(v["peak_rss_bytes"].as_u64().unwrap() > 0);
 }
+
+#[test]
+fn geometry_from_images_and_checkpoint() {
+    use candle_core::{DType, Device, Tensor};
+    use strata_models::vggt::{Aggregator, AggregatorConfig};
+
+    let dir = tempfile::tempdir().unwrap();
+    let repo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
+    let all = candle_core::safetensors::load(format!("{repo}/vggt_tiny.safetensors"), &Device::Cpu)
+        .unwrap();
+    let weights: std::collections::HashMap<_, _> = all
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("aggregator."))
+        .collect();
+    candle_core::safetensors::save(&weights, dir.path().join("model.safetensors")).unwrap();
+    let cfg = AggregatorConfig::reduced(98, 64, 4, 2, 3);
+    let cfg_path = dir.path().join("aggregator.json");
+    std::fs::write(&cfg_path, serde_json::to_string(&cfg).unwrap()).unwrap();
+
+    // Two views of different sizes.
+    let mut frames = Vec::new();
+    for (i, (w, h)) in [(64u32, 48u32), (98, 98)].into_iter().enumerate() {
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x * 3) as u8, (y * 5) as u8, (i * 90) as u8])
+        });
+        let path = dir.path().join(format!("view{i}.png"));
+        img.save(&path).unwrap();
+        frames.push(
+            Tensor::from_vec(img.into_raw(), (h as usize, w as usize, 3), &Device::Cpu).unwrap(),
+        );
+    }
+    let out_path = dir.path().join("memory.safetensors");
+    let out = strata()
+        .arg("geometry")
+        .arg("--vggt")
+        .arg(dir.path())
+        .arg("--aggregator-config")
+        .arg(&cfg_path)
+        .arg("--out")
+        .arg(&out_path)
+        .arg(dir.path().join("view0.png"))
+        .arg(dir.path().join("view1.png"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got =
+        candle_core::safetensors::load(&out_path, &Device::Cpu).unwrap()["geometry_memory"].clone();
+    assert_eq!(got.dims(), &[1, 32, 128]);
+
+    // Same numbers as the library on the same frames.
+    let vb = candle_nn::VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu);
+    let enc = strata_vla::GeometryEncoder::new(Aggregator::new(&cfg, vb.pp("aggregator")).unwrap());
+    let prepared: Vec<Tensor> = frames
+        .iter()
+        .map(|f| enc.prepare(&f.unsqueeze(0).unwrap()).unwrap())
+        .collect();
+    let want = enc.memory(&Tensor::cat(&prepared, 1).unwrap()).unwrap();
+    let diff = (got - want)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap();
+    assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+
+    // A missing image is a clear error.
+    let out = strata()
+        .args(["geometry", "--out"])
+        .arg(&out_path)
+        .arg("--vggt")
+        .arg(dir.path())
+        .arg("--aggregator-config")
+        .arg(&cfg_path)
+        .arg(dir.path().join("nope.png"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nope.png"));
+}

@@ -104,8 +104,12 @@ impl GeometryEncoder {
 
     /// The geometry memory `[B, S·n, 2C]` for the given views.
     pub fn encode(&self, views: &Tensor) -> Result<Tensor> {
-        let images = self.prepare(views)?;
-        let out = self.aggregator.forward(&images)?;
+        self.memory(&self.prepare(views)?)
+    }
+
+    /// The geometry memory of already prepared images (`[B, S, 3, img, img]`, see [`Self::prepare`]).
+    pub fn memory(&self, images: &Tensor) -> Result<Tensor> {
+        let out = self.aggregator.forward(images)?;
         geometry_memory(out.last(), out.patch_start_idx, out.grid, MEMORY_STRIDE)
     }
 }
