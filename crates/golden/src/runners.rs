@@ -8,6 +8,8 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use serde_json::Value;
 use strata_models::checkpoint::check_tensors;
+use strata_models::pi0::{GemmaConfig, Pi0, Pi0Config, Pi0Inputs, ATTENTION_MASK_VALUE};
+use strata_models::siglip::SiglipVisionConfig;
 use strata_models::vggt::{Aggregator, AggregatorConfig, DinoConfig};
 use strata_vla::geometry::{geometry_memory, MEMORY_STRIDE};
 use strata_vla::GeometryEncoder;
@@ -24,17 +26,33 @@ pub struct Runner {
     pub run: fn(&Fixture) -> anyhow::Result<BTreeMap<String, Tensor>>,
 }
 
-static RUNNERS: &[Runner] = &[Runner {
-    prefix: "vggt_",
-    model: "VGGT aggregator",
-    required: &[
-        "dino_x_norm_patchtokens",
-        "output_list_0",
-        "output_list_last",
-        "geometry_memory",
-    ],
-    run: run_vggt,
-}];
+static RUNNERS: &[Runner] = &[
+    Runner {
+        prefix: "vggt_",
+        model: "VGGT aggregator",
+        required: &[
+            "dino_x_norm_patchtokens",
+            "output_list_0",
+            "output_list_last",
+            "geometry_memory",
+        ],
+        run: run_vggt,
+    },
+    Runner {
+        prefix: "pi0_",
+        model: "pi0",
+        required: &[
+            "prefix_embs",
+            "prefix_pad_masks",
+            "prefix_att_masks",
+            "loss",
+            "forward_v_t",
+            "sample_actions",
+            "sample_v_t_step0",
+        ],
+        run: run_pi0,
+    },
+];
 
 pub fn runners() -> &'static [Runner] {
     RUNNERS
@@ -193,6 +211,122 @@ fn run_vggt(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
     m.insert("output_list_0".into(), out.layers[&0].clone());
     m.insert("output_list_last".into(), last);
     m.insert("geometry_memory".into(), memory);
+    Ok(m)
+}
+
+fn gemma_of(obj: &Value, path: &str) -> anyhow::Result<GemmaConfig> {
+    Ok(GemmaConfig {
+        width: usize_of(obj, path, "width")?,
+        depth: usize_of(obj, path, "depth")?,
+        mlp_dim: usize_of(obj, path, "mlp_dim")?,
+        num_heads: usize_of(obj, path, "num_heads")?,
+        num_kv_heads: usize_of(obj, path, "num_kv_heads")?,
+        head_dim: usize_of(obj, path, "head_dim")?,
+    })
+}
+
+/// The π0 config described by a `pi0_*` fixture json (`config.pi0`, `config.paligemma`,
+/// `config.action_expert`, `config.siglip`).
+pub fn pi0_config(config: &Value) -> anyhow::Result<Pi0Config> {
+    let section = |name: &str| {
+        config
+            .get(name)
+            .ok_or_else(|| anyhow!("config.{name} is missing"))
+    };
+    let (p, pg, ex, sg) = (
+        section("pi0")?,
+        section("paligemma")?,
+        section("action_expert")?,
+        section("siglip")?,
+    );
+    for (obj, path) in [(pg, "paligemma"), (ex, "action_expert"), (sg, "siglip")] {
+        if let Some(act) = obj.get("hidden_act").and_then(Value::as_str) {
+            if act != "gelu_pytorch_tanh" {
+                bail!("config.{path}.hidden_act {act:?} is not supported (gelu_pytorch_tanh only)");
+            }
+        }
+    }
+    let cfg = Pi0Config {
+        paligemma: gemma_of(pg, "paligemma")?,
+        action_expert: gemma_of(ex, "action_expert")?,
+        vision: SiglipVisionConfig {
+            hidden_size: usize_of(sg, "siglip", "hidden_size")?,
+            intermediate_size: usize_of(sg, "siglip", "intermediate_size")?,
+            num_hidden_layers: usize_of(sg, "siglip", "num_hidden_layers")?,
+            num_attention_heads: usize_of(sg, "siglip", "num_attention_heads")?,
+            num_channels: 3,
+            image_size: usize_of(sg, "siglip", "image_size")?,
+            patch_size: usize_of(sg, "siglip", "patch_size")?,
+            layer_norm_eps: f64_of(sg, "siglip", "layer_norm_eps")?,
+        },
+        vocab_size: usize_of(pg, "paligemma", "vocab_size")?,
+        chunk_size: usize_of(p, "pi0", "chunk_size")?,
+        max_state_dim: usize_of(p, "pi0", "max_state_dim")?,
+        max_action_dim: usize_of(p, "pi0", "max_action_dim")?,
+        num_inference_steps: usize_of(p, "pi0", "num_inference_steps")?,
+        min_period: f64_of(p, "pi0", "min_period")?,
+        max_period: f64_of(p, "pi0", "max_period")?,
+        rms_norm_eps: f64_of(pg, "paligemma", "rms_norm_eps")?,
+        rope_theta: f64_of(pg, "paligemma", "rope_theta")?,
+    };
+    if let Some(v) = p.get("attention_mask_value").and_then(Value::as_f64) {
+        if v as f32 != ATTENTION_MASK_VALUE {
+            bail!(
+                "config.pi0.attention_mask_value {v} differs from strata's {ATTENTION_MASK_VALUE}"
+            );
+        }
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn run_pi0(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+    let cfg = pi0_config(fx.config()?).context("reading the fixture config")?;
+    let vb = VarBuilder::from_tensors(fx.weights(), DType::F32, &Device::Cpu);
+    let model = Pi0::new(&cfg, vb)?;
+    let images = fx.input("images")?;
+    let masks = fx.input("img_masks")?;
+    let ncam = images.dim(0)?;
+    let inputs = Pi0Inputs {
+        images: (0..ncam)
+            .map(|i| images.get(i))
+            .collect::<candle_core::Result<_>>()?,
+        image_masks: (0..ncam)
+            .map(|i| masks.get(i))
+            .collect::<candle_core::Result<_>>()?,
+        lang_tokens: fx.input("lang_tokens")?.clone(),
+        lang_masks: fx.input("lang_masks")?.clone(),
+        state: fx.input("state")?.clone(),
+    };
+    let mut m = BTreeMap::new();
+    let prefix = model.embed_prefix(&inputs)?;
+    m.insert("prefix_embs".into(), prefix.embs);
+    m.insert("prefix_pad_masks".into(), prefix.pad_masks);
+    m.insert("prefix_att_masks".into(), prefix.att_masks);
+    let train = model.forward_train(
+        &inputs,
+        fx.input("actions")?,
+        fx.input("noise")?,
+        fx.input("time")?,
+    )?;
+    m.insert("loss".into(), train.loss);
+    m.insert("forward_x_t".into(), train.x_t);
+    m.insert("forward_v_t".into(), train.v_t);
+    m.insert("forward_suffix_embs".into(), train.suffix.embs);
+    m.insert("suffix_pad_masks".into(), train.suffix.pad_masks);
+    m.insert("suffix_att_masks".into(), train.suffix.att_masks);
+    let steps = fx.input("num_steps")?.flatten_all()?.to_vec1::<i64>()?;
+    let steps = match steps.as_slice() {
+        [n] if *n > 0 => *n as usize,
+        other => bail!("input.num_steps must hold one positive integer, got {other:?}"),
+    };
+    let sample = model.sample_actions(&inputs, fx.input("sample_noise")?, Some(steps))?;
+    m.insert("sample_actions".into(), sample.actions);
+    m.insert("sample_v_t_step0".into(), sample.velocities[0].clone());
+    m.insert(
+        "sample_v_t_all".into(),
+        Tensor::stack(&sample.velocities, 0)?,
+    );
     Ok(m)
 }
 

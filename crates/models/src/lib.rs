@@ -13,6 +13,8 @@ pub mod checkpoint;
 pub mod error;
 pub mod image;
 pub mod nn;
+pub mod pi0;
+pub mod siglip;
 pub mod vggt;
 
 pub use error::{Error, Result};

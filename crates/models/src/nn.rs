@@ -77,6 +77,24 @@ impl Module for LayerNorm {
     }
 }
 
+/// A `Conv2d(C, O, kernel=p, stride=p)` patch embedding as one GEMM over the non-overlapping
+/// patches (PyTorch weight order: out, channel, ky, kx): `x` [N, C, H, W] → [N, (H/p)·(W/p), O],
+/// patches row-major.
+pub fn patch_embed(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let (n, c_in, h, w) = x.dims4()?;
+    let (out, _, p, _) = weight.dims4()?;
+    let (gh, gw) = (h / p, w / p);
+    let patches = x
+        .reshape((n, c_in, gh, p, gw, p))?
+        .permute((0, 2, 4, 1, 3, 5))?
+        .reshape((n * gh * gw, c_in * p * p))?;
+    let w2 = weight.reshape((out, c_in * p * p))?;
+    patches
+        .matmul(&w2.t()?)?
+        .broadcast_add(bias)?
+        .reshape((n, gh * gw, out))
+}
+
 /// Largest score block (elements) one attention step materialises: query rows are processed in
 /// chunks whose `[B, H, rows, Nk]` scores stay small enough (16 MiB in f32) for the allocator to
 /// reuse, instead of faulting in fresh pages for a full `N×N` matrix per head every call.

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{record_params, Checkpoint, ParamSpec};
 use crate::error::{bail_config, bail_input};
-use crate::nn::{sdpa, LayerNorm, Linear};
+use crate::nn::{patch_embed, sdpa, LayerNorm, Linear};
 use crate::{Error, Result};
 
 /// ImageNet statistics the official aggregator normalises with (`_RESNET_MEAN` / `_RESNET_STD`).
@@ -561,21 +561,11 @@ impl DinoVisionTransformer {
 
     /// `x`: normalised images `[N, 3, H, W]` with `H = W = img_size`.
     pub fn forward_features(&self, x: &Tensor) -> candle_core::Result<DinoFeatures> {
-        let (n, c_in, h, w) = x.dims4()?;
+        let (n, _, h, w) = x.dims4()?;
         let p = self.patch_size;
         let (gh, gw) = (h / p, w / p);
         let c = self.patch_weight.dim(0)?;
-        // The stride-p, kernel-p conv as one GEMM over non-overlapping patches, in PyTorch's
-        // (channel, ky, kx) weight order.
-        let patches = x
-            .reshape((n, c_in, gh, p, gw, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .reshape((n * gh * gw, c_in * p * p))?;
-        let w2 = self.patch_weight.reshape((c, c_in * p * p))?;
-        let tokens = patches
-            .matmul(&w2.t()?)?
-            .broadcast_add(&self.patch_bias)?
-            .reshape((n, gh * gw, c))?;
+        let tokens = patch_embed(x, &self.patch_weight, &self.patch_bias)?;
         let cls = self.cls_token.expand((n, 1, c))?;
         let x = Tensor::cat(&[cls, tokens], 1)?.broadcast_add(&self.pos_embed)?;
         let r = self.register_tokens.dim(1)?;

@@ -1,0 +1,780 @@
+//! π0 (Physical Intelligence; lerobot `policies/pi0/modeling_pi0.py` `PI0Pytorch`, openpi
+//! `models/pi0.py`), inference kernels.
+//!
+//! The prefix — SigLIP image tokens per camera (projected, unscaled), then language embeddings
+//! × √width — runs through the PaliGemma Gemma stack; the suffix — one state token, then one
+//! token per action step carrying the noisy action and the flow-matching time — runs through a
+//! smaller Gemma "action expert". The two streams keep their own weights but share one attention
+//! per layer: their q/k/v are concatenated along the sequence (8 query heads on 1 kv head, RoPE
+//! on `cumsum(pad_mask) − 1`) under a block mask where the prefix is bidirectional and the
+//! suffix blocks `[state] | [actions…]` see everything before them.
+//!
+//! Flow matching: training regresses the velocity `noise − actions` at
+//! `x_t = t·noise + (1−t)·actions`; sampling runs the prefix once into a per-layer KV cache, then
+//! integrates from t = 1 to 0 with Euler steps that run only the expert against the cache.
+
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{bail_config, bail_input};
+use crate::nn::Linear;
+use crate::siglip::{SiglipVision, SiglipVisionConfig};
+use crate::Result;
+
+/// The additive mask value of the official code (`-2.3819763e38`).
+pub const ATTENTION_MASK_VALUE: f32 = -2.381_976_3e38;
+
+/// Sizes of one Gemma stream (openpi `models/gemma.py` `get_config`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GemmaConfig {
+    pub width: usize,
+    pub depth: usize,
+    pub mlp_dim: usize,
+    pub num_heads: usize,
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+}
+
+impl GemmaConfig {
+    /// The named openpi variant (`gemma_2b`, `gemma_300m`).
+    pub fn variant(name: &str) -> Result<Self> {
+        Ok(match name {
+            "gemma_2b" => Self {
+                width: 2048,
+                depth: 18,
+                mlp_dim: 16_384,
+                num_heads: 8,
+                num_kv_heads: 1,
+                head_dim: 256,
+            },
+            "gemma_300m" => Self {
+                width: 1024,
+                depth: 18,
+                mlp_dim: 4096,
+                num_heads: 8,
+                num_kv_heads: 1,
+                head_dim: 256,
+            },
+            other => bail_config!("unknown Gemma variant {other:?} (known: gemma_2b, gemma_300m)"),
+        })
+    }
+}
+
+/// π0 sizes. Field names follow lerobot's `PI0Config` where one exists.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pi0Config {
+    pub paligemma: GemmaConfig,
+    pub action_expert: GemmaConfig,
+    pub vision: SiglipVisionConfig,
+    pub vocab_size: usize,
+    pub chunk_size: usize,
+    pub max_state_dim: usize,
+    pub max_action_dim: usize,
+    pub num_inference_steps: usize,
+    pub min_period: f64,
+    pub max_period: f64,
+    pub rms_norm_eps: f64,
+    pub rope_theta: f64,
+}
+
+impl Default for Pi0Config {
+    /// Full π0: PaliGemma gemma_2b + SigLIP So400m/14 at 224 + gemma_300m expert, chunk 50,
+    /// max dims 32.
+    fn default() -> Self {
+        Self {
+            paligemma: GemmaConfig::variant("gemma_2b").unwrap(),
+            action_expert: GemmaConfig::variant("gemma_300m").unwrap(),
+            vision: SiglipVisionConfig::default(),
+            vocab_size: 257_152,
+            chunk_size: 50,
+            max_state_dim: 32,
+            max_action_dim: 32,
+            num_inference_steps: 10,
+            min_period: 4e-3,
+            max_period: 4.0,
+            rms_norm_eps: 1e-6,
+            rope_theta: 10_000.0,
+        }
+    }
+}
+
+impl Pi0Config {
+    pub fn validate(&self) -> Result<()> {
+        let (p, e) = (&self.paligemma, &self.action_expert);
+        if p.depth != e.depth {
+            bail_config!("PaliGemma depth {} and expert depth {} differ: the streams share attention per layer", p.depth, e.depth);
+        }
+        if (p.num_heads, p.num_kv_heads, p.head_dim) != (e.num_heads, e.num_kv_heads, e.head_dim) {
+            bail_config!("PaliGemma and expert attention shapes differ (heads/kv heads/head dim {:?} vs {:?})",
+                (p.num_heads, p.num_kv_heads, p.head_dim), (e.num_heads, e.num_kv_heads, e.head_dim));
+        }
+        if p.num_kv_heads == 0 || p.num_heads % p.num_kv_heads != 0 {
+            bail_config!(
+                "{} query heads cannot share {} kv heads",
+                p.num_heads,
+                p.num_kv_heads
+            );
+        }
+        if p.head_dim % 2 != 0 || e.width % 2 != 0 {
+            bail_config!("head_dim and the expert width must be even (RoPE, time embedding)");
+        }
+        if !self.vision.image_size.is_multiple_of(self.vision.patch_size) {
+            bail_config!(
+                "SigLIP image_size {} is not a multiple of patch_size {}",
+                self.vision.image_size,
+                self.vision.patch_size
+            );
+        }
+        if self.chunk_size == 0 || self.num_inference_steps == 0 {
+            bail_config!("chunk_size and num_inference_steps must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// Gemma RMSNorm: `x · rsqrt(mean(x²) + eps) · (1 + w)`, in f32.
+#[derive(Debug, Clone)]
+struct GemmaRmsNorm {
+    scale: Tensor,
+    eps: f32,
+}
+
+impl GemmaRmsNorm {
+    fn load(dim: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
+        let w = vb.get(dim, "weight")?.to_dtype(DType::F32)?;
+        Ok(Self {
+            scale: (w + 1.0)?,
+            eps: eps as f32,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let dtype = x.dtype();
+        candle_nn::ops::rms_norm(
+            &x.to_dtype(DType::F32)?.contiguous()?,
+            &self.scale,
+            self.eps,
+        )?
+        .to_dtype(dtype)
+    }
+}
+
+/// One Gemma decoder layer's weights (`layers.N`): the attention projections are used by the
+/// shared attention, the rest per stream.
+#[derive(Debug, Clone)]
+struct StreamLayer {
+    input_layernorm: GemmaRmsNorm,
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    post_attention_layernorm: GemmaRmsNorm,
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl StreamLayer {
+    fn load(g: &GemmaConfig, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (w, hd) = (g.width, g.head_dim);
+        let attn = vb.pp("self_attn");
+        let mlp = vb.pp("mlp");
+        Ok(Self {
+            input_layernorm: GemmaRmsNorm::load(w, eps, vb.pp("input_layernorm"))?,
+            q_proj: Linear::load(w, g.num_heads * hd, false, attn.pp("q_proj"))?,
+            k_proj: Linear::load(w, g.num_kv_heads * hd, false, attn.pp("k_proj"))?,
+            v_proj: Linear::load(w, g.num_kv_heads * hd, false, attn.pp("v_proj"))?,
+            o_proj: Linear::load(g.num_heads * hd, w, false, attn.pp("o_proj"))?,
+            post_attention_layernorm: GemmaRmsNorm::load(
+                w,
+                eps,
+                vb.pp("post_attention_layernorm"),
+            )?,
+            gate_proj: Linear::load(w, g.mlp_dim, false, mlp.pp("gate_proj"))?,
+            up_proj: Linear::load(w, g.mlp_dim, false, mlp.pp("up_proj"))?,
+            down_proj: Linear::load(g.mlp_dim, w, false, mlp.pp("down_proj"))?,
+        })
+    }
+
+    fn mlp(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let gate = self.gate_proj.forward(x)?.gelu()?;
+        self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
+    }
+}
+
+/// Per-layer keys (after RoPE) and values of the prefix: `[B, kv_heads, Lp, head_dim]` each.
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    layers: Vec<(Tensor, Tensor)>,
+}
+
+/// What π0 conditions on. Images are per camera `[B, 3, H, W]` in [-1, 1] with a `[B]` mask
+/// (u8/bool: camera present); language tokens `[B, L]` with a `[B, L]` mask; state `[B, ≤ max_state_dim]`
+/// (zero-padded to the max dim).
+#[derive(Debug, Clone)]
+pub struct Pi0Inputs {
+    pub images: Vec<Tensor>,
+    pub image_masks: Vec<Tensor>,
+    pub lang_tokens: Tensor,
+    pub lang_masks: Tensor,
+    pub state: Tensor,
+}
+
+/// A token sequence with the official pad (`1` = real token) and attention-block (`1` = starts
+/// a new causal block) masks, both `[B, L]` f32.
+#[derive(Debug, Clone)]
+pub struct Embedded {
+    pub embs: Tensor,
+    pub pad_masks: Tensor,
+    pub att_masks: Tensor,
+}
+
+/// Outputs of the training forward.
+#[derive(Debug, Clone)]
+pub struct TrainOutput {
+    /// Per-element squared error `[B, chunk, max_action_dim]`.
+    pub loss: Tensor,
+    pub x_t: Tensor,
+    pub v_t: Tensor,
+    pub suffix: Embedded,
+}
+
+/// Outputs of sampling.
+#[derive(Debug, Clone)]
+pub struct SampleOutput {
+    /// `[B, chunk, max_action_dim]` (normalized, padded actions).
+    pub actions: Tensor,
+    /// The velocity of every Euler step, `[steps, B, chunk, max_action_dim]`.
+    pub velocities: Vec<Tensor>,
+}
+
+/// The π0 policy network.
+#[derive(Debug, Clone)]
+pub struct Pi0 {
+    cfg: Pi0Config,
+    vision: SiglipVision,
+    projector: Linear,
+    embed_tokens: Tensor,
+    prefix_layers: Vec<StreamLayer>,
+    expert_layers: Vec<StreamLayer>,
+    prefix_norm: GemmaRmsNorm,
+    expert_norm: GemmaRmsNorm,
+    state_proj: Linear,
+    action_in_proj: Linear,
+    action_time_mlp_in: Linear,
+    action_time_mlp_out: Linear,
+    action_out_proj: Linear,
+}
+
+/// Checkpoint names (PI0Pytorch `state_dict`, no `model.` prefix).
+const PALIGEMMA: &str = "paligemma_with_expert.paligemma.model";
+const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
+
+impl Pi0 {
+    /// Builds π0 from `vb` rooted at the `PI0Pytorch` state-dict names.
+    pub fn new(cfg: &Pi0Config, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self::build(cfg, vb)?)
+    }
+
+    fn build(cfg: &Pi0Config, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (p, e) = (&cfg.paligemma, &cfg.action_expert);
+        let pg = vb.pp(PALIGEMMA);
+        let ex = vb.pp(EXPERT);
+        let eps = cfg.rms_norm_eps;
+        let lm = pg.pp("language_model");
+        let prefix_layers = (0..p.depth)
+            .map(|i| StreamLayer::load(p, eps, lm.pp(format!("layers.{i}"))))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let expert_layers = (0..e.depth)
+            .map(|i| StreamLayer::load(e, eps, ex.pp(format!("layers.{i}"))))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self {
+            vision: SiglipVision::load(&cfg.vision, pg.pp("vision_tower.vision_model"))?,
+            projector: Linear::load(
+                cfg.vision.hidden_size,
+                p.width,
+                true,
+                pg.pp("multi_modal_projector.linear"),
+            )?,
+            embed_tokens: lm.get((cfg.vocab_size, p.width), "embed_tokens.weight")?,
+            prefix_layers,
+            expert_layers,
+            prefix_norm: GemmaRmsNorm::load(p.width, eps, lm.pp("norm"))?,
+            expert_norm: GemmaRmsNorm::load(e.width, eps, ex.pp("norm"))?,
+            state_proj: Linear::load(cfg.max_state_dim, e.width, true, vb.pp("state_proj"))?,
+            action_in_proj: Linear::load(
+                cfg.max_action_dim,
+                e.width,
+                true,
+                vb.pp("action_in_proj"),
+            )?,
+            action_time_mlp_in: Linear::load(
+                2 * e.width,
+                e.width,
+                true,
+                vb.pp("action_time_mlp_in"),
+            )?,
+            action_time_mlp_out: Linear::load(
+                e.width,
+                e.width,
+                true,
+                vb.pp("action_time_mlp_out"),
+            )?,
+            action_out_proj: Linear::load(
+                e.width,
+                cfg.max_action_dim,
+                true,
+                vb.pp("action_out_proj"),
+            )?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &Pi0Config {
+        &self.cfg
+    }
+
+    fn device(&self) -> &Device {
+        self.embed_tokens.device()
+    }
+
+    fn dtype(&self) -> DType {
+        self.embed_tokens.dtype()
+    }
+
+    /// Zero-pads the last dim to `max` (error if longer).
+    fn pad_last(&self, x: &Tensor, max: usize, what: &str) -> Result<Tensor> {
+        let n = x.dim(D::Minus1)?;
+        if n > max {
+            bail_input!("{what} has {n} dims, more than the model's maximum {max}");
+        }
+        if n == max {
+            return Ok(x.to_dtype(self.dtype())?);
+        }
+        let mut shape = x.dims().to_vec();
+        *shape.last_mut().unwrap() = max - n;
+        let zeros = Tensor::zeros(shape, self.dtype(), x.device())?;
+        Ok(Tensor::cat(
+            &[&x.to_dtype(self.dtype())?, &zeros],
+            D::Minus1,
+        )?)
+    }
+
+    fn check_inputs(&self, inp: &Pi0Inputs) -> Result<usize> {
+        if inp.images.is_empty() || inp.images.len() != inp.image_masks.len() {
+            bail_input!(
+                "need at least one camera and one mask per camera, got {} images and {} masks",
+                inp.images.len(),
+                inp.image_masks.len()
+            );
+        }
+        let b = inp.state.dim(0)?;
+        let s = self.cfg.vision.image_size;
+        for (i, (img, mask)) in inp.images.iter().zip(&inp.image_masks).enumerate() {
+            if img.dims() != [b, 3, s, s] {
+                bail_input!("camera {i}: image shape {:?}, expected [{b}, 3, {s}, {s}] (resize with padding to {s})", img.dims());
+            }
+            if !img.dtype().is_float() {
+                bail_input!(
+                    "camera {i}: images must be float in [-1, 1], got {:?}",
+                    img.dtype()
+                );
+            }
+            if mask.dims() != [b] {
+                bail_input!("camera {i}: mask shape {:?}, expected [{b}]", mask.dims());
+            }
+        }
+        let (lb, _) = inp.lang_tokens.dims2().map_err(|_| {
+            crate::Error::Input(format!(
+                "lang_tokens must be [B, L], got {:?}",
+                inp.lang_tokens.dims()
+            ))
+        })?;
+        if lb != b || inp.lang_masks.dims() != inp.lang_tokens.dims() {
+            bail_input!(
+                "lang_tokens {:?} / lang_masks {:?} do not match batch {b}",
+                inp.lang_tokens.dims(),
+                inp.lang_masks.dims()
+            );
+        }
+        if inp.state.rank() != 2 {
+            bail_input!("state must be [B, state_dim], got {:?}", inp.state.dims());
+        }
+        Ok(b)
+    }
+
+    /// `embed_prefix`: image tokens camera by camera, then language embeddings × √width.
+    pub fn embed_prefix(&self, inp: &Pi0Inputs) -> Result<Embedded> {
+        let b = self.check_inputs(inp)?;
+        let dev = self.device();
+        let np = self.cfg.vision.num_patches();
+        let mut embs = Vec::new();
+        let mut pads = Vec::new();
+        for (img, mask) in inp.images.iter().zip(&inp.image_masks) {
+            let feats = self.vision.forward(&img.to_dtype(self.dtype())?)?;
+            embs.push(self.projector.forward(&feats)?);
+            let m = mask.to_dtype(DType::F32)?.reshape((b, 1))?;
+            pads.push(m.broadcast_as((b, np))?.contiguous()?);
+        }
+        let (_, l) = inp.lang_tokens.dims2()?;
+        let ids = inp.lang_tokens.to_dtype(DType::U32)?.flatten_all()?;
+        let width = self.cfg.paligemma.width;
+        // transformers' GemmaTextScaledWordEmbedding: scale = sqrt(width) as a float32 buffer.
+        let scale = (width as f32).sqrt() as f64;
+        let lang = (self
+            .embed_tokens
+            .index_select(&ids, 0)?
+            .reshape((b, l, width))?
+            * scale)?;
+        embs.push(lang);
+        pads.push(inp.lang_masks.to_dtype(DType::F32)?);
+        let embs = Tensor::cat(&embs, 1)?;
+        let pad_masks = Tensor::cat(&pads, 1)?;
+        let att_masks = pad_masks.zeros_like()?;
+        let _ = dev;
+        Ok(Embedded {
+            embs,
+            pad_masks,
+            att_masks,
+        })
+    }
+
+    /// Sinusoidal time embedding (`create_sinusoidal_pos_embedding`): `[sin(2πt/p), cos(2πt/p)]`
+    /// over periods geometric from `min_period` to `max_period`, in f64, cast to the model dtype.
+    fn time_embedding(&self, time: &Tensor) -> Result<Tensor> {
+        let dim = self.cfg.action_expert.width;
+        let half = dim / 2;
+        let t: Vec<f64> = time.to_dtype(DType::F64)?.to_vec1()?;
+        let (lo, hi) = (self.cfg.min_period, self.cfg.max_period);
+        let mut out = Vec::with_capacity(t.len() * dim);
+        for &ti in &t {
+            let args: Vec<f64> = (0..half)
+                .map(|i| {
+                    let frac = if half > 1 {
+                        i as f64 / (half - 1) as f64
+                    } else {
+                        0.0
+                    };
+                    let period = lo * (hi / lo).powf(frac);
+                    (1.0 / period) * 2.0 * std::f64::consts::PI * ti
+                })
+                .collect();
+            out.extend(args.iter().map(|a| a.sin() as f32));
+            out.extend(args.iter().map(|a| a.cos() as f32));
+        }
+        Ok(Tensor::from_vec(out, (t.len(), dim), self.device())?.to_dtype(self.dtype())?)
+    }
+
+    /// `embed_suffix`: the state token, then one token per action step from the noisy actions
+    /// and the time. Att masks `[1, 1, 0, …]`: state and actions are two causal blocks.
+    pub fn embed_suffix(&self, state: &Tensor, x_t: &Tensor, time: &Tensor) -> Result<Embedded> {
+        let (b, chunk, _) = x_t.dims3()?;
+        let state = self.pad_last(state, self.cfg.max_state_dim, "state")?;
+        let state_emb = self.state_proj.forward(&state)?.unsqueeze(1)?;
+        let action_emb = self.action_in_proj.forward(x_t)?;
+        let w = self.cfg.action_expert.width;
+        let time_emb = self
+            .time_embedding(time)?
+            .unsqueeze(1)?
+            .broadcast_as((b, chunk, w))?;
+        let at = Tensor::cat(&[&action_emb, &time_emb.contiguous()?], D::Minus1)?;
+        let at = self.action_time_mlp_in.forward(&at)?;
+        let at = self
+            .action_time_mlp_out
+            .forward(&candle_nn::ops::silu(&at)?)?;
+        let embs = Tensor::cat(&[&state_emb, &at], 1)?;
+        let dev = self.device();
+        let pad_masks = Tensor::ones((b, 1 + chunk), DType::F32, dev)?;
+        let mut att = vec![0f32; 1 + chunk];
+        att[0] = 1.0;
+        att[1] = 1.0;
+        let att_masks = Tensor::from_vec(att, 1 + chunk, dev)?
+            .broadcast_as((b, 1 + chunk))?
+            .contiguous()?;
+        Ok(Embedded {
+            embs,
+            pad_masks,
+            att_masks,
+        })
+    }
+
+    /// RoPE cos/sin `[B, L, head_dim/2]` for f32 positions `[B, L]` (angles in f32, as the
+    /// official code computes them).
+    fn rope_tables(&self, positions: &Tensor) -> Result<(Tensor, Tensor)> {
+        let hd = self.cfg.paligemma.head_dim;
+        let inv: Vec<f32> = (0..hd / 2)
+            .map(|i| 1.0 / (self.cfg.rope_theta as f32).powf((2 * i) as f32 / hd as f32))
+            .collect();
+        let inv = Tensor::from_vec(inv, (1, 1, hd / 2), self.device())?;
+        let angles = positions.unsqueeze(D::Minus1)?.broadcast_mul(&inv)?;
+        Ok((
+            angles.cos()?.to_dtype(self.dtype())?,
+            angles.sin()?.to_dtype(self.dtype())?,
+        ))
+    }
+
+    /// Runs the layers over the present streams. `positions` `[B, Lq]` and `mask` `[B, Lq, Lk]`
+    /// (additive) cover the queries of this pass; `cache` supplies earlier keys/values (the
+    /// prefix) that the queries also attend to; with `record`, this pass's keys/values are
+    /// returned as a new cache.
+    fn run_layers(
+        &self,
+        mut prefix: Option<Tensor>,
+        mut suffix: Option<Tensor>,
+        positions: &Tensor,
+        mask: &Tensor,
+        cache: Option<&KvCache>,
+        record: bool,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<KvCache>)> {
+        let g = &self.cfg.paligemma;
+        let (h, kvh, hd) = (g.num_heads, g.num_kv_heads, g.head_dim);
+        let (cos, sin) = self.rope_tables(positions)?;
+        let mask = mask.to_dtype(self.dtype())?.unsqueeze(1)?;
+        let mut recorded = Vec::new();
+        for (l, (pl, el)) in self
+            .prefix_layers
+            .iter()
+            .zip(&self.expert_layers)
+            .enumerate()
+        {
+            let streams: Vec<(&StreamLayer, &Tensor)> =
+                [(pl, prefix.as_ref()), (el, suffix.as_ref())]
+                    .into_iter()
+                    .filter_map(|(layer, x)| x.map(|x| (layer, x)))
+                    .collect();
+            let mut qs = Vec::new();
+            let mut ks = Vec::new();
+            let mut vs = Vec::new();
+            let mut lens = Vec::new();
+            for (layer, x) in &streams {
+                let (b, n, _) = x.dims3()?;
+                let hx = layer.input_layernorm.forward(x)?;
+                let heads = |t: Tensor, nh: usize| -> candle_core::Result<Tensor> {
+                    t.reshape((b, n, nh, hd))?.transpose(1, 2)?.contiguous()
+                };
+                qs.push(heads(layer.q_proj.forward(&hx)?, h)?);
+                ks.push(heads(layer.k_proj.forward(&hx)?, kvh)?);
+                vs.push(heads(layer.v_proj.forward(&hx)?, kvh)?);
+                lens.push(n);
+            }
+            let q = candle_nn::rotary_emb::rope(&Tensor::cat(&qs, 2)?, &cos, &sin)?;
+            let mut k = candle_nn::rotary_emb::rope(&Tensor::cat(&ks, 2)?, &cos, &sin)?;
+            let mut v = Tensor::cat(&vs, 2)?;
+            if record {
+                recorded.push((k.clone(), v.clone()));
+            }
+            if let Some(c) = cache {
+                let (ck, cv) = &c.layers[l];
+                k = Tensor::cat(&[ck, &k], 2)?;
+                v = Tensor::cat(&[cv, &v], 2)?;
+            }
+            let att = grouped_attention(&q, &k, &v, &mask, (hd as f64).powf(-0.5))?;
+            // Split back per stream, then o_proj, residual and MLP with each stream's weights.
+            let mut start = 0;
+            let mut outs = Vec::new();
+            for ((layer, x), n) in streams.iter().zip(&lens) {
+                let a = att.narrow(1, start, *n)?;
+                start += n;
+                let x = (*x + layer.o_proj.forward(&a)?)?;
+                let m = layer.mlp(&layer.post_attention_layernorm.forward(&x)?)?;
+                outs.push((x + m)?);
+            }
+            let mut outs = outs.into_iter();
+            if prefix.is_some() {
+                prefix = outs.next();
+            }
+            if suffix.is_some() {
+                suffix = outs.next();
+            }
+        }
+        let prefix = prefix.map(|x| self.prefix_norm.forward(&x)).transpose()?;
+        let suffix = suffix.map(|x| self.expert_norm.forward(&x)).transpose()?;
+        let cache = record.then_some(KvCache { layers: recorded });
+        Ok((prefix, suffix, cache))
+    }
+
+    /// `PI0Pytorch.forward`: the per-element flow-matching loss for given noise and time `[B]`.
+    pub fn forward_train(
+        &self,
+        inp: &Pi0Inputs,
+        actions: &Tensor,
+        noise: &Tensor,
+        time: &Tensor,
+    ) -> Result<TrainOutput> {
+        let actions = self.pad_last(actions, self.cfg.max_action_dim, "actions")?;
+        let noise = self.pad_last(noise, self.cfg.max_action_dim, "noise")?;
+        if actions.dims() != noise.dims() || actions.rank() != 3 {
+            bail_input!(
+                "actions {:?} and noise {:?} must both be [B, chunk, action_dim]",
+                actions.dims(),
+                noise.dims()
+            );
+        }
+        let t = time
+            .to_dtype(self.dtype())?
+            .reshape((time.elem_count(), 1, 1))?;
+        let x_t = (t.broadcast_mul(&noise)? + (1.0 - &t)?.broadcast_mul(&actions)?)?;
+        let u_t = (&noise - &actions)?;
+        let prefix = self.embed_prefix(inp)?;
+        let suffix = self.embed_suffix(&inp.state, &x_t, time)?;
+        let pad = Tensor::cat(&[&prefix.pad_masks, &suffix.pad_masks], 1)?;
+        let att = Tensor::cat(&[&prefix.att_masks, &suffix.att_masks], 1)?;
+        let mask = additive_mask(&att_2d(&pad, &att)?)?;
+        let positions = (pad.cumsum(1)? - 1.0)?;
+        let (_, out, _) = self.run_layers(
+            Some(prefix.embs.clone()),
+            Some(suffix.embs.clone()),
+            &positions,
+            &mask,
+            None,
+            false,
+        )?;
+        let out = out.expect("suffix stream present");
+        let chunk = actions.dim(1)?;
+        let last = out.narrow(1, out.dim(1)? - chunk, chunk)?;
+        let v_t = self.action_out_proj.forward(&last.to_dtype(DType::F32)?)?;
+        let loss = (&u_t.to_dtype(DType::F32)? - &v_t)?.sqr()?;
+        Ok(TrainOutput {
+            loss,
+            x_t,
+            v_t,
+            suffix,
+        })
+    }
+
+    /// The prefix pass: embeds the observation and fills the KV cache. Returns the cache and the
+    /// prefix pad mask `[B, Lp]`.
+    pub fn prefix_cache(&self, inp: &Pi0Inputs) -> Result<(KvCache, Tensor)> {
+        let prefix = self.embed_prefix(inp)?;
+        let mask = additive_mask(&att_2d(&prefix.pad_masks, &prefix.att_masks)?)?;
+        let positions = (prefix.pad_masks.cumsum(1)? - 1.0)?;
+        let (_, _, cache) =
+            self.run_layers(Some(prefix.embs), None, &positions, &mask, None, true)?;
+        Ok((cache.expect("recorded"), prefix.pad_masks))
+    }
+
+    /// `denoise_step`: the velocity at `(x_t, t)` from an expert-only pass against the cache.
+    pub fn denoise_step(
+        &self,
+        cache: &KvCache,
+        prefix_pad: &Tensor,
+        state: &Tensor,
+        x_t: &Tensor,
+        time: &Tensor,
+    ) -> Result<Tensor> {
+        let suffix = self.embed_suffix(state, x_t, time)?;
+        let (b, ls) = suffix.pad_masks.dims2()?;
+        let lp = prefix_pad.dim(1)?;
+        let prefix_2d = prefix_pad
+            .ne(0f32)?
+            .unsqueeze(1)?
+            .broadcast_as((b, ls, lp))?;
+        let suffix_2d = att_2d(&suffix.pad_masks, &suffix.att_masks)?;
+        let mask = additive_mask(&Tensor::cat(&[&prefix_2d.contiguous()?, &suffix_2d], 2)?)?;
+        let offsets = prefix_pad.sum_keepdim(1)?;
+        let positions = (suffix.pad_masks.cumsum(1)?.broadcast_add(&offsets)? - 1.0)?;
+        let (_, out, _) = self.run_layers(
+            None,
+            Some(suffix.embs),
+            &positions,
+            &mask,
+            Some(cache),
+            false,
+        )?;
+        let out = out.expect("suffix stream present");
+        let chunk = x_t.dim(1)?;
+        let last = out.narrow(1, ls - chunk, chunk)?;
+        Ok(self.action_out_proj.forward(&last.to_dtype(DType::F32)?)?)
+    }
+
+    /// `sample_actions`: Euler integration from `noise` (x at t = 1) to t = 0 in `num_steps`
+    /// steps (default: the config's), reusing one prefix KV cache.
+    pub fn sample_actions(
+        &self,
+        inp: &Pi0Inputs,
+        noise: &Tensor,
+        num_steps: Option<usize>,
+    ) -> Result<SampleOutput> {
+        let steps = num_steps.unwrap_or(self.cfg.num_inference_steps);
+        if steps == 0 {
+            bail_input!("num_steps must be positive");
+        }
+        let noise = self.pad_last(noise, self.cfg.max_action_dim, "noise")?;
+        let b = noise.dim(0)?;
+        let (cache, prefix_pad) = self.prefix_cache(inp)?;
+        let dt = -1.0f64 / steps as f64;
+        let mut x = noise.to_dtype(DType::F32)?;
+        let mut velocities = Vec::with_capacity(steps);
+        for k in 0..steps {
+            // t_k is a float32 tensor in the official loop: 1 + k·dt rounded to f32.
+            let t = (1.0 + k as f64 * dt) as f32;
+            let time = Tensor::from_vec(vec![t; b], b, self.device())?;
+            let v = self.denoise_step(
+                &cache,
+                &prefix_pad,
+                &inp.state,
+                &x.to_dtype(self.dtype())?,
+                &time,
+            )?;
+            x = (x + (&v * dt)?)?;
+            velocities.push(v);
+        }
+        Ok(SampleOutput {
+            actions: x,
+            velocities,
+        })
+    }
+}
+
+/// `make_att_2d_masks`: query q sees key k iff `cumsum(att)[k] ≤ cumsum(att)[q]` and both are
+/// real tokens. `[B, L]` f32 → `[B, L, L]` u8.
+pub fn att_2d(pad: &Tensor, att: &Tensor) -> Result<Tensor> {
+    let cum = att.cumsum(1)?;
+    let (b, l) = cum.dims2()?;
+    let keys = cum.unsqueeze(1)?.broadcast_as((b, l, l))?;
+    let queries = cum.unsqueeze(2)?.broadcast_as((b, l, l))?;
+    let causal = keys.le(&queries)?;
+    let pad = pad.ne(0f32)?;
+    let pad2 = pad
+        .unsqueeze(1)?
+        .broadcast_as((b, l, l))?
+        .mul(&pad.unsqueeze(2)?.broadcast_as((b, l, l))?)?;
+    Ok(causal.mul(&pad2)?)
+}
+
+/// Boolean mask (u8 or f32, non-zero = attend) → additive f32 mask (0 / `ATTENTION_MASK_VALUE`).
+pub fn additive_mask(allowed: &Tensor) -> Result<Tensor> {
+    let allowed = allowed.ne(0f32)?;
+    let zeros = Tensor::zeros(allowed.shape(), DType::F32, allowed.device())?;
+    let neg = Tensor::full(ATTENTION_MASK_VALUE, allowed.shape(), allowed.device())?;
+    Ok(allowed.where_cond(&zeros, &neg)?)
+}
+
+/// Eager attention with grouped kv heads: q `[B, H, Lq, hd]`, k/v `[B, KV, Lk, hd]`, additive
+/// mask `[B, 1, Lq, Lk]`, scale applied to the scores, softmax in f32. Returns `[B, Lq, H·hd]`.
+fn grouped_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: &Tensor,
+    scale: f64,
+) -> candle_core::Result<Tensor> {
+    let (b, h, lq, hd) = q.dims4()?;
+    let kvh = k.dim(1)?;
+    let lk = k.dim(2)?;
+    let g = h / kvh;
+    // Heads j·g .. (j+1)·g share kv head j (repeat_kv): fold them into the row dim.
+    let qg = q.reshape((b, kvh, g * lq, hd))?;
+    let scores = (qg.matmul(&k.t()?)? * scale)?.reshape((b, h, lq, lk))?;
+    let scores = scores.broadcast_add(mask)?.to_dtype(DType::F32)?;
+    let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
+    let out = probs
+        .reshape((b, kvh, g * lq, lk))?
+        .matmul(v)?
+        .reshape((b, h, lq, hd))?;
+    out.transpose(1, 2)?.reshape((b, lq, h * hd))
+}
