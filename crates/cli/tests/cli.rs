@@ -21,7 +21,14 @@ fn golden_passes_on_repo_fixtures() {
         stdout.contains("vggt_518") && stdout.contains("geometry_memory"),
         "{stdout}"
     );
-    assert!(stdout.contains("golden: 12 passed, 0 failed"), "{stdout}");
+    assert!(
+        stdout.contains("pi0_tiny") && stdout.contains("sample_actions"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("golden: 24 passed, 0 failed, 0 skipped"),
+        "{stdout}"
+    );
 }
 
 #[test]
@@ -52,7 +59,7 @@ fn golden_exits_nonzero_on_failure() {
     assert_eq!(out.status.code(), Some(1));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
-        stdout.contains("12 passed") && stdout.contains("FAIL"),
+        stdout.contains("24 passed") && stdout.contains("FAIL"),
         "{stdout}"
     );
 }

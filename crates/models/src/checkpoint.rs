@@ -395,12 +395,34 @@ impl Checkpoint {
 
     /// A [`VarBuilder`] reading from this checkpoint, converting each tensor to `dtype` once.
     pub fn var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'_> {
-        VarBuilder::from_backend(Box::new(Reader(self)), dtype, device.clone())
+        VarBuilder::from_backend(Box::new(Reader(self, None)), dtype, device.clone())
+    }
+
+    /// Like [`Self::var_builder`], but the model's (canonical) names are looked up through
+    /// `names` (canonical → stored), for checkpoints whose layout needs renaming.
+    pub fn var_builder_renamed(
+        &self,
+        names: BTreeMap<String, String>,
+        dtype: DType,
+        device: &Device,
+    ) -> VarBuilder<'_> {
+        VarBuilder::from_backend(Box::new(Reader(self, Some(names))), dtype, device.clone())
     }
 }
 
-/// Borrowing backend: reads a tensor straight from the mapping into its final dtype and device.
-struct Reader<'a>(&'a Checkpoint);
+/// Borrowing backend: reads a tensor straight from the mapping into its final dtype and device,
+/// optionally through a canonical → stored name table.
+struct Reader<'a>(&'a Checkpoint, Option<BTreeMap<String, String>>);
+
+impl Reader<'_> {
+    fn stored<'n>(&'n self, name: &'n str) -> &'n str {
+        self.1
+            .as_ref()
+            .and_then(|m| m.get(name))
+            .map(String::as_str)
+            .unwrap_or(name)
+    }
+}
 
 impl SimpleBackend for Reader<'_> {
     fn get(
@@ -423,7 +445,7 @@ impl SimpleBackend for Reader<'_> {
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        let t = self.0.tensors.load(name, dev)?;
+        let t = self.0.tensors.load(self.stored(name), dev)?;
         if t.dtype() == dtype {
             Ok(t)
         } else {
@@ -432,7 +454,7 @@ impl SimpleBackend for Reader<'_> {
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.0.infos.contains_key(name)
+        self.0.infos.contains_key(self.stored(name))
     }
 }
 

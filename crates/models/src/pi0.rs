@@ -17,6 +17,11 @@ use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use std::collections::BTreeMap;
+
+use crate::checkpoint::{
+    check_tensors, record_params, Checkpoint, CheckpointError, ParamSpec, TensorInfo,
+};
 use crate::error::{bail_config, bail_input};
 use crate::nn::Linear;
 use crate::siglip::{SiglipVision, SiglipVisionConfig};
@@ -121,7 +126,11 @@ impl Pi0Config {
         if p.head_dim % 2 != 0 || e.width % 2 != 0 {
             bail_config!("head_dim and the expert width must be even (RoPE, time embedding)");
         }
-        if !self.vision.image_size.is_multiple_of(self.vision.patch_size) {
+        if !self
+            .vision
+            .image_size
+            .is_multiple_of(self.vision.patch_size)
+        {
             bail_config!(
                 "SigLIP image_size {} is not a multiple of patch_size {}",
                 self.vision.image_size,
@@ -272,6 +281,52 @@ pub struct Pi0 {
 /// Checkpoint names (PI0Pytorch `state_dict`, no `model.` prefix).
 const PALIGEMMA: &str = "paligemma_with_expert.paligemma.model";
 const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
+const EMBED_TOKENS: &str =
+    "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+
+/// Older layouts → PI0Pytorch names, applied in order to each key (after dropping lerobot
+/// `PI0Policy`'s `model.` prefix):
+///
+/// | stored prefix | canonical prefix | where it comes from |
+/// |---|---|---|
+/// | `paligemma_with_expert.paligemma.language_model.model.` | `paligemma_with_expert.paligemma.model.language_model.` | transformers < 4.52 PaliGemma (`language_model` was a `GemmaForCausalLM`) |
+/// | `paligemma_with_expert.paligemma.language_model.lm_head.` | `paligemma_with_expert.paligemma.lm_head.` | same |
+/// | `paligemma_with_expert.paligemma.vision_tower.` | `paligemma_with_expert.paligemma.model.vision_tower.` | same |
+/// | `paligemma_with_expert.paligemma.multi_modal_projector.` | `paligemma_with_expert.paligemma.model.multi_modal_projector.` | same |
+/// | `time_mlp_in.` / `time_mlp_out.` | `action_time_mlp_in.` / `action_time_mlp_out.` | openpi naming (lerobot `_fix_pytorch_state_dict_keys`) |
+pub const LEGACY_RENAMES: [(&str, &str); 6] = [
+    (
+        "paligemma_with_expert.paligemma.language_model.model.",
+        "paligemma_with_expert.paligemma.model.language_model.",
+    ),
+    (
+        "paligemma_with_expert.paligemma.language_model.lm_head.",
+        "paligemma_with_expert.paligemma.lm_head.",
+    ),
+    (
+        "paligemma_with_expert.paligemma.vision_tower.",
+        "paligemma_with_expert.paligemma.model.vision_tower.",
+    ),
+    (
+        "paligemma_with_expert.paligemma.multi_modal_projector.",
+        "paligemma_with_expert.paligemma.model.multi_modal_projector.",
+    ),
+    ("time_mlp_in.", "action_time_mlp_in."),
+    ("time_mlp_out.", "action_time_mlp_out."),
+];
+
+/// The PI0Pytorch name of a stored key (lerobot `model.` prefix dropped, [`LEGACY_RENAMES`]).
+pub fn canonical_name(stored: &str) -> String {
+    let name = stored.strip_prefix("model.").unwrap_or(stored);
+    for (old, new) in LEGACY_RENAMES {
+        if let Some(rest) = name.strip_prefix(old) {
+            return format!("{new}{rest}");
+        }
+    }
+    name.to_string()
+}
 
 impl Pi0 {
     /// Builds π0 from `vb` rooted at the `PI0Pytorch` state-dict names.
@@ -336,6 +391,75 @@ impl Pi0 {
 
     pub fn config(&self) -> &Pi0Config {
         &self.cfg
+    }
+
+    /// Every tensor of a full `PI0Pytorch.state_dict()` for this config (778 for full π0),
+    /// including the two `lm_head` matrices π0 never uses; found by running the constructor
+    /// against a shape recorder, so nothing is allocated.
+    pub fn param_spec(cfg: &Pi0Config) -> Result<ParamSpec> {
+        let mut spec = Self::used_params(cfg)?;
+        spec.insert(LM_HEAD.into(), vec![cfg.vocab_size, cfg.paligemma.width]);
+        spec.insert(
+            EXPERT_LM_HEAD.into(),
+            vec![cfg.vocab_size, cfg.action_expert.width],
+        );
+        Ok(spec)
+    }
+
+    /// The tensors π0 reads.
+    fn used_params(cfg: &Pi0Config) -> Result<ParamSpec> {
+        cfg.validate()?;
+        record_params(|vb| Self::build(cfg, vb))
+    }
+
+    /// Loads π0 from a PI0Pytorch checkpoint: names with or without lerobot's `model.` prefix,
+    /// current or [`LEGACY_RENAMES`] layout; `embed_tokens` falls back to the (tied)
+    /// PaliGemma `lm_head`; both `lm_head`s are otherwise ignored. Every missing, unexpected or
+    /// mis-shaped tensor is reported at once; weights are converted to `dtype` on `device`.
+    pub fn from_checkpoint(
+        cfg: &Pi0Config,
+        ckpt: &Checkpoint,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        let spec = Self::used_params(cfg)?;
+        let mut names: BTreeMap<String, String> = BTreeMap::new();
+        let mut duplicates = Vec::new();
+        for stored in ckpt.infos().keys() {
+            let canon = canonical_name(stored);
+            if let Some(prev) = names.insert(canon.clone(), stored.clone()) {
+                duplicates.push(format!("{prev} and {stored} both map to {canon}"));
+            }
+        }
+        if !names.contains_key(EMBED_TOKENS) {
+            if let Some(lm) = names.get(LM_HEAD).cloned() {
+                names.insert(EMBED_TOKENS.into(), lm);
+            }
+        }
+        let infos = ckpt.infos();
+        let stored: Vec<(&str, TensorInfo)> = names
+            .iter()
+            .map(|(canon, stored)| (canon.as_str(), infos[stored].clone()))
+            .collect();
+        if let Err(mut e) = check_tensors(
+            &ckpt.path().display().to_string(),
+            stored,
+            &spec,
+            "",
+            &[LM_HEAD, EXPERT_LM_HEAD],
+        ) {
+            e.other.extend(duplicates);
+            return Err(e.into());
+        }
+        if !duplicates.is_empty() {
+            let mut e = CheckpointError {
+                path: ckpt.path().display().to_string(),
+                ..Default::default()
+            };
+            e.other = duplicates;
+            return Err(Box::new(e).into());
+        }
+        Self::new(cfg, ckpt.var_builder_renamed(names, dtype, device))
     }
 
     fn device(&self) -> &Device {
