@@ -144,6 +144,92 @@ impl Pi0Config {
     }
 }
 
+impl Pi0Config {
+    /// The config that sits beside π0 weights, in either published form:
+    ///
+    /// - openpi's PyTorch conversion (`convert_jax_model_to_pytorch.py`): `action_dim` (the
+    ///   padded state/action width), `action_horizon`, `paligemma_variant`,
+    ///   `action_expert_variant`, `precision`;
+    /// - lerobot's `PI0Config` (`"type": "pi0"`): `chunk_size`, `max_state_dim`,
+    ///   `max_action_dim`, `num_inference_steps`, the variants, `min_period`, `max_period`,
+    ///   `image_resolution`; its training and feature fields are not needed here.
+    ///
+    /// Other fields are ignored; π0.5 configs are refused (different architecture).
+    pub fn from_config_json(text: &str) -> Result<Self> {
+        use serde_json::Value;
+        let v: Value = serde_json::from_str(text)
+            .map_err(|e| crate::Error::Config(format!("config.json: {e}")))?;
+        let obj = v
+            .as_object()
+            .ok_or_else(|| crate::Error::Config("config.json is not an object".into()))?;
+        let int = |k: &str| -> Result<Option<usize>> {
+            match obj.get(k) {
+                None | Some(Value::Null) => Ok(None),
+                Some(x) => x.as_u64().map(|n| Some(n as usize)).ok_or_else(|| {
+                    crate::Error::Config(format!("config.json: {k} is not a non-negative integer"))
+                }),
+            }
+        };
+        let num = |k: &str| -> Result<Option<f64>> {
+            match obj.get(k) {
+                None | Some(Value::Null) => Ok(None),
+                Some(x) => x.as_f64().map(Some).ok_or_else(|| {
+                    crate::Error::Config(format!("config.json: {k} is not a number"))
+                }),
+            }
+        };
+        let text_field = |k: &str| obj.get(k).and_then(Value::as_str);
+        if obj.get("pi05").and_then(Value::as_bool) == Some(true)
+            || text_field("type") == Some("pi05")
+        {
+            bail_config!(
+                "config.json describes a π0.5 model, which strata does not implement (π0 only)"
+            );
+        }
+        let mut cfg = Self::default();
+        if let Some(name) = text_field("paligemma_variant") {
+            cfg.paligemma = GemmaConfig::variant(name)?;
+        }
+        if let Some(name) = text_field("action_expert_variant") {
+            cfg.action_expert = GemmaConfig::variant(name)?;
+        }
+        if obj.contains_key("action_horizon") {
+            // openpi: one padded width for state and actions.
+            if let Some(h) = int("action_horizon")? {
+                cfg.chunk_size = h;
+            }
+            if let Some(d) = int("action_dim")? {
+                cfg.max_state_dim = d;
+                cfg.max_action_dim = d;
+            }
+        } else if text_field("type") == Some("pi0") || obj.contains_key("chunk_size") {
+            if let Some(t) = text_field("type") {
+                if t != "pi0" {
+                    bail_config!("config.json type {t:?} is not pi0");
+                }
+            }
+            cfg.chunk_size = int("chunk_size")?.unwrap_or(cfg.chunk_size);
+            cfg.max_state_dim = int("max_state_dim")?.unwrap_or(cfg.max_state_dim);
+            cfg.max_action_dim = int("max_action_dim")?.unwrap_or(cfg.max_action_dim);
+            cfg.num_inference_steps =
+                int("num_inference_steps")?.unwrap_or(cfg.num_inference_steps);
+            cfg.min_period = num("min_period")?.unwrap_or(cfg.min_period);
+            cfg.max_period = num("max_period")?.unwrap_or(cfg.max_period);
+            if let Some(res) = obj.get("image_resolution").and_then(Value::as_array) {
+                let dims: Vec<u64> = res.iter().filter_map(Value::as_u64).collect();
+                match dims.as_slice() {
+                    [h, w] if h == w => cfg.vision.image_size = *h as usize,
+                    _ => bail_config!("config.json image_resolution {res:?}: only square resolutions are supported"),
+                }
+            }
+        } else {
+            bail_config!("config.json is neither an openpi π0 config (action_horizon) nor a lerobot PI0Config (type \"pi0\" / chunk_size)");
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
 /// Gemma RMSNorm: `x · rsqrt(mean(x²) + eps) · (1 + w)`, in f32.
 #[derive(Debug, Clone)]
 struct GemmaRmsNorm {
@@ -468,6 +554,24 @@ impl Pi0 {
 
     fn dtype(&self) -> DType {
         self.embed_tokens.dtype()
+    }
+
+    /// Loads a published π0 checkpoint folder (openpi PyTorch conversion or lerobot
+    /// `pi0_base` / `pi0_libero`): the weights (`model.safetensors` or a shard index) and the
+    /// `config.json` beside them (see [`Pi0Config::from_config_json`]).
+    pub fn from_pretrained(
+        dir: impl AsRef<std::path::Path>,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        let dir = dir.as_ref();
+        let config = dir.join("config.json");
+        let text = std::fs::read_to_string(&config).map_err(|source| crate::Error::Io {
+            path: config.display().to_string(),
+            source,
+        })?;
+        let cfg = Pi0Config::from_config_json(&text)?;
+        Self::from_checkpoint(&cfg, &Checkpoint::open(dir)?, dtype, device)
     }
 
     /// Zero-pads the last dim to `max` (error if longer).

@@ -323,3 +323,64 @@ fn bad_inputs_get_clear_errors() {
     inp.image_masks.pop();
     assert!(err(&inp).contains("one mask per camera"));
 }
+
+#[test]
+fn configs_beside_the_weights() {
+    // openpi PyTorch conversion.
+    let openpi = r#"{"action_dim": 32, "action_horizon": 50, "paligemma_variant": "gemma_2b",
+        "action_expert_variant": "gemma_300m", "precision": "bfloat16"}"#;
+    assert_eq!(
+        Pi0Config::from_config_json(openpi).unwrap(),
+        Pi0Config::default()
+    );
+    let short = r#"{"action_dim": 16, "action_horizon": 10, "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m"}"#;
+    let c = Pi0Config::from_config_json(short).unwrap();
+    assert_eq!(
+        (c.chunk_size, c.max_state_dim, c.max_action_dim),
+        (10, 16, 16)
+    );
+
+    // lerobot PI0Config, with fields strata does not need.
+    let lerobot = r#"{"type": "pi0", "n_obs_steps": 1, "chunk_size": 50, "n_action_steps": 50,
+        "max_state_dim": 32, "max_action_dim": 32, "num_inference_steps": 10,
+        "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m", "dtype": "bfloat16",
+        "image_resolution": [224, 224], "tokenizer_max_length": 48, "min_period": 0.004, "max_period": 4.0,
+        "input_features": {}, "optimizer_lr": 2.5e-05}"#;
+    assert_eq!(
+        Pi0Config::from_config_json(lerobot).unwrap(),
+        Pi0Config::default()
+    );
+
+    let err = |t: &str| Pi0Config::from_config_json(t).unwrap_err().to_string();
+    assert!(err(r#"{"type": "pi05", "chunk_size": 50}"#).contains("π0.5"));
+    assert!(
+        err(r#"{"action_dim": 32, "action_horizon": 50, "paligemma_variant": "gemma_7b"}"#)
+            .contains("gemma_7b")
+    );
+    assert!(err(r#"{"foo": 1}"#).contains("neither an openpi"));
+    assert!(err(r#"{"type": "pi0", "image_resolution": [224, 256]}"#).contains("square"));
+    assert!(err("not json").contains("config.json"));
+}
+
+#[test]
+fn pretrained_folder_needs_its_config() {
+    let dir = tempfile::tempdir().unwrap();
+    save(dir.path(), &tiny().weights);
+    let msg = Pi0::from_pretrained(dir.path(), DType::F32, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("config.json"), "{msg}");
+    // A full-size config against tiny weights: missing layers and mis-shaped tensors.
+    std::fs::write(dir.path().join("config.json"), r#"{"type": "pi0"}"#).unwrap();
+    let msg = Pi0::from_pretrained(dir.path(), DType::F32, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("missing tensors (688)") && msg.contains("wrong shape (88)"),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("action_in_proj.weight: expected [1024, 32], found [32, 6]"),
+        "{msg}"
+    );
+}
