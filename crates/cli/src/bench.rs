@@ -9,13 +9,47 @@ use candle_nn::VarBuilder;
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
-use strata_models::checkpoint::{num_params, random_tensors};
+use strata_models::checkpoint::{num_params, random_tensors, Checkpoint};
+use strata_models::pi0::{GemmaConfig, Pi0, Pi0Config, Pi0Inputs};
+use strata_models::siglip::SiglipVisionConfig;
 use strata_models::vggt::{Aggregator, AggregatorConfig};
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
     /// Time the VGGT aggregator forward (random weights, random views) on the CPU.
     Vggt(VggtBench),
+    /// Time π0's prefix pass and 10-step denoise, loading weights from a memory-mapped
+    /// safetensors file, and report peak RSS relative to the weight bytes.
+    Pi0(Pi0Bench),
+}
+
+#[derive(Args)]
+pub struct Pi0Bench {
+    /// Model size: `mid` (SigLIP 384×6 layers, Gemma 512×6, expert 256×6, full vocabulary) or
+    /// `full` (π0: So400m + gemma_2b + gemma_300m).
+    #[arg(long, default_value = "mid")]
+    preset: String,
+    /// Load this π0 checkpoint folder (config.json + weights) instead of random weights.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Cameras (all valid).
+    #[arg(long, default_value_t = 2)]
+    cameras: usize,
+    /// Language tokens (all valid).
+    #[arg(long, default_value_t = 48)]
+    tokens: usize,
+    /// Euler steps.
+    #[arg(long, default_value_t = 10)]
+    steps: usize,
+    /// Timed runs (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    runs: usize,
+    /// Untimed warm-up runs.
+    #[arg(long, default_value_t = 1)]
+    warmup: usize,
+    /// Where to write the JSON result.
+    #[arg(long, default_value = "bench/results/pi0_cpu_mid.json")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -55,15 +89,200 @@ pub struct VggtBench {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Vggt(b) => vggt(b),
+        BenchCommand::Pi0(b) => pi0(b),
     }
 }
 
-/// Peak resident memory of this process (`VmHWM`), in bytes.
-fn peak_rss_bytes() -> Option<u64> {
+/// A `/proc/self/status` memory field (`VmHWM`: peak resident, `VmRSS`: current), in bytes.
+fn status_bytes(field: &str) -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let line = status.lines().find(|l| l.starts_with(field))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
+}
+
+/// Peak resident memory of this process, in bytes.
+fn peak_rss_bytes() -> Option<u64> {
+    status_bytes("VmHWM:")
+}
+
+/// Restarts the peak-RSS counter (Linux `clear_refs` 5), so a phase can be measured alone.
+fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// Median of a non-empty sample.
+fn median(xs: &[f64]) -> f64 {
+    let mut s = xs.to_vec();
+    s.sort_by(f64::total_cmp);
+    let n = s.len();
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        (s[n / 2 - 1] + s[n / 2]) / 2.0
+    }
+}
+
+fn progress(total: usize, msg: &'static str) -> ProgressBar {
+    let bar = ProgressBar::new(total as u64).with_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} runs, {elapsed}")
+            .unwrap()
+            .progress_chars("=> "),
+    );
+    bar.set_message(msg);
+    bar
+}
+
+fn write_json(path: &std::path::Path, value: &serde_json::Value) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let text = serde_json::to_string_pretty(value)?;
+    std::fs::write(path, format!("{text}\n")).with_context(|| format!("writing {}", path.display()))
+}
+
+fn mid_pi0_config() -> Pi0Config {
+    let gemma = |width, mlp_dim| GemmaConfig {
+        width,
+        depth: 6,
+        mlp_dim,
+        num_heads: 8,
+        num_kv_heads: 1,
+        head_dim: 64,
+    };
+    Pi0Config {
+        paligemma: gemma(512, 2048),
+        action_expert: gemma(256, 1024),
+        vision: SiglipVisionConfig {
+            hidden_size: 384,
+            intermediate_size: 1536,
+            num_hidden_layers: 6,
+            num_attention_heads: 6,
+            ..SiglipVisionConfig::default()
+        },
+        ..Pi0Config::default()
+    }
+}
+
+fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
+    let dev = Device::Cpu;
+    // Weights come from a safetensors file either way, so loading is measured as users load.
+    let tmp = tempfile::tempdir()?;
+    let (dir, cfg) = match &b.checkpoint {
+        Some(dir) => {
+            let text = std::fs::read_to_string(dir.join("config.json"))
+                .with_context(|| format!("reading {}/config.json", dir.display()))?;
+            (dir.clone(), Pi0Config::from_config_json(&text)?)
+        }
+        None => {
+            let cfg = match b.preset.as_str() {
+                "mid" => mid_pi0_config(),
+                "full" => Pi0Config::default(),
+                other => anyhow::bail!("unknown preset {other:?} (mid, full)"),
+            };
+            let spec = Pi0::used_params(&cfg)?;
+            let weights = random_tensors(&spec, 0.02, 0, DType::F32, &dev)?;
+            candle_core::safetensors::save(&weights, tmp.path().join("model.safetensors"))?;
+            (tmp.path().to_path_buf(), cfg)
+        }
+    };
+    let rss_before = status_bytes("VmRSS:");
+    let peak_reset = reset_peak_rss();
+    let t0 = Instant::now();
+    let ckpt = Checkpoint::open(&dir)?;
+    let weight_bytes: u64 = ckpt
+        .infos()
+        .values()
+        .map(|i| (i.shape.iter().product::<usize>() * i.dtype.size_in_bytes()) as u64)
+        .sum();
+    let model = Pi0::from_checkpoint(&cfg, &ckpt, DType::F32, &dev)?;
+    drop(ckpt);
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let peak_after_load = peak_rss_bytes();
+
+    let s = cfg.vision.image_size;
+    let inputs = Pi0Inputs {
+        images: (0..b.cameras)
+            .map(|_| Tensor::rand(-1f32, 1f32, (1, 3, s, s), &dev))
+            .collect::<candle_core::Result<_>>()?,
+        image_masks: (0..b.cameras)
+            .map(|_| Tensor::ones(1, DType::U8, &dev))
+            .collect::<candle_core::Result<_>>()?,
+        lang_tokens: Tensor::zeros((1, b.tokens), DType::U32, &dev)?,
+        lang_masks: Tensor::ones((1, b.tokens), DType::U8, &dev)?,
+        state: Tensor::rand(-1f32, 1f32, (1, cfg.max_state_dim), &dev)?,
+    };
+    let noise = Tensor::randn(0f32, 1f32, (1, cfg.chunk_size, cfg.max_action_dim), &dev)?;
+
+    let total = b.warmup + b.runs;
+    let bar = progress(total, "pi0 prefix + denoise");
+    let (mut prefix_ms, mut denoise_ms) = (Vec::new(), Vec::new());
+    let dt = -1.0f64 / b.steps as f64;
+    for i in 0..total {
+        let t0 = Instant::now();
+        let (cache, pad) = model.prefix_cache(&inputs)?;
+        let t1 = Instant::now();
+        let mut x = noise.clone();
+        for k in 0..b.steps {
+            let t = Tensor::new(&[(1.0 + k as f64 * dt) as f32], &dev)?;
+            let v = model.denoise_step(&cache, &pad, &inputs.state, &x, &t)?;
+            x = (x + (v * dt)?)?;
+        }
+        x.sum_all()?.to_scalar::<f32>()?;
+        if i >= b.warmup {
+            prefix_ms.push((t1 - t0).as_secs_f64() * 1e3);
+            denoise_ms.push(t1.elapsed().as_secs_f64() * 1e3);
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let peak = peak_rss_bytes();
+    let base = rss_before.unwrap_or(0);
+    let ratio = |p: Option<u64>| p.map(|p| p.saturating_sub(base) as f64 / weight_bytes as f64);
+    let result = json!({
+        "benchmark": "pi0_prefix_and_denoise",
+        "device": "cpu",
+        "cpu": cpu_model(),
+        "threads": candle_core::utils::get_num_threads(),
+        "dtype": "f32",
+        "preset": if b.checkpoint.is_some() { "checkpoint" } else { b.preset.as_str() },
+        "config": cfg,
+        "cameras": b.cameras,
+        "language_tokens": b.tokens,
+        "euler_steps": b.steps,
+        "prefix_tokens": b.cameras * cfg.vision.num_patches() + b.tokens,
+        "warmup_runs": b.warmup,
+        "runs": b.runs,
+        "prefix_median_ms": median(&prefix_ms),
+        "denoise_median_ms": median(&denoise_ms),
+        "chunk_median_ms": median(&prefix_ms.iter().zip(&denoise_ms).map(|(a, b)| a + b).collect::<Vec<_>>()),
+        "prefix_ms": prefix_ms,
+        "denoise_ms": denoise_ms,
+        "load_ms": load_ms,
+        "weight_bytes": weight_bytes,
+        "rss_before_load_bytes": rss_before,
+        "peak_rss_reset_before_load": peak_reset,
+        "peak_rss_after_load_bytes": peak_after_load,
+        "peak_rss_bytes": peak,
+        "peak_rss_over_weights_after_load": ratio(peak_after_load),
+        "peak_rss_over_weights": ratio(peak),
+    });
+    write_json(&b.out, &result)?;
+    println!(
+        "pi0 ({}): prefix {:.0} ms + {} Euler steps {:.0} ms (median of {}) | load {:.0} ms | peak RSS {:.2}x weight bytes ({:.0} MiB weights) -> {}",
+        result["preset"].as_str().unwrap_or(""),
+        result["prefix_median_ms"].as_f64().unwrap_or(f64::NAN),
+        b.steps,
+        result["denoise_median_ms"].as_f64().unwrap_or(f64::NAN),
+        b.runs,
+        load_ms,
+        ratio(peak).unwrap_or(f64::NAN),
+        weight_bytes as f64 / (1 << 20) as f64,
+        b.out.display()
+    );
+    Ok(())
 }
 
 fn cpu_model() -> Option<String> {

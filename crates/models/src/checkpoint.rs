@@ -410,6 +410,75 @@ impl Checkpoint {
     }
 }
 
+/// Tells the kernel the pages behind `data` (part of a read-only file mapping) are not needed;
+/// they are re-read from the file if touched again.
+fn release_pages(data: &[u8]) {
+    #[cfg(unix)]
+    {
+        const PAGE: usize = 4096;
+        let start = data.as_ptr() as usize;
+        let first = start.div_ceil(PAGE) * PAGE;
+        let last = (start + data.len()) / PAGE * PAGE;
+        if last > first {
+            // SAFETY: [first, last) lies inside the mapping that `data` borrows; MADV_DONTNEED on
+            // a private read-only file mapping only drops clean pages (no data is lost).
+            unsafe {
+                libc::madvise(
+                    first as *mut libc::c_void,
+                    last - first,
+                    libc::MADV_DONTNEED,
+                );
+            }
+        }
+    }
+}
+
+/// Bytes copied between page releases in [`load_cpu_chunked`].
+const LOAD_CHUNK: usize = 16 << 20;
+
+/// Reads a float tensor from the mapping into an owned CPU buffer of `dtype`, a chunk at a
+/// time, releasing each chunk's mapped pages as soon as it is copied: resident memory stays
+/// near one copy of the weights even for a single huge tensor (the 257k-row embedding).
+/// `None` for dtype pairs it does not handle (the caller falls back to candle's loader).
+fn load_cpu_chunked(
+    view: &safetensors::tensor::TensorView<'_>,
+    dtype: DType,
+) -> candle_core::Result<Option<Tensor>> {
+    use safetensors::Dtype as S;
+    let data = view.data();
+    let shape = view.shape().to_vec();
+    fn convert<T: Copy>(data: &[u8], width: usize, f: impl Fn(&[u8]) -> T) -> Vec<T> {
+        let mut out = Vec::with_capacity(data.len() / width);
+        for chunk in data.chunks(LOAD_CHUNK / width * width) {
+            out.extend(chunk.chunks_exact(width).map(&f));
+            release_pages(chunk);
+        }
+        out
+    }
+    let t = match (view.dtype(), dtype) {
+        (S::F32, DType::F32) => {
+            let v = convert(data, 4, |b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+            Tensor::from_vec(v, shape, &Device::Cpu)?
+        }
+        (S::BF16, DType::F32) => {
+            let v = convert(data, 2, |b| {
+                half::bf16::from_le_bytes([b[0], b[1]]).to_f32()
+            });
+            Tensor::from_vec(v, shape, &Device::Cpu)?
+        }
+        (S::F16, DType::F32) => {
+            let v = convert(data, 2, |b| half::f16::from_le_bytes([b[0], b[1]]).to_f32());
+            Tensor::from_vec(v, shape, &Device::Cpu)?
+        }
+        (S::BF16, DType::BF16) => {
+            let v = convert(data, 2, |b| half::bf16::from_le_bytes([b[0], b[1]]));
+            Tensor::from_vec(v, shape, &Device::Cpu)?
+        }
+        _ => return Ok(None),
+    };
+    Ok(Some(t))
+}
+
 /// Borrowing backend: reads a tensor straight from the mapping into its final dtype and device,
 /// optionally through a canonical → stored name table.
 struct Reader<'a>(&'a Checkpoint, Option<BTreeMap<String, String>>);
@@ -445,7 +514,15 @@ impl SimpleBackend for Reader<'_> {
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        let t = self.0.tensors.load(self.stored(name), dev)?;
+        let stored = self.stored(name);
+        let view = self.0.tensors.get(stored)?;
+        if dev.is_cpu() {
+            if let Some(t) = load_cpu_chunked(&view, dtype)? {
+                return Ok(t);
+            }
+        }
+        let t = self.0.tensors.load(stored, dev)?;
+        release_pages(view.data());
         if t.dtype() == dtype {
             Ok(t)
         } else {

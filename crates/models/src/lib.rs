@@ -14,6 +14,7 @@ pub mod error;
 pub mod image;
 pub mod nn;
 pub mod pi0;
+pub mod processing;
 pub mod siglip;
 pub mod vggt;
 

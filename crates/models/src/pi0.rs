@@ -492,8 +492,8 @@ impl Pi0 {
         Ok(spec)
     }
 
-    /// The tensors π0 reads.
-    fn used_params(cfg: &Pi0Config) -> Result<ParamSpec> {
+    /// The tensors π0 reads ([`Self::param_spec`] without the `lm_head`s).
+    pub fn used_params(cfg: &Pi0Config) -> Result<ParamSpec> {
         cfg.validate()?;
         record_params(|vb| Self::build(cfg, vb))
     }
