@@ -537,7 +537,7 @@ impl SimpleBackend for Reader<'_> {
 
 /// Deterministic random weights for a parameter set (benchmarks and demo checkpoints, never
 /// training init): 1-D `*.weight` tensors (norm scales) are ones, every other tensor is
-/// N(0, `std`²) from a seeded SplitMix64 / Box–Muller stream, so a seed always gives the same
+/// N(0, `std`²) from a seeded [`crate::rng::SplitMix64`] stream, so a seed always gives the same
 /// weights on every machine.
 pub fn random_tensors(
     spec: &ParamSpec,
@@ -546,28 +546,14 @@ pub fn random_tensors(
     dtype: DType,
     device: &Device,
 ) -> Result<std::collections::HashMap<String, Tensor>> {
-    let mut state = seed;
-    let mut next = move || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    };
+    let mut rng = crate::rng::SplitMix64::new(seed);
     let mut out = std::collections::HashMap::new();
     for (name, shape) in spec {
         let n: usize = shape.iter().product();
         let data: Vec<f32> = if shape.len() == 1 && name.ends_with("weight") {
             vec![1.0; n]
         } else {
-            (0..n)
-                .map(|_| {
-                    let u1 = ((next() >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
-                    let u2 = (next() >> 11) as f64 / (1u64 << 53) as f64;
-                    let g = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
-                    (g as f32) * std
-                })
-                .collect()
+            (0..n).map(|_| rng.normal() as f32 * std).collect()
         };
         let t = Tensor::from_vec(data, shape.as_slice(), device)?.to_dtype(dtype)?;
         out.insert(name.clone(), t);

@@ -15,6 +15,7 @@ pub mod image;
 pub mod nn;
 pub mod pi0;
 pub mod processing;
+pub mod rng;
 pub mod siglip;
 pub mod vggt;
 

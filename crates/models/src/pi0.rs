@@ -958,6 +958,41 @@ impl Pi0 {
     }
 }
 
+/// The training-time draws of flow matching (lerobot `PI0Pytorch.sample_time` / `sample_noise`):
+/// t = Beta(1.5, 1)·0.999 + 0.001 (biased toward the noisy end, never exactly 0) and N(0, 1)
+/// noise, from a seeded generator so runs are reproducible.
+#[derive(Debug, Clone)]
+pub struct FlowMatchingSampler {
+    rng: crate::rng::SplitMix64,
+}
+
+impl FlowMatchingSampler {
+    pub const BETA_ALPHA: f64 = 1.5;
+    pub const SCALE: f64 = 0.999;
+    pub const OFFSET: f64 = 0.001;
+
+    pub fn new(seed: u64) -> Self {
+        Self {
+            rng: crate::rng::SplitMix64::new(seed),
+        }
+    }
+
+    /// `[b]` times in [0.001, 1].
+    pub fn time(&mut self, b: usize, device: &Device) -> Result<Tensor> {
+        let t: Vec<f32> = (0..b)
+            .map(|_| (self.rng.beta_a1(Self::BETA_ALPHA) * Self::SCALE + Self::OFFSET) as f32)
+            .collect();
+        Ok(Tensor::from_vec(t, b, device)?)
+    }
+
+    /// Standard normal noise of `shape` (e.g. `[B, chunk, max_action_dim]`).
+    pub fn noise(&mut self, shape: &[usize], device: &Device) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| self.rng.normal() as f32).collect();
+        Ok(Tensor::from_vec(v, shape, device)?)
+    }
+}
+
 /// `make_att_2d_masks`: query q sees key k iff `cumsum(att)[k] ≤ cumsum(att)[q]` and both are
 /// real tokens. `[B, L]` f32 → `[B, L, L]` u8.
 pub fn att_2d(pad: &Tensor, att: &Tensor) -> Result<Tensor> {

@@ -384,3 +384,46 @@ fn pretrained_folder_needs_its_config() {
         "{msg}"
     );
 }
+
+#[test]
+fn flow_matching_samplers() {
+    use strata_models::pi0::FlowMatchingSampler;
+    let mut s = FlowMatchingSampler::new(7);
+    let t: Vec<f32> = s.time(20_000, &Device::Cpu).unwrap().to_vec1().unwrap();
+    assert!(t.iter().all(|&x| (0.001..=1.0).contains(&x)));
+    // Beta(1.5, 1): mean 0.6, P(X < 0.5) = 0.5^1.5; after ·0.999 + 0.001.
+    let mean = t.iter().map(|&x| x as f64).sum::<f64>() / t.len() as f64;
+    assert!((mean - (0.6 * 0.999 + 0.001)).abs() < 0.01, "mean {mean}");
+    let below = t.iter().filter(|&&x| x < 0.5 * 0.999 + 0.001).count() as f64 / t.len() as f64;
+    assert!(
+        (below - 0.5f64.powf(1.5)).abs() < 0.01,
+        "P(t < mid) = {below}"
+    );
+
+    let n: Vec<f32> = s
+        .noise(&[4, 50, 100], &Device::Cpu)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let m = n.iter().map(|&x| x as f64).sum::<f64>() / n.len() as f64;
+    let var = n.iter().map(|&x| (x as f64 - m).powi(2)).sum::<f64>() / n.len() as f64;
+    assert!(
+        m.abs() < 0.02 && (var - 1.0).abs() < 0.03,
+        "mean {m} var {var}"
+    );
+
+    // Same seed, same draws.
+    let a = FlowMatchingSampler::new(3)
+        .time(4, &Device::Cpu)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let b = FlowMatchingSampler::new(3)
+        .time(4, &Device::Cpu)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(a, b);
+}
