@@ -632,21 +632,27 @@ impl Normalizer {
         self.mode != NormMode::MeanStd
     }
 
-    /// Normalizes one vector (openpi: `len <= dim`; lerobot: `len == dim`).
-    pub fn normalize(&self, x: &[f32]) -> Result<Vec<f32>> {
+    /// Length check shared by both directions: openpi accepts `openpi_ok`, lerobot needs the
+    /// exact stats width.
+    fn check_len(&self, len: usize, openpi_ok: bool) -> Result<()> {
         let ok = match self.format {
-            StatsFormat::OpenPi => x.len() <= self.dim(),
-            StatsFormat::LeRobot => x.len() == self.dim(),
+            StatsFormat::OpenPi => openpi_ok,
+            StatsFormat::LeRobot => len == self.dim(),
         };
         if !ok {
             bail_input!(
-                "`{}` has {} values but the stats in {} cover {}",
+                "`{}` has {len} values but the stats in {} cover {}",
                 self.key,
-                x.len(),
                 self.source,
                 self.dim()
             );
         }
+        Ok(())
+    }
+
+    /// Normalizes one vector (openpi: `len <= dim`; lerobot: `len == dim`).
+    pub fn normalize(&self, x: &[f32]) -> Result<Vec<f32>> {
+        self.check_len(x.len(), x.len() <= self.dim())?;
         Ok(x.iter()
             .enumerate()
             .map(|(i, &v)| {
@@ -658,19 +664,7 @@ impl Normalizer {
 
     /// Inverts [`Self::normalize`] on one vector (openpi: `len >= dim`; lerobot: `len == dim`).
     pub fn unnormalize(&self, x: &[f32]) -> Result<Vec<f32>> {
-        let ok = match self.format {
-            StatsFormat::OpenPi => x.len() >= self.dim(),
-            StatsFormat::LeRobot => x.len() == self.dim(),
-        };
-        if !ok {
-            bail_input!(
-                "`{}` has {} values but the stats in {} cover {}",
-                self.key,
-                x.len(),
-                self.source,
-                self.dim()
-            );
-        }
+        self.check_len(x.len(), x.len() >= self.dim())?;
         Ok(x.iter()
             .enumerate()
             .map(|(i, &v)| {
