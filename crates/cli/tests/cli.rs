@@ -26,7 +26,7 @@ fn golden_passes_on_repo_fixtures() {
         "{stdout}"
     );
     assert!(
-        stdout.contains("golden: 24 passed, 0 failed, 0 skipped"),
+        stdout.contains("golden: 33 passed, 0 failed, 0 skipped"),
         "{stdout}"
     );
 }
@@ -59,7 +59,7 @@ fn golden_exits_nonzero_on_failure() {
     assert_eq!(out.status.code(), Some(1));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
-        stdout.contains("24 passed") && stdout.contains("FAIL"),
+        stdout.contains("33 passed") && stdout.contains("FAIL"),
         "{stdout}"
     );
 }

@@ -20,10 +20,6 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
 
-/// Prefixes the project plans runners for; fixtures with one of these but no runner in this build
-/// are reported as not yet covered (a later issue adds the model).
-pub const PLANNED_PREFIXES: [&str; 5] = ["vggt_", "pi0_", "ga_", "router_", "dhash_"];
-
 /// The repository's own fixture folder.
 pub fn repo_fixture_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/golden")
@@ -45,7 +41,7 @@ pub fn env_fixture_dirs() -> Vec<PathBuf> {
 pub enum Status {
     Pass,
     Fail,
-    /// Not compared: no runner for this prefix yet, or a debug output the runner does not make.
+    /// Not compared: a debug output the runner does not make.
     Skip,
 }
 
@@ -103,7 +99,7 @@ pub struct Found {
 }
 
 /// Finds fixtures (by `<name>.json` or `<name>.safetensors`) whose name starts with one of
-/// [`PLANNED_PREFIXES`], in each folder (not recursively). A folder that cannot be read is an
+/// a runner's prefix ([`runners`]), in each folder (not recursively). A folder that cannot be read is an
 /// error, so a mistyped `$STRATA_GOLDEN_DIR` entry is not silently empty.
 pub fn discover(dirs: &[PathBuf]) -> anyhow::Result<Vec<Found>> {
     let mut found = std::collections::BTreeSet::new();
@@ -126,7 +122,7 @@ pub fn discover(dirs: &[PathBuf]) -> anyhow::Result<Vec<Found>> {
                 .strip_suffix(".json")
                 .or_else(|| file.strip_suffix(".safetensors"));
             if let Some(stem) = stem {
-                if PLANNED_PREFIXES.iter().any(|p| stem.starts_with(p)) {
+                if runner_for(stem).is_some() {
                     found.insert(Found {
                         name: stem.to_string(),
                         dir: canon.clone(),
@@ -167,15 +163,7 @@ fn fail_line(found: &Found, output: &str, note: impl Into<String>) -> Line {
 pub fn run_fixture(found: &Found) -> Vec<Line> {
     let name = found.name.as_str();
     let Some(runner) = runner_for(name) else {
-        return vec![Line {
-            dir: found.dir.clone(),
-            fixture: name.to_string(),
-            output: "*".into(),
-            rel_err: None,
-            tolerance: None,
-            status: Status::Skip,
-            note: "no runner for this prefix in this build yet".into(),
-        }];
+        return vec![fail_line(found, "*", "no runner for this fixture's prefix")];
     };
     let fx = match Fixture::load(&found.dir, name) {
         Ok(fx) => fx,

@@ -11,8 +11,11 @@ use strata_models::checkpoint::check_tensors;
 use strata_models::pi0::{GemmaConfig, Pi0, Pi0Config, Pi0Inputs, ATTENTION_MASK_VALUE};
 use strata_models::siglip::SiglipVisionConfig;
 use strata_models::vggt::{Aggregator, AggregatorConfig, DinoConfig};
+use strata_vla::cache::{HASH_COLS, HASH_ROWS};
 use strata_vla::geometry::{geometry_memory, MEMORY_STRIDE};
-use strata_vla::GeometryEncoder;
+use strata_vla::{
+    dhash, GeometryAdapter, GeometryAdapterConfig, GeometryEncoder, GeometryRouter, RouterConfig,
+};
 
 use crate::Fixture;
 
@@ -52,7 +55,132 @@ static RUNNERS: &[Runner] = &[
         ],
         run: run_pi0,
     },
+    Runner {
+        prefix: "ga_",
+        model: "Geometry Adapter",
+        required: &["hidden_states"],
+        run: run_ga,
+    },
+    Runner {
+        prefix: "router_",
+        model: "geometry router",
+        required: &[
+            "s_text",
+            "p_occ",
+            "p_crowd",
+            "s_vis",
+            "quality",
+            "alpha",
+            "alpha_inference",
+        ],
+        run: run_router,
+    },
+    Runner {
+        prefix: "dhash_",
+        model: "geometry-cache dHash",
+        required: &["bits"],
+        run: run_dhash,
+    },
 ];
+
+/// Builds a module from the fixture weights under `prefix` after checking they are exactly the
+/// tensors its constructor asks for.
+fn build_checked<T>(
+    fx: &Fixture,
+    prefix: &str,
+    build: impl Fn(VarBuilder) -> strata_models::Result<T>,
+) -> anyhow::Result<T> {
+    let spec = strata_models::checkpoint::record_params(|vb| {
+        build(vb.pp(prefix.trim_end_matches('.')))
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))
+    })?;
+    let spec = spec
+        .into_iter()
+        .map(|(k, v)| (k.strip_prefix(prefix).unwrap_or(&k).to_string(), v))
+        .collect();
+    let infos = fx.weight_infos();
+    check_tensors(
+        &fx.json_path.display().to_string(),
+        infos.iter().map(|(n, i)| (n.as_str(), i.clone())),
+        &spec,
+        prefix,
+        &[],
+    )?;
+    let vb = VarBuilder::from_tensors(fx.weights(), DType::F32, &Device::Cpu);
+    Ok(build(vb.pp(prefix.trim_end_matches('.')))?)
+}
+
+fn run_ga(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+    let c = fx.config()?;
+    let cfg = GeometryAdapterConfig {
+        hidden_size: usize_of(c, "", "hidden_size")?,
+        geometry_dim: usize_of(c, "", "geometry_dim")?,
+        interaction_dim: usize_of(c, "", "interaction_dim")?,
+        num_heads: usize_of(c, "", "num_heads")?,
+        layer_norm_eps: f64_of(c, "", "layer_norm_eps")?,
+    };
+    let ga = build_checked(fx, "geometry_adapter.", |vb| GeometryAdapter::new(&cfg, vb))?;
+    let (out, _) = ga.forward(
+        fx.input("hidden_states")?,
+        fx.input("image_token_mask")?,
+        fx.input("geometry_memory")?,
+        fx.input("alpha")?,
+    )?;
+    Ok(BTreeMap::from([("hidden_states".to_string(), out)]))
+}
+
+fn run_router(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+    let c = fx.config()?;
+    if let Some(act) = c.get("activation").and_then(Value::as_str) {
+        if !act.starts_with("gelu (exact") {
+            bail!("config.activation {act:?} is not supported (exact-erf GELU only)");
+        }
+    }
+    let cfg = RouterConfig {
+        hidden_size: usize_of(c, "", "hidden_size")?,
+        router_hidden: usize_of(c, "", "router_hidden")?,
+        tau_q: f64_of(c, "", "tau_q")?,
+        tau_route: f64_of(c, "", "tau_route")?,
+    };
+    let router = build_checked(fx, "geometry_router.", |vb| GeometryRouter::new(&cfg, vb))?;
+    let visual = fx.input("visual_tokens")?;
+    let (b, nv, _) = visual.dims3()?;
+    let visual_mask = Tensor::ones((b, nv), DType::U8, &Device::Cpu)?;
+    let out = router.forward(
+        fx.input("language_embeddings")?,
+        fx.input("language_mask")?,
+        visual,
+        &visual_mask,
+        fx.input("images")?,
+    )?;
+    Ok(BTreeMap::from([
+        ("s_text".to_string(), out.s_text),
+        ("p_occ".to_string(), out.p_occ),
+        ("p_crowd".to_string(), out.p_crowd),
+        ("s_vis".to_string(), out.s_vis),
+        ("quality".to_string(), out.quality),
+        ("alpha".to_string(), out.alpha),
+        ("alpha_inference".to_string(), out.alpha_inference),
+    ]))
+}
+
+fn run_dhash(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+    let c = fx.config()?;
+    let (rows, cols) = (usize_of(c, "", "hash_rows")?, usize_of(c, "", "hash_cols")?);
+    if (rows, cols) != (HASH_ROWS, HASH_COLS) {
+        bail!("config asks for a {rows}x{cols} hash; strata's dHash is {HASH_ROWS}x{HASH_COLS}");
+    }
+    let hashes = dhash(fx.input("images")?)?;
+    let n = hashes.len();
+    let bits: Vec<u8> = hashes
+        .iter()
+        .flat_map(|h| (0..64).map(move |i| ((h >> i) & 1) as u8))
+        .collect();
+    Ok(BTreeMap::from([(
+        "bits".to_string(),
+        Tensor::from_vec(bits, (n, 64), &Device::Cpu)?,
+    )]))
+}
 
 pub fn runners() -> &'static [Runner] {
     RUNNERS
@@ -64,7 +192,16 @@ pub fn runner_for(fixture_name: &str) -> Option<&'static Runner> {
 
 fn field<'a>(obj: &'a Value, path: &str, key: &str) -> anyhow::Result<&'a Value> {
     obj.get(key)
-        .ok_or_else(|| anyhow!("config.{path}.{key} is missing"))
+        .ok_or_else(|| anyhow!("config.{} is missing", dotted(path, key)))
+}
+
+/// `path.key`, or `key` at the top of the config.
+fn dotted(path: &str, key: &str) -> String {
+    if path.is_empty() {
+        key.to_string()
+    } else {
+        format!("{path}.{key}")
+    }
 }
 
 /// `config.<path>.<key>` converted by `get`, or an error naming the field and the wanted `kind`.
@@ -75,7 +212,7 @@ fn typed<T>(
     get: impl Fn(&Value) -> Option<T>,
     kind: &str,
 ) -> anyhow::Result<T> {
-    get(field(obj, path, key)?).ok_or_else(|| anyhow!("config.{path}.{key} is not {kind}"))
+    get(field(obj, path, key)?).ok_or_else(|| anyhow!("config.{} is not {kind}", dotted(path, key)))
 }
 
 fn usize_of(obj: &Value, path: &str, key: &str) -> anyhow::Result<usize> {

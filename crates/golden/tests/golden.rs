@@ -42,7 +42,14 @@ fn main() {
     // The repository's own fixtures must be there: an empty discovery must not pass.
     trials.push(Trial::test("golden::repo_fixtures_present", || {
         let found = discover(&[repo_fixture_dir()]).map_err(|e| Failed::from(e.to_string()))?;
-        for want in ["vggt_tiny", "vggt_518", "pi0_tiny"] {
+        for want in [
+            "vggt_tiny",
+            "vggt_518",
+            "pi0_tiny",
+            "ga_tiny",
+            "router_tiny",
+            "dhash_tiny",
+        ] {
             if !found.iter().any(|f| f.name == want) {
                 return Err(format!("repository fixture {want} not discovered").into());
             }

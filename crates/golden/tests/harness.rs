@@ -150,17 +150,27 @@ fn safetensors_without_json_fails_and_unknown_prefixes_are_ignored() {
 }
 
 #[test]
-fn planned_prefix_without_runner_is_reported_as_skip() {
+fn fixture_for_another_model_fails() {
+    // A dhash_ name on a VGGT fixture: the dHash runner cannot read its config.
     let dir = tempfile::tempdir().unwrap();
     let (json, t) = copy_tiny(dir.path());
-    write(dir.path(), "dhash_future", &json, &t);
+    write(dir.path(), "dhash_wrong", &json, &t);
     let report = run_dirs(&[dir.path().to_path_buf()]).unwrap();
-    let line = report
+    let lines: Vec<_> = report
         .lines
         .iter()
-        .find(|l| l.fixture == "dhash_future")
-        .unwrap();
-    assert_eq!(line.status, Status::Skip);
+        .filter(|l| l.fixture == "dhash_wrong")
+        .collect();
+    assert!(lines.iter().all(|l| l.status == Status::Fail), "{lines:?}");
+    assert!(lines
+        .iter()
+        .any(|l| l.note.contains("lacks required output output.bits")));
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.note.contains("config.hash_rows is missing")),
+        "{lines:?}"
+    );
 }
 
 #[test]

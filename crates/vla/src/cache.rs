@@ -1,0 +1,203 @@
+//! Geometry cache: most robot steps see (nearly) the same scene, so the geometry memory of a
+//! recent identical-looking observation is reused instead of running VGGT again.
+//!
+//! Key: per geometry view a 64-bit difference hash (dHash) of the luma (0.299R + 0.587G + 0.114B
+//! on [0, 1]) averaged over a 9×8 grid of boxes (box rows `[r·H/8, (r+1)·H/8)`, cols
+//! `[c·W/9, (c+1)·W/9)`, integer division); bit `r·8 + c` is `box[r][c+1] > box[r][c]`. The joint
+//! key is the views' hashes in view order. Entries are kept least-recently-used first out, up to
+//! a capacity (8), and cleared at every episode reset.
+
+use candle_core::{DType, Tensor};
+use strata_models::{Error, Result};
+
+/// dHash grid: 8 rows of 9 boxes give 8×8 horizontal differences.
+pub const HASH_ROWS: usize = 8;
+pub const HASH_COLS: usize = 8;
+
+/// The 64-bit dHash of each view of `[S, 3, H, W]` (float, nominally in [0, 1]; only order
+/// matters, so slight over/undershoot from resampling is fine) or uint8 HWC `[S, H, W, 3]`.
+/// Bit `i` of the result is bit `r·8 + c`.
+pub fn dhash(views: &Tensor) -> Result<Vec<u64>> {
+    let views = match views.dtype() {
+        DType::U8 => strata_models::image::to_float_chw(views)?,
+        dt if dt.is_float() => views.clone(),
+        dt => {
+            return Err(Error::Input(format!(
+                "dHash views must be uint8 or float, got {dt:?}"
+            )))
+        }
+    };
+    if views.rank() != 4 {
+        return Err(Error::Input(format!(
+            "dHash needs views [S, 3, H, W] (or uint8 [S, H, W, 3]), got {:?}",
+            views.dims()
+        )));
+    }
+    let (s, c, h, w) = views.dims4()?;
+    if c != 3 || h < HASH_ROWS || w < HASH_COLS + 1 {
+        return Err(Error::Input(format!(
+            "dHash needs [S, 3, H, W] views of at least {HASH_ROWS}x{} pixels, got {:?}",
+            HASH_COLS + 1,
+            views.dims()
+        )));
+    }
+    let coef = Tensor::new(&[0.299f32, 0.587, 0.114], views.device())?.reshape((1, 3, 1, 1))?;
+    let luma = views
+        .to_dtype(DType::F32)?
+        .broadcast_mul(&coef)?
+        .sum(1)?
+        .to_vec3::<f32>()?;
+    let mut out = Vec::with_capacity(s);
+    for img in luma {
+        let cell = |r: usize, col: usize| -> f64 {
+            let (r0, r1) = (r * h / HASH_ROWS, (r + 1) * h / HASH_ROWS);
+            let (c0, c1) = (col * w / (HASH_COLS + 1), (col + 1) * w / (HASH_COLS + 1));
+            let mut sum = 0f64;
+            for row in &img[r0..r1] {
+                sum += row[c0..c1].iter().map(|&v| v as f64).sum::<f64>();
+            }
+            sum / ((r1 - r0) * (c1 - c0)) as f64
+        };
+        let mut bits = 0u64;
+        for r in 0..HASH_ROWS {
+            let cells: Vec<f64> = (0..=HASH_COLS).map(|col| cell(r, col)).collect();
+            for col in 0..HASH_COLS {
+                if cells[col + 1] > cells[col] {
+                    bits |= 1 << (r * HASH_COLS + col);
+                }
+            }
+        }
+        out.push(bits);
+    }
+    Ok(out)
+}
+
+/// Counters of the cache, over an episode (or since the statistics were last taken).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct CacheStats {
+    /// Policy steps seen.
+    pub steps: u64,
+    /// Steps on which geometry was active (not bypassed by the router).
+    pub active_steps: u64,
+    pub hits: u64,
+    /// Misses that ran the geometry expert and stored its memory.
+    pub writes: u64,
+    /// Steps the router bypassed geometry entirely.
+    pub router_skips: u64,
+    pub peak_entries: usize,
+    /// Bytes held by the cached memories now.
+    pub resident_bytes: usize,
+}
+
+impl CacheStats {
+    /// Hits over geometry-active steps.
+    pub fn hit_rate(&self) -> f64 {
+        ratio(self.hits, self.active_steps)
+    }
+    /// Writes over geometry-active steps.
+    pub fn write_rate(&self) -> f64 {
+        ratio(self.writes, self.active_steps)
+    }
+    /// Steps that did not run the geometry expert (hits and bypasses) over all steps.
+    pub fn skip_rate(&self) -> f64 {
+        ratio(self.hits + self.router_skips, self.steps)
+    }
+}
+
+fn ratio(a: u64, b: u64) -> f64 {
+    if b == 0 {
+        0.0
+    } else {
+        a as f64 / b as f64
+    }
+}
+
+/// What a lookup did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CacheEvent {
+    Hit,
+    Miss,
+}
+
+/// LRU cache from joint view hashes to geometry memory.
+#[derive(Debug, Clone)]
+pub struct GeometryCache {
+    capacity: usize,
+    /// Most recently used last.
+    entries: Vec<(Vec<u64>, Tensor)>,
+    stats: CacheStats,
+}
+
+impl GeometryCache {
+    pub const DEFAULT_CAPACITY: usize = 8;
+
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            capacity: capacity.max(1),
+            entries: Vec::new(),
+            stats: CacheStats::default(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    pub fn stats(&self) -> &CacheStats {
+        &self.stats
+    }
+
+    /// Keys from least to most recently used.
+    pub fn keys(&self) -> impl Iterator<Item = &[u64]> {
+        self.entries.iter().map(|(k, _)| k.as_slice())
+    }
+
+    /// Clears entries and statistics (episode reset).
+    pub fn reset(&mut self) {
+        self.entries.clear();
+        self.stats = CacheStats::default();
+    }
+
+    /// A step on which the router bypassed geometry.
+    pub fn record_bypass(&mut self) {
+        self.stats.steps += 1;
+        self.stats.router_skips += 1;
+    }
+
+    /// A geometry-active step: the cached memory for `key`, or `compute()`'s result, stored
+    /// (evicting the least recently used entry when full).
+    pub fn get_or_compute(
+        &mut self,
+        key: Vec<u64>,
+        compute: impl FnOnce() -> Result<Tensor>,
+    ) -> Result<(Tensor, CacheEvent)> {
+        if let Some(i) = self.entries.iter().position(|(k, _)| *k == key) {
+            let entry = self.entries.remove(i);
+            let memory = entry.1.clone();
+            self.entries.push(entry);
+            self.stats.steps += 1;
+            self.stats.active_steps += 1;
+            self.stats.hits += 1;
+            return Ok((memory, CacheEvent::Hit));
+        }
+        let memory = compute()?.detach();
+        if self.entries.len() == self.capacity {
+            self.entries.remove(0);
+        }
+        self.entries.push((key, memory.clone()));
+        self.stats.steps += 1;
+        self.stats.active_steps += 1;
+        self.stats.writes += 1;
+        self.stats.peak_entries = self.stats.peak_entries.max(self.entries.len());
+        self.stats.resident_bytes = self
+            .entries
+            .iter()
+            .map(|(_, t)| t.elem_count() * t.dtype().size_in_bytes())
+            .sum();
+        Ok((memory, CacheEvent::Miss))
+    }
+}

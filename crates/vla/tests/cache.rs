@@ -1,0 +1,134 @@
+//! Geometry cache: hits on repeated frames, misses on changes, LRU order and capacity, reset.
+
+use candle_core::{DType, Device, Tensor};
+use strata_vla::{dhash, CacheEvent, GeometryCache};
+
+fn frame(seed: u64) -> Tensor {
+    // Smooth, seed-dependent gradients so different seeds hash differently.
+    let (h, w) = (48usize, 64usize);
+    let mut v = Vec::with_capacity(3 * h * w);
+    for c in 0..3 {
+        for y in 0..h {
+            for x in 0..w {
+                let t = ((x as f64 * (1.0 + seed as f64 * 0.37)).sin()
+                    + (y as f64 * 0.21 * (seed as f64 + 1.0) + c as f64).cos())
+                    * 0.25
+                    + 0.5;
+                v.push(t as f32);
+            }
+        }
+    }
+    Tensor::from_vec(v, (1, 3, h, w), &Device::Cpu).unwrap()
+}
+
+fn memory(tag: f32) -> Tensor {
+    Tensor::full(tag, (1, 4, 2), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn repeated_frames_hit_and_changed_frames_miss() {
+    let a = dhash(&frame(1)).unwrap();
+    let b = dhash(&frame(2)).unwrap();
+    assert_ne!(a, b);
+    // Sensor noise well below the box averages' differences keeps the key.
+    let noisy =
+        (frame(1) + Tensor::rand(-0.002f32, 0.002, (1, 3, 48, 64), &Device::Cpu).unwrap()).unwrap();
+    assert_eq!(dhash(&noisy).unwrap(), a);
+    // uint8 HWC frames hash like their float CHW version.
+    let u8hwc = (frame(1) * 255.0)
+        .unwrap()
+        .round()
+        .unwrap()
+        .permute((0, 2, 3, 1))
+        .unwrap()
+        .to_dtype(DType::U8)
+        .unwrap();
+    assert_eq!(dhash(&u8hwc).unwrap().len(), 1);
+
+    let mut cache = GeometryCache::new(8);
+    let mut computed = 0;
+    let mut step = |key: Vec<u64>, tag: f32, cache: &mut GeometryCache| {
+        cache
+            .get_or_compute(key, || {
+                computed += 1;
+                Ok(memory(tag))
+            })
+            .unwrap()
+    };
+    assert_eq!(step(a.clone(), 1.0, &mut cache).1, CacheEvent::Miss);
+    let (m, ev) = step(a.clone(), 9.0, &mut cache);
+    assert_eq!(ev, CacheEvent::Hit);
+    // The stored memory comes back, not a recomputation.
+    assert_eq!(m.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0], 1.0);
+    assert_eq!(step(b.clone(), 2.0, &mut cache).1, CacheEvent::Miss);
+    cache.record_bypass();
+    assert_eq!(computed, 2);
+    let s = cache.stats();
+    assert_eq!(
+        (s.steps, s.active_steps, s.hits, s.writes, s.router_skips),
+        (4, 3, 1, 2, 1)
+    );
+    assert!((s.hit_rate() - 1.0 / 3.0).abs() < 1e-12);
+    assert!((s.write_rate() - 2.0 / 3.0).abs() < 1e-12);
+    assert!((s.skip_rate() - 0.5).abs() < 1e-12);
+    assert_eq!(s.peak_entries, 2);
+    assert_eq!(s.resident_bytes, 2 * 8 * 4);
+}
+
+#[test]
+fn lru_order_capacity_and_reset() {
+    let mut cache = GeometryCache::new(3);
+    let get = |cache: &mut GeometryCache, k: u64| {
+        cache
+            .get_or_compute(vec![k], || Ok(memory(k as f32)))
+            .unwrap()
+            .1
+    };
+    for k in [1, 2, 3] {
+        assert_eq!(get(&mut cache, k), CacheEvent::Miss);
+    }
+    // Touch 1: now 2 is the least recently used.
+    assert_eq!(get(&mut cache, 1), CacheEvent::Hit);
+    assert_eq!(get(&mut cache, 4), CacheEvent::Miss);
+    let keys: Vec<u64> = cache.keys().map(|k| k[0]).collect();
+    assert_eq!(keys, [3, 1, 4]);
+    assert_eq!(get(&mut cache, 2), CacheEvent::Miss, "2 was evicted");
+    assert_eq!(cache.len(), 3);
+    assert_eq!(cache.stats().peak_entries, 3);
+    // Multi-view keys must match in every view and in order.
+    assert_eq!(
+        cache
+            .get_or_compute(vec![7, 8], || Ok(memory(0.0)))
+            .unwrap()
+            .1,
+        CacheEvent::Miss
+    );
+    assert_eq!(
+        cache
+            .get_or_compute(vec![8, 7], || Ok(memory(0.0)))
+            .unwrap()
+            .1,
+        CacheEvent::Miss
+    );
+    assert_eq!(
+        cache
+            .get_or_compute(vec![7, 8], || Ok(memory(0.0)))
+            .unwrap()
+            .1,
+        CacheEvent::Hit
+    );
+
+    cache.reset();
+    assert!(cache.is_empty());
+    assert_eq!(cache.stats().steps, 0);
+    assert_eq!(get(&mut cache, 4), CacheEvent::Miss);
+}
+
+#[test]
+fn failed_computation_stores_nothing() {
+    let mut cache = GeometryCache::new(2);
+    let err = cache.get_or_compute(vec![1], || Err(strata_models::Error::Input("boom".into())));
+    assert!(err.is_err());
+    assert!(cache.is_empty());
+    assert_eq!(cache.stats().writes, 0);
+}
