@@ -146,12 +146,13 @@ fn run_router(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
     let visual = fx.input("visual_tokens")?;
     let (b, nv, _) = visual.dims3()?;
     let visual_mask = Tensor::ones((b, nv), DType::U8, &Device::Cpu)?;
+    let quality = strata_vla::router::quality_score(fx.input("images")?)?;
     let out = router.forward(
         fx.input("language_embeddings")?,
         fx.input("language_mask")?,
         visual,
         &visual_mask,
-        fx.input("images")?,
+        &quality,
     )?;
     Ok(BTreeMap::from([
         ("s_text".to_string(), out.s_text),

@@ -300,6 +300,27 @@ impl StreamLayer {
     }
 }
 
+/// The one place where something outside π0 can change the backbone: called with the prefix
+/// stream's output after every layer, it returns replacement hidden states or `None` to leave
+/// them. StrataVLA's Geometry Adapters are implemented through it (`strata_vla`); the suffix
+/// (state and action tokens) is never passed, and language positions are the hook's to keep.
+/// Used alike by the training forward and the inference prefix pass, so the KV cache holds the
+/// hooked prefix and the denoising steps never call it.
+pub trait PrefixHook {
+    fn after_prefix_layer(&self, layer: usize, hidden: &Tensor) -> Result<Option<Tensor>>;
+}
+
+/// What one pass through the layers attends with: query positions `[B, Lq]`, the additive mask
+/// `[B, Lq, Lk]`, earlier keys/values to attend to, whether to record this pass's keys/values,
+/// and the prefix hook.
+struct Pass<'a> {
+    positions: &'a Tensor,
+    mask: &'a Tensor,
+    cache: Option<&'a KvCache>,
+    record: bool,
+    hook: Option<&'a dyn PrefixHook>,
+}
+
 /// Per-layer keys (after RoPE) and values of the prefix: `[B, kv_heads, Lp, head_dim]` each.
 #[derive(Debug, Clone)]
 pub struct KvCache {
@@ -508,6 +529,18 @@ impl Pi0 {
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
+        Self::from_checkpoint_sharing(cfg, ckpt, dtype, device, &[])
+    }
+
+    /// [`Self::from_checkpoint`] for a file that also holds other modules' tensors under
+    /// `others` prefixes (StrataVLA's `geometry_adapters.` / `geometry_router.`).
+    pub fn from_checkpoint_sharing(
+        cfg: &Pi0Config,
+        ckpt: &Checkpoint,
+        dtype: DType,
+        device: &Device,
+        others: &[&str],
+    ) -> Result<Self> {
         let spec = Self::used_params(cfg)?;
         let mut names: BTreeMap<String, String> = BTreeMap::new();
         let mut duplicates = Vec::new();
@@ -527,12 +560,14 @@ impl Pi0 {
             .iter()
             .map(|(canon, stored)| (canon.as_str(), infos[stored].clone()))
             .collect();
+        let mut ignored = vec![LM_HEAD, EXPERT_LM_HEAD];
+        ignored.extend_from_slice(others);
         if let Err(mut e) = check_tensors(
             &ckpt.path().display().to_string(),
             stored,
             &spec,
             "",
-            &[LM_HEAD, EXPERT_LM_HEAD],
+            &ignored,
         ) {
             e.other.extend(duplicates);
             return Err(e.into());
@@ -753,11 +788,15 @@ impl Pi0 {
         &self,
         mut prefix: Option<Tensor>,
         mut suffix: Option<Tensor>,
-        positions: &Tensor,
-        mask: &Tensor,
-        cache: Option<&KvCache>,
-        record: bool,
+        pass: Pass<'_>,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<KvCache>)> {
+        let Pass {
+            positions,
+            mask,
+            cache,
+            record,
+            hook,
+        } = pass;
         let g = &self.cfg.paligemma;
         let (h, kvh, hd) = (g.num_heads, g.num_kv_heads, g.head_dim);
         let (cos, sin) = self.rope_tables(positions)?;
@@ -814,6 +853,11 @@ impl Pi0 {
             let mut outs = outs.into_iter();
             if prefix.is_some() {
                 prefix = outs.next();
+                if let (Some(h), Some(x)) = (hook, prefix.as_ref()) {
+                    if let Some(changed) = h.after_prefix_layer(l, x)? {
+                        prefix = Some(changed);
+                    }
+                }
             }
             if suffix.is_some() {
                 suffix = outs.next();
@@ -833,6 +877,20 @@ impl Pi0 {
         noise: &Tensor,
         time: &Tensor,
     ) -> Result<TrainOutput> {
+        let prefix = self.embed_prefix(inp)?;
+        self.forward_train_with(&prefix, &inp.state, actions, noise, time, None)
+    }
+
+    /// [`Self::forward_train`] from an embedded prefix, with an optional [`PrefixHook`].
+    pub fn forward_train_with(
+        &self,
+        prefix: &Embedded,
+        state: &Tensor,
+        actions: &Tensor,
+        noise: &Tensor,
+        time: &Tensor,
+        hook: Option<&dyn PrefixHook>,
+    ) -> Result<TrainOutput> {
         let actions = self.pad_last(actions, self.cfg.max_action_dim, "actions")?;
         let noise = self.pad_last(noise, self.cfg.max_action_dim, "noise")?;
         if actions.dims() != noise.dims() || actions.rank() != 3 {
@@ -847,8 +905,7 @@ impl Pi0 {
             .reshape((time.elem_count(), 1, 1))?;
         let x_t = (t.broadcast_mul(&noise)? + (1.0 - &t)?.broadcast_mul(&actions)?)?;
         let u_t = (&noise - &actions)?;
-        let prefix = self.embed_prefix(inp)?;
-        let suffix = self.embed_suffix(&inp.state, &x_t, time)?;
+        let suffix = self.embed_suffix(state, &x_t, time)?;
         let pad = Tensor::cat(&[&prefix.pad_masks, &suffix.pad_masks], 1)?;
         let att = Tensor::cat(&[&prefix.att_masks, &suffix.att_masks], 1)?;
         let mask = additive_mask(&att_2d(&pad, &att)?)?;
@@ -856,10 +913,13 @@ impl Pi0 {
         let (_, out, _) = self.run_layers(
             Some(prefix.embs.clone()),
             Some(suffix.embs.clone()),
-            &positions,
-            &mask,
-            None,
-            false,
+            Pass {
+                positions: &positions,
+                mask: &mask,
+                cache: None,
+                record: false,
+                hook,
+            },
         )?;
         let out = out.expect("suffix stream present");
         let chunk = actions.dim(1)?;
@@ -877,12 +937,29 @@ impl Pi0 {
     /// The prefix pass: embeds the observation and fills the KV cache. Returns the cache and the
     /// prefix pad mask `[B, Lp]`.
     pub fn prefix_cache(&self, inp: &Pi0Inputs) -> Result<(KvCache, Tensor)> {
-        let prefix = self.embed_prefix(inp)?;
+        self.prefix_cache_with(&self.embed_prefix(inp)?, None)
+    }
+
+    /// [`Self::prefix_cache`] from an embedded prefix, with an optional [`PrefixHook`].
+    pub fn prefix_cache_with(
+        &self,
+        prefix: &Embedded,
+        hook: Option<&dyn PrefixHook>,
+    ) -> Result<(KvCache, Tensor)> {
         let mask = additive_mask(&att_2d(&prefix.pad_masks, &prefix.att_masks)?)?;
         let positions = (prefix.pad_masks.cumsum(1)? - 1.0)?;
-        let (_, _, cache) =
-            self.run_layers(Some(prefix.embs), None, &positions, &mask, None, true)?;
-        Ok((cache.expect("recorded"), prefix.pad_masks))
+        let (_, _, cache) = self.run_layers(
+            Some(prefix.embs.clone()),
+            None,
+            Pass {
+                positions: &positions,
+                mask: &mask,
+                cache: None,
+                record: true,
+                hook,
+            },
+        )?;
+        Ok((cache.expect("recorded"), prefix.pad_masks.clone()))
     }
 
     /// `denoise_step`: the velocity at `(x_t, t)` from an expert-only pass against the cache.
@@ -908,10 +985,13 @@ impl Pi0 {
         let (_, out, _) = self.run_layers(
             None,
             Some(suffix.embs),
-            &positions,
-            &mask,
-            Some(cache),
-            false,
+            Pass {
+                positions: &positions,
+                mask: &mask,
+                cache: Some(cache),
+                record: false,
+                hook: None,
+            },
         )?;
         let out = out.expect("suffix stream present");
         let chunk = x_t.dim(1)?;
@@ -927,13 +1007,25 @@ impl Pi0 {
         noise: &Tensor,
         num_steps: Option<usize>,
     ) -> Result<SampleOutput> {
+        let (cache, prefix_pad) = self.prefix_cache(inp)?;
+        self.denoise(&cache, &prefix_pad, &inp.state, noise, num_steps)
+    }
+
+    /// The Euler loop of [`Self::sample_actions`] against a filled prefix cache.
+    pub fn denoise(
+        &self,
+        cache: &KvCache,
+        prefix_pad: &Tensor,
+        state: &Tensor,
+        noise: &Tensor,
+        num_steps: Option<usize>,
+    ) -> Result<SampleOutput> {
         let steps = num_steps.unwrap_or(self.cfg.num_inference_steps);
         if steps == 0 {
             bail_input!("num_steps must be positive");
         }
         let noise = self.pad_last(noise, self.cfg.max_action_dim, "noise")?;
         let b = noise.dim(0)?;
-        let (cache, prefix_pad) = self.prefix_cache(inp)?;
         let dt = -1.0f64 / steps as f64;
         let mut x = noise.to_dtype(DType::F32)?;
         let mut velocities = Vec::with_capacity(steps);
@@ -941,13 +1033,8 @@ impl Pi0 {
             // t_k is a float32 tensor in the official loop: 1 + k·dt rounded to f32.
             let t = (1.0 + k as f64 * dt) as f32;
             let time = Tensor::from_vec(vec![t; b], b, self.device())?;
-            let v = self.denoise_step(
-                &cache,
-                &prefix_pad,
-                &inp.state,
-                &x.to_dtype(self.dtype())?,
-                &time,
-            )?;
+            let v =
+                self.denoise_step(cache, prefix_pad, state, &x.to_dtype(self.dtype())?, &time)?;
             x = (x + (&v * dt)?)?;
             velocities.push(v);
         }

@@ -8,9 +8,11 @@
 pub mod adapter;
 pub mod cache;
 pub mod geometry;
+pub mod policy;
 pub mod router;
 
 pub use adapter::{GeometryAdapter, GeometryAdapterConfig};
 pub use cache::{dhash, CacheEvent, CacheStats, GeometryCache};
 pub use geometry::{geometry_memory, GeometryEncoder};
+pub use policy::{GeometryExpert, Route, StrataConfig, StrataPolicy};
 pub use router::{GeometryRouter, RouterConfig, RouterOutput};

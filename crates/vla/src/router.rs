@@ -103,21 +103,21 @@ impl GeometryRouter {
     }
 
     /// Routes a batch. `lang` `[B, L, D]` with `lang_mask` `[B, L]`; `visual` `[B, Nv, D]` with
-    /// `visual_mask` `[B, Nv]` (image tokens of valid cameras); `views` `[B, S, 3, H, W]` in
-    /// [0, 1] (the views geometry would use).
+    /// `visual_mask` `[B, Nv]` (image tokens of valid cameras); `quality` `[B]` from
+    /// [`quality_score`] on the views geometry would use.
     pub fn forward(
         &self,
         lang: &Tensor,
         lang_mask: &Tensor,
         visual: &Tensor,
         visual_mask: &Tensor,
-        views: &Tensor,
+        quality: &Tensor,
     ) -> Result<RouterOutput> {
         let b = lang.dim(0)?;
-        if views.rank() != 5 || views.dim(0)? != b || views.dim(2)? != 3 {
+        if quality.dims() != [b] {
             return Err(Error::Input(format!(
-                "router views must be [{b}, S, 3, H, W] in [0, 1], got {:?}",
-                views.dims()
+                "router quality must be [{b}], got {:?}",
+                quality.dims()
             )));
         }
         let sig =
@@ -131,7 +131,7 @@ impl GeometryRouter {
         let p_occ = sig(self.occ_out.forward(&hv)?)?;
         let p_crowd = sig(self.crowd_out.forward(&hv)?)?;
         let s_vis = p_occ.maximum(&p_crowd)?;
-        let quality = quality_score(views)?.to_dtype(s_text.dtype())?;
+        let quality = quality.to_dtype(s_text.dtype())?;
         let logit = ((s_text.broadcast_mul(&self.w_text)? + s_vis.broadcast_mul(&self.w_vis)?)?
             .broadcast_add(&self.b))?;
         let on = quality.ge(self.cfg.tau_q)?.to_dtype(quality.dtype())?;
@@ -154,6 +154,12 @@ impl GeometryRouter {
 /// (population variance of the channel-mean image) and exposure (share of pixels neither above
 /// 0.95 nor below 0.05), averaged over views.
 pub fn quality_score(views: &Tensor) -> Result<Tensor> {
+    if views.rank() != 5 || views.dim(2)? != 3 {
+        return Err(Error::Input(format!(
+            "quality score needs views [B, S, 3, H, W] in [0, 1], got {:?}",
+            views.dims()
+        )));
+    }
     let x = views.to_dtype(DType::F32)?.mean(2)?; // [B, S, H, W]
     let (b, s, h, w) = x.dims4()?;
     let x = x.reshape((b, s, h * w))?;

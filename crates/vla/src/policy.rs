@@ -1,0 +1,391 @@
+//! `StrataPolicy`: observation → action chunk, with geometry where the router asks for it.
+//!
+//! Per step: embed the prefix (SigLIP + language) → the router's gate α from the prefix
+//! embedding and the views' quality → below τ_route the step *is* plain π0 (no geometry expert
+//! call, no adapter) → otherwise the views' dHash key looks up the geometry cache, the geometry
+//! expert (VGGT) runs only on a miss, and the adapters inject the memory into the prefix through
+//! π0's one [`PrefixHook`] during the prefix pass. The denoising steps reuse the prefix KV cache,
+//! so they never see VGGT or the adapters.
+
+use std::cell::{Cell, RefCell};
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+use strata_models::checkpoint::{record_params, ParamSpec};
+use strata_models::image::to_float_chw;
+use strata_models::pi0::{Pi0, Pi0Inputs, PrefixHook};
+use strata_models::{Error, Result};
+
+use crate::adapter::{injection_ratio, GeometryAdapter, GeometryAdapterConfig};
+use crate::cache::{dhash, CacheEvent, CacheStats, GeometryCache};
+use crate::geometry::GeometryEncoder;
+use crate::router::{quality_score, GeometryRouter, RouterConfig};
+
+/// Where geometry comes from. VGGT ([`GeometryEncoder`]) is one implementation.
+pub trait GeometryExpert {
+    /// The geometry memory `[1, S·n, dim]` of one observation's views (uint8 HWC `[H, W, 3]`
+    /// or float CHW `[3, H, W]` in [0, 1], any sizes).
+    fn memory(&self, views: &[Tensor]) -> Result<Tensor>;
+    /// Memory width.
+    fn dim(&self) -> usize;
+}
+
+impl GeometryExpert for GeometryEncoder {
+    fn memory(&self, views: &[Tensor]) -> Result<Tensor> {
+        let prepared = views
+            .iter()
+            .map(|v| self.prepare(&v.unsqueeze(0)?))
+            .collect::<Result<Vec<_>>>()?;
+        GeometryEncoder::memory(self, &Tensor::cat(&prepared, 1)?)
+    }
+
+    fn dim(&self) -> usize {
+        GeometryEncoder::dim(self)
+    }
+}
+
+/// What StrataVLA adds to π0, with the paper's defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StrataConfig {
+    /// Prefix layers (0-based) followed by an adapter.
+    pub layers: Vec<usize>,
+    pub adapter: GeometryAdapterConfig,
+    pub router: RouterConfig,
+    pub cache_capacity: usize,
+    /// Cameras (indices into the observation) whose views feed the geometry expert; `None` =
+    /// every valid camera.
+    pub geometry_cameras: Option<Vec<usize>>,
+}
+
+impl StrataConfig {
+    /// Defaults for a π0 with backbone width `hidden` and `depth` layers and a geometry memory of
+    /// width `geometry_dim`: adapters after layers {2, 8, 13} (those that exist), D_s = 512,
+    /// 8 heads, router hidden 256, τ_q = 0.25, τ_route = 0.10, cache capacity 8.
+    pub fn new(hidden: usize, depth: usize, geometry_dim: usize) -> Self {
+        Self {
+            layers: [2, 8, 13].into_iter().filter(|&l| l < depth).collect(),
+            adapter: GeometryAdapterConfig::new(hidden, geometry_dim),
+            router: RouterConfig::new(hidden),
+            cache_capacity: GeometryCache::DEFAULT_CAPACITY,
+            geometry_cameras: None,
+        }
+    }
+
+    /// The adapter and router tensors (`geometry_adapters.L.*`, `geometry_router.*`).
+    pub fn param_spec(&self) -> Result<ParamSpec> {
+        record_params(|vb| {
+            build_modules(self, vb).map_err(|e| candle_core::Error::Msg(e.to_string()))
+        })
+    }
+}
+
+/// Checkpoint prefixes of the StrataVLA modules.
+pub const ADAPTERS_PREFIX: &str = "geometry_adapters";
+pub const ROUTER_PREFIX: &str = "geometry_router";
+
+/// Builds the adapters and the router from `vb` (rooted where `geometry_adapters.*` live).
+pub fn build_modules(
+    cfg: &StrataConfig,
+    vb: VarBuilder,
+) -> Result<(BTreeMap<usize, GeometryAdapter>, GeometryRouter)> {
+    let mut adapters = BTreeMap::new();
+    for &l in &cfg.layers {
+        let ga = GeometryAdapter::new(&cfg.adapter, vb.pp(format!("{ADAPTERS_PREFIX}.{l}")))?;
+        adapters.insert(l, ga);
+    }
+    let router = GeometryRouter::new(&cfg.router, vb.pp(ROUTER_PREFIX))?;
+    Ok((adapters, router))
+}
+
+/// The prefix hook that runs the adapters: after each adapted layer, image tokens attend to the
+/// geometry memory; the injection ratio ‖ΔH‖/‖H‖ of each layer is recorded.
+pub struct GeometryInjection<'a> {
+    adapters: &'a BTreeMap<usize, GeometryAdapter>,
+    image_mask: Tensor,
+    memory: Tensor,
+    alpha: Tensor,
+    ratios: RefCell<Vec<(usize, f64)>>,
+}
+
+impl<'a> GeometryInjection<'a> {
+    /// `image_mask` `[B, Lp]` marks image-token positions of the prefix; `alpha` `[B]`.
+    pub fn new(
+        adapters: &'a BTreeMap<usize, GeometryAdapter>,
+        image_mask: Tensor,
+        memory: Tensor,
+        alpha: Tensor,
+    ) -> Self {
+        Self {
+            adapters,
+            image_mask,
+            memory,
+            alpha,
+            ratios: RefCell::new(Vec::new()),
+        }
+    }
+
+    /// (layer, ‖ΔH_l‖₂ / ‖H_l‖₂) of every adapter that ran.
+    pub fn ratios(&self) -> Vec<(usize, f64)> {
+        self.ratios.borrow().clone()
+    }
+}
+
+impl PrefixHook for GeometryInjection<'_> {
+    fn after_prefix_layer(&self, layer: usize, hidden: &Tensor) -> Result<Option<Tensor>> {
+        let Some(ga) = self.adapters.get(&layer) else {
+            return Ok(None);
+        };
+        let (out, delta) = ga.forward(hidden, &self.image_mask, &self.memory, &self.alpha)?;
+        self.ratios
+            .borrow_mut()
+            .push((layer, injection_ratio(&delta, hidden)?));
+        Ok(Some(out))
+    }
+}
+
+/// How a step got its geometry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Route {
+    /// α below τ_route: plain π0.
+    Bypass,
+    Hit,
+    Miss,
+}
+
+/// Wall-clock per stage, in milliseconds.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StageMs {
+    /// SigLIP + language embedding.
+    pub vision: f64,
+    pub router: f64,
+    /// Cache lookup and, on a miss, the geometry expert.
+    pub geometry: f64,
+    /// Prefix pass including the adapters.
+    pub prefix: f64,
+    pub denoise: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepTelemetry {
+    pub alpha: f32,
+    pub route: Route,
+    pub latency_ms: StageMs,
+    /// (layer, injection ratio) per adapter that ran.
+    pub injection_ratios: Vec<(usize, f64)>,
+}
+
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    /// `[1, chunk, max_action_dim]` (normalized; see `strata_models::processing` for the rest).
+    pub actions: Tensor,
+    pub telemetry: StepTelemetry,
+}
+
+/// π0 + router + geometry cache + adapters around a geometry expert.
+pub struct StrataPolicy<E: GeometryExpert> {
+    pi0: Pi0,
+    adapters: BTreeMap<usize, GeometryAdapter>,
+    router: GeometryRouter,
+    expert: E,
+    cache: GeometryCache,
+    cfg: StrataConfig,
+    expert_calls: Cell<u64>,
+}
+
+impl<E: GeometryExpert> StrataPolicy<E> {
+    pub fn new(
+        pi0: Pi0,
+        adapters: BTreeMap<usize, GeometryAdapter>,
+        router: GeometryRouter,
+        expert: E,
+        cfg: StrataConfig,
+    ) -> Result<Self> {
+        let depth = pi0.config().paligemma.depth;
+        if let Some(&l) = cfg.layers.iter().find(|&&l| l >= depth) {
+            return Err(Error::Config(format!(
+                "adapter layer {l} does not exist (π0 has {depth} layers)"
+            )));
+        }
+        if cfg.adapter.hidden_size != pi0.config().paligemma.width
+            || cfg.router.hidden_size != pi0.config().paligemma.width
+        {
+            return Err(Error::Config(format!(
+                "adapter/router width {}/{} differs from π0's {}",
+                cfg.adapter.hidden_size,
+                cfg.router.hidden_size,
+                pi0.config().paligemma.width
+            )));
+        }
+        if cfg.adapter.geometry_dim != expert.dim() {
+            return Err(Error::Config(format!(
+                "adapters expect geometry width {}, the expert gives {}",
+                cfg.adapter.geometry_dim,
+                expert.dim()
+            )));
+        }
+        Ok(Self {
+            cache: GeometryCache::new(cfg.cache_capacity),
+            pi0,
+            adapters,
+            router,
+            expert,
+            cfg,
+            expert_calls: Cell::new(0),
+        })
+    }
+
+    pub fn pi0(&self) -> &Pi0 {
+        &self.pi0
+    }
+
+    pub fn config(&self) -> &StrataConfig {
+        &self.cfg
+    }
+
+    pub fn cache_stats(&self) -> &CacheStats {
+        self.cache.stats()
+    }
+
+    /// Geometry-expert invocations since construction.
+    pub fn expert_calls(&self) -> u64 {
+        self.expert_calls.get()
+    }
+
+    /// New episode: clears the geometry cache and its statistics.
+    pub fn reset(&mut self) {
+        self.cache.reset();
+    }
+
+    /// One policy step for a single observation (batch 1). `views` are the raw camera frames
+    /// in the order of `inputs.images` (uint8 HWC or float CHW in [0, 1]); the geometry expert
+    /// sees those of [`StrataConfig::geometry_cameras`] (default: the valid ones).
+    pub fn step(
+        &mut self,
+        inputs: &Pi0Inputs,
+        views: &[Tensor],
+        noise: &Tensor,
+    ) -> Result<StepOutput> {
+        if inputs.state.dim(0)? != 1 {
+            return Err(Error::Input(
+                "StrataPolicy::step takes one observation (batch 1)".into(),
+            ));
+        }
+        if views.len() != inputs.images.len() {
+            return Err(Error::Input(format!(
+                "{} raw views for {} cameras",
+                views.len(),
+                inputs.images.len()
+            )));
+        }
+        let mut ms = StageMs::default();
+        let t = Instant::now();
+        let prefix = self.pi0.embed_prefix(inputs)?;
+        ms.vision = elapsed(t);
+
+        // Router on the prefix embedding: image tokens of valid cameras, valid language tokens.
+        let t = Instant::now();
+        let n_img = inputs.images.len() * self.pi0.config().vision.num_patches();
+        let lp = prefix.embs.dim(1)?;
+        let visual = prefix.embs.narrow(1, 0, n_img)?;
+        let visual_mask = prefix.pad_masks.narrow(1, 0, n_img)?.ne(0f32)?;
+        let lang = prefix.embs.narrow(1, n_img, lp - n_img)?;
+        let geo_views = self.geometry_views(inputs, views)?;
+        let quality = if geo_views.is_empty() {
+            Tensor::zeros(1, DType::F32, &Device::Cpu)?
+        } else {
+            let qs = geo_views
+                .iter()
+                .map(|v| quality_score(&to_float_chw(v)?.unsqueeze(0)?.unsqueeze(0)?))
+                .collect::<Result<Vec<_>>>()?;
+            Tensor::cat(&qs, 0)?.mean_keepdim(0)?
+        };
+        let routed = self.router.forward(
+            &lang,
+            &inputs.lang_masks,
+            &visual,
+            &visual_mask,
+            &quality.to_device(prefix.embs.device())?,
+        )?;
+        let alpha = routed.alpha_inference;
+        let alpha_value = alpha.to_dtype(DType::F32)?.to_vec1::<f32>()?[0];
+        ms.router = elapsed(t);
+
+        let (route, cache_kv, ratios) = if alpha_value == 0.0 {
+            self.cache.record_bypass();
+            let t = Instant::now();
+            let kv = self.pi0.prefix_cache_with(&prefix, None)?;
+            ms.prefix = elapsed(t);
+            (Route::Bypass, kv, Vec::new())
+        } else {
+            let t = Instant::now();
+            let mut key = Vec::with_capacity(geo_views.len());
+            for v in &geo_views {
+                key.extend(dhash(&v.unsqueeze(0)?)?);
+            }
+            let (expert, calls) = (&self.expert, &self.expert_calls);
+            let (memory, event) = self.cache.get_or_compute(key, || {
+                calls.set(calls.get() + 1);
+                expert.memory(&geo_views)
+            })?;
+            ms.geometry = elapsed(t);
+            let t = Instant::now();
+            let mut mask = vec![0u8; lp];
+            mask[..n_img].fill(1);
+            let image_mask = Tensor::from_vec(mask, (1, lp), prefix.embs.device())?;
+            let hook = GeometryInjection::new(&self.adapters, image_mask, memory, alpha.clone());
+            let kv = self.pi0.prefix_cache_with(&prefix, Some(&hook))?;
+            ms.prefix = elapsed(t);
+            let route = match event {
+                CacheEvent::Hit => Route::Hit,
+                CacheEvent::Miss => Route::Miss,
+            };
+            (route, kv, hook.ratios())
+        };
+        let t = Instant::now();
+        let (kv, pad) = cache_kv;
+        let actions = self
+            .pi0
+            .denoise(&kv, &pad, &inputs.state, noise, None)?
+            .actions;
+        ms.denoise = elapsed(t);
+        Ok(StepOutput {
+            actions,
+            telemetry: StepTelemetry {
+                alpha: alpha_value,
+                route,
+                latency_ms: ms,
+                injection_ratios: ratios,
+            },
+        })
+    }
+
+    fn geometry_views(&self, inputs: &Pi0Inputs, views: &[Tensor]) -> Result<Vec<Tensor>> {
+        let valid: Vec<bool> = inputs
+            .image_masks
+            .iter()
+            .map(|m| Ok(m.to_dtype(DType::F32)?.to_vec1::<f32>()?[0] != 0.0))
+            .collect::<Result<_>>()?;
+        let chosen: Vec<usize> = match &self.cfg.geometry_cameras {
+            Some(list) => {
+                if let Some(&bad) = list.iter().find(|&&i| i >= views.len()) {
+                    return Err(Error::Config(format!(
+                        "geometry camera {bad} does not exist ({} cameras)",
+                        views.len()
+                    )));
+                }
+                list.clone()
+            }
+            None => (0..views.len()).filter(|&i| valid[i]).collect(),
+        };
+        Ok(chosen.into_iter().map(|i| views[i].clone()).collect())
+    }
+}
+
+fn elapsed(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}

@@ -1,0 +1,257 @@
+//! StrataPolicy: untrained adapters and α = 0 leave π0 exactly unchanged; bypass never calls the
+//! geometry expert; the cache serves repeated frames; trained-looking adapters do change actions.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use strata_models::checkpoint::random_tensors;
+use strata_models::pi0::{GemmaConfig, Pi0, Pi0Config, Pi0Inputs};
+use strata_models::siglip::SiglipVisionConfig;
+use strata_models::vggt::{Aggregator, AggregatorConfig};
+use strata_vla::policy::build_modules;
+use strata_vla::{GeometryEncoder, Route, StrataConfig, StrataPolicy};
+
+const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
+
+fn load(name: &str) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(format!("{FIXTURES}/{name}.safetensors"), &Device::Cpu).unwrap()
+}
+
+fn pi0_config() -> Pi0Config {
+    let gemma = |width, mlp_dim| GemmaConfig {
+        width,
+        depth: 2,
+        mlp_dim,
+        num_heads: 8,
+        num_kv_heads: 1,
+        head_dim: 8,
+    };
+    Pi0Config {
+        paligemma: gemma(64, 128),
+        action_expert: gemma(32, 64),
+        vision: SiglipVisionConfig {
+            hidden_size: 32,
+            intermediate_size: 64,
+            num_hidden_layers: 2,
+            num_attention_heads: 2,
+            num_channels: 3,
+            image_size: 42,
+            patch_size: 14,
+            layer_norm_eps: 1e-6,
+        },
+        vocab_size: 300,
+        chunk_size: 4,
+        max_state_dim: 6,
+        max_action_dim: 6,
+        ..Pi0Config::default()
+    }
+}
+
+struct Setup {
+    pi0: Pi0,
+    inputs: Pi0Inputs,
+    noise: Tensor,
+}
+
+fn setup() -> Setup {
+    let all = load("pi0_tiny");
+    let vb = VarBuilder::from_tensors(all.clone(), DType::F32, &Device::Cpu);
+    let pi0 = Pi0::new(&pi0_config(), vb).unwrap();
+    let first = |t: &Tensor| t.narrow(0, 0, 1).unwrap();
+    let images = &all["input.images"];
+    let masks = &all["input.img_masks"];
+    let inputs = Pi0Inputs {
+        images: (0..2).map(|i| first(&images.get(i).unwrap())).collect(),
+        image_masks: (0..2).map(|i| first(&masks.get(i).unwrap())).collect(),
+        lang_tokens: first(&all["input.lang_tokens"]),
+        lang_masks: first(&all["input.lang_masks"]),
+        state: first(&all["input.state"]),
+    };
+    Setup {
+        pi0,
+        inputs,
+        noise: first(&all["input.sample_noise"]),
+    }
+}
+
+fn vggt() -> GeometryEncoder {
+    let vb = VarBuilder::from_tensors(load("vggt_tiny"), DType::F32, &Device::Cpu);
+    GeometryEncoder::new(
+        Aggregator::new(
+            &AggregatorConfig::reduced(98, 64, 4, 2, 3),
+            vb.pp("aggregator"),
+        )
+        .unwrap(),
+    )
+}
+
+fn strata_config() -> StrataConfig {
+    let mut cfg = StrataConfig::new(64, 2, 128);
+    cfg.layers = vec![0, 1];
+    cfg.adapter.interaction_dim = 32;
+    cfg.adapter.num_heads = 4;
+    cfg.router.router_hidden = 16;
+    cfg
+}
+
+/// Random adapters and router at the paper's init: W_up = b_up = 0 unless `trained`, γ = 1,
+/// w_text = w_vis = 1.5, b = 1.
+fn policy(s: &Setup, trained: bool) -> StrataPolicy<GeometryEncoder> {
+    let cfg = strata_config();
+    let spec = cfg.param_spec().unwrap();
+    let mut w = random_tensors(&spec, 0.2, 11, DType::F32, &Device::Cpu).unwrap();
+    for (name, t) in w.iter_mut() {
+        let set = |v: f32| Tensor::full(v, t.shape(), &Device::Cpu).unwrap();
+        if name.ends_with("gamma") {
+            *t = set(1.0);
+        } else if name.ends_with("w_text") || name.ends_with("w_vis") {
+            *t = set(1.5);
+        } else if name.ends_with("router.b") {
+            *t = set(1.0);
+        } else if name.contains("up_proj") && !trained {
+            *t = set(0.0);
+        }
+    }
+    let (adapters, router) =
+        build_modules(&cfg, VarBuilder::from_tensors(w, DType::F32, &Device::Cpu)).unwrap();
+    StrataPolicy::new(s.pi0.clone(), adapters, router, vggt(), cfg).unwrap()
+}
+
+fn frames(seed: u64) -> Vec<Tensor> {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..2)
+        .map(|_| {
+            let data: Vec<u8> = (0..64 * 80 * 3)
+                .map(|_| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    (x >> 56) as u8
+                })
+                .collect();
+            Tensor::from_vec(data, (64, 80, 3), &Device::Cpu).unwrap()
+        })
+        .collect()
+}
+
+fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|v| v.to_bits())
+        .collect()
+}
+
+#[test]
+fn untrained_adapters_leave_pi0_bit_identical_and_the_cache_serves_repeats() {
+    let s = setup();
+    let base = s
+        .pi0
+        .sample_actions(&s.inputs, &s.noise, None)
+        .unwrap()
+        .actions;
+    let mut p = policy(&s, false);
+    let views = frames(1);
+    let out = p.step(&s.inputs, &views, &s.noise).unwrap();
+    assert_eq!(out.telemetry.route, Route::Miss);
+    assert!(out.telemetry.alpha > 0.1, "alpha {}", out.telemetry.alpha);
+    assert_eq!(
+        bits(&out.actions),
+        bits(&base),
+        "zero-initialised adapters must be exact no-ops"
+    );
+    assert_eq!(
+        out.telemetry
+            .injection_ratios
+            .iter()
+            .map(|r| r.0)
+            .collect::<Vec<_>>(),
+        [0, 1]
+    );
+    assert!(out.telemetry.injection_ratios.iter().all(|r| r.1 == 0.0));
+
+    let again = p.step(&s.inputs, &views, &s.noise).unwrap();
+    assert_eq!(again.telemetry.route, Route::Hit);
+    assert_eq!(p.expert_calls(), 1);
+    let other = p.step(&s.inputs, &frames(2), &s.noise).unwrap();
+    assert_eq!(other.telemetry.route, Route::Miss);
+    assert_eq!(p.expert_calls(), 2);
+    let st = p.cache_stats();
+    assert_eq!(
+        (st.steps, st.hits, st.writes, st.router_skips),
+        (3, 1, 2, 0)
+    );
+
+    p.reset();
+    assert_eq!(p.cache_stats().steps, 0);
+    assert_eq!(
+        p.step(&s.inputs, &views, &s.noise).unwrap().telemetry.route,
+        Route::Miss
+    );
+}
+
+#[test]
+fn alpha_zero_is_plain_pi0_and_never_calls_the_geometry_expert() {
+    let s = setup();
+    let base = s
+        .pi0
+        .sample_actions(&s.inputs, &s.noise, None)
+        .unwrap()
+        .actions;
+    // Trained-looking adapters, but black frames: quality 0 < τ_q, so α = 0.
+    let mut p = policy(&s, true);
+    let black: Vec<Tensor> = (0..2)
+        .map(|_| Tensor::zeros((64, 80, 3), DType::U8, &Device::Cpu).unwrap())
+        .collect();
+    for _ in 0..3 {
+        let out = p.step(&s.inputs, &black, &s.noise).unwrap();
+        assert_eq!(out.telemetry.route, Route::Bypass);
+        assert_eq!(out.telemetry.alpha, 0.0);
+        assert_eq!(bits(&out.actions), bits(&base));
+    }
+    assert_eq!(p.expert_calls(), 0);
+    assert_eq!(p.cache_stats().router_skips, 3);
+    assert_eq!(p.cache_stats().skip_rate(), 1.0);
+}
+
+#[test]
+fn trained_adapters_change_the_actions() {
+    let s = setup();
+    let base = s
+        .pi0
+        .sample_actions(&s.inputs, &s.noise, None)
+        .unwrap()
+        .actions;
+    let mut p = policy(&s, true);
+    let out = p.step(&s.inputs, &frames(3), &s.noise).unwrap();
+    assert_eq!(out.telemetry.route, Route::Miss);
+    let diff = (out.actions - base)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap();
+    assert!(diff.to_scalar::<f32>().unwrap() > 1e-4);
+    assert!(out.telemetry.injection_ratios.iter().all(|r| r.1 > 0.0));
+}
+
+#[test]
+fn mismatched_configs_are_refused() {
+    let s = setup();
+    let mut cfg = strata_config();
+    cfg.layers = vec![5];
+    let spec = cfg.param_spec().unwrap();
+    let w = random_tensors(&spec, 0.2, 1, DType::F32, &Device::Cpu).unwrap();
+    let (a, r) =
+        build_modules(&cfg, VarBuilder::from_tensors(w, DType::F32, &Device::Cpu)).unwrap();
+    let err = StrataPolicy::new(s.pi0.clone(), a, r, vggt(), cfg)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("adapter layer 5 does not exist"), "{err}");
+}
