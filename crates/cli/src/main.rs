@@ -1,6 +1,7 @@
 //! `strata`: the StrataVLA command-line tool.
 
 mod bench;
+mod demo;
 mod geometry;
 
 use std::path::PathBuf;
@@ -21,6 +22,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Play a short built-in episode with a small random-weight StrataVLA and show routing,
+    /// cache and latency per step.
+    Demo(demo::DemoArgs),
     /// Check strata's models against the golden fixtures made by the official PyTorch code.
     ///
     /// Without DIR, runs the repository's fixtures (tests/fixtures/golden). Every folder in
@@ -40,6 +44,7 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo(args) => demo::run(args).map(|()| ExitCode::SUCCESS),
         Command::Golden { dirs } => golden(dirs),
         Command::Geometry(args) => geometry::run(args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(cmd).map(|()| ExitCode::SUCCESS),

@@ -184,3 +184,40 @@ fn geometry_from_images_and_checkpoint() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope.png"));
 }
+
+#[test]
+fn demo_plays_the_built_in_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let json_path = dir.path().join("demo.json");
+    let out = strata()
+        .args(["demo", "--out"])
+        .arg(&json_path)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("| amortized | 16 |"), "{stdout}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
+    let routes: Vec<&str> = v["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["route"].as_str().unwrap())
+        .collect();
+    // Three distinct scenes miss once each (the last one returns to the first, still cached);
+    // the over-exposed frame is bypassed; everything else hits.
+    assert_eq!(
+        routes.iter().filter(|r| **r == "miss").count(),
+        3,
+        "{routes:?}"
+    );
+    assert_eq!(routes[7], "bypass");
+    assert_eq!(routes.iter().filter(|r| **r == "hit").count(), 12);
+    assert_eq!(v["vggt_calls"], 3);
+    assert_eq!(v["cache"]["peak_entries"], 3);
+}

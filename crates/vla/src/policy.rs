@@ -251,6 +251,11 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         self.cache.stats()
     }
 
+    /// Memories held by the geometry cache now.
+    pub fn cache_entries(&self) -> usize {
+        self.cache.len()
+    }
+
     /// Geometry-expert invocations since construction.
     pub fn expert_calls(&self) -> u64 {
         self.expert_calls.get()
@@ -388,4 +393,66 @@ impl<E: GeometryExpert> StrataPolicy<E> {
 
 fn elapsed(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Sizes of a random-weight StrataVLA (demo, benchmarks).
+#[derive(Debug, Clone)]
+pub struct RandomStrata {
+    pub pi0: strata_models::pi0::Pi0Config,
+    pub vggt: strata_models::vggt::AggregatorConfig,
+    pub strata: StrataConfig,
+    pub seed: u64,
+}
+
+impl StrataPolicy<GeometryEncoder> {
+    /// A StrataVLA with seeded random weights (N(0, 0.02²), norm scales 1) for π0, VGGT, the
+    /// adapters and the router; adapter γ = 1 and the router's w_text = w_vis = 1.5, b = 1 as
+    /// the paper initialises them. Never a trained model: for trying the pipeline and timing it.
+    pub fn random(spec: &RandomStrata) -> Result<Self> {
+        use strata_models::checkpoint::random_tensors;
+        use strata_models::vggt::Aggregator;
+        let dev = Device::Cpu;
+        let pi0_w = random_tensors(
+            &Pi0::used_params(&spec.pi0)?,
+            0.02,
+            spec.seed,
+            DType::F32,
+            &dev,
+        )?;
+        let pi0 = Pi0::new(&spec.pi0, VarBuilder::from_tensors(pi0_w, DType::F32, &dev))?;
+        let vggt_spec = Aggregator::param_spec(&spec.vggt)?;
+        let vggt_w = random_tensors(&vggt_spec, 0.02, spec.seed + 1, DType::F32, &dev)?;
+        let vggt = Aggregator::new(
+            &spec.vggt,
+            VarBuilder::from_tensors(vggt_w, DType::F32, &dev),
+        )?;
+        let mut w = random_tensors(
+            &spec.strata.param_spec()?,
+            0.02,
+            spec.seed + 2,
+            DType::F32,
+            &dev,
+        )?;
+        for (name, t) in w.iter_mut() {
+            let value = if name.ends_with(".gamma") {
+                1.0
+            } else if name.ends_with(".w_text") || name.ends_with(".w_vis") {
+                1.5
+            } else if name == "geometry_router.b" {
+                1.0
+            } else {
+                continue;
+            };
+            *t = Tensor::full(value as f32, t.shape(), &dev)?;
+        }
+        let (adapters, router) =
+            build_modules(&spec.strata, VarBuilder::from_tensors(w, DType::F32, &dev))?;
+        Self::new(
+            pi0,
+            adapters,
+            router,
+            GeometryEncoder::new(vggt),
+            spec.strata.clone(),
+        )
+    }
 }

@@ -1,0 +1,295 @@
+//! `strata demo`: a small random-weight StrataVLA plays a short built-in episode, so the whole
+//! pipeline (router, cache, VGGT, adapters, π0) can be watched on any machine in seconds.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use candle_core::{DType, Device, Tensor};
+use clap::Args;
+use serde_json::json;
+use strata_models::pi0::{FlowMatchingSampler, GemmaConfig, Pi0Config, Pi0Inputs};
+use strata_models::processing::{preprocess_cameras, CameraFrames};
+use strata_models::siglip::SiglipVisionConfig;
+use strata_models::vggt::AggregatorConfig;
+use strata_vla::policy::{RandomStrata, StepTelemetry};
+use strata_vla::{GeometryEncoder, Route, StrataConfig, StrataPolicy};
+
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Seed of the random weights and noise.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Also write every step's telemetry and the summary as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// The demo model: π0 at 112 px (SigLIP 64×2, Gemma 128×4, expert 64×4), VGGT 64×2 at 112 px,
+/// one adapter after layer 2.
+pub fn demo_spec(seed: u64) -> RandomStrata {
+    let gemma = |width, mlp_dim| GemmaConfig {
+        width,
+        depth: 4,
+        mlp_dim,
+        num_heads: 8,
+        num_kv_heads: 1,
+        head_dim: 16,
+    };
+    let pi0 = Pi0Config {
+        paligemma: gemma(128, 512),
+        action_expert: gemma(64, 256),
+        vision: SiglipVisionConfig {
+            hidden_size: 64,
+            intermediate_size: 256,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            image_size: 112,
+            ..SiglipVisionConfig::default()
+        },
+        vocab_size: 1024,
+        chunk_size: 10,
+        max_state_dim: 8,
+        max_action_dim: 8,
+        ..Pi0Config::default()
+    };
+    let vggt = AggregatorConfig::reduced(112, 64, 4, 2, 2);
+    let mut strata = StrataConfig::new(128, 4, 128);
+    strata.adapter.interaction_dim = 64;
+    strata.adapter.num_heads = 4;
+    strata.router.router_hidden = 32;
+    RandomStrata {
+        pi0,
+        vggt,
+        strata,
+        seed,
+    }
+}
+
+/// One built-in frame: a gradient table with a coloured block (the "bowl") at `pos`, seen by a
+/// fixed camera and a wrist camera; `exposed` saturates it (an over-exposed frame).
+pub fn scene(pos: (usize, usize), exposed: bool) -> [Tensor; 2] {
+    let make = |size: usize, shift: usize| {
+        let mut v = Vec::with_capacity(size * size * 3);
+        for y in 0..size {
+            for x in 0..size {
+                let inside = (y + shift).abs_diff(pos.0) < 14 && (x + shift).abs_diff(pos.1) < 14;
+                let px = if exposed {
+                    [252, 253, 255]
+                } else if inside {
+                    [200, 40, 30]
+                } else {
+                    [(40 + x) as u8, (60 + y / 2) as u8, 90]
+                };
+                v.extend(px);
+            }
+        }
+        Tensor::from_vec(v, (size, size, 3), &Device::Cpu).unwrap()
+    };
+    [make(160, 0), make(128, 10)]
+}
+
+/// The episode: (frame index → scene). Mostly static, three scene changes, one over-exposed
+/// frame, and a return to an earlier scene.
+pub fn episode() -> Vec<[Tensor; 2]> {
+    let plan: [((usize, usize), bool); 16] = [
+        ((60, 60), false),
+        ((60, 60), false),
+        ((60, 60), false),
+        ((60, 60), false),
+        ((70, 80), false),
+        ((70, 80), false),
+        ((70, 80), false),
+        ((70, 80), true),
+        ((70, 80), false),
+        ((90, 100), false),
+        ((90, 100), false),
+        ((90, 100), false),
+        ((60, 60), false),
+        ((60, 60), false),
+        ((60, 60), false),
+        ((60, 60), false),
+    ];
+    plan.iter().map(|&(p, e)| scene(p, e)).collect()
+}
+
+pub const INSTRUCTION: &str = "put the red block on the left of the plate";
+
+/// Word-hash token ids for the demo instruction (the demo has no real tokenizer): BOS (2),
+/// one id per word, padded to 48 with a mask.
+pub fn demo_tokens(vocab: usize) -> (Tensor, Tensor) {
+    let mut ids = vec![2u32];
+    for w in INSTRUCTION.split_whitespace() {
+        let h = w.bytes().fold(1469598103934665603u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(1099511628211)
+        });
+        ids.push(3 + (h % (vocab as u64 - 3)) as u32);
+    }
+    let n = ids.len();
+    let mut mask = vec![1u8; n];
+    ids.resize(48, 0);
+    mask.resize(48, 0);
+    (
+        Tensor::from_vec(ids, (1, 48), &Device::Cpu).unwrap(),
+        Tensor::from_vec(mask, (1, 48), &Device::Cpu).unwrap(),
+    )
+}
+
+/// π0 inputs for one frame pair through the real preprocessing (resize with padding, [-1, 1],
+/// three slots with the right wrist missing).
+pub fn inputs_for(
+    frames: &[Tensor; 2],
+    cfg: &Pi0Config,
+    tokens: &(Tensor, Tensor),
+    state: &Tensor,
+) -> anyhow::Result<Pi0Inputs> {
+    let cams = CameraFrames {
+        base_0_rgb: Some(frames[0].clone()),
+        left_wrist_0_rgb: Some(frames[1].clone()),
+        right_wrist_0_rgb: None,
+    };
+    let s = cfg.vision.image_size;
+    let pre = preprocess_cameras(&cams, (s, s))?;
+    Ok(Pi0Inputs {
+        images: (0..3)
+            .map(|i| pre.images.narrow(0, i, 1))
+            .collect::<candle_core::Result<_>>()?,
+        image_masks: pre
+            .masks
+            .iter()
+            .map(|&m| Tensor::new(&[m as u8], &Device::Cpu))
+            .collect::<candle_core::Result<_>>()?,
+        lang_tokens: tokens.0.clone(),
+        lang_masks: tokens.1.clone(),
+        state: state.clone(),
+    })
+}
+
+/// Raw views in the π0 camera order; the missing right wrist gets a black frame (masked, so
+/// the geometry expert never sees it).
+pub fn raw_views(frames: &[Tensor; 2]) -> Vec<Tensor> {
+    let black = Tensor::zeros((128, 128, 3), DType::U8, &Device::Cpu).unwrap();
+    vec![frames[0].clone(), frames[1].clone(), black]
+}
+
+fn route_name(r: Route) -> &'static str {
+    match r {
+        Route::Bypass => "bypass",
+        Route::Hit => "hit",
+        Route::Miss => "miss",
+    }
+}
+
+pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+    let spec = demo_spec(args.seed);
+    let t0 = std::time::Instant::now();
+    let mut policy: StrataPolicy<GeometryEncoder> = StrataPolicy::random(&spec)?;
+    println!(
+        "strata demo: random-weight StrataVLA (seed {}; π0 {}x{} + expert {}x{}, SigLIP {} px, VGGT {}x{} at {} px, adapters after layers {:?}) built in {:.0} ms",
+        args.seed,
+        spec.pi0.paligemma.width,
+        spec.pi0.paligemma.depth,
+        spec.pi0.action_expert.width,
+        spec.pi0.action_expert.depth,
+        spec.pi0.vision.image_size,
+        spec.vggt.embed_dim,
+        spec.vggt.depth,
+        spec.vggt.img_size,
+        spec.strata.layers,
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    println!("instruction: \"{INSTRUCTION}\" (word-hash token ids; weights are random, so actions mean nothing)\n");
+    println!(
+        "{:>4}  {:<6} {:>6} {:>7}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}  {:>9}",
+        "step",
+        "route",
+        "alpha",
+        "cached",
+        "vision",
+        "router",
+        "geometry",
+        "prefix",
+        "denoise",
+        "total ms",
+        "inj.ratio"
+    );
+    let tokens = demo_tokens(spec.pi0.vocab_size);
+    let mut sampler = FlowMatchingSampler::new(args.seed);
+    let state = Tensor::zeros((1, 8), DType::F32, &Device::Cpu)?;
+    policy.reset();
+    let mut steps: Vec<StepTelemetry> = Vec::new();
+    for (i, frames) in episode().iter().enumerate() {
+        let inputs = inputs_for(frames, &spec.pi0, &tokens, &state)?;
+        let noise = sampler.noise(
+            &[1, spec.pi0.chunk_size, spec.pi0.max_action_dim],
+            &Device::Cpu,
+        )?;
+        let out = policy.step(&inputs, &raw_views(frames), &noise)?;
+        let t = &out.telemetry;
+        let l = &t.latency_ms;
+        let total = l.vision + l.router + l.geometry + l.prefix + l.denoise;
+        let ratio = t
+            .injection_ratios
+            .first()
+            .map(|r| format!("{:.2e}", r.1))
+            .unwrap_or_else(|| "-".into());
+        println!(
+            "{:>4}  {:<6} {:>6.3} {:>7}  {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}  {:>9}",
+            i,
+            route_name(t.route),
+            t.alpha,
+            policy.cache_entries(),
+            l.vision,
+            l.router,
+            l.geometry,
+            l.prefix,
+            l.denoise,
+            total,
+            ratio
+        );
+        steps.push(t.clone());
+    }
+    let st = policy.cache_stats().clone();
+    let mean = |route: Route| -> Option<f64> {
+        let xs: Vec<f64> = steps
+            .iter()
+            .filter(|s| s.route == route)
+            .map(|s| {
+                let l = &s.latency_ms;
+                l.vision + l.router + l.geometry + l.prefix + l.denoise
+            })
+            .collect();
+        (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
+    };
+    let all: f64 = steps
+        .iter()
+        .map(|s| {
+            let l = &s.latency_ms;
+            l.vision + l.router + l.geometry + l.prefix + l.denoise
+        })
+        .sum::<f64>()
+        / steps.len() as f64;
+    println!("\n| route | steps | mean step ms |\n|---|---:|---:|");
+    for r in [Route::Miss, Route::Hit, Route::Bypass] {
+        let n = steps.iter().filter(|s| s.route == r).count();
+        println!(
+            "| {} | {n} | {} |",
+            route_name(r),
+            mean(r)
+                .map(|m| format!("{m:.1}"))
+                .unwrap_or_else(|| "-".into())
+        );
+    }
+    println!("| amortized | {} | {all:.1} |", steps.len());
+    println!(
+        "\ncache: hit rate {:.0}% and write rate {:.0}% of {} geometry-active steps, skip rate {:.0}% of {} steps, peak entries {}, resident {} KiB; VGGT calls {}",
+        100.0 * st.hit_rate(), 100.0 * st.write_rate(), st.active_steps, 100.0 * st.skip_rate(), st.steps, st.peak_entries, st.resident_bytes / 1024, policy.expert_calls()
+    );
+    if let Some(path) = &args.out {
+        let v = json!({"seed": args.seed, "instruction": INSTRUCTION, "steps": steps, "cache": st,
+            "hit_rate": st.hit_rate(), "write_rate": st.write_rate(), "skip_rate": st.skip_rate(),
+            "vggt_calls": policy.expert_calls(), "amortized_step_ms": all});
+        std::fs::write(path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
