@@ -13,6 +13,8 @@ use strata_models::checkpoint::{num_params, random_tensors, Checkpoint};
 use strata_models::pi0::{GemmaConfig, Pi0, Pi0Config, Pi0Inputs};
 use strata_models::siglip::SiglipVisionConfig;
 use strata_models::vggt::{Aggregator, AggregatorConfig};
+use strata_vla::policy::RandomStrata;
+use strata_vla::{GeometryEncoder, Route, StrataConfig, StrataPolicy};
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
@@ -21,6 +23,19 @@ pub enum BenchCommand {
     /// Time π0's prefix pass and 10-step denoise, loading weights from a memory-mapped
     /// safetensors file, and report peak RSS relative to the weight bytes.
     Pi0(Pi0Bench),
+    /// The paper's efficiency table on the mid configs: base π0, π0 + adapters with
+    /// precomputed geometry, VGGT, cache miss, cache hit, amortized over an episode.
+    Strata(StrataBench),
+}
+
+#[derive(Args)]
+pub struct StrataBench {
+    /// Timed runs per row (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    runs: usize,
+    /// Where to write the JSON result (a markdown table is written beside it, `.md`).
+    #[arg(long, default_value = "bench/results/strata_cpu_mid.json")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -90,6 +105,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Vggt(b) => vggt(b),
         BenchCommand::Pi0(b) => pi0(b),
+        BenchCommand::Strata(b) => strata(b),
     }
 }
 
@@ -377,5 +393,169 @@ fn vggt(b: VggtBench) -> anyhow::Result<()> {
         peak_rss_bytes().unwrap_or(0) as f64 / (1 << 20) as f64,
         b.out.display()
     );
+    Ok(())
+}
+
+/// The mid StrataVLA: the pi0 bench's mid π0, the VGGT bench's mid aggregator (embed 384,
+/// depth 4, 518²), three adapters after layers {1, 3, 5} (D_s 512, 8 heads), router hidden 256.
+fn mid_strata_spec() -> RandomStrata {
+    let pi0 = mid_pi0_config();
+    let vggt = AggregatorConfig::reduced(518, 384, 6, 4, 4);
+    let mut strata =
+        StrataConfig::new(pi0.paligemma.width, pi0.paligemma.depth, 2 * vggt.embed_dim);
+    strata.layers = vec![1, 3, 5];
+    RandomStrata {
+        pi0,
+        vggt,
+        strata,
+        seed: 0,
+    }
+}
+
+fn strata(b: StrataBench) -> anyhow::Result<()> {
+    use crate::demo::{demo_tokens, episode, inputs_for, raw_views, scene};
+    use strata_vla::policy::GeometryExpert;
+    let spec = mid_strata_spec();
+    let mut policy = StrataPolicy::random(&spec)?;
+    let dev = Device::Cpu;
+    let tokens = demo_tokens(spec.pi0.vocab_size);
+    let state = Tensor::zeros((1, spec.pi0.max_state_dim), DType::F32, &dev)?;
+    let noise = Tensor::randn(
+        0f32,
+        1f32,
+        (1, spec.pi0.chunk_size, spec.pi0.max_action_dim),
+        &dev,
+    )?;
+    let frames = scene((60, 60), false);
+    let inputs = inputs_for(&frames, &spec.pi0, &tokens, &state)?;
+    let views = raw_views(&frames);
+    let geo_views = vec![views[0].clone(), views[1].clone()];
+    let runs = b.runs.max(1);
+    let bar = progress(6 * (runs + 1) + 16, "strata efficiency table");
+    let timed = |f: &mut dyn FnMut() -> anyhow::Result<()>| -> anyhow::Result<Vec<f64>> {
+        let mut out = Vec::new();
+        for i in 0..=runs {
+            let t = Instant::now();
+            f()?;
+            if i > 0 {
+                out.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            bar.inc(1);
+        }
+        Ok(out)
+    };
+    let pi0 = policy.pi0().clone();
+    let base = timed(&mut || {
+        pi0.sample_actions(&inputs, &noise, None)?
+            .actions
+            .sum_all()?
+            .to_scalar::<f32>()?;
+        Ok(())
+    })?;
+    let expert = GeometryEncoder::new(Aggregator::new(&spec.vggt, {
+        let w = random_tensors(
+            &Aggregator::param_spec(&spec.vggt)?,
+            0.02,
+            1,
+            DType::F32,
+            &dev,
+        )?;
+        candle_nn::VarBuilder::from_tensors(w, DType::F32, &dev)
+    })?);
+    let vggt_ms = timed(&mut || {
+        expert
+            .encode_views(&geo_views)?
+            .sum_all()?
+            .to_scalar::<f32>()?;
+        Ok(())
+    })?;
+    let mut miss_steps = Vec::new();
+    let miss = timed(&mut || {
+        policy.reset();
+        miss_steps.push(policy.step(&inputs, &views, &noise)?.telemetry);
+        Ok(())
+    })?;
+    let mut hit_steps = Vec::new();
+    let hit = timed(&mut || {
+        hit_steps.push(policy.step(&inputs, &views, &noise)?.telemetry);
+        Ok(())
+    })?;
+    if hit_steps.iter().any(|t| t.route != Route::Hit)
+        || miss_steps.iter().any(|t| t.route != Route::Miss)
+    {
+        anyhow::bail!(
+            "the benchmark frames did not route as planned (router gate below tau_route?)"
+        );
+    }
+    // Adapters with precomputed geometry = a hit step without router and cache lookup.
+    let ga_only: Vec<f64> = hit_steps
+        .iter()
+        .skip(1)
+        .map(|t| t.latency_ms.vision + t.latency_ms.prefix + t.latency_ms.denoise)
+        .collect();
+    policy.reset();
+    let mut episode_ms = Vec::new();
+    let mut routes = Vec::new();
+    for frames in episode() {
+        let inputs = inputs_for(&frames, &spec.pi0, &tokens, &state)?;
+        let t = Instant::now();
+        let out = policy.step(&inputs, &raw_views(&frames), &noise)?;
+        episode_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        routes.push(out.telemetry.route);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let st = policy.cache_stats().clone();
+    let base_med = median(&base);
+    let amortized = episode_ms.iter().sum::<f64>() / episode_ms.len() as f64;
+    let rows = [
+        ("π0 per chunk (prefix + 10 Euler steps)", median(&base)),
+        ("π0 + 3 GAs, precomputed geometry", median(&ga_only)),
+        ("VGGT alone (2 views, 518²)", median(&vggt_ms)),
+        ("cache miss (router + VGGT + GAs + π0)", median(&miss)),
+        ("cache hit (router + dHash + GAs + π0)", median(&hit)),
+        ("amortized over the 16-step episode", amortized),
+    ];
+    let mut md = String::from("| configuration | median ms | vs π0 |\n|---|---:|---:|\n");
+    for (name, ms) in &rows {
+        md.push_str(&format!(
+            "| {name} | {ms:.0} | {:+.1}% |\n",
+            100.0 * (ms / base_med - 1.0)
+        ));
+    }
+    md.push_str(&format!(
+        "\nEpisode: {} steps, hit rate {:.0}%, write rate {:.0}% (of {} geometry-active steps), skip rate {:.0}%, peak entries {}, resident {:.1} MiB. CPU, {} threads, f32, random weights.\n",
+        st.steps, 100.0 * st.hit_rate(), 100.0 * st.write_rate(), st.active_steps, 100.0 * st.skip_rate(), st.peak_entries,
+        st.resident_bytes as f64 / (1 << 20) as f64, candle_core::utils::get_num_threads()
+    ));
+    let result = json!({
+        "benchmark": "strata_efficiency",
+        "device": "cpu",
+        "cpu": cpu_model(),
+        "threads": candle_core::utils::get_num_threads(),
+        "dtype": "f32",
+        "pi0": spec.pi0,
+        "vggt": spec.vggt,
+        "strata": spec.strata,
+        "runs": runs,
+        "base_pi0_ms": base,
+        "ga_precomputed_ms": ga_only,
+        "vggt_ms": vggt_ms,
+        "miss_ms": miss,
+        "hit_ms": hit,
+        "episode_step_ms": episode_ms,
+        "episode_routes": routes,
+        "medians_ms": rows.iter().map(|(n, m)| json!({"row": n, "median_ms": m})).collect::<Vec<_>>(),
+        "cache": st,
+        "hit_rate": st.hit_rate(),
+        "write_rate": st.write_rate(),
+        "skip_rate": st.skip_rate(),
+        "peak_rss_bytes": peak_rss_bytes(),
+    });
+    write_json(&b.out, &result)?;
+    let md_path = b.out.with_extension("md");
+    std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+    print!("{md}");
+    println!("-> {} and {}", b.out.display(), md_path.display());
     Ok(())
 }

@@ -197,6 +197,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         spec.strata.layers,
         t0.elapsed().as_secs_f64() * 1e3
     );
+    let full = StrataConfig::new(2048, 18, 2048);
+    println!(
+        "full-size StrataVLA (adapters after layers {:?}, D_s {}, on π0 + VGGT-1B) adds {} parameters ({} per adapter, {} router)",
+        full.layers,
+        full.adapter.interaction_dim,
+        full.num_params(),
+        strata_vla::GeometryAdapter::num_params(&full.adapter),
+        strata_vla::GeometryRouter::num_params(&full.router)
+    );
     println!("instruction: \"{INSTRUCTION}\" (word-hash token ids; weights are random, so actions mean nothing)\n");
     println!(
         "{:>4}  {:<6} {:>6} {:>7}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}  {:>9}",

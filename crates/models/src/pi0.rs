@@ -152,7 +152,9 @@ impl Pi0Config {
     ///   `action_expert_variant`, `precision`;
     /// - lerobot's `PI0Config` (`"type": "pi0"`): `chunk_size`, `max_state_dim`,
     ///   `max_action_dim`, `num_inference_steps`, the variants, `min_period`, `max_period`,
-    ///   `image_resolution`; its training and feature fields are not needed here.
+    ///   `image_resolution`; its training and feature fields are not needed here;
+    /// - strata's own serialized [`Pi0Config`] (reduced models), recognised by its `paligemma`
+    ///   object.
     ///
     /// Other fields are ignored; π0.5 configs are refused (different architecture).
     pub fn from_config_json(text: &str) -> Result<Self> {
@@ -179,6 +181,14 @@ impl Pi0Config {
             }
         };
         let text_field = |k: &str| obj.get(k).and_then(Value::as_str);
+        if obj.get("paligemma").is_some_and(Value::is_object) {
+            // strata's own form (reduced or random models it writes).
+            let cfg: Self = serde_json::from_value(v.clone()).map_err(|e| {
+                crate::Error::Config(format!("config.json (strata Pi0Config): {e}"))
+            })?;
+            cfg.validate()?;
+            return Ok(cfg);
+        }
         if obj.get("pi05").and_then(Value::as_bool) == Some(true)
             || text_field("type") == Some("pi05")
         {

@@ -32,6 +32,9 @@ pub const RESNET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 pub const VGGT_HEAD_PREFIXES: [&str; 4] =
     ["camera_head.", "depth_head.", "point_head.", "track_head."];
 
+/// File name of a strata [`AggregatorConfig`] beside VGGT weights.
+pub const AGGREGATOR_CONFIG_FILE: &str = "aggregator_config.json";
+
 /// LayerNorm eps of the trunk blocks (`Block` default `nn.LayerNorm`).
 const TRUNK_LN_EPS: f64 = 1e-5;
 
@@ -693,8 +696,9 @@ impl Aggregator {
     }
 
     /// Loads a VGGT checkpoint as published (`model.safetensors` or a shard index, with an
-    /// optional VGGT `config.json` beside it; VGGT-1B defaults without one). `path` is the
-    /// folder or the weights file.
+    /// optional VGGT `config.json` beside it; VGGT-1B defaults without one). A strata
+    /// [`AggregatorConfig`] in `aggregator_config.json` takes precedence (reduced models).
+    /// `path` is the folder or the weights file.
     pub fn from_pretrained(path: impl AsRef<Path>, dtype: DType, device: &Device) -> Result<Self> {
         let path = path.as_ref();
         let ckpt = Checkpoint::open(path)?;
@@ -703,8 +707,16 @@ impl Aggregator {
         } else {
             path.parent().unwrap_or(Path::new("."))
         };
+        let ours = dir.join(AGGREGATOR_CONFIG_FILE);
         let config = dir.join("config.json");
-        let cfg = if config.is_file() {
+        let cfg = if ours.is_file() {
+            let text = std::fs::read_to_string(&ours).map_err(|source| Error::Io {
+                path: ours.display().to_string(),
+                source,
+            })?;
+            serde_json::from_str(&text)
+                .map_err(|e| Error::Config(format!("{}: {e}", ours.display())))?
+        } else if config.is_file() {
             VggtConfig::from_file(&config)?.aggregator()
         } else {
             AggregatorConfig::default()

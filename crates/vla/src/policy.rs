@@ -28,13 +28,13 @@ use crate::router::{quality_score, GeometryRouter, RouterConfig};
 pub trait GeometryExpert {
     /// The geometry memory `[1, S·n, dim]` of one observation's views (uint8 HWC `[H, W, 3]`
     /// or float CHW `[3, H, W]` in [0, 1], any sizes).
-    fn memory(&self, views: &[Tensor]) -> Result<Tensor>;
+    fn encode_views(&self, views: &[Tensor]) -> Result<Tensor>;
     /// Memory width.
     fn dim(&self) -> usize;
 }
 
 impl GeometryExpert for GeometryEncoder {
-    fn memory(&self, views: &[Tensor]) -> Result<Tensor> {
+    fn encode_views(&self, views: &[Tensor]) -> Result<Tensor> {
         let prepared = views
             .iter()
             .map(|v| self.prepare(&v.unsqueeze(0)?))
@@ -73,6 +73,18 @@ impl StrataConfig {
             cache_capacity: GeometryCache::DEFAULT_CAPACITY,
             geometry_cameras: None,
         }
+    }
+
+    /// Adapters after every layer (the injection-ratio analysis).
+    pub fn every_layer(mut self, depth: usize) -> Self {
+        self.layers = (0..depth).collect();
+        self
+    }
+
+    /// Parameters StrataVLA adds to π0 (adapters + router).
+    pub fn num_params(&self) -> usize {
+        self.layers.len() * GeometryAdapter::num_params(&self.adapter)
+            + GeometryRouter::num_params(&self.router)
     }
 
     /// The adapter and router tensors (`geometry_adapters.L.*`, `geometry_router.*`).
@@ -335,7 +347,7 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             let (expert, calls) = (&self.expert, &self.expert_calls);
             let (memory, event) = self.cache.get_or_compute(key, || {
                 calls.set(calls.get() + 1);
-                expert.memory(&geo_views)
+                expert.encode_views(&geo_views)
             })?;
             ms.geometry = elapsed(t);
             let t = Instant::now();
@@ -393,6 +405,51 @@ impl<E: GeometryExpert> StrataPolicy<E> {
 
 fn elapsed(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+/// The file beside a StrataVLA checkpoint's weights that holds its [`StrataConfig`].
+pub const STRATA_CONFIG_FILE: &str = "strata_config.json";
+
+impl StrataPolicy<GeometryEncoder> {
+    /// Loads a StrataVLA checkpoint folder — π0's `config.json`, the weights (π0 tensors plus
+    /// `geometry_adapters.L.*` and `geometry_router.*`, single or sharded) and
+    /// `strata_config.json` — with VGGT from its own checkpoint (`vggt`: folder or file).
+    /// Every missing, unexpected or mis-shaped tensor of either part is named.
+    pub fn from_pretrained(
+        dir: &std::path::Path,
+        vggt: &std::path::Path,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        use strata_models::checkpoint::{check_tensors, Checkpoint};
+        use strata_models::pi0::Pi0Config;
+        let read = |name: &str| -> Result<String> {
+            let p = dir.join(name);
+            std::fs::read_to_string(&p).map_err(|source| Error::Io {
+                path: p.display().to_string(),
+                source,
+            })
+        };
+        let pi0_cfg = Pi0Config::from_config_json(&read("config.json")?)?;
+        let cfg: StrataConfig = serde_json::from_str(&read(STRATA_CONFIG_FILE)?).map_err(|e| {
+            Error::Config(format!("{}: {e}", dir.join(STRATA_CONFIG_FILE).display()))
+        })?;
+        let ckpt = Checkpoint::open(dir)?;
+        let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
+        let pi0 =
+            Pi0::from_checkpoint_sharing(&pi0_cfg, &ckpt, dtype, device, &[&ours[0], &ours[1]])?;
+        // The StrataVLA tensors: exactly the spec, everything else is π0's (checked above).
+        let spec = cfg.param_spec()?;
+        let stored = ckpt
+            .infos()
+            .iter()
+            .filter(|(k, _)| ours.iter().any(|p| k.starts_with(p.as_str())))
+            .map(|(k, v)| (k.as_str(), v.clone()));
+        check_tensors(&ckpt.path().display().to_string(), stored, &spec, "", &[])?;
+        let (adapters, router) = build_modules(&cfg, ckpt.var_builder(dtype, device))?;
+        let aggregator = strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?;
+        Self::new(pi0, adapters, router, GeometryEncoder::new(aggregator), cfg)
+    }
 }
 
 /// Sizes of a random-weight StrataVLA (demo, benchmarks).

@@ -255,3 +255,67 @@ fn mismatched_configs_are_refused() {
         .to_string();
     assert!(err.contains("adapter layer 5 does not exist"), "{err}");
 }
+
+#[test]
+fn loads_a_strata_checkpoint_folder_with_vggt_beside() {
+    let s = setup();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = strata_config();
+    // One file: π0 tensors + geometry_adapters.* + geometry_router.*.
+    let mut all: HashMap<String, Tensor> = load("pi0_tiny")
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with("input.") && !k.starts_with("output."))
+        .collect();
+    let strata_w =
+        random_tensors(&cfg.param_spec().unwrap(), 0.2, 3, DType::F32, &Device::Cpu).unwrap();
+    all.extend(strata_w.clone());
+    candle_core::safetensors::save(&all, dir.path().join("model.safetensors")).unwrap();
+    std::fs::write(
+        dir.path().join("config.json"),
+        serde_json::to_string(&pi0_config()).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("strata_config.json"),
+        serde_json::to_string(&cfg).unwrap(),
+    )
+    .unwrap();
+    let vggt_dir = dir.path().join("vggt");
+    std::fs::create_dir(&vggt_dir).unwrap();
+    let vggt_w: HashMap<_, _> = load("vggt_tiny")
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("aggregator."))
+        .collect();
+    candle_core::safetensors::save(&vggt_w, vggt_dir.join("model.safetensors")).unwrap();
+    std::fs::write(
+        vggt_dir.join("aggregator_config.json"),
+        serde_json::to_string(&AggregatorConfig::reduced(98, 64, 4, 2, 3)).unwrap(),
+    )
+    .unwrap();
+
+    let mut loaded =
+        StrataPolicy::from_pretrained(dir.path(), &vggt_dir, DType::F32, &Device::Cpu).unwrap();
+    let (a, r) = build_modules(
+        &cfg,
+        VarBuilder::from_tensors(strata_w, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let mut direct = StrataPolicy::new(s.pi0.clone(), a, r, vggt(), cfg.clone()).unwrap();
+    let views = frames(4);
+    let x = loaded.step(&s.inputs, &views, &s.noise).unwrap();
+    let y = direct.step(&s.inputs, &views, &s.noise).unwrap();
+    assert_eq!(x.telemetry.route, Route::Miss);
+    assert_eq!(bits(&x.actions), bits(&y.actions));
+
+    // A missing adapter tensor is named.
+    all.remove("geometry_adapters.1.q_proj.weight");
+    candle_core::safetensors::save(&all, dir.path().join("model.safetensors")).unwrap();
+    let err = StrataPolicy::from_pretrained(dir.path(), &vggt_dir, DType::F32, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("geometry_adapters.1.q_proj.weight [32, 64]"),
+        "{err}"
+    );
+}
