@@ -683,7 +683,6 @@ impl Pi0 {
     /// `embed_prefix`: image tokens camera by camera, then language embeddings × √width.
     pub fn embed_prefix(&self, inp: &Pi0Inputs) -> Result<Embedded> {
         let b = self.check_inputs(inp)?;
-        let dev = self.device();
         let np = self.cfg.vision.num_patches();
         let mut embs = Vec::new();
         let mut pads = Vec::new();
@@ -708,7 +707,6 @@ impl Pi0 {
         let embs = Tensor::cat(&embs, 1)?;
         let pad_masks = Tensor::cat(&pads, 1)?;
         let att_masks = pad_masks.zeros_like()?;
-        let _ = dev;
         Ok(Embedded {
             embs,
             pad_masks,

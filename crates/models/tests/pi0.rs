@@ -5,41 +5,16 @@ use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use strata_models::checkpoint::{num_params, Checkpoint};
-use strata_models::pi0::{canonical_name, GemmaConfig, Pi0, Pi0Config, Pi0Inputs, LEGACY_RENAMES};
-use strata_models::siglip::SiglipVisionConfig;
+use strata_models::pi0::{canonical_name, Pi0, Pi0Config, Pi0Inputs, LEGACY_RENAMES};
 use strata_models::Error;
 
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
 
-/// The `pi0_tiny` fixture's sizes.
+#[path = "../../../tests/support/tiny.rs"]
+mod tiny;
+
 fn tiny_config() -> Pi0Config {
-    let gemma = |width, mlp_dim| GemmaConfig {
-        width,
-        depth: 2,
-        mlp_dim,
-        num_heads: 8,
-        num_kv_heads: 1,
-        head_dim: 8,
-    };
-    Pi0Config {
-        paligemma: gemma(64, 128),
-        action_expert: gemma(32, 64),
-        vision: SiglipVisionConfig {
-            hidden_size: 32,
-            intermediate_size: 64,
-            num_hidden_layers: 2,
-            num_attention_heads: 2,
-            num_channels: 3,
-            image_size: 42,
-            patch_size: 14,
-            layer_norm_eps: 1e-6,
-        },
-        vocab_size: 300,
-        chunk_size: 4,
-        max_state_dim: 6,
-        max_action_dim: 6,
-        ..Pi0Config::default()
-    }
+    tiny::pi0_tiny_config()
 }
 
 struct Tiny {

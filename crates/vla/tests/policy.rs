@@ -6,8 +6,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use strata_models::checkpoint::random_tensors;
-use strata_models::pi0::{GemmaConfig, Pi0, Pi0Config, Pi0Inputs};
-use strata_models::siglip::SiglipVisionConfig;
+use strata_models::pi0::{Pi0, Pi0Config, Pi0Inputs};
 use strata_models::vggt::{Aggregator, AggregatorConfig};
 use strata_vla::policy::build_modules;
 use strata_vla::{GeometryEncoder, Route, StrataConfig, StrataPolicy};
@@ -18,34 +17,11 @@ fn load(name: &str) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(format!("{FIXTURES}/{name}.safetensors"), &Device::Cpu).unwrap()
 }
 
+#[path = "../../../tests/support/tiny.rs"]
+mod tiny;
+
 fn pi0_config() -> Pi0Config {
-    let gemma = |width, mlp_dim| GemmaConfig {
-        width,
-        depth: 2,
-        mlp_dim,
-        num_heads: 8,
-        num_kv_heads: 1,
-        head_dim: 8,
-    };
-    Pi0Config {
-        paligemma: gemma(64, 128),
-        action_expert: gemma(32, 64),
-        vision: SiglipVisionConfig {
-            hidden_size: 32,
-            intermediate_size: 64,
-            num_hidden_layers: 2,
-            num_attention_heads: 2,
-            num_channels: 3,
-            image_size: 42,
-            patch_size: 14,
-            layer_norm_eps: 1e-6,
-        },
-        vocab_size: 300,
-        chunk_size: 4,
-        max_state_dim: 6,
-        max_action_dim: 6,
-        ..Pi0Config::default()
-    }
+    tiny::pi0_tiny_config()
 }
 
 struct Setup {
