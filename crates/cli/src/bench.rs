@@ -398,7 +398,7 @@ fn vggt(b: VggtBench) -> anyhow::Result<()> {
 
 /// The mid StrataVLA: the pi0 bench's mid π0, the VGGT bench's mid aggregator (embed 384,
 /// depth 4, 518²), three adapters after layers {1, 3, 5} (D_s 512, 8 heads), router hidden 256.
-fn mid_strata_spec() -> RandomStrata {
+pub fn mid_strata_spec() -> RandomStrata {
     let pi0 = mid_pi0_config();
     let vggt = AggregatorConfig::reduced(518, 384, 6, 4, 4);
     let mut strata =

@@ -1,6 +1,7 @@
 //! `strata`: the StrataVLA command-line tool.
 
 mod bench;
+mod checkpoint_init;
 mod demo;
 mod geometry;
 
@@ -36,6 +37,9 @@ enum Command {
     },
     /// Compute the StrataVLA geometry memory (paper Eq. 1) of camera images with a VGGT checkpoint.
     Geometry(geometry::GeometryArgs),
+    /// Checkpoint tools.
+    #[command(subcommand)]
+    Checkpoint(checkpoint_init::CheckpointCommand),
     /// Benchmarks (write JSON results).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -48,6 +52,7 @@ fn main() -> ExitCode {
         Command::Golden { dirs } => golden(dirs),
         Command::Geometry(args) => geometry::run(args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(cmd).map(|()| ExitCode::SUCCESS),
+        Command::Checkpoint(cmd) => checkpoint_init::run(cmd).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

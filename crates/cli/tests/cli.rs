@@ -221,3 +221,100 @@ fn demo_plays_the_built_in_episode() {
     assert_eq!(v["vggt_calls"], 3);
     assert_eq!(v["cache"]["peak_entries"], 3);
 }
+
+#[test]
+fn checkpoint_init_writes_a_loadable_strata_checkpoint() {
+    use candle_core::{DType, Device, Tensor};
+    use strata_models::processing::{NormMode, NormStatsFile, PromptTokenizer};
+    use strata_vla::{Route, StrataPolicy};
+
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("tiny");
+    let out = strata()
+        .args(["checkpoint", "init", "--preset", "tiny"])
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A second init into the same folder is refused without --force.
+    let again = strata()
+        .args(["checkpoint", "init"])
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+
+    let mut policy =
+        StrataPolicy::from_pretrained(&ckpt, &ckpt.join("vggt"), DType::F32, &Device::Cpu).unwrap();
+    let tok = PromptTokenizer::from_file(ckpt.join("tokenizer.json"), 48).unwrap();
+    let prompt = tok
+        .tokenize("pick up the black bowl next to the plate")
+        .unwrap();
+    assert_eq!(prompt.tokens[0], 2);
+    assert!(
+        prompt.tokens[1..prompt.num_tokens].iter().all(|&t| t != 4),
+        "LIBERO words are in the vocabulary"
+    );
+    let stats = NormStatsFile::from_openpi_json(ckpt.join("norm_stats.json")).unwrap();
+    assert_eq!(
+        stats.normalizer("state", NormMode::MeanStd).unwrap().dim(),
+        8
+    );
+    assert_eq!(
+        stats
+            .normalizer("actions", NormMode::MeanStd)
+            .unwrap()
+            .dim(),
+        7
+    );
+
+    // One step through the whole pipeline.
+    let (ids, mask) = prompt.to_tensors(&Device::Cpu).unwrap();
+    let frames =
+        [0u8, 1].map(|i| Tensor::full(60u8 + 50 * i, (128, 160, 3), &Device::Cpu).unwrap());
+    let pi0 = policy.pi0().config().clone();
+    let state = Tensor::zeros((1, pi0.max_state_dim), DType::F32, &Device::Cpu).unwrap();
+    let cams = strata_models::processing::CameraFrames {
+        base_0_rgb: Some(frames[0].clone()),
+        left_wrist_0_rgb: Some(frames[1].clone()),
+        right_wrist_0_rgb: None,
+    };
+    let s = pi0.vision.image_size;
+    let pre = strata_models::processing::preprocess_cameras(&cams, (s, s)).unwrap();
+    let inputs = strata_models::pi0::Pi0Inputs {
+        images: (0..3)
+            .map(|i| pre.images.narrow(0, i, 1).unwrap())
+            .collect(),
+        image_masks: pre
+            .masks
+            .iter()
+            .map(|&m| Tensor::new(&[m as u8], &Device::Cpu).unwrap())
+            .collect(),
+        lang_tokens: ids.unsqueeze(0).unwrap(),
+        lang_masks: mask.unsqueeze(0).unwrap(),
+        state,
+    };
+    let views = vec![
+        frames[0].clone(),
+        frames[1].clone(),
+        Tensor::zeros((8, 8, 3), DType::U8, &Device::Cpu).unwrap(),
+    ];
+    let noise = Tensor::zeros(
+        (1, pi0.chunk_size, pi0.max_action_dim),
+        DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let step = policy.step(&inputs, &views, &noise).unwrap();
+    assert_eq!(
+        step.actions.dims(),
+        &[1, pi0.chunk_size, pi0.max_action_dim]
+    );
+    // Flat grey frames have no contrast: quality 0.4·1 ≥ τ_q, so geometry runs (a miss).
+    assert_eq!(step.telemetry.route, Route::Miss);
+}

@@ -8,7 +8,7 @@
 //! so they never see VGGT or the adapters.
 
 use std::cell::{Cell, RefCell};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -461,32 +461,29 @@ pub struct RandomStrata {
     pub seed: u64,
 }
 
-impl StrataPolicy<GeometryEncoder> {
-    /// A StrataVLA with seeded random weights (N(0, 0.02²), norm scales 1) for π0, VGGT, the
-    /// adapters and the router; adapter γ = 1 and the router's w_text = w_vis = 1.5, b = 1 as
-    /// the paper initialises them. Never a trained model: for trying the pipeline and timing it.
-    pub fn random(spec: &RandomStrata) -> Result<Self> {
+impl RandomStrata {
+    /// Seeded random tensors under their checkpoint names: (π0 + adapters + router, VGGT
+    /// aggregator without the `aggregator.` prefix). N(0, 0.02²) with norm scales 1; adapter
+    /// γ = 1 and the router's w_text = w_vis = 1.5, b = 1 as the paper initialises them; with
+    /// `zero_up`, W_up = b_up = 0 (the paper's adapter init: an exact no-op until trained).
+    pub fn tensors(
+        &self,
+        zero_up: bool,
+    ) -> Result<(HashMap<String, Tensor>, HashMap<String, Tensor>)> {
         use strata_models::checkpoint::random_tensors;
         use strata_models::vggt::Aggregator;
         let dev = Device::Cpu;
-        let pi0_w = random_tensors(
-            &Pi0::used_params(&spec.pi0)?,
+        let mut main = random_tensors(
+            &Pi0::used_params(&self.pi0)?,
             0.02,
-            spec.seed,
+            self.seed,
             DType::F32,
             &dev,
         )?;
-        let pi0 = Pi0::new(&spec.pi0, VarBuilder::from_tensors(pi0_w, DType::F32, &dev))?;
-        let vggt_spec = Aggregator::param_spec(&spec.vggt)?;
-        let vggt_w = random_tensors(&vggt_spec, 0.02, spec.seed + 1, DType::F32, &dev)?;
-        let vggt = Aggregator::new(
-            &spec.vggt,
-            VarBuilder::from_tensors(vggt_w, DType::F32, &dev),
-        )?;
         let mut w = random_tensors(
-            &spec.strata.param_spec()?,
+            &self.strata.param_spec()?,
             0.02,
-            spec.seed + 2,
+            self.seed + 2,
             DType::F32,
             &dev,
         )?;
@@ -497,13 +494,40 @@ impl StrataPolicy<GeometryEncoder> {
                 1.5
             } else if name == "geometry_router.b" {
                 1.0
+            } else if zero_up && name.contains(".up_proj.") {
+                0.0
             } else {
                 continue;
             };
             *t = Tensor::full(value as f32, t.shape(), &dev)?;
         }
-        let (adapters, router) =
-            build_modules(&spec.strata, VarBuilder::from_tensors(w, DType::F32, &dev))?;
+        main.extend(w);
+        let vggt = random_tensors(
+            &Aggregator::param_spec(&self.vggt)?,
+            0.02,
+            self.seed + 1,
+            DType::F32,
+            &dev,
+        )?;
+        Ok((main, vggt))
+    }
+}
+
+impl StrataPolicy<GeometryEncoder> {
+    /// A StrataVLA with seeded random weights (N(0, 0.02²), norm scales 1) for π0, VGGT, the
+    /// adapters and the router; adapter γ = 1 and the router's w_text = w_vis = 1.5, b = 1 as
+    /// the paper initialises them. Never a trained model: for trying the pipeline and timing it.
+    pub fn random(spec: &RandomStrata) -> Result<Self> {
+        use strata_models::vggt::Aggregator;
+        let dev = Device::Cpu;
+        let (main, vggt_w) = spec.tensors(false)?;
+        let vb = VarBuilder::from_tensors(main, DType::F32, &dev);
+        let pi0 = Pi0::new(&spec.pi0, vb.clone())?;
+        let (adapters, router) = build_modules(&spec.strata, vb)?;
+        let vggt = Aggregator::new(
+            &spec.vggt,
+            VarBuilder::from_tensors(vggt_w, DType::F32, &dev),
+        )?;
         Self::new(
             pi0,
             adapters,

@@ -1,0 +1,171 @@
+//! `strata checkpoint init --preset NAME DIR`: a complete random-weight StrataVLA checkpoint
+//! folder, so serving, evaluation and benchmarks can be tried without downloading weights.
+//!
+//! Layout (what `StrataPolicy::from_pretrained(DIR, DIR/vggt)` and the processing pipeline read):
+//! `model.safetensors` (π0 + `geometry_adapters.*` + `geometry_router.*`), `config.json` (π0),
+//! `strata_config.json`, `norm_stats.json` (openpi format; identity statistics), `tokenizer.json`
+//! (a word-level tokenizer over LIBERO's instruction words), `vggt/model.safetensors` +
+//! `vggt/aggregator_config.json`, and `checkpoint.json` saying what this is.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use clap::{Args, Subcommand};
+use serde_json::json;
+use strata_vla::policy::{RandomStrata, STRATA_CONFIG_FILE};
+
+#[derive(Subcommand)]
+pub enum CheckpointCommand {
+    /// Write a random-weight StrataVLA checkpoint folder (not a trained model).
+    Init(InitArgs),
+}
+
+#[derive(Args)]
+pub struct InitArgs {
+    /// `tiny` (the demo's sizes, ~2 MB) or `mid` (the benchmarks' mid configs, ~0.8 GB).
+    #[arg(long, default_value = "tiny")]
+    preset: String,
+    /// Seed of the random weights.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Replace an existing non-empty folder.
+    #[arg(long)]
+    force: bool,
+    dir: PathBuf,
+}
+
+/// LIBERO state and action widths (eef pos + axis-angle + gripper; 6-DoF delta + gripper).
+const STATE_DIM: usize = 8;
+const ACTION_DIM: usize = 7;
+
+/// Words of the LIBERO task instructions (and a few common ones) for the demo tokenizer.
+const WORDS: &str =
+    "pick up the black bowl between plate and ramekin place it on next to cookie box \
+    from table center top of wooden cabinet in drawer stove flat a an red blue green white yellow \
+    cup mug basket ketchup alphabet soup cream cheese tomato sauce butter milk orange juice bbq \
+    salad dressing chocolate pudding put open close turn push left right front back both into";
+
+pub fn run(cmd: CheckpointCommand) -> anyhow::Result<()> {
+    match cmd {
+        CheckpointCommand::Init(a) => init(a),
+    }
+}
+
+fn spec_for(preset: &str, seed: u64) -> anyhow::Result<RandomStrata> {
+    let mut spec = match preset {
+        "tiny" => crate::demo::demo_spec(seed),
+        "mid" => crate::bench::mid_strata_spec(),
+        other => bail!("unknown preset {other:?} (tiny, mid)"),
+    };
+    spec.seed = seed;
+    Ok(spec)
+}
+
+/// Writes a word-level `tokenizer.json`: `<pad>` 0, `<eos>` 1, `<bos>` 2, `\n` 3, `<unk>` 4, then
+/// the words; split on spaces, with PaliGemma's ids for the special tokens.
+pub fn write_tokenizer(path: &Path, vocab_size: usize) -> anyhow::Result<()> {
+    let mut vocab: Vec<String> = ["<pad>", "<eos>", "<bos>", "\n", "<unk>"]
+        .map(String::from)
+        .to_vec();
+    for w in WORDS.split_whitespace() {
+        if !vocab.iter().any(|v| v == w) {
+            vocab.push(w.to_string());
+        }
+    }
+    if vocab.len() > vocab_size {
+        bail!(
+            "the demo vocabulary ({} tokens) exceeds the model's {vocab_size}",
+            vocab.len()
+        );
+    }
+    let map: serde_json::Map<String, serde_json::Value> = vocab
+        .iter()
+        .enumerate()
+        .map(|(i, w)| (w.clone(), i.into()))
+        .collect();
+    let tokenizer = json!({
+        "version": "1.0",
+        "truncation": null,
+        "padding": null,
+        "added_tokens": [],
+        "normalizer": null,
+        // Split on spaces only: "\n" stays a token of its own (pi0 ends every prompt with it).
+        "pre_tokenizer": {"type": "Split", "pattern": {"String": " "}, "behavior": "Removed", "invert": false},
+        "post_processor": null,
+        "decoder": null,
+        "model": {"type": "WordLevel", "vocab": map, "unk_token": "<unk>"}
+    });
+    std::fs::write(path, serde_json::to_string_pretty(&tokenizer)?)?;
+    Ok(())
+}
+
+fn identity_stats(dim: usize) -> serde_json::Value {
+    json!({"mean": vec![0.0; dim], "std": vec![1.0; dim], "q01": vec![-1.0; dim], "q99": vec![1.0; dim]})
+}
+
+fn save(path: &Path, tensors: &HashMap<String, candle_core::Tensor>) -> anyhow::Result<()> {
+    candle_core::safetensors::save(tensors, path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+fn init(a: InitArgs) -> anyhow::Result<()> {
+    let spec = spec_for(&a.preset, a.seed)?;
+    if a.dir.exists() && std::fs::read_dir(&a.dir)?.next().is_some() && !a.force {
+        bail!(
+            "{} exists and is not empty (pass --force to replace it)",
+            a.dir.display()
+        );
+    }
+    let vggt_dir = a.dir.join("vggt");
+    std::fs::create_dir_all(&vggt_dir)
+        .with_context(|| format!("creating {}", vggt_dir.display()))?;
+    println!("generating {} weights (seed {})...", a.preset, a.seed);
+    let (main, vggt) = spec.tensors(true)?;
+    let count = |m: &HashMap<String, candle_core::Tensor>| {
+        m.values().map(|t| t.elem_count()).sum::<usize>()
+    };
+    let (n_main, n_vggt) = (count(&main), count(&vggt));
+    save(&a.dir.join("model.safetensors"), &main)?;
+    drop(main);
+    let vggt: HashMap<_, _> = vggt
+        .into_iter()
+        .map(|(k, v)| (format!("aggregator.{k}"), v))
+        .collect();
+    save(&vggt_dir.join("model.safetensors"), &vggt)?;
+    let write = |path: PathBuf, value: &serde_json::Value| -> anyhow::Result<()> {
+        std::fs::write(&path, serde_json::to_string_pretty(value)?)
+            .with_context(|| format!("writing {}", path.display()))
+    };
+    write(a.dir.join("config.json"), &serde_json::to_value(&spec.pi0)?)?;
+    write(
+        a.dir.join(STRATA_CONFIG_FILE),
+        &serde_json::to_value(&spec.strata)?,
+    )?;
+    write(
+        vggt_dir.join(strata_models::vggt::AGGREGATOR_CONFIG_FILE),
+        &serde_json::to_value(&spec.vggt)?,
+    )?;
+    write(
+        a.dir.join("norm_stats.json"),
+        &json!({"norm_stats": {"state": identity_stats(STATE_DIM), "actions": identity_stats(ACTION_DIM)}}),
+    )?;
+    write_tokenizer(&a.dir.join("tokenizer.json"), spec.pi0.vocab_size)?;
+    write(
+        a.dir.join("checkpoint.json"),
+        &json!({
+            "what": "random-weight StrataVLA made by `strata checkpoint init`; not a trained policy",
+            "preset": a.preset, "seed": a.seed,
+            "parameters": {"pi0_and_strata": n_main, "vggt": n_vggt},
+            "adapters": "paper init: W_up = b_up = 0, gamma = 1 (exact no-ops until trained)",
+            "state_dim": STATE_DIM, "action_dim": ACTION_DIM,
+        }),
+    )?;
+    println!(
+        "wrote {} ({} + {} VGGT parameters): load with StrataPolicy::from_pretrained({0}, {0}/vggt)",
+        a.dir.display(),
+        n_main,
+        n_vggt
+    );
+    Ok(())
+}
