@@ -7,7 +7,8 @@
 //! π0's one [`PrefixHook`] during the prefix pass. The denoising steps reuse the prefix KV cache,
 //! so they never see VGGT or the adapters.
 
-use std::cell::{Cell, RefCell};
+use std::cell::RefCell;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::collections::{BTreeMap, HashMap};
 use std::time::Instant;
 
@@ -206,7 +207,7 @@ pub struct StrataPolicy<E: GeometryExpert> {
     expert: E,
     cache: GeometryCache,
     cfg: StrataConfig,
-    expert_calls: Cell<u64>,
+    expert_calls: AtomicU64,
 }
 
 impl<E: GeometryExpert> StrataPolicy<E> {
@@ -247,7 +248,7 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             router,
             expert,
             cfg,
-            expert_calls: Cell::new(0),
+            expert_calls: AtomicU64::new(0),
         })
     }
 
@@ -263,6 +264,11 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         self.cache.stats()
     }
 
+    /// A fresh geometry cache with this policy's capacity.
+    pub fn new_cache(&self) -> GeometryCache {
+        GeometryCache::new(self.cfg.cache_capacity)
+    }
+
     /// Memories held by the geometry cache now.
     pub fn cache_entries(&self) -> usize {
         self.cache.len()
@@ -270,7 +276,7 @@ impl<E: GeometryExpert> StrataPolicy<E> {
 
     /// Geometry-expert invocations since construction.
     pub fn expert_calls(&self) -> u64 {
-        self.expert_calls.get()
+        self.expert_calls.load(Ordering::Relaxed)
     }
 
     /// New episode: clears the geometry cache and its statistics.
@@ -283,6 +289,21 @@ impl<E: GeometryExpert> StrataPolicy<E> {
     /// sees those of [`StrataConfig::geometry_cameras`] (default: the valid ones).
     pub fn step(
         &mut self,
+        inputs: &Pi0Inputs,
+        views: &[Tensor],
+        noise: &Tensor,
+    ) -> Result<StepOutput> {
+        let mut cache = std::mem::replace(&mut self.cache, GeometryCache::new(1));
+        let out = self.step_with(&mut cache, inputs, views, noise);
+        self.cache = cache;
+        out
+    }
+
+    /// [`Self::step`] against a caller-owned geometry cache (a server keeps one per client
+    /// connection, so episodes of different clients never share entries).
+    pub fn step_with(
+        &self,
+        cache: &mut GeometryCache,
         inputs: &Pi0Inputs,
         views: &[Tensor],
         noise: &Tensor,
@@ -333,7 +354,7 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         ms.router = elapsed(t);
 
         let (route, cache_kv, ratios) = if alpha_value == 0.0 {
-            self.cache.record_bypass();
+            cache.record_bypass();
             let t = Instant::now();
             let kv = self.pi0.prefix_cache_with(&prefix, None)?;
             ms.prefix = elapsed(t);
@@ -345,8 +366,8 @@ impl<E: GeometryExpert> StrataPolicy<E> {
                 key.extend(dhash(&v.unsqueeze(0)?)?);
             }
             let (expert, calls) = (&self.expert, &self.expert_calls);
-            let (memory, event) = self.cache.get_or_compute(key, || {
-                calls.set(calls.get() + 1);
+            let (memory, event) = cache.get_or_compute(key, || {
+                calls.fetch_add(1, Ordering::Relaxed);
                 expert.encode_views(&geo_views)
             })?;
             ms.geometry = elapsed(t);
