@@ -1,0 +1,9 @@
+//! Serving support for strata policies over openpi's policy-server protocol.
+//!
+//! openpi's websocket policy server (`src/openpi/serving/websocket_policy_server.py`) and its
+//! client (`packages/openpi-client/src/openpi_client/websocket_client_policy.py`) exchange
+//! msgpack messages in which numpy arrays are tagged maps; [`msgpack`] is a Rust codec for
+//! exactly that format, hardened for untrusted input. The websocket server itself lives
+//! elsewhere.
+
+pub mod msgpack;
