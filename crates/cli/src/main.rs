@@ -4,6 +4,7 @@ mod bench;
 mod checkpoint_init;
 mod demo;
 mod geometry;
+mod serve;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -37,6 +38,8 @@ enum Command {
     },
     /// Compute the StrataVLA geometry memory (paper Eq. 1) of camera images with a VGGT checkpoint.
     Geometry(geometry::GeometryArgs),
+    /// Serve a StrataVLA checkpoint over openpi's websocket policy protocol.
+    Serve(serve::ServeArgs),
     /// Checkpoint tools.
     #[command(subcommand)]
     Checkpoint(checkpoint_init::CheckpointCommand),
@@ -52,6 +55,7 @@ fn main() -> ExitCode {
         Command::Golden { dirs } => golden(dirs),
         Command::Geometry(args) => geometry::run(args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(cmd).map(|()| ExitCode::SUCCESS),
+        Command::Serve(args) => serve::run(args).map(|()| ExitCode::SUCCESS),
         Command::Checkpoint(cmd) => checkpoint_init::run(cmd).map(|()| ExitCode::SUCCESS),
     };
     match result {

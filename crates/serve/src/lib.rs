@@ -3,7 +3,8 @@
 //! openpi's websocket policy server (`src/openpi/serving/websocket_policy_server.py`) and its
 //! client (`packages/openpi-client/src/openpi_client/websocket_client_policy.py`) exchange
 //! msgpack messages in which numpy arrays are tagged maps; [`msgpack`] is a Rust codec for
-//! exactly that format, hardened for untrusted input. The websocket server itself lives
-//! elsewhere.
+//! exactly that format, hardened for untrusted input; [`server`] is `strata serve`, the
+//! openpi-compatible websocket server around a StrataVLA checkpoint.
 
 pub mod msgpack;
+pub mod server;

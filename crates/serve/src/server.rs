@@ -1,0 +1,628 @@
+//! `strata serve`: an openpi-compatible websocket policy server (drop-in for openpi's
+//! `scripts/serve_policy.py` / `serving/websocket_policy_server.py`).
+//!
+//! Protocol as openpi speaks it: a plain websocket; on connect the server sends one binary
+//! msgpack frame with the policy metadata; every request is a binary msgpack map (an
+//! observation) and every reply a binary msgpack map with the policy outputs plus
+//! `server_timing.infer_ms` (and `prev_total_ms` from the second request on) and
+//! `policy_timing.infer_ms`. StrataVLA's telemetry rides along under `strata`, which openpi
+//! clients ignore. `GET /healthz` answers 200; `GET /metrics` answers JSON counters.
+//!
+//! Unlike openpi, a bad request does not end the connection: the client gets a text frame that
+//! says what is wrong (openpi-client raises it as `RuntimeError`) and can send the next request.
+//! Model calls are serialised (one model, one lock); each connection keeps its own geometry
+//! cache, reset when the connection opens, on an explicit `{"reset": true}` message and when
+//! the observation's `episode_id` changes.
+
+use std::collections::VecDeque;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::State;
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::Router;
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+use strata_models::pi0::{FlowMatchingSampler, Pi0Inputs};
+use strata_models::processing::{
+    preprocess_cameras, CameraFrames, NormMode, NormStatsFile, PromptTokenizer,
+    StateActionProcessor,
+};
+use strata_vla::{GeometryCache, GeometryEncoder, Route, StrataPolicy};
+
+use crate::msgpack::{decode, encode, DType as NpType, Limits, NdArray, Value};
+
+/// How a robot's observation keys map onto π0's camera slots, state and prompt.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotProfile {
+    pub name: String,
+    /// Observation key → slot (`base_0_rgb`, `left_wrist_0_rgb`, `right_wrist_0_rgb`); slots
+    /// without a key are masked.
+    pub images: Vec<(String, String)>,
+    pub state: String,
+    pub prompt: String,
+    /// Actions are truncated to this many dims.
+    pub action_dim: usize,
+}
+
+impl RobotProfile {
+    /// openpi's LIBERO example (`examples/libero/main.py`, `policies/libero_policy.py`).
+    pub fn libero() -> Self {
+        Self {
+            name: "libero".into(),
+            images: vec![
+                ("observation/image".into(), "base_0_rgb".into()),
+                ("observation/wrist_image".into(), "left_wrist_0_rgb".into()),
+            ],
+            state: "observation/state".into(),
+            prompt: "prompt".into(),
+            action_dim: 7,
+        }
+    }
+
+    /// `libero`, or a JSON file holding a profile.
+    pub fn load(name_or_path: &str) -> anyhow::Result<Self> {
+        if name_or_path == "libero" {
+            return Ok(Self::libero());
+        }
+        let text = std::fs::read_to_string(name_or_path).map_err(|e| {
+            anyhow::anyhow!("robot profile {name_or_path}: {e} (known: libero, or a JSON file)")
+        })?;
+        let p: Self = serde_json::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("robot profile {name_or_path}: {e}"))?;
+        for (key, slot) in &p.images {
+            if !strata_models::processing::IMAGE_KEYS.contains(&slot.as_str()) {
+                anyhow::bail!("robot profile {name_or_path}: {key} maps to unknown slot {slot:?}");
+            }
+        }
+        Ok(p)
+    }
+}
+
+/// The model and everything around it that one request needs.
+pub struct Runner {
+    policy: StrataPolicy<GeometryEncoder>,
+    tokenizer: PromptTokenizer,
+    processor: StateActionProcessor,
+    sampler: FlowMatchingSampler,
+    profile: RobotProfile,
+}
+
+fn bad(msg: impl Into<String>) -> String {
+    msg.into()
+}
+
+impl Runner {
+    /// A StrataVLA checkpoint folder (as `strata checkpoint init` writes): weights, configs,
+    /// `norm_stats.json`, `tokenizer.json`; VGGT from `vggt` (default `DIR/vggt`).
+    pub fn from_checkpoint(
+        dir: &Path,
+        vggt: Option<&Path>,
+        profile: RobotProfile,
+    ) -> anyhow::Result<Self> {
+        let vggt = vggt
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| dir.join("vggt"));
+        let policy = StrataPolicy::from_pretrained(dir, &vggt, DType::F32, &Device::Cpu)?;
+        let tokenizer = PromptTokenizer::from_file(
+            dir.join("tokenizer.json"),
+            strata_models::processing::DEFAULT_MAX_TOKEN_LEN,
+        )?;
+        let stats = NormStatsFile::from_openpi_json(dir.join("norm_stats.json"))?;
+        let cfg = policy.pi0().config().clone();
+        let processor = StateActionProcessor::from_stats(
+            &stats,
+            NormMode::MeanStd,
+            cfg.max_state_dim,
+            profile.action_dim,
+        )?;
+        Ok(Self {
+            policy,
+            tokenizer,
+            processor,
+            sampler: FlowMatchingSampler::new(0),
+            profile,
+        })
+    }
+
+    pub fn new_cache(&self) -> GeometryCache {
+        self.policy.new_cache()
+    }
+
+    /// The metadata frame sent on connect.
+    pub fn metadata(&self) -> Value {
+        let c = self.policy.pi0().config();
+        Value::map([
+            ("policy", Value::String("strata".into())),
+            ("robot_profile", Value::String(self.profile.name.clone())),
+            ("action_horizon", Value::Int(c.chunk_size as i64)),
+            ("action_dim", Value::Int(self.profile.action_dim as i64)),
+            (
+                "image_keys",
+                Value::Array(
+                    self.profile
+                        .images
+                        .iter()
+                        .map(|(k, _)| Value::String(k.clone()))
+                        .collect(),
+                ),
+            ),
+            (
+                "geometry_adapter_layers",
+                Value::Array(
+                    self.policy
+                        .config()
+                        .layers
+                        .iter()
+                        .map(|&l| Value::Int(l as i64))
+                        .collect(),
+                ),
+            ),
+        ])
+    }
+
+    fn frame(&self, obs: &Value, key: &str) -> Result<Tensor, String> {
+        let v = obs
+            .get(key)
+            .ok_or_else(|| bad(format!("missing key {key:?}")))?;
+        let a = v.as_ndarray().ok_or_else(|| {
+            bad(format!(
+                "{key}: expected a uint8 [H, W, 3] array, got {}",
+                v.type_name()
+            ))
+        })?;
+        if a.dtype() != NpType::U8
+            || a.ndim() != 3
+            || a.shape()[2] != 3
+            || a.shape()[0] == 0
+            || a.shape()[1] == 0
+        {
+            return Err(bad(format!(
+                "{key}: expected a uint8 [H, W, 3] array, got {} {:?}",
+                a.dtype(),
+                a.shape()
+            )));
+        }
+        let (h, w) = (a.shape()[0], a.shape()[1]);
+        Tensor::from_vec(a.data().to_vec(), (h, w, 3), &Device::Cpu).map_err(|e| e.to_string())
+    }
+
+    /// One request: observation map → reply map (without the server timing).
+    pub fn infer(&mut self, cache: &mut GeometryCache, obs: &Value) -> Result<Value, String> {
+        if obs.as_map().is_none() {
+            return Err(bad(format!(
+                "a request must be a map (an observation), got {}",
+                obs.type_name()
+            )));
+        }
+        let t0 = Instant::now();
+        let mut cams = CameraFrames::default();
+        let mut raw = [None, None, None];
+        for (key, slot) in &self.profile.images {
+            let f = self.frame(obs, key)?;
+            let i = strata_models::processing::IMAGE_KEYS
+                .iter()
+                .position(|s| s == slot)
+                .expect("validated slot");
+            match i {
+                0 => cams.base_0_rgb = Some(f.clone()),
+                1 => cams.left_wrist_0_rgb = Some(f.clone()),
+                _ => cams.right_wrist_0_rgb = Some(f.clone()),
+            }
+            raw[i] = Some(f);
+        }
+        let key = &self.profile.state;
+        let sv = obs
+            .get(key)
+            .ok_or_else(|| bad(format!("missing key {key:?}")))?;
+        let sa = sv.as_ndarray().ok_or_else(|| {
+            bad(format!(
+                "{key}: expected a 1-D numeric array, got {}",
+                sv.type_name()
+            ))
+        })?;
+        if sa.ndim() != 1 || sa.dtype() == NpType::Bool {
+            return Err(bad(format!(
+                "{key}: expected a 1-D numeric array, got {} {:?}",
+                sa.dtype(),
+                sa.shape()
+            )));
+        }
+        let state = sa.to_f32_vec();
+        if state.iter().any(|x| !x.is_finite()) {
+            return Err(bad(format!("{key}: contains NaN or infinite values")));
+        }
+        let key = &self.profile.prompt;
+        let prompt = obs
+            .get(key)
+            .ok_or_else(|| bad(format!("missing key {key:?}")))?
+            .as_str()
+            .ok_or_else(|| bad(format!("{key}: expected a string")))?;
+        let cfg = self.policy.pi0().config().clone();
+        let state = self
+            .processor
+            .prepare_state(&state)
+            .map_err(|e| e.to_string())?;
+        let state = Tensor::from_vec(state, (1, cfg.max_state_dim), &Device::Cpu)
+            .map_err(|e| e.to_string())?;
+        let tokens = self.tokenizer.tokenize(prompt).map_err(|e| e.to_string())?;
+        let (ids, mask) = tokens.to_tensors(&Device::Cpu).map_err(|e| e.to_string())?;
+        let s = cfg.vision.image_size;
+        let pre = preprocess_cameras(&cams, (s, s)).map_err(|e| e.to_string())?;
+        let run = || -> strata_models::Result<(Tensor, strata_vla::policy::StepTelemetry)> {
+            let inputs = Pi0Inputs {
+                images: (0..3)
+                    .map(|i| pre.images.narrow(0, i, 1))
+                    .collect::<candle_core::Result<_>>()?,
+                image_masks: pre
+                    .masks
+                    .iter()
+                    .map(|&m| Tensor::new(&[m as u8], &Device::Cpu))
+                    .collect::<candle_core::Result<_>>()?,
+                lang_tokens: ids.unsqueeze(0)?,
+                lang_masks: mask.unsqueeze(0)?,
+                state,
+            };
+            let black = Tensor::zeros((8, 8, 3), DType::U8, &Device::Cpu)?;
+            let views: Vec<Tensor> = raw
+                .iter()
+                .map(|f| f.clone().unwrap_or_else(|| black.clone()))
+                .collect();
+            let noise = self
+                .sampler
+                .noise(&[1, cfg.chunk_size, cfg.max_action_dim], &Device::Cpu)?;
+            let out = self.policy.step_with(cache, &inputs, &views, &noise)?;
+            let actions = self
+                .processor
+                .postprocess_actions(&out.actions.squeeze(0)?)?;
+            Ok((actions, out.telemetry))
+        };
+        let (actions, tel) = run().map_err(|e| e.to_string())?;
+        let (chunk, dim) = actions.dims2().map_err(|e| e.to_string())?;
+        let flat: Vec<f32> = actions
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .map_err(|e| e.to_string())?;
+        let actions = NdArray::from_f32(&[chunk, dim], &flat).map_err(|e| e.to_string())?;
+        let st = cache.stats();
+        let l = &tel.latency_ms;
+        let route = match tel.route {
+            Route::Bypass => "bypass",
+            Route::Hit => "hit",
+            Route::Miss => "miss",
+        };
+        Ok(Value::map([
+            ("actions", Value::NdArray(actions)),
+            (
+                "policy_timing",
+                Value::map([("infer_ms", Value::Float(t0.elapsed().as_secs_f64() * 1e3))]),
+            ),
+            (
+                "strata",
+                Value::map([
+                    ("alpha", Value::Float(tel.alpha as f64)),
+                    ("route", Value::String(route.into())),
+                    (
+                        "latency_ms",
+                        Value::map([
+                            ("vision", Value::Float(l.vision)),
+                            ("router", Value::Float(l.router)),
+                            ("geometry", Value::Float(l.geometry)),
+                            ("prefix", Value::Float(l.prefix)),
+                            ("denoise", Value::Float(l.denoise)),
+                        ]),
+                    ),
+                    (
+                        "cache",
+                        Value::map([
+                            ("steps", Value::Int(st.steps as i64)),
+                            ("hits", Value::Int(st.hits as i64)),
+                            ("writes", Value::Int(st.writes as i64)),
+                            ("router_skips", Value::Int(st.router_skips as i64)),
+                            ("peak_entries", Value::Int(st.peak_entries as i64)),
+                        ]),
+                    ),
+                ]),
+            ),
+        ]))
+    }
+}
+
+/// Server settings.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    pub host: String,
+    pub port: u16,
+    /// When set, connections must send `Authorization: Api-Key <key>`.
+    pub api_key: Option<String>,
+    /// Largest request accepted; larger frames get a text error (the connection stays open).
+    pub max_frame_bytes: usize,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self {
+            host: "127.0.0.1".into(),
+            port: 8000,
+            api_key: None,
+            max_frame_bytes: 16 << 20,
+        }
+    }
+}
+
+/// Request counters and recent latencies for `/metrics` and the periodic log line.
+#[derive(Default)]
+struct Metrics {
+    connections: u64,
+    requests: u64,
+    errors: u64,
+    routes: [u64; 3],
+    latencies_ms: VecDeque<f64>,
+}
+
+impl Metrics {
+    const WINDOW: usize = 1000;
+
+    fn record(&mut self, ms: f64, route: Option<&str>) {
+        self.requests += 1;
+        if self.latencies_ms.len() == Self::WINDOW {
+            self.latencies_ms.pop_front();
+        }
+        self.latencies_ms.push_back(ms);
+        match route {
+            Some("bypass") => self.routes[0] += 1,
+            Some("hit") => self.routes[1] += 1,
+            Some("miss") => self.routes[2] += 1,
+            _ => {}
+        }
+    }
+
+    fn percentile(&self, p: f64) -> Option<f64> {
+        let mut v: Vec<f64> = self.latencies_ms.iter().copied().collect();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        Some(v[((v.len() - 1) as f64 * p).round() as usize])
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let served = self.routes.iter().sum::<u64>().max(1) as f64;
+        serde_json::json!({
+            "connections": self.connections,
+            "requests": self.requests,
+            "errors": self.errors,
+            "latency_ms": {"p50": self.percentile(0.5), "p90": self.percentile(0.9), "p99": self.percentile(0.99)},
+            "routes": {"bypass": self.routes[0], "hit": self.routes[1], "miss": self.routes[2]},
+            "hit_rate": self.routes[1] as f64 / served,
+            "skip_rate": (self.routes[0] + self.routes[1]) as f64 / served,
+        })
+    }
+}
+
+struct AppState {
+    runner: Mutex<Runner>,
+    metadata: Vec<u8>,
+    options: ServeOptions,
+    metrics: Mutex<Metrics>,
+}
+
+/// Builds the router (`/` websocket, `/healthz`, `/metrics`).
+fn app(runner: Runner, options: ServeOptions) -> Router {
+    let metadata = encode(&runner.metadata());
+    let state = Arc::new(AppState {
+        runner: Mutex::new(runner),
+        metadata,
+        options,
+        metrics: Mutex::default(),
+    });
+    Router::new()
+        .route("/", get(ws_handler))
+        .route("/healthz", get(|| async { "OK\n" }))
+        .route("/metrics", get(metrics))
+        .with_state(state)
+}
+
+async fn metrics(State(state): State<Arc<AppState>>) -> Response {
+    axum::Json(state.metrics.lock().unwrap().json()).into_response()
+}
+
+async fn ws_handler(
+    ws: WebSocketUpgrade,
+    headers: HeaderMap,
+    State(state): State<Arc<AppState>>,
+) -> Response {
+    if let Some(key) = &state.options.api_key {
+        let given = headers.get("authorization").and_then(|v| v.to_str().ok());
+        if given != Some(format!("Api-Key {key}").as_str()) {
+            tracing::warn!(event = "refused", reason = "missing or wrong api key");
+            return (
+                StatusCode::UNAUTHORIZED,
+                "missing or wrong Authorization: Api-Key\n",
+            )
+                .into_response();
+        }
+    }
+    // The transport limit sits above the request limit, so oversized requests get a clear
+    // error instead of a dropped connection.
+    let hard = state.options.max_frame_bytes.saturating_mul(2).max(1 << 20);
+    ws.max_message_size(hard)
+        .max_frame_size(hard)
+        .on_upgrade(move |socket| connection(socket, state))
+}
+
+async fn connection(mut socket: WebSocket, state: Arc<AppState>) {
+    state.metrics.lock().unwrap().connections += 1;
+    tracing::info!(event = "connected");
+    if socket
+        .send(Message::Binary(state.metadata.clone().into()))
+        .await
+        .is_err()
+    {
+        return;
+    }
+    let mut cache = Some(state.runner.lock().unwrap().new_cache());
+    let mut episode: Option<Value> = None;
+    let mut prev_total_ms: Option<f64> = None;
+    let limits = Limits {
+        max_bytes: state.options.max_frame_bytes,
+        ..Limits::default()
+    };
+    while let Some(Ok(msg)) = socket.recv().await {
+        let start = Instant::now();
+        let bytes = match msg {
+            Message::Binary(b) => b,
+            Message::Text(_) => {
+                let _ = socket
+                    .send(Message::Text(
+                        "requests must be binary msgpack frames, got a text frame".into(),
+                    ))
+                    .await;
+                state.metrics.lock().unwrap().errors += 1;
+                continue;
+            }
+            Message::Close(_) => break,
+            _ => continue,
+        };
+        if bytes.len() > state.options.max_frame_bytes {
+            state.metrics.lock().unwrap().errors += 1;
+            let msg = format!(
+                "request frame is {} bytes, larger than the server's limit of {} bytes (--max-frame-mb)",
+                bytes.len(),
+                state.options.max_frame_bytes
+            );
+            let _ = socket.send(Message::Text(msg.into())).await;
+            continue;
+        }
+        let obs = match decode(&bytes, &limits) {
+            Ok(v) => v,
+            Err(e) => {
+                state.metrics.lock().unwrap().errors += 1;
+                let _ = socket
+                    .send(Message::Text(format!("malformed request: {e}").into()))
+                    .await;
+                continue;
+            }
+        };
+        // Episode boundaries: an explicit reset, or a new episode_id.
+        if obs.get("reset").and_then(Value::as_bool) == Some(true) {
+            cache = Some(state.runner.lock().unwrap().new_cache());
+            episode = None;
+            let reply = Value::map([("reset", Value::Bool(true))]);
+            let _ = socket.send(Message::Binary(encode(&reply).into())).await;
+            continue;
+        }
+        if let Some(id) = obs.get("episode_id") {
+            if episode.as_ref() != Some(id) {
+                cache = Some(state.runner.lock().unwrap().new_cache());
+                episode = Some(id.clone());
+            }
+        }
+        let st = state.clone();
+        let mut c = cache.take().expect("cache present between requests");
+        let infer_start = Instant::now();
+        let joined = tokio::task::spawn_blocking(move || {
+            let out = st
+                .runner
+                .lock()
+                .map_err(|_| "model lock poisoned".to_string())
+                .and_then(|mut r| r.infer(&mut c, &obs));
+            (out, c)
+        })
+        .await;
+        let (result, c) = match joined {
+            Ok(x) => x,
+            Err(e) => {
+                tracing::error!(event = "inference task failed", error = %e);
+                let _ = socket
+                    .send(Message::Text(format!("internal error: {e}").into()))
+                    .await;
+                cache = Some(state.runner.lock().unwrap().new_cache());
+                continue;
+            }
+        };
+        cache = Some(c);
+        let infer_ms = infer_start.elapsed().as_secs_f64() * 1e3;
+        match result {
+            Ok(Value::Map(mut entries)) => {
+                let mut timing = vec![("infer_ms".to_string(), Value::Float(infer_ms))];
+                if let Some(p) = prev_total_ms {
+                    timing.push(("prev_total_ms".to_string(), Value::Float(p)));
+                }
+                entries.push(("server_timing".into(), Value::Map(timing)));
+                let reply = Value::Map(entries);
+                let route = reply
+                    .get("strata")
+                    .and_then(|s| s.get("route"))
+                    .and_then(Value::as_str)
+                    .map(str::to_string);
+                if socket
+                    .send(Message::Binary(encode(&reply).into()))
+                    .await
+                    .is_err()
+                {
+                    break;
+                }
+                let total = start.elapsed().as_secs_f64() * 1e3;
+                prev_total_ms = Some(total);
+                let mut m = state.metrics.lock().unwrap();
+                m.record(total, route.as_deref());
+                if m.requests.is_multiple_of(100) {
+                    tracing::info!(event = "metrics", metrics = %m.json());
+                }
+            }
+            Ok(other) => {
+                let _ = socket
+                    .send(Message::Text(
+                        format!("internal error: reply is {}", other.type_name()).into(),
+                    ))
+                    .await;
+            }
+            Err(msg) => {
+                state.metrics.lock().unwrap().errors += 1;
+                tracing::warn!(event = "bad request", error = %msg);
+                if socket.send(Message::Text(msg.into())).await.is_err() {
+                    break;
+                }
+            }
+        }
+    }
+    tracing::info!(event = "disconnected");
+}
+
+/// Serves until `shutdown` resolves (then finishes in-flight requests and returns).
+pub async fn serve(
+    runner: Runner,
+    options: ServeOptions,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    tracing::info!(event = "listening", addr = %listener.local_addr()?);
+    axum::serve(listener, app(runner, options))
+        .with_graceful_shutdown(shutdown)
+        .await?;
+    Ok(())
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+    tracing::info!(event = "shutting down");
+}
