@@ -32,6 +32,9 @@ pub struct InitArgs {
     /// Replace an existing non-empty folder.
     #[arg(long)]
     force: bool,
+    /// Plain π0 only (no adapters, router, strata_config.json or VGGT): the base policy.
+    #[arg(long)]
+    pi0_only: bool,
     dir: PathBuf,
 }
 
@@ -118,54 +121,70 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
         );
     }
     let vggt_dir = a.dir.join("vggt");
-    std::fs::create_dir_all(&vggt_dir)
-        .with_context(|| format!("creating {}", vggt_dir.display()))?;
+    let made = if a.pi0_only { &a.dir } else { &vggt_dir };
+    std::fs::create_dir_all(made).with_context(|| format!("creating {}", made.display()))?;
     println!("generating {} weights (seed {})...", a.preset, a.seed);
-    let (main, vggt) = spec.tensors(true)?;
+    let (mut main, vggt) = spec.tensors(true)?;
+    if a.pi0_only {
+        main.retain(|k, _| !k.starts_with("geometry_"));
+    }
     let count = |m: &HashMap<String, candle_core::Tensor>| {
         m.values().map(|t| t.elem_count()).sum::<usize>()
     };
-    let (n_main, n_vggt) = (count(&main), count(&vggt));
+    let n_main = count(&main);
+    let n_vggt = if a.pi0_only { 0 } else { count(&vggt) };
     save(&a.dir.join("model.safetensors"), &main)?;
     drop(main);
-    let vggt: HashMap<_, _> = vggt
-        .into_iter()
-        .map(|(k, v)| (format!("aggregator.{k}"), v))
-        .collect();
-    save(&vggt_dir.join("model.safetensors"), &vggt)?;
     let write = |path: PathBuf, value: &serde_json::Value| -> anyhow::Result<()> {
         std::fs::write(&path, serde_json::to_string_pretty(value)?)
             .with_context(|| format!("writing {}", path.display()))
     };
     write(a.dir.join("config.json"), &serde_json::to_value(&spec.pi0)?)?;
-    write(
-        a.dir.join(STRATA_CONFIG_FILE),
-        &serde_json::to_value(&spec.strata)?,
-    )?;
-    write(
-        vggt_dir.join(strata_models::vggt::AGGREGATOR_CONFIG_FILE),
-        &serde_json::to_value(&spec.vggt)?,
-    )?;
+    if !a.pi0_only {
+        let vggt: HashMap<_, _> = vggt
+            .into_iter()
+            .map(|(k, v)| (format!("aggregator.{k}"), v))
+            .collect();
+        save(&vggt_dir.join("model.safetensors"), &vggt)?;
+        write(
+            a.dir.join(STRATA_CONFIG_FILE),
+            &serde_json::to_value(&spec.strata)?,
+        )?;
+        write(
+            vggt_dir.join(strata_models::vggt::AGGREGATOR_CONFIG_FILE),
+            &serde_json::to_value(&spec.vggt)?,
+        )?;
+    }
     write(
         a.dir.join("norm_stats.json"),
         &json!({"norm_stats": {"state": identity_stats(STATE_DIM), "actions": identity_stats(ACTION_DIM)}}),
     )?;
     write_tokenizer(&a.dir.join("tokenizer.json"), spec.pi0.vocab_size)?;
+    let what = if a.pi0_only {
+        "random-weight pi0 made by `strata checkpoint init --pi0-only`; not a trained policy"
+    } else {
+        "random-weight StrataVLA made by `strata checkpoint init`; not a trained policy"
+    };
     write(
         a.dir.join("checkpoint.json"),
         &json!({
-            "what": "random-weight StrataVLA made by `strata checkpoint init`; not a trained policy",
-            "preset": a.preset, "seed": a.seed,
-            "parameters": {"pi0_and_strata": n_main, "vggt": n_vggt},
-            "adapters": "paper init: W_up = b_up = 0, gamma = 1 (exact no-ops until trained)",
+            "what": what,
+            "preset": a.preset, "seed": a.seed, "pi0_only": a.pi0_only,
+            "parameters": {"main": n_main, "vggt": n_vggt},
+            "adapters": if a.pi0_only { "none" } else { "paper init: W_up = b_up = 0, gamma = 1 (exact no-ops until trained)" },
             "state_dim": STATE_DIM, "action_dim": ACTION_DIM,
         }),
     )?;
-    println!(
-        "wrote {} ({} + {} VGGT parameters): load with StrataPolicy::from_pretrained({0}, {0}/vggt)",
-        a.dir.display(),
-        n_main,
-        n_vggt
-    );
+    if a.pi0_only {
+        println!(
+            "wrote {} ({n_main} pi0 parameters): serve it with `strata serve --checkpoint {0}`",
+            a.dir.display()
+        );
+    } else {
+        println!(
+            "wrote {} ({n_main} + {n_vggt} VGGT parameters): serve it with `strata serve --checkpoint {0}`",
+            a.dir.display()
+        );
+    }
     Ok(())
 }

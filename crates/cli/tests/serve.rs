@@ -31,10 +31,15 @@ fn free_port() -> u16 {
 }
 
 fn start(extra: &[&str]) -> Server {
+    start_with(&[], extra)
+}
+
+fn start_with(init: &[&str], extra: &[&str]) -> Server {
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("tiny");
     let st = Command::new(env!("CARGO_BIN_EXE_strata"))
         .args(["checkpoint", "init", "--preset", "tiny"])
+        .args(init)
         .arg(&ckpt)
         .output()
         .unwrap();
@@ -281,4 +286,17 @@ async fn api_key_is_enforced() {
     assert!(connect(server.port, Some("wrong")).await.is_err());
     let (mut ws, _) = connect(server.port, Some("s3cret")).await.unwrap();
     assert!(infer(&mut ws, &obs(90, 0.0)).await.get("actions").is_some());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn plain_pi0_is_served_from_the_same_binary() {
+    let server = start_with(&["--pi0-only"], &[]);
+    let (mut ws, meta) = connect(server.port, None).await.unwrap();
+    assert_eq!(meta.get("policy").unwrap().as_str(), Some("pi0"));
+    let out = infer(&mut ws, &obs(90, 0.0)).await;
+    assert_eq!(
+        out.get("actions").unwrap().as_ndarray().unwrap().shape(),
+        &[10, 7]
+    );
+    assert!(out.get("strata").is_none());
 }

@@ -27,7 +27,7 @@ use axum::routing::get;
 use axum::Router;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
-use strata_models::pi0::{FlowMatchingSampler, Pi0Inputs};
+use strata_models::pi0::{FlowMatchingSampler, Pi0, Pi0Inputs};
 use strata_models::processing::{
     preprocess_cameras, CameraFrames, NormMode, NormStatsFile, PromptTokenizer,
     StateActionProcessor,
@@ -84,9 +84,24 @@ impl RobotProfile {
     }
 }
 
+/// What is served: StrataVLA, or plain π0 (a checkpoint without `strata_config.json`).
+enum Model {
+    Strata(Box<StrataPolicy<GeometryEncoder>>),
+    Pi0(Box<Pi0>),
+}
+
+impl Model {
+    fn pi0(&self) -> &Pi0 {
+        match self {
+            Model::Strata(p) => p.pi0(),
+            Model::Pi0(p) => p,
+        }
+    }
+}
+
 /// The model and everything around it that one request needs.
 pub struct Runner {
-    policy: StrataPolicy<GeometryEncoder>,
+    policy: Model,
     tokenizer: PromptTokenizer,
     processor: StateActionProcessor,
     sampler: FlowMatchingSampler,
@@ -98,8 +113,9 @@ fn bad(msg: impl Into<String>) -> String {
 }
 
 impl Runner {
-    /// A StrataVLA checkpoint folder (as `strata checkpoint init` writes): weights, configs,
-    /// `norm_stats.json`, `tokenizer.json`; VGGT from `vggt` (default `DIR/vggt`).
+    /// A checkpoint folder with `tokenizer.json` and `norm_stats.json` beside the weights:
+    /// StrataVLA when it holds `strata_config.json` (VGGT from `vggt`, default `DIR/vggt`),
+    /// plain π0 otherwise.
     pub fn from_checkpoint(
         dir: &Path,
         vggt: Option<&Path>,
@@ -108,7 +124,20 @@ impl Runner {
         let vggt = vggt
             .map(Path::to_path_buf)
             .unwrap_or_else(|| dir.join("vggt"));
-        let policy = StrataPolicy::from_pretrained(dir, &vggt, DType::F32, &Device::Cpu)?;
+        let policy = if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() {
+            Model::Strata(Box::new(StrataPolicy::from_pretrained(
+                dir,
+                &vggt,
+                DType::F32,
+                &Device::Cpu,
+            )?))
+        } else {
+            Model::Pi0(Box::new(Pi0::from_pretrained(
+                dir,
+                DType::F32,
+                &Device::Cpu,
+            )?))
+        };
         let tokenizer = PromptTokenizer::from_file(
             dir.join("tokenizer.json"),
             strata_models::processing::DEFAULT_MAX_TOKEN_LEN,
@@ -131,14 +160,21 @@ impl Runner {
     }
 
     pub fn new_cache(&self) -> GeometryCache {
-        self.policy.new_cache()
+        match &self.policy {
+            Model::Strata(p) => p.new_cache(),
+            Model::Pi0(_) => GeometryCache::new(1),
+        }
     }
 
     /// The metadata frame sent on connect.
     pub fn metadata(&self) -> Value {
         let c = self.policy.pi0().config();
+        let (name, layers) = match &self.policy {
+            Model::Strata(p) => ("strata", p.config().layers.clone()),
+            Model::Pi0(_) => ("pi0", Vec::new()),
+        };
         Value::map([
-            ("policy", Value::String("strata".into())),
+            ("policy", Value::String(name.into())),
             ("robot_profile", Value::String(self.profile.name.clone())),
             ("action_horizon", Value::Int(c.chunk_size as i64)),
             ("action_dim", Value::Int(self.profile.action_dim as i64)),
@@ -154,14 +190,7 @@ impl Runner {
             ),
             (
                 "geometry_adapter_layers",
-                Value::Array(
-                    self.policy
-                        .config()
-                        .layers
-                        .iter()
-                        .map(|&l| Value::Int(l as i64))
-                        .collect(),
-                ),
+                Value::Array(layers.iter().map(|&l| Value::Int(l as i64)).collect()),
             ),
         ])
     }
@@ -254,34 +283,39 @@ impl Runner {
         let (ids, mask) = tokens.to_tensors(&Device::Cpu).map_err(|e| e.to_string())?;
         let s = cfg.vision.image_size;
         let pre = preprocess_cameras(&cams, (s, s)).map_err(|e| e.to_string())?;
-        let run = || -> strata_models::Result<(Tensor, strata_vla::policy::StepTelemetry)> {
-            let inputs = Pi0Inputs {
-                images: (0..3)
-                    .map(|i| pre.images.narrow(0, i, 1))
-                    .collect::<candle_core::Result<_>>()?,
-                image_masks: pre
-                    .masks
+        let run =
+            || -> strata_models::Result<(Tensor, Option<strata_vla::policy::StepTelemetry>)> {
+                let inputs = Pi0Inputs {
+                    images: (0..3)
+                        .map(|i| pre.images.narrow(0, i, 1))
+                        .collect::<candle_core::Result<_>>()?,
+                    image_masks: pre
+                        .masks
+                        .iter()
+                        .map(|&m| Tensor::new(&[m as u8], &Device::Cpu))
+                        .collect::<candle_core::Result<_>>()?,
+                    lang_tokens: ids.unsqueeze(0)?,
+                    lang_masks: mask.unsqueeze(0)?,
+                    state,
+                };
+                let black = Tensor::zeros((8, 8, 3), DType::U8, &Device::Cpu)?;
+                let views: Vec<Tensor> = raw
                     .iter()
-                    .map(|&m| Tensor::new(&[m as u8], &Device::Cpu))
-                    .collect::<candle_core::Result<_>>()?,
-                lang_tokens: ids.unsqueeze(0)?,
-                lang_masks: mask.unsqueeze(0)?,
-                state,
+                    .map(|f| f.clone().unwrap_or_else(|| black.clone()))
+                    .collect();
+                let noise = self
+                    .sampler
+                    .noise(&[1, cfg.chunk_size, cfg.max_action_dim], &Device::Cpu)?;
+                let (actions, telemetry) = match &self.policy {
+                    Model::Strata(p) => {
+                        let out = p.step_with(cache, &inputs, &views, &noise)?;
+                        (out.actions, Some(out.telemetry))
+                    }
+                    Model::Pi0(p) => (p.sample_actions(&inputs, &noise, None)?.actions, None),
+                };
+                let actions = self.processor.postprocess_actions(&actions.squeeze(0)?)?;
+                Ok((actions, telemetry))
             };
-            let black = Tensor::zeros((8, 8, 3), DType::U8, &Device::Cpu)?;
-            let views: Vec<Tensor> = raw
-                .iter()
-                .map(|f| f.clone().unwrap_or_else(|| black.clone()))
-                .collect();
-            let noise = self
-                .sampler
-                .noise(&[1, cfg.chunk_size, cfg.max_action_dim], &Device::Cpu)?;
-            let out = self.policy.step_with(cache, &inputs, &views, &noise)?;
-            let actions = self
-                .processor
-                .postprocess_actions(&out.actions.squeeze(0)?)?;
-            Ok((actions, out.telemetry))
-        };
         let (actions, tel) = run().map_err(|e| e.to_string())?;
         let (chunk, dim) = actions.dims2().map_err(|e| e.to_string())?;
         let flat: Vec<f32> = actions
@@ -289,48 +323,54 @@ impl Runner {
             .and_then(|t| t.to_vec1())
             .map_err(|e| e.to_string())?;
         let actions = NdArray::from_f32(&[chunk, dim], &flat).map_err(|e| e.to_string())?;
-        let st = cache.stats();
-        let l = &tel.latency_ms;
-        let route = match tel.route {
-            Route::Bypass => "bypass",
-            Route::Hit => "hit",
-            Route::Miss => "miss",
-        };
-        Ok(Value::map([
-            ("actions", Value::NdArray(actions)),
+        let mut reply = vec![
+            ("actions".to_string(), Value::NdArray(actions)),
             (
-                "policy_timing",
+                "policy_timing".to_string(),
                 Value::map([("infer_ms", Value::Float(t0.elapsed().as_secs_f64() * 1e3))]),
             ),
-            (
-                "strata",
-                Value::map([
-                    ("alpha", Value::Float(tel.alpha as f64)),
-                    ("route", Value::String(route.into())),
-                    (
-                        "latency_ms",
-                        Value::map([
-                            ("vision", Value::Float(l.vision)),
-                            ("router", Value::Float(l.router)),
-                            ("geometry", Value::Float(l.geometry)),
-                            ("prefix", Value::Float(l.prefix)),
-                            ("denoise", Value::Float(l.denoise)),
-                        ]),
-                    ),
-                    (
-                        "cache",
-                        Value::map([
-                            ("steps", Value::Int(st.steps as i64)),
-                            ("hits", Value::Int(st.hits as i64)),
-                            ("writes", Value::Int(st.writes as i64)),
-                            ("router_skips", Value::Int(st.router_skips as i64)),
-                            ("peak_entries", Value::Int(st.peak_entries as i64)),
-                        ]),
-                    ),
-                ]),
-            ),
-        ]))
+        ];
+        if let Some(tel) = tel {
+            reply.push(("strata".into(), strata_telemetry(&tel, cache.stats())));
+        }
+        Ok(Value::Map(reply))
     }
+}
+
+/// StrataVLA's per-request extras (α, route, per-stage latency, cache counters).
+fn strata_telemetry(tel: &strata_vla::policy::StepTelemetry, st: &strata_vla::CacheStats) -> Value {
+    let l = &tel.latency_ms;
+    let route = match tel.route {
+        Route::Bypass => "bypass",
+        Route::Hit => "hit",
+        Route::Miss => "miss",
+    };
+    let ms = |v: f64| Value::Float(v);
+    let n = |v: u64| Value::Int(v as i64);
+    Value::map([
+        ("alpha", Value::Float(tel.alpha as f64)),
+        ("route", Value::String(route.into())),
+        (
+            "latency_ms",
+            Value::map([
+                ("vision", ms(l.vision)),
+                ("router", ms(l.router)),
+                ("geometry", ms(l.geometry)),
+                ("prefix", ms(l.prefix)),
+                ("denoise", ms(l.denoise)),
+            ]),
+        ),
+        (
+            "cache",
+            Value::map([
+                ("steps", n(st.steps)),
+                ("hits", n(st.hits)),
+                ("writes", n(st.writes)),
+                ("router_skips", n(st.router_skips)),
+                ("peak_entries", n(st.peak_entries as u64)),
+            ]),
+        ),
+    ])
 }
 
 /// Server settings.
