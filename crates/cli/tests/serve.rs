@@ -300,3 +300,22 @@ async fn plain_pi0_is_served_from_the_same_binary() {
     );
     assert!(out.get("strata").is_none());
 }
+
+#[test]
+fn sigterm_shuts_down_gracefully() {
+    let mut server = start(&[]);
+    let st = Command::new("kill")
+        .args(["-TERM", &server.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        if let Some(status) = server.child.try_wait().unwrap() {
+            assert!(status.success(), "exit status {status:?}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "server ignored SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
