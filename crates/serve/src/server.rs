@@ -452,6 +452,15 @@ struct AppState {
     metrics: Mutex<Metrics>,
 }
 
+impl AppState {
+    /// The model, also after a request panicked while holding it: the runner keeps no state
+    /// between requests that a panic could leave half-updated (caches belong to connections),
+    /// so the server keeps serving instead of failing every later request.
+    fn runner(&self) -> std::sync::MutexGuard<'_, Runner> {
+        self.runner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
 /// Builds the router (`/` websocket, `/healthz`, `/metrics`).
 fn app(runner: Runner, options: ServeOptions) -> Router {
     let metadata = encode(&runner.metadata());
@@ -506,7 +515,7 @@ async fn connection(mut socket: WebSocket, state: Arc<AppState>) {
     {
         return;
     }
-    let mut cache = Some(state.runner.lock().unwrap().new_cache());
+    let mut cache = Some(state.runner().new_cache());
     let mut episode: Option<Value> = None;
     let mut prev_total_ms: Option<f64> = None;
     let limits = Limits {
@@ -551,7 +560,7 @@ async fn connection(mut socket: WebSocket, state: Arc<AppState>) {
         };
         // Episode boundaries: an explicit reset, or a new episode_id.
         if obs.get("reset").and_then(Value::as_bool) == Some(true) {
-            cache = Some(state.runner.lock().unwrap().new_cache());
+            cache = Some(state.runner().new_cache());
             episode = None;
             let reply = Value::map([("reset", Value::Bool(true))]);
             let _ = socket.send(Message::Binary(encode(&reply).into())).await;
@@ -559,7 +568,7 @@ async fn connection(mut socket: WebSocket, state: Arc<AppState>) {
         }
         if let Some(id) = obs.get("episode_id") {
             if episode.as_ref() != Some(id) {
-                cache = Some(state.runner.lock().unwrap().new_cache());
+                cache = Some(state.runner().new_cache());
                 episode = Some(id.clone());
             }
         }
@@ -567,11 +576,7 @@ async fn connection(mut socket: WebSocket, state: Arc<AppState>) {
         let mut c = cache.take().expect("cache present between requests");
         let infer_start = Instant::now();
         let joined = tokio::task::spawn_blocking(move || {
-            let out = st
-                .runner
-                .lock()
-                .map_err(|_| "model lock poisoned".to_string())
-                .and_then(|mut r| r.infer(&mut c, &obs));
+            let out = st.runner().infer(&mut c, &obs);
             (out, c)
         })
         .await;
@@ -582,7 +587,7 @@ async fn connection(mut socket: WebSocket, state: Arc<AppState>) {
                 let _ = socket
                     .send(Message::Text(format!("internal error: {e}").into()))
                     .await;
-                cache = Some(state.runner.lock().unwrap().new_cache());
+                cache = Some(state.runner().new_cache());
                 continue;
             }
         };
