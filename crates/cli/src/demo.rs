@@ -149,19 +149,7 @@ pub fn inputs_for(
     };
     let s = cfg.vision.image_size;
     let pre = preprocess_cameras(&cams, (s, s))?;
-    Ok(Pi0Inputs {
-        images: (0..3)
-            .map(|i| pre.images.narrow(0, i, 1))
-            .collect::<candle_core::Result<_>>()?,
-        image_masks: pre
-            .masks
-            .iter()
-            .map(|&m| Tensor::new(&[m as u8], &Device::Cpu))
-            .collect::<candle_core::Result<_>>()?,
-        lang_tokens: tokens.0.clone(),
-        lang_masks: tokens.1.clone(),
-        state: state.clone(),
-    })
+    Ok(pre.to_inputs(tokens.0.clone(), tokens.1.clone(), state.clone())?)
 }
 
 /// Raw views in the π0 camera order; the missing right wrist gets a black frame (masked, so

@@ -308,6 +308,30 @@ pub struct Pi0Images {
 }
 
 impl Pi0Images {
+    /// π0's inputs for one observation (batch 1): the three slots as cameras `[1, 3, H, W]`
+    /// with `[1]` masks, plus the prompt (`[1, L]` tokens and mask) and the state `[1, D]`.
+    pub fn to_inputs(
+        &self,
+        lang_tokens: Tensor,
+        lang_masks: Tensor,
+        state: Tensor,
+    ) -> Result<crate::pi0::Pi0Inputs> {
+        let device = self.images.device();
+        Ok(crate::pi0::Pi0Inputs {
+            images: (0..self.masks.len())
+                .map(|i| self.images.narrow(0, i, 1))
+                .collect::<candle_core::Result<_>>()?,
+            image_masks: self
+                .masks
+                .iter()
+                .map(|&m| Tensor::new(&[m as u8], device))
+                .collect::<candle_core::Result<_>>()?,
+            lang_tokens,
+            lang_masks,
+            state,
+        })
+    }
+
     /// The masks as u8 `[3]` (1 = real view).
     pub fn mask_tensor(&self, device: &Device) -> Result<Tensor> {
         let m: Vec<u8> = self.masks.iter().map(|&m| m as u8).collect();

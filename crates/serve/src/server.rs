@@ -27,7 +27,7 @@ use axum::routing::get;
 use axum::Router;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
-use strata_models::pi0::{FlowMatchingSampler, Pi0, Pi0Inputs};
+use strata_models::pi0::{FlowMatchingSampler, Pi0};
 use strata_models::processing::{
     preprocess_cameras, CameraFrames, NormMode, NormStatsFile, PromptTokenizer,
     StateActionProcessor,
@@ -285,19 +285,7 @@ impl Runner {
         let pre = preprocess_cameras(&cams, (s, s)).map_err(|e| e.to_string())?;
         let run =
             || -> strata_models::Result<(Tensor, Option<strata_vla::policy::StepTelemetry>)> {
-                let inputs = Pi0Inputs {
-                    images: (0..3)
-                        .map(|i| pre.images.narrow(0, i, 1))
-                        .collect::<candle_core::Result<_>>()?,
-                    image_masks: pre
-                        .masks
-                        .iter()
-                        .map(|&m| Tensor::new(&[m as u8], &Device::Cpu))
-                        .collect::<candle_core::Result<_>>()?,
-                    lang_tokens: ids.unsqueeze(0)?,
-                    lang_masks: mask.unsqueeze(0)?,
-                    state,
-                };
+                let inputs = pre.to_inputs(ids.unsqueeze(0)?, mask.unsqueeze(0)?, state)?;
                 let black = Tensor::zeros((8, 8, 3), DType::U8, &Device::Cpu)?;
                 let views: Vec<Tensor> = raw
                     .iter()
