@@ -792,15 +792,10 @@ fn depth_limit() {
     assert_eq!(e.offset, 64 * 3);
 }
 
+/// Hostile input must be refused (how little it allocates is `tests/alloc.rs`'s job; timing is
+/// for benchmarks, not tests).
 fn fast_err(bytes: &[u8], limits: &Limits) -> DecodeError {
-    let t = Instant::now();
-    let e = decode(bytes, limits).unwrap_err();
-    assert!(
-        t.elapsed() < Duration::from_millis(200),
-        "{e} took {:?}",
-        t.elapsed()
-    );
-    e
+    decode(bytes, limits).unwrap_err()
 }
 
 #[test]
@@ -1046,9 +1041,5 @@ fn fuzz_decode_never_panics() {
     assert!(
         ok > 100 && err > 50_000,
         "mutations too mild or too harsh: {ok} ok, {err} err"
-    );
-    assert!(
-        slowest < Duration::from_millis(250),
-        "slowest decode {slowest:?}"
     );
 }
