@@ -286,19 +286,9 @@ fn checkpoint_init_writes_a_loadable_strata_checkpoint() {
     };
     let s = pi0.vision.image_size;
     let pre = strata_models::processing::preprocess_cameras(&cams, (s, s)).unwrap();
-    let inputs = strata_models::pi0::Pi0Inputs {
-        images: (0..3)
-            .map(|i| pre.images.narrow(0, i, 1).unwrap())
-            .collect(),
-        image_masks: pre
-            .masks
-            .iter()
-            .map(|&m| Tensor::new(&[m as u8], &Device::Cpu).unwrap())
-            .collect(),
-        lang_tokens: ids.unsqueeze(0).unwrap(),
-        lang_masks: mask.unsqueeze(0).unwrap(),
-        state,
-    };
+    let inputs = pre
+        .to_inputs(ids.unsqueeze(0).unwrap(), mask.unsqueeze(0).unwrap(), state)
+        .unwrap();
     let views = vec![
         frames[0].clone(),
         frames[1].clone(),

@@ -3,8 +3,10 @@
 //! makes that venv) or, when unset, from a venv this test creates under `target/`.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+
+#[path = "support/server.rs"]
+mod server;
 
 const REPO: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
 
@@ -48,43 +50,13 @@ fn python() -> PathBuf {
 #[test]
 fn real_openpi_client_round_trip() {
     let py = python();
-    let dir = tempfile::tempdir().unwrap();
-    let ckpt = dir.path().join("tiny");
-    let st = Command::new(env!("CARGO_BIN_EXE_strata"))
-        .args(["checkpoint", "init", "--preset", "tiny"])
-        .arg(&ckpt)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let mut server = Command::new(env!("CARGO_BIN_EXE_strata"))
-        .args(["serve", "--checkpoint"])
-        .arg(&ckpt)
-        .args(["--port", &port.to_string()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(Instant::now() < deadline, "server did not start");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let server = server::start(&[]);
     let out = Command::new(&py)
         .arg(Path::new(REPO).join("tests/openpi_client/check_server.py"))
-        .arg(port.to_string())
+        .arg(server.port.to_string())
         .output()
         .unwrap();
-    let _ = server.kill();
-    let _ = server.wait();
+    drop(server);
     assert!(
         out.status.success(),
         "client check failed:\n{}\n{}",

@@ -30,6 +30,16 @@ struct Setup {
     noise: Tensor,
 }
 
+impl Setup {
+    /// Plain π0's actions for the setup's observation and noise.
+    fn base_actions(&self) -> Tensor {
+        self.pi0
+            .sample_actions(&self.inputs, &self.noise, None)
+            .unwrap()
+            .actions
+    }
+}
+
 fn setup() -> Setup {
     let all = load("pi0_tiny");
     let vb = VarBuilder::from_tensors(all.clone(), DType::F32, &Device::Cpu);
@@ -124,11 +134,7 @@ fn bits(t: &Tensor) -> Vec<u32> {
 #[test]
 fn untrained_adapters_leave_pi0_bit_identical_and_the_cache_serves_repeats() {
     let s = setup();
-    let base = s
-        .pi0
-        .sample_actions(&s.inputs, &s.noise, None)
-        .unwrap()
-        .actions;
+    let base = s.base_actions();
     let mut p = policy(&s, false);
     let views = frames(1);
     let out = p.step(&s.inputs, &views, &s.noise).unwrap();
@@ -172,11 +178,7 @@ fn untrained_adapters_leave_pi0_bit_identical_and_the_cache_serves_repeats() {
 #[test]
 fn alpha_zero_is_plain_pi0_and_never_calls_the_geometry_expert() {
     let s = setup();
-    let base = s
-        .pi0
-        .sample_actions(&s.inputs, &s.noise, None)
-        .unwrap()
-        .actions;
+    let base = s.base_actions();
     // Trained-looking adapters, but black frames: quality 0 < τ_q, so α = 0.
     let mut p = policy(&s, true);
     let black: Vec<Tensor> = (0..2)
@@ -196,11 +198,7 @@ fn alpha_zero_is_plain_pi0_and_never_calls_the_geometry_expert() {
 #[test]
 fn trained_adapters_change_the_actions() {
     let s = setup();
-    let base = s
-        .pi0
-        .sample_actions(&s.inputs, &s.noise, None)
-        .unwrap()
-        .actions;
+    let base = s.base_actions();
     let mut p = policy(&s, true);
     let out = p.step(&s.inputs, &frames(3), &s.noise).unwrap();
     assert_eq!(out.telemetry.route, Route::Miss);
