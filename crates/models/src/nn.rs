@@ -1,7 +1,12 @@
-//! Inference layers shared by the models. These use candle's fused kernels (layer norm, softmax),
-//! which record no backward pass in candle 0.11: they are for frozen / inference paths only.
+//! Layers shared by the models.
+//!
+//! candle 0.11's fused kernels (softmax, layer norm, RMS norm, RoPE) record no backward pass: a
+//! gradient through them is silently lost. So every norm / softmax / RoPE here dispatches on
+//! [`Tensor::track_op`]: inputs that take part in a backward pass (a variable, or computed from
+//! one) go through a differentiable composition of primitive ops; everything else (inference,
+//! frozen towers such as VGGT) keeps the fused kernels. The two agree to float rounding (tested).
 
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 /// `y = x·Wᵀ + b` as one 2-D GEMM over all leading dims (candle's `Linear` would run one GEMM per
@@ -67,14 +72,74 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dtype = x.dtype();
-        let y = candle_nn::ops::layer_norm(
-            &x.to_dtype(DType::F32)?.contiguous()?,
-            &self.weight,
-            &self.bias,
-            self.eps,
-        )?;
-        y.to_dtype(dtype)
+        layer_norm(&x.to_dtype(DType::F32)?, &self.weight, &self.bias, self.eps)?.to_dtype(dtype)
     }
+}
+
+/// Whether any of `ts` takes part in a backward pass.
+fn tracked(ts: &[&Tensor]) -> bool {
+    ts.iter().any(|t| t.track_op())
+}
+
+/// `(x − mean) / sqrt(var + eps) · w + b` over the last dim (population variance, PyTorch
+/// `F.layer_norm`).
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+    if !tracked(&[x, weight, bias]) {
+        return candle_nn::ops::layer_norm(&x.contiguous()?, weight, bias, eps);
+    }
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centered = x.broadcast_sub(&mean)?;
+    let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
+    centered
+        .broadcast_div(&(var + eps as f64)?.sqrt()?)?
+        .broadcast_mul(weight)?
+        .broadcast_add(bias)
+}
+
+/// `x · rsqrt(mean(x²) + eps) · scale` over the last dim.
+pub fn rms_norm(x: &Tensor, scale: &Tensor, eps: f32) -> Result<Tensor> {
+    if !tracked(&[x, scale]) {
+        return candle_nn::ops::rms_norm(&x.contiguous()?, scale, eps);
+    }
+    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+    x.broadcast_div(&(ms + eps as f64)?.sqrt()?)?
+        .broadcast_mul(scale)
+}
+
+/// Softmax over the last dim. The differentiable form subtracts a detached row max (a constant
+/// shift: the gradient is unchanged).
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if !x.track_op() {
+        return candle_nn::ops::softmax_last_dim(x);
+    }
+    let e = x
+        .broadcast_sub(&x.max_keepdim(D::Minus1)?.detach())?
+        .exp()?;
+    e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
+}
+
+/// Rotate-half RoPE (`candle_nn::rotary_emb::rope`): x `[B, H, L, D]`, cos/sin `[B, L, D/2]` or
+/// `[L, D/2]`.
+pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    if !tracked(&[x, cos, sin]) {
+        return candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin);
+    }
+    let full = |t: &Tensor| -> Result<Tensor> {
+        let t = Tensor::cat(&[t, t], D::Minus1)?;
+        match t.rank() {
+            2 => t.unsqueeze(0)?.unsqueeze(0),
+            _ => t.unsqueeze(1),
+        }
+    };
+    let half = x.dim(D::Minus1)? / 2;
+    let rotated = Tensor::cat(
+        &[
+            &x.narrow(D::Minus1, half, half)?.neg()?,
+            &x.narrow(D::Minus1, 0, half)?,
+        ],
+        D::Minus1,
+    )?;
+    x.broadcast_mul(&full(cos)?)? + rotated.broadcast_mul(&full(sin)?)?
 }
 
 /// A `Conv2d(C, O, kernel=p, stride=p)` patch embedding as one GEMM over the non-overlapping
@@ -109,8 +174,12 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
     let kt = k.t()?;
     let rows_per_chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).max(1);
     let attend = |q: &Tensor| -> Result<Tensor> {
-        let scores = q.matmul(&kt)?;
-        let p = softmax_last_dim_inplace(scores.to_dtype(DType::F32)?)?;
+        let scores = q.matmul(&kt)?.to_dtype(DType::F32)?;
+        let p = if scores.track_op() {
+            softmax_last_dim(&scores)?
+        } else {
+            softmax_last_dim_inplace(scores)?
+        };
         p.to_dtype(v.dtype())?.matmul(v)
     };
     if nq <= rows_per_chunk {
@@ -128,7 +197,7 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
 
 /// Softmax over the last dim of a contiguous f32 CPU tensor, in place (the score blocks of
 /// [`sdpa`] are fresh, so no second buffer is needed), with a vectorised `exp`. Other dtypes and
-/// devices fall back to candle's kernel.
+/// devices fall back to candle's kernel. Inference only (no backward).
 pub fn softmax_last_dim_inplace(x: Tensor) -> Result<Tensor> {
     if x.dtype() != DType::F32 || !x.device().is_cpu() || !x.is_contiguous() {
         return candle_nn::ops::softmax_last_dim(&x);
@@ -254,6 +323,107 @@ fn exp_f32(x: f32) -> f32 {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    }
+
+    /// The ops under test, each as `f(x, p)` with a parameter-like second input.
+    type Op = fn(&Tensor, &Tensor) -> Result<Tensor>;
+    fn ops() -> Vec<(&'static str, Op)> {
+        vec![
+            ("layer_norm", |x, p| layer_norm(x, p, &(p * 0.5)?, 1e-5)),
+            ("rms_norm", |x, p| rms_norm(x, p, 1e-6)),
+            ("softmax", |x, p| softmax_last_dim(&x.broadcast_mul(p)?)),
+            ("rope", |x, p| {
+                // x [1, 2, 3, 8] against angles [1, 3, 4] scaled by p's first four entries.
+                let ang = p.narrow(0, 0, 4)?.reshape((1, 1, 4))?;
+                let pos = Tensor::arange(0f32, 3f32, x.device())?
+                    .to_dtype(x.dtype())?
+                    .reshape((1, 3, 1))?;
+                let a = pos.broadcast_mul(&ang)?;
+                rope(&x.reshape((1, 2, 3, 8))?, &a.cos()?, &a.sin()?)
+            }),
+        ]
+    }
+
+    #[test]
+    fn differentiable_forms_match_fused_kernels() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 2f32, (6, 8), &dev).unwrap();
+        let p = (Tensor::randn(0f32, 0.3f32, 8, &dev).unwrap() + 1.0).unwrap();
+        for (name, f) in ops() {
+            let fused = f(&x, &p).unwrap();
+            let var = candle_core::Var::from_tensor(&x).unwrap();
+            let diff = f(var.as_tensor(), &p).unwrap();
+            assert!(diff.track_op(), "{name}: differentiable path not taken");
+            let err = max_abs(&fused, &diff);
+            assert!(err < 1e-5, "{name}: fused vs differentiable {err}");
+        }
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let x0 = Tensor::randn(0f64, 1.5f64, (6, 8), &dev).unwrap();
+        let p0 = (Tensor::randn(0f64, 0.3f64, 8, &dev).unwrap() + 1.0).unwrap();
+        let r = Tensor::randn(0f64, 1f64, 48, &dev).unwrap();
+        for (name, f) in ops() {
+            let loss = |x: &Tensor, p: &Tensor| -> Tensor {
+                (f(x, p).unwrap().flatten_all().unwrap() * &r)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+            };
+            let (xv, pv) = (
+                candle_core::Var::from_tensor(&x0).unwrap(),
+                candle_core::Var::from_tensor(&p0).unwrap(),
+            );
+            let grads = loss(xv.as_tensor(), pv.as_tensor()).backward().unwrap();
+            for (which, v, t0) in [("x", &xv, &x0), ("p", &pv, &p0)] {
+                let g: Vec<f64> = grads
+                    .get(v)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap();
+                let base: Vec<f64> = t0.flatten_all().unwrap().to_vec1().unwrap();
+                for i in (0..base.len()).step_by(3) {
+                    let at = |d: f64| {
+                        let mut b = base.clone();
+                        b[i] += d;
+                        // Variables, so that the f64 differentiable path is the one measured.
+                        let var = |t: &Tensor| candle_core::Var::from_tensor(t).unwrap();
+                        let t = var(&Tensor::from_vec(b, t0.shape(), &dev).unwrap());
+                        let l = if which == "x" {
+                            loss(t.as_tensor(), var(&p0).as_tensor())
+                        } else {
+                            loss(var(&x0).as_tensor(), t.as_tensor())
+                        };
+                        l.to_scalar::<f64>().unwrap()
+                    };
+                    let fd = (at(1e-6) - at(-1e-6)) / 2e-6;
+                    assert!(
+                        (fd - g[i]).abs() < 1e-5 * (1.0 + fd.abs()),
+                        "{name} d/d{which}[{i}]: backward {} vs finite difference {fd}",
+                        g[i]
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn exp_matches_std() {

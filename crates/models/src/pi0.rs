@@ -240,30 +240,26 @@ impl Pi0Config {
     }
 }
 
-/// Gemma RMSNorm: `x · rsqrt(mean(x²) + eps) · (1 + w)`, in f32.
+/// Gemma RMSNorm: `x · rsqrt(mean(x²) + eps) · (1 + w)`, in f32. `1 + w` is formed per call
+/// (a width-long add) so that a trained `w` is always the live value.
 #[derive(Debug, Clone)]
 struct GemmaRmsNorm {
-    scale: Tensor,
+    weight: Tensor,
     eps: f32,
 }
 
 impl GemmaRmsNorm {
     fn load(dim: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
-        let w = vb.get(dim, "weight")?.to_dtype(DType::F32)?;
         Ok(Self {
-            scale: (w + 1.0)?,
+            weight: vb.get(dim, "weight")?,
             eps: eps as f32,
         })
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let dtype = x.dtype();
-        candle_nn::ops::rms_norm(
-            &x.to_dtype(DType::F32)?.contiguous()?,
-            &self.scale,
-            self.eps,
-        )?
-        .to_dtype(dtype)
+        let scale = (self.weight.to_dtype(DType::F32)? + 1.0)?;
+        crate::nn::rms_norm(&x.to_dtype(DType::F32)?, &scale, self.eps)?.to_dtype(dtype)
     }
 }
 
@@ -836,8 +832,8 @@ impl Pi0 {
                 vs.push(heads(layer.v_proj.forward(&hx)?, kvh)?);
                 lens.push(n);
             }
-            let q = candle_nn::rotary_emb::rope(&Tensor::cat(&qs, 2)?, &cos, &sin)?;
-            let mut k = candle_nn::rotary_emb::rope(&Tensor::cat(&ks, 2)?, &cos, &sin)?;
+            let q = crate::nn::rope(&Tensor::cat(&qs, 2)?, &cos, &sin)?;
+            let mut k = crate::nn::rope(&Tensor::cat(&ks, 2)?, &cos, &sin)?;
             let mut v = Tensor::cat(&vs, 2)?;
             if record {
                 recorded.push((k.clone(), v.clone()));
@@ -1072,6 +1068,12 @@ impl FlowMatchingSampler {
         }
     }
 
+    /// The generator state: `FlowMatchingSampler::new(s.state())` continues exactly where `s`
+    /// is (a resumed training run draws the same noise and times).
+    pub fn state(&self) -> u64 {
+        self.rng.state()
+    }
+
     /// `[b]` times in [0.001, 1].
     pub fn time(&mut self, b: usize, device: &Device) -> Result<Tensor> {
         let t: Vec<f32> = (0..b)
@@ -1129,7 +1131,7 @@ fn grouped_attention(
     let qg = q.reshape((b, kvh, g * lq, hd))?;
     let scores = (qg.matmul(&k.t()?)? * scale)?.reshape((b, h, lq, lk))?;
     let scores = scores.broadcast_add(mask)?.to_dtype(DType::F32)?;
-    let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
+    let probs = crate::nn::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
     let out = probs
         .reshape((b, kvh, g * lq, lk))?
         .matmul(v)?

@@ -13,6 +13,12 @@ impl SplitMix64 {
         Self { state: seed }
     }
 
+    /// The whole generator state: `SplitMix64::new(g.state())` continues exactly where `g` is
+    /// (training checkpoints save it so that `--resume` draws the same samples).
+    pub fn state(&self) -> u64 {
+        self.state
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.state;
