@@ -256,6 +256,11 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         &self.pi0
     }
 
+    /// The geometry expert (benchmarks time it alone).
+    pub fn expert(&self) -> &E {
+        &self.expert
+    }
+
     pub fn config(&self) -> &StrataConfig {
         &self.cfg
     }
@@ -321,9 +326,12 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             )));
         }
         let mut ms = StageMs::default();
+        // Stage times are read after a device synchronisation: on an accelerator the kernels of a
+        // stage may still be running when the host has queued them (a no-op on the CPU).
         let t = Instant::now();
         let prefix = self.pi0.embed_prefix(inputs)?;
-        ms.vision = elapsed(t);
+        let dev = prefix.embs.device().clone();
+        ms.vision = lap(&dev, t)?;
 
         // Router on the prefix embedding: image tokens of valid cameras, valid language tokens.
         let t = Instant::now();
@@ -344,23 +352,25 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         };
         let routed = self.router.forward(
             &lang,
-            &inputs.lang_masks,
+            &inputs.lang_masks.to_device(&dev)?,
             &visual,
             &visual_mask,
-            &quality.to_device(prefix.embs.device())?,
+            &quality.to_device(&dev)?,
         )?;
         let alpha = routed.alpha_inference;
         let alpha_value = alpha.to_dtype(DType::F32)?.to_vec1::<f32>()?[0];
-        ms.router = elapsed(t);
+        ms.router = lap(&dev, t)?;
 
         let (route, cache_kv, ratios) = if alpha_value == 0.0 {
             cache.record_bypass();
             let t = Instant::now();
             let kv = self.pi0.prefix_cache_with(&prefix, None)?;
-            ms.prefix = elapsed(t);
+            ms.prefix = lap(&dev, t)?;
             (Route::Bypass, kv, Vec::new())
         } else {
             let t = Instant::now();
+            // The key is hashed from the host frames; the memory itself stays on the expert's
+            // device (a hit hands back the cached tensor, never a host copy).
             let mut key = Vec::with_capacity(geo_views.len());
             for v in &geo_views {
                 key.extend(dhash(&v.unsqueeze(0)?)?);
@@ -370,14 +380,14 @@ impl<E: GeometryExpert> StrataPolicy<E> {
                 calls.fetch_add(1, Ordering::Relaxed);
                 expert.encode_views(&geo_views)
             })?;
-            ms.geometry = elapsed(t);
+            ms.geometry = lap(&dev, t)?;
             let t = Instant::now();
             let mut mask = vec![0u8; lp];
             mask[..n_img].fill(1);
-            let image_mask = Tensor::from_vec(mask, (1, lp), prefix.embs.device())?;
+            let image_mask = Tensor::from_vec(mask, (1, lp), &dev)?;
             let hook = GeometryInjection::new(&self.adapters, image_mask, memory, alpha.clone());
             let kv = self.pi0.prefix_cache_with(&prefix, Some(&hook))?;
-            ms.prefix = elapsed(t);
+            ms.prefix = lap(&dev, t)?;
             let route = match event {
                 CacheEvent::Hit => Route::Hit,
                 CacheEvent::Miss => Route::Miss,
@@ -390,7 +400,7 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             .pi0
             .denoise(&kv, &pad, &inputs.state, noise, None)?
             .actions;
-        ms.denoise = elapsed(t);
+        ms.denoise = lap(&dev, t)?;
         Ok(StepOutput {
             actions,
             telemetry: StepTelemetry {
@@ -424,8 +434,10 @@ impl<E: GeometryExpert> StrataPolicy<E> {
     }
 }
 
-fn elapsed(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
+/// Milliseconds since `t`, once `dev` has finished its queued work.
+fn lap(dev: &Device, t: Instant) -> Result<f64> {
+    dev.synchronize()?;
+    Ok(t.elapsed().as_secs_f64() * 1e3)
 }
 
 /// The file beside a StrataVLA checkpoint's weights that holds its [`StrataConfig`].
@@ -473,6 +485,52 @@ impl StrataPolicy<GeometryEncoder> {
     }
 }
 
+/// Fresh adapter and router tensors under their checkpoint names, as the paper initialises them:
+/// N(0, 0.02²) with norm scales 1, adapter γ = 1, the router's w_text = w_vis = 1.5 and b = 1;
+/// with `zero_up`, W_up = b_up = 0 (an exact no-op until trained). Training from a π0-only
+/// checkpoint starts from these.
+pub fn init_strata_tensors(
+    cfg: &StrataConfig,
+    seed: u64,
+    zero_up: bool,
+) -> Result<HashMap<String, Tensor>> {
+    let dev = Device::Cpu;
+    let mut w = strata_models::checkpoint::random_tensors(
+        &cfg.param_spec()?,
+        0.02,
+        seed,
+        DType::F32,
+        &dev,
+    )?;
+    for (name, t) in w.iter_mut() {
+        let value = if name.ends_with(".gamma") {
+            1.0
+        } else if name.ends_with(".w_text") || name.ends_with(".w_vis") {
+            1.5
+        } else if name == "geometry_router.b" {
+            1.0
+        } else if zero_up && name.contains(".up_proj.") {
+            0.0
+        } else {
+            continue;
+        };
+        *t = Tensor::full(value as f32, t.shape(), &dev)?;
+    }
+    Ok(w)
+}
+
+/// Where the random weights of a [`RandomStrata`] are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightSource {
+    /// Seeded SplitMix64 on the host in f32, then cast and moved to the device: the same weights
+    /// on every device and dtype (demo, tests, small models).
+    Host,
+    /// Drawn on the target device directly in the target dtype
+    /// ([`strata_models::checkpoint::random_tensors_on_device`]): full-size models, which must
+    /// not be built on the host first.
+    Device,
+}
+
 /// Sizes of a random-weight StrataVLA (demo, benchmarks).
 #[derive(Debug, Clone)]
 pub struct RandomStrata {
@@ -501,27 +559,7 @@ impl RandomStrata {
             DType::F32,
             &dev,
         )?;
-        let mut w = random_tensors(
-            &self.strata.param_spec()?,
-            0.02,
-            self.seed + 2,
-            DType::F32,
-            &dev,
-        )?;
-        for (name, t) in w.iter_mut() {
-            let value = if name.ends_with(".gamma") {
-                1.0
-            } else if name.ends_with(".w_text") || name.ends_with(".w_vis") {
-                1.5
-            } else if name == "geometry_router.b" {
-                1.0
-            } else if zero_up && name.contains(".up_proj.") {
-                0.0
-            } else {
-                continue;
-            };
-            *t = Tensor::full(value as f32, t.shape(), &dev)?;
-        }
+        let w = init_strata_tensors(&self.strata, self.seed + 2, zero_up)?;
         main.extend(w);
         let vggt = random_tensors(
             &Aggregator::param_spec(&self.vggt)?,
@@ -532,6 +570,42 @@ impl RandomStrata {
         )?;
         Ok((main, vggt))
     }
+
+    /// [`Self::tensors`] drawn as `source` says. [`WeightSource::Host`] is [`Self::tensors`]
+    /// itself (host f32, whatever `dtype`/`device`); [`WeightSource::Device`] creates π0 and VGGT
+    /// on `device` in `dtype` and moves the small adapter/router init there.
+    pub fn tensors_in(
+        &self,
+        zero_up: bool,
+        source: WeightSource,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<(HashMap<String, Tensor>, HashMap<String, Tensor>)> {
+        use strata_models::checkpoint::random_tensors_on_device;
+        use strata_models::vggt::Aggregator;
+        if source == WeightSource::Host {
+            return self.tensors(zero_up);
+        }
+        let mut main = random_tensors_on_device(
+            &Pi0::used_params(&self.pi0)?,
+            0.02,
+            self.seed,
+            dtype,
+            device,
+        )?;
+        // 14 M numbers at full size: the host init (the paper's γ, w, b), moved.
+        for (name, t) in init_strata_tensors(&self.strata, self.seed + 2, zero_up)? {
+            main.insert(name, t.to_device(device)?.to_dtype(dtype)?);
+        }
+        let vggt = random_tensors_on_device(
+            &Aggregator::param_spec(&self.vggt)?,
+            0.02,
+            self.seed + 1,
+            dtype,
+            device,
+        )?;
+        Ok((main, vggt))
+    }
 }
 
 impl StrataPolicy<GeometryEncoder> {
@@ -539,16 +613,23 @@ impl StrataPolicy<GeometryEncoder> {
     /// adapters and the router; adapter γ = 1 and the router's w_text = w_vis = 1.5, b = 1 as
     /// the paper initialises them. Never a trained model: for trying the pipeline and timing it.
     pub fn random(spec: &RandomStrata) -> Result<Self> {
+        Self::random_on(spec, WeightSource::Host, DType::F32, &Device::Cpu)
+    }
+
+    /// [`Self::random`] with its weights in `dtype` on `device`, drawn as `source` says
+    /// ([`WeightSource::Device`] for full-size models).
+    pub fn random_on(
+        spec: &RandomStrata,
+        source: WeightSource,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
         use strata_models::vggt::Aggregator;
-        let dev = Device::Cpu;
-        let (main, vggt_w) = spec.tensors(false)?;
-        let vb = VarBuilder::from_tensors(main, DType::F32, &dev);
+        let (main, vggt_w) = spec.tensors_in(false, source, dtype, device)?;
+        let vb = VarBuilder::from_tensors(main, dtype, device);
         let pi0 = Pi0::new(&spec.pi0, vb.clone())?;
         let (adapters, router) = build_modules(&spec.strata, vb)?;
-        let vggt = Aggregator::new(
-            &spec.vggt,
-            VarBuilder::from_tensors(vggt_w, DType::F32, &dev),
-        )?;
+        let vggt = Aggregator::new(&spec.vggt, VarBuilder::from_tensors(vggt_w, dtype, device))?;
         Self::new(
             pi0,
             adapters,

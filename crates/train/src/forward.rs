@@ -1,0 +1,177 @@
+//! The training objective: π0's flow-matching loss with the adapters injected through π0's
+//! prefix hook, plus the router's weak-supervision loss.
+//!
+//! `L = L_flow + λ·BCE(α, y_gate)` with λ = 0.05 over labelled samples whose views pass the
+//! quality gate (q ≥ τ_q). While α is forced to 1 (the first N_force updates) the adapters see
+//! α = 1 but the router still learns from its BCE term; afterwards the router's continuous α
+//! gates the adapters end to end (no discrete bypass in training, and no geometry cache).
+
+use candle_core::{DType, Tensor, D};
+use strata_models::pi0::{Pi0Inputs, PrefixHook};
+use strata_models::{Error, Result};
+use strata_vla::policy::GeometryInjection;
+
+use crate::params::Model;
+
+/// One batch, ready for the model.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub inputs: Pi0Inputs,
+    /// Normalized actions `[B, H, action_dim]`.
+    pub actions: Tensor,
+    /// `[B, H]` f32, 1 where the chunk ran past the episode end (no loss there).
+    pub action_pad: Tensor,
+    /// Geometry memory `[B, Ng, Dg]` (no gradient).
+    pub memory: Tensor,
+    /// Image-quality score `[B]` of the geometry views.
+    pub quality: Tensor,
+    /// `[B]` gate labels (0/1) and `[B]` 1 where a label exists.
+    pub gate_label: Tensor,
+    pub gate_labelled: Tensor,
+}
+
+impl Batch {
+    pub fn size(&self) -> usize {
+        self.action_pad.dim(0).unwrap_or(0)
+    }
+}
+
+/// How the adapters are gated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Gate {
+    /// α fixed (1 during the router warm-up, also `strata gain`'s "geometry enabled").
+    Forced(f32),
+    /// The router's continuous α.
+    Router,
+    /// No geometry at all: plain π0 (adapters not called).
+    Off,
+}
+
+/// The loss terms (scalars) and the α the adapters used.
+#[derive(Debug, Clone)]
+pub struct LossOut {
+    pub total: Tensor,
+    pub flow: Tensor,
+    /// Mean BCE over the labelled samples (`None` when the batch has none).
+    pub gate: Option<Tensor>,
+    pub alpha: Tensor,
+    pub router_alpha: Tensor,
+    pub labelled: usize,
+}
+
+/// Weight λ of the gate loss.
+pub const GATE_LOSS_WEIGHT: f64 = 0.05;
+
+/// The model's pass over a batch: π0's per-element flow loss, the router's α, the α used.
+struct Pass {
+    /// `[B, H, action_dim]` squared error.
+    sq_err: Tensor,
+    router_alpha: Tensor,
+    alpha: Tensor,
+}
+
+fn pass(model: &Model, batch: &Batch, gate: Gate, noise: &Tensor, time: &Tensor) -> Result<Pass> {
+    let pi0 = &model.pi0;
+    let inputs = &batch.inputs;
+    let b = batch.size();
+    if b == 0 {
+        return Err(Error::Input("empty batch".into()));
+    }
+    let prefix = pi0.embed_prefix(inputs)?;
+    let dev = prefix.embs.device().clone();
+    let n_img = inputs.images.len() * pi0.config().vision.num_patches();
+    let lp = prefix.embs.dim(1)?;
+    let routed = model.router.forward(
+        &prefix.embs.narrow(1, n_img, lp - n_img)?,
+        &inputs.lang_masks,
+        &prefix.embs.narrow(1, 0, n_img)?,
+        &prefix.pad_masks.narrow(1, 0, n_img)?.ne(0f32)?,
+        &batch.quality,
+    )?;
+    let alpha = match gate {
+        Gate::Forced(a) => Tensor::full(a, b, &dev)?,
+        Gate::Router => routed.alpha.clone(),
+        Gate::Off => Tensor::zeros(b, DType::F32, &dev)?,
+    };
+    let mut m = vec![0u8; lp];
+    m[..n_img].fill(1);
+    let image_mask = Tensor::from_vec(m, (1, lp), &dev)?
+        .broadcast_as((b, lp))?
+        .contiguous()?;
+    let hook = GeometryInjection::new(
+        &model.adapters,
+        image_mask,
+        batch.memory.detach(),
+        alpha.clone(),
+    );
+    let hook: Option<&dyn PrefixHook> = match gate {
+        Gate::Off => None,
+        _ => Some(&hook),
+    };
+    let out = pi0.forward_train_with(&prefix, &inputs.state, &batch.actions, noise, time, hook)?;
+    Ok(Pass {
+        sq_err: out.loss.narrow(2, 0, batch.actions.dim(2)?)?,
+        router_alpha: routed.alpha,
+        alpha,
+    })
+}
+
+/// Forward + loss for `batch` with flow-matching `noise` `[B, H, action_dim]` and `time` `[B]`.
+pub fn loss(
+    model: &Model,
+    batch: &Batch,
+    gate: Gate,
+    noise: &Tensor,
+    time: &Tensor,
+    gate_weight: f64,
+) -> Result<LossOut> {
+    let p = pass(model, batch, gate, noise, time)?;
+    let action_dim = batch.actions.dim(2)?;
+    // Squared error on the robot's action dims of the real chunk steps (lerobot PI0: losses
+    // cut to the original action dim, `action_is_pad` steps dropped).
+    let keep = (1.0 - &batch.action_pad)?.unsqueeze(2)?;
+    let count = (keep.sum_all()?.to_scalar::<f32>()? as f64 * action_dim as f64).max(1.0);
+    let flow = (p.sq_err.broadcast_mul(&keep)?.sum_all()? / count)?;
+
+    // Gate loss on labelled samples with q ≥ τ_q.
+    let tau_q = model.router.config().tau_q;
+    let usable = (batch.quality.ge(tau_q)?.to_dtype(DType::F32)? * &batch.gate_labelled)?;
+    let labelled = usable.sum_all()?.to_scalar::<f32>()? as usize;
+    let (total, gate_loss) = if labelled > 0 {
+        let a = p.router_alpha.clamp(1e-6f32, 1.0 - 1e-6)?;
+        let y = &batch.gate_label;
+        let bce = ((y * a.log()?)? + ((1.0 - y)? * (1.0 - &a)?.log()?)?)?.neg()?;
+        let bce = ((bce * &usable)?.sum_all()? / labelled as f64)?;
+        ((&flow + (&bce * gate_weight)?)?, Some(bce))
+    } else {
+        (flow.clone(), None)
+    };
+    Ok(LossOut {
+        total,
+        flow,
+        gate: gate_loss,
+        alpha: p.alpha,
+        router_alpha: p.router_alpha,
+        labelled,
+    })
+}
+
+/// Per-sample flow loss `[B]` (mean over real steps and action dims), for dev evaluation and
+/// per-task gains.
+pub fn per_sample_flow(
+    model: &Model,
+    batch: &Batch,
+    gate: Gate,
+    noise: &Tensor,
+    time: &Tensor,
+) -> Result<Vec<f64>> {
+    let p = pass(model, batch, gate, noise, time)?;
+    let keep = (1.0 - &batch.action_pad)?;
+    let per = p
+        .sq_err
+        .mean(D::Minus1)?
+        .mul(&keep)?
+        .sum(1)?
+        .div(&keep.sum(1)?.clamp(1f32, f32::MAX)?)?;
+    Ok(per.to_dtype(DType::F64)?.to_vec1::<f64>()?)
+}

@@ -1,0 +1,270 @@
+//! The trainable StrataVLA: every π0, adapter and router tensor as a [`Var`] under its checkpoint
+//! name, the optimizer groups they belong to, and the model each stage trains.
+//!
+//! Paper Appendix "Two-Stage Optimization": Stage I trains the Geometry Adapters and the router
+//! with the base policy frozen; Stage II trains everything except VGGT (which is never part of
+//! this store: its memory comes through [`strata_vla::policy::GeometryExpert`] without gradient).
+//! A stage's frozen tensors enter the model *detached*, so candle records no weight gradient for
+//! them (and cannot change them): Stage I leaves every base tensor bit-identical.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+use strata_models::checkpoint::{check_tensors, TensorInfo};
+use strata_models::pi0::{Pi0, Pi0Config};
+use strata_models::{Error, Result};
+use strata_vla::adapter::GeometryAdapter;
+use strata_vla::policy::{build_modules, StrataConfig, ADAPTERS_PREFIX, ROUTER_PREFIX};
+use strata_vla::router::GeometryRouter;
+
+/// Optimizer groups, each with its own peak learning rate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Group {
+    /// SigLIP, the projector and the PaliGemma language model (embeddings included).
+    Backbone,
+    /// The action expert plus the state/action/time projections.
+    ActionExpert,
+    /// `geometry_adapters.*`.
+    Adapter,
+    /// `geometry_router.*`.
+    Router,
+}
+
+impl Group {
+    pub const ALL: [Group; 4] = [
+        Group::Backbone,
+        Group::ActionExpert,
+        Group::Adapter,
+        Group::Router,
+    ];
+
+    /// The group of a checkpoint tensor name.
+    pub fn of(name: &str) -> Group {
+        if name.starts_with(&format!("{ADAPTERS_PREFIX}.")) {
+            Group::Adapter
+        } else if name.starts_with(&format!("{ROUTER_PREFIX}.")) {
+            Group::Router
+        } else if name.starts_with("paligemma_with_expert.paligemma.") {
+            Group::Backbone
+        } else {
+            // gemma_expert.*, state_proj, action_in_proj, action_time_mlp_*, action_out_proj
+            Group::ActionExpert
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Group::Backbone => "backbone",
+            Group::ActionExpert => "action_expert",
+            Group::Adapter => "adapter",
+            Group::Router => "router",
+        }
+    }
+}
+
+/// Whether AdamW's weight decay applies: not to biases, norm weights (LayerNorm / RMSNorm) or
+/// the scalar gates γ, w_text, w_vis, b (paper Appendix, optimizer details).
+pub fn decays(name: &str) -> bool {
+    let leaf = name.rsplit('.').next().unwrap_or(name);
+    let parent = name
+        .rsplit('.')
+        .nth(1)
+        .map(|p| p.to_ascii_lowercase())
+        .unwrap_or_default();
+    let is_norm = parent.contains("norm");
+    let is_gate = matches!(leaf, "gamma" | "w_text" | "w_vis")
+        || (Group::of(name) == Group::Router && leaf == "b");
+    !(leaf == "bias" || (is_norm && leaf == "weight") || is_gate)
+}
+
+/// Whether a π0 tensor can influence the training loss. The loss reads only the action
+/// expert's output; the prefix stream's last layer contributes just its keys and values, so its
+/// query and output projections, its post-attention norm and MLP, and the prefix's final norm
+/// never reach the loss (PyTorch leaves them without a gradient too). An adapter after the last
+/// prefix layer would not reach it either (and does not change actions at inference).
+pub fn reaches_loss(name: &str, prefix_depth: usize) -> bool {
+    let lm = "paligemma_with_expert.paligemma.model.language_model.";
+    let Some(rest) = name.strip_prefix(lm) else {
+        let last_adapter = format!("{ADAPTERS_PREFIX}.{}.", prefix_depth.saturating_sub(1));
+        return !name.starts_with(&last_adapter);
+    };
+    if rest.starts_with("norm.") {
+        return false;
+    }
+    let last = format!("layers.{}.", prefix_depth.saturating_sub(1));
+    let Some(inner) = rest.strip_prefix(&last) else {
+        return true;
+    };
+    !(inner.starts_with("self_attn.q_proj.")
+        || inner.starts_with("self_attn.o_proj.")
+        || inner.starts_with("post_attention_layernorm.")
+        || inner.starts_with("mlp."))
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Stage {
+    /// Base policy frozen: adapters + router.
+    #[serde(rename = "I")]
+    One,
+    /// Everything except VGGT.
+    #[serde(rename = "II")]
+    Two,
+}
+
+impl Stage {
+    pub fn trains(self, g: Group) -> bool {
+        match self {
+            Stage::One => matches!(g, Group::Adapter | Group::Router),
+            Stage::Two => true,
+        }
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Stage::One => "I",
+            Stage::Two => "II",
+        }
+    }
+}
+
+/// π0 + adapters + router as one stage builds them.
+pub struct Model {
+    pub pi0: Pi0,
+    pub adapters: BTreeMap<usize, GeometryAdapter>,
+    pub router: GeometryRouter,
+}
+
+/// Every trainable tensor of a StrataVLA, by checkpoint name.
+pub struct ParamStore {
+    vars: BTreeMap<String, Var>,
+    pi0_cfg: Pi0Config,
+    strata_cfg: StrataConfig,
+}
+
+impl ParamStore {
+    /// From tensors under their checkpoint names; the set must be exactly π0's + the adapters'
+    /// + the router's (each missing, unexpected or mis-shaped tensor is named). Converted to f32.
+    pub fn new(
+        tensors: HashMap<String, Tensor>,
+        pi0_cfg: Pi0Config,
+        strata_cfg: StrataConfig,
+    ) -> Result<Self> {
+        let mut spec = Pi0::used_params(&pi0_cfg)?;
+        spec.extend(strata_cfg.param_spec()?);
+        let infos = tensors
+            .iter()
+            .map(|(k, t)| {
+                (
+                    k.as_str(),
+                    TensorInfo {
+                        shape: t.dims().to_vec(),
+                        dtype: t.dtype(),
+                    },
+                )
+            })
+            .collect::<Vec<_>>();
+        check_tensors("training parameters", infos.into_iter(), &spec, "", &[])?;
+        let vars = tensors
+            .into_iter()
+            .map(|(k, t)| {
+                let t = t.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+                Ok((k, Var::from_tensor(&t)?))
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            vars,
+            pi0_cfg,
+            strata_cfg,
+        })
+    }
+
+    pub fn pi0_config(&self) -> &Pi0Config {
+        &self.pi0_cfg
+    }
+
+    pub fn strata_config(&self) -> &StrataConfig {
+        &self.strata_cfg
+    }
+
+    pub fn vars(&self) -> &BTreeMap<String, Var> {
+        &self.vars
+    }
+
+    /// The (name, variable) pairs `stage` trains: those of its groups that reach the loss
+    /// ([`reaches_loss`]).
+    pub fn trainable(&self, stage: Stage) -> Vec<(String, Var)> {
+        self.vars
+            .iter()
+            .filter(|(k, _)| self.is_trained(stage, k))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    }
+
+    /// Whether `stage` trains the tensor `name`.
+    pub fn is_trained(&self, stage: Stage, name: &str) -> bool {
+        stage.trains(Group::of(name)) && reaches_loss(name, self.pi0_cfg.paligemma.depth)
+    }
+
+    /// The model of `stage`: its trainable tensors are the variables themselves, the others
+    /// detached views of them (no gradient, no update).
+    pub fn build(&self, stage: Stage) -> Result<Model> {
+        let map: HashMap<String, Tensor> = self
+            .vars
+            .iter()
+            .map(|(k, v)| {
+                let t = if self.is_trained(stage, k) {
+                    v.as_tensor().clone()
+                } else {
+                    v.as_tensor().detach()
+                };
+                (k.clone(), t)
+            })
+            .collect();
+        let vb = VarBuilder::from_tensors(map, DType::F32, &Device::Cpu);
+        let pi0 = Pi0::new(&self.pi0_cfg, vb.clone())?;
+        let (adapters, router) = build_modules(&self.strata_cfg, vb)?;
+        Ok(Model {
+            pi0,
+            adapters,
+            router,
+        })
+    }
+
+    /// Current values (detached), e.g. for saving.
+    pub fn tensors(&self) -> HashMap<String, Tensor> {
+        self.vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect()
+    }
+
+    /// Overwrites every variable from `tensors` (same names and shapes; used by `--resume`).
+    pub fn assign(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        for (k, v) in &self.vars {
+            let Some(t) = tensors.get(k) else {
+                return Err(Error::Input(format!("missing tensor {k}")));
+            };
+            if t.dims() != v.dims() {
+                return Err(Error::Input(format!(
+                    "tensor {k}: shape {:?}, expected {:?}",
+                    t.dims(),
+                    v.dims()
+                )));
+            }
+            v.set(&t.to_dtype(DType::F32)?)?;
+        }
+        if let Some(extra) = tensors.keys().find(|k| !self.vars.contains_key(*k)) {
+            return Err(Error::Input(format!("unexpected tensor {extra}")));
+        }
+        Ok(())
+    }
+
+    /// Saves every tensor (safetensors, checkpoint names) to `path`.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        crate::io::save_safetensors(path, &self.tensors())
+    }
+}
