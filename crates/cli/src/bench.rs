@@ -13,8 +13,10 @@ use strata_models::checkpoint::{num_params, random_tensors, Checkpoint};
 use strata_models::pi0::{GemmaConfig, Pi0, Pi0Config, Pi0Inputs};
 use strata_models::siglip::SiglipVisionConfig;
 use strata_models::vggt::{Aggregator, AggregatorConfig};
-use strata_vla::policy::RandomStrata;
-use strata_vla::{GeometryEncoder, Route, StrataConfig, StrataPolicy};
+use strata_vla::policy::{RandomStrata, WeightSource};
+use strata_vla::{Route, StrataConfig, StrataPolicy};
+
+use crate::device::DeviceArgs;
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
@@ -23,19 +25,37 @@ pub enum BenchCommand {
     /// Time π0's prefix pass and 10-step denoise, loading weights from a memory-mapped
     /// safetensors file, and report peak RSS relative to the weight bytes.
     Pi0(Pi0Bench),
-    /// The paper's efficiency table on the mid configs: base π0, π0 + adapters with
+    /// The paper's efficiency table (mid or full size): base π0, π0 + adapters with
     /// precomputed geometry, VGGT, cache miss, cache hit, amortized over an episode.
     Strata(StrataBench),
+    /// Training: seconds per update at the mid config (Stage I and II), and dev loss with and
+    /// without geometry on a geometry-dependent synthetic task.
+    Train(crate::train::TrainBench),
 }
 
 #[derive(Args)]
 pub struct StrataBench {
-    /// Timed runs per row (the median is reported).
-    #[arg(long, default_value_t = 3)]
-    runs: usize,
-    /// Where to write the JSON result (a markdown table is written beside it, `.md`).
-    #[arg(long, default_value = "bench/results/strata_cpu_mid.json")]
-    out: PathBuf,
+    /// `mid` (the π0 bench's mid π0, VGGT embed 384 × depth 4, adapters after {1, 3, 5}) or
+    /// `full` (π0 = SigLIP So400m + gemma_2b + gemma_300m expert, official config; VGGT-1B
+    /// aggregator; three adapters after {2, 8, 13} with D_s 512; router).
+    #[arg(long, default_value = "mid")]
+    preset: String,
+    /// Random weights (N(0, 0.02²)): the only source here, so no checkpoint is needed. With
+    /// `--preset full` (required there) they are drawn on the device, in the model dtype.
+    #[arg(long)]
+    random_weights: bool,
+    /// Timed runs per row (median and p90 are reported); default 3 on the CPU, 20 on CUDA.
+    #[arg(long)]
+    runs: Option<usize>,
+    /// Untimed warm-up runs per row; default 1 on the CPU, 3 on CUDA.
+    #[arg(long)]
+    warmup: Option<usize>,
+    /// Where to write the JSON result (a markdown table is written beside it, `.md`); default
+    /// `bench/results/strata_<cpu|cuda>_<preset>[_<dtype>].json`.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 #[derive(Args)]
@@ -65,6 +85,8 @@ pub struct Pi0Bench {
     /// Where to write the JSON result.
     #[arg(long, default_value = "bench/results/pi0_cpu_mid.json")]
     out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 #[derive(Args)]
@@ -99,6 +121,8 @@ pub struct VggtBench {
     /// Where to write the JSON result.
     #[arg(long, default_value = "bench/results/vggt_cpu_mid.json")]
     out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
@@ -106,6 +130,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Vggt(b) => vggt(b),
         BenchCommand::Pi0(b) => pi0(b),
         BenchCommand::Strata(b) => strata(b),
+        BenchCommand::Train(b) => crate::train::run_bench(b),
     }
 }
 
@@ -125,6 +150,12 @@ fn peak_rss_bytes() -> Option<u64> {
 /// Restarts the peak-RSS counter (Linux `clear_refs` 5), so a phase can be measured alone.
 fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// Reads one number computed from `t` back to the host, so the work behind it has finished.
+fn touch(t: &Tensor) -> anyhow::Result<()> {
+    t.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+    Ok(())
 }
 
 /// Median of a non-empty sample.
@@ -183,7 +214,7 @@ fn mid_pi0_config() -> Pi0Config {
 }
 
 fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
-    let dev = Device::Cpu;
+    let dev = b.device.open()?;
     // Weights come from a safetensors file either way, so loading is measured as users load.
     let tmp = tempfile::tempdir()?;
     let (dir, cfg) = match &b.checkpoint {
@@ -199,7 +230,7 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
                 other => anyhow::bail!("unknown preset {other:?} (mid, full)"),
             };
             let spec = Pi0::used_params(&cfg)?;
-            let weights = random_tensors(&spec, 0.02, 0, DType::F32, &dev)?;
+            let weights = random_tensors(&spec, 0.02, 0, DType::F32, &Device::Cpu)?;
             candle_core::safetensors::save(&weights, tmp.path().join("model.safetensors"))?;
             (tmp.path().to_path_buf(), cfg)
         }
@@ -213,7 +244,7 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
         .values()
         .map(|i| (i.shape.iter().product::<usize>() * i.dtype.size_in_bytes()) as u64)
         .sum();
-    let model = Pi0::from_checkpoint(&cfg, &ckpt, DType::F32, &dev)?;
+    let model = Pi0::from_checkpoint(&cfg, &ckpt, b.device.dtype, &dev)?;
     drop(ckpt);
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let peak_after_load = peak_rss_bytes();
@@ -237,8 +268,10 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
     let (mut prefix_ms, mut denoise_ms) = (Vec::new(), Vec::new());
     let dt = -1.0f64 / b.steps as f64;
     for i in 0..total {
+        dev.synchronize()?;
         let t0 = Instant::now();
         let (cache, pad) = model.prefix_cache(&inputs)?;
+        dev.synchronize()?;
         let t1 = Instant::now();
         let mut x = noise.clone();
         for k in 0..b.steps {
@@ -259,10 +292,10 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
     let ratio = |p: Option<u64>| p.map(|p| p.saturating_sub(base) as f64 / weight_bytes as f64);
     let result = json!({
         "benchmark": "pi0_prefix_and_denoise",
-        "device": "cpu",
+        "device": b.device.device.to_string(),
         "cpu": cpu_model(),
         "threads": candle_core::utils::get_num_threads(),
-        "dtype": "f32",
+        "dtype": b.device.dtype_name(),
         "preset": if b.checkpoint.is_some() { "checkpoint" } else { b.preset.as_str() },
         "config": cfg,
         "cameras": b.cameras,
@@ -314,10 +347,14 @@ fn vggt(b: VggtBench) -> anyhow::Result<()> {
         let dino_depth = b.dino_depth.unwrap_or(b.depth);
         AggregatorConfig::reduced(b.img_size, b.embed_dim, b.heads, dino_depth, b.depth)
     };
-    let dev = Device::Cpu;
+    let dev = b.device.open()?;
     let spec = Aggregator::param_spec(&cfg)?;
-    let weights = random_tensors(&spec, 0.02, 0, DType::F32, &dev)?;
-    let model = Aggregator::new(&cfg, VarBuilder::from_tensors(weights, DType::F32, &dev))?;
+    // Seeded host weights (the same model on every device), cast and moved.
+    let weights = random_tensors(&spec, 0.02, 0, DType::F32, &Device::Cpu)?;
+    let model = Aggregator::new(
+        &cfg,
+        VarBuilder::from_tensors(weights, b.device.dtype, &dev),
+    )?;
     let images = Tensor::rand(
         0f32,
         1f32,
@@ -334,10 +371,11 @@ fn vggt(b: VggtBench) -> anyhow::Result<()> {
     bar.set_message("vggt aggregator");
     let mut times_ms = Vec::with_capacity(b.runs);
     for i in 0..total {
+        dev.synchronize()?;
         let t0 = Instant::now();
         let out = model.forward(&images)?;
         // Touch the result so the whole pass has finished (CPU ops are synchronous anyway).
-        out.last().sum_all()?.to_scalar::<f32>()?;
+        touch(out.last())?;
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         if i >= b.warmup {
             times_ms.push(ms);
@@ -356,10 +394,10 @@ fn vggt(b: VggtBench) -> anyhow::Result<()> {
     };
     let result = json!({
         "benchmark": "vggt_aggregator_forward",
-        "device": "cpu",
+        "device": b.device.device.to_string(),
         "cpu": cpu_model(),
         "threads": candle_core::utils::get_num_threads(),
-        "dtype": "f32",
+        "dtype": b.device.dtype_name(),
         "config": cfg,
         "parameters": num_params(&spec),
         "batch": 1,
@@ -412,71 +450,230 @@ pub fn mid_strata_spec() -> RandomStrata {
     }
 }
 
+/// Full StrataVLA: π0 with the official config (PaliGemma gemma_2b + SigLIP So400m/14 at 224,
+/// gemma_300m expert, chunk 50), the VGGT-1B aggregator, adapters after layers {2, 8, 13}
+/// (D_s 512, 8 heads) and the router (hidden 256): the paper's efficiency-table model.
+pub fn full_strata_spec() -> RandomStrata {
+    let pi0 = Pi0Config::default();
+    let vggt = AggregatorConfig::default();
+    let strata = StrataConfig::new(pi0.paligemma.width, pi0.paligemma.depth, 2 * vggt.embed_dim);
+    RandomStrata {
+        pi0,
+        vggt,
+        strata,
+        seed: 0,
+    }
+}
+
+/// Median, p90 (nearest rank), min, max and mean of a sample, in its unit.
+fn summary(xs: &[f64]) -> serde_json::Value {
+    let mut s = xs.to_vec();
+    s.sort_by(f64::total_cmp);
+    let n = s.len();
+    let p90 = (n > 0).then(|| s[((0.9 * n as f64).ceil() as usize).clamp(1, n) - 1]);
+    json!({
+        "n": n,
+        "median": median(&s),
+        "p90": p90,
+        "min": s.first(),
+        "max": s.last(),
+        "mean": (n > 0).then(|| s.iter().sum::<f64>() / n as f64),
+    })
+}
+
+/// GPU memory around the benchmark (`null` fields on the CPU).
+#[derive(Default)]
+struct MemoryLog {
+    entries: Vec<(String, serde_json::Value)>,
+}
+
+impl MemoryLog {
+    fn snapshot(&mut self, dev: &Device, label: &str) {
+        #[cfg(feature = "cuda")]
+        if dev.is_cuda() {
+            let _ = dev.synchronize();
+            self.entries
+                .push((label.into(), crate::device::gpu_memory::snapshot(dev)));
+            return;
+        }
+        let _ = dev;
+        self.entries.push((
+            label.into(),
+            json!({"rss_bytes": status_bytes("VmRSS:"), "peak_rss_bytes": peak_rss_bytes()}),
+        ));
+    }
+
+    /// Restarts the peak counters before a phase.
+    fn reset_peak(dev: &Device) {
+        #[cfg(feature = "cuda")]
+        if dev.is_cuda() {
+            crate::device::gpu_memory::reset_peaks(dev);
+            return;
+        }
+        let _ = dev;
+        reset_peak_rss();
+    }
+
+    /// The peak since [`Self::reset_peak`]: live tensor bytes of the CUDA memory pool, or RSS.
+    fn peak(dev: &Device) -> serde_json::Value {
+        #[cfg(feature = "cuda")]
+        if dev.is_cuda() {
+            let _ = dev.synchronize();
+            let (used, reserved) = crate::device::gpu_memory::peaks(dev);
+            return json!({"pool_used_high_bytes": used, "pool_reserved_high_bytes": reserved});
+        }
+        let _ = dev;
+        json!({"peak_rss_bytes": peak_rss_bytes()})
+    }
+}
+
+/// How the memory figures are measured, for the JSON.
+fn memory_method(dev: &Device) -> &'static str {
+    #[cfg(feature = "cuda")]
+    if dev.is_cuda() {
+        return if crate::device::gpu_memory::pooled(dev) {
+            "CUDA: free/used = cuMemGetInfo (whole device, CUDA context, cuBLAS workspace and kernels included); peaks = high-water marks of the device's default stream-ordered memory pool (CU_MEMPOOL_ATTR_USED_MEM_HIGH: bytes of live tensors at the peak; RESERVED_MEM_HIGH: pool reservation), which every candle tensor is allocated from (cuMemAllocAsync), reset before each phase"
+        } else {
+            "CUDA without memory pools: free/used = cuMemGetInfo snapshots after each phase (no true peak; the pool marks are not meaningful)"
+        };
+    }
+    let _ = dev;
+    "CPU: VmRSS / VmHWM from /proc/self/status (peak reset with clear_refs 5 before each phase)"
+}
+
 fn strata(b: StrataBench) -> anyhow::Result<()> {
     use crate::demo::{demo_tokens, episode, inputs_for, raw_views, scene};
     use strata_vla::policy::GeometryExpert;
-    let spec = mid_strata_spec();
-    let mut policy = StrataPolicy::random(&spec)?;
-    let dev = Device::Cpu;
+    let full = match b.preset.as_str() {
+        "mid" => false,
+        "full" => true,
+        other => anyhow::bail!("unknown preset {other:?} (mid, full)"),
+    };
+    if full && !b.random_weights {
+        anyhow::bail!(
+            "--preset full needs --random-weights (π0 + VGGT-1B drawn on the device; this bench loads no checkpoint)"
+        );
+    }
+    let dev = b.device.open()?;
+    let dtype = b.device.dtype;
+    let cuda = !dev.is_cpu();
+    let runs = b.runs.unwrap_or(if cuda { 20 } else { 3 }).max(1);
+    let warmup = b.warmup.unwrap_or(if cuda { 3 } else { 1 });
+    let out_path = b.out.clone().unwrap_or_else(|| {
+        let suffix = if dtype == DType::F32 {
+            String::new()
+        } else {
+            format!("_{}", b.device.dtype_name())
+        };
+        PathBuf::from(format!(
+            "bench/results/strata_{}_{}{suffix}.json",
+            if cuda { "cuda" } else { "cpu" },
+            b.preset
+        ))
+    });
+    let spec = if full {
+        full_strata_spec()
+    } else {
+        mid_strata_spec()
+    };
+    let mut memory = MemoryLog::default();
+    memory.snapshot(&dev, "before_build");
+    MemoryLog::reset_peak(&dev);
+    let t0 = Instant::now();
+    // Full size: drawn on the device in `dtype` (4.2 B numbers never pass through the host).
+    // Mid: the seeded host weights of earlier runs, cast and moved.
+    let source = if full {
+        WeightSource::Device
+    } else {
+        WeightSource::Host
+    };
+    let mut policy = StrataPolicy::random_on(&spec, source, dtype, &dev)?;
+    dev.synchronize()?;
+    let build_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let build_peak = MemoryLog::peak(&dev);
+    memory.snapshot(&dev, "after_build");
+    let params = num_params(&Pi0::used_params(&spec.pi0)?)
+        + num_params(&Aggregator::param_spec(&spec.vggt)?)
+        + spec.strata.num_params();
+    eprintln!(
+        "strata bench ({}, {}, {}): {:.2} B parameters built in {:.1} s; {warmup} warm-up + {runs} timed runs per row",
+        b.preset,
+        b.device.device,
+        b.device.dtype_name(),
+        params as f64 / 1e9,
+        build_ms / 1e3
+    );
+
+    // Inputs are prepared on the host, as a server receives them; the models move them.
+    let host = Device::Cpu;
     let tokens = demo_tokens(spec.pi0.vocab_size);
-    let state = Tensor::zeros((1, spec.pi0.max_state_dim), DType::F32, &dev)?;
+    let state = Tensor::zeros((1, spec.pi0.max_state_dim), DType::F32, &host)?;
     let noise = Tensor::randn(
         0f32,
         1f32,
         (1, spec.pi0.chunk_size, spec.pi0.max_action_dim),
-        &dev,
+        &host,
     )?;
     let frames = scene((60, 60), false);
     let inputs = inputs_for(&frames, &spec.pi0, &tokens, &state)?;
     let views = raw_views(&frames);
     let geo_views = vec![views[0].clone(), views[1].clone()];
-    let runs = b.runs.max(1);
-    let bar = progress(6 * (runs + 1) + 16, "strata efficiency table");
-    let timed = |f: &mut dyn FnMut() -> anyhow::Result<()>| -> anyhow::Result<Vec<f64>> {
-        let mut out = Vec::new();
-        for i in 0..=runs {
-            let t = Instant::now();
-            f()?;
-            if i > 0 {
-                out.push(t.elapsed().as_secs_f64() * 1e3);
+    let episode_frames = episode();
+    let bar = progress(
+        7 * (warmup + runs) + episode_frames.len(),
+        "strata efficiency table",
+    );
+    let mut peaks = serde_json::Map::new();
+    // Each row: synchronise, time, synchronise again before reading the clock (CUDA kernels run
+    // asynchronously; on the CPU both are no-ops), peak memory of the row.
+    let mut timed =
+        |row: &str, f: &mut dyn FnMut() -> anyhow::Result<()>| -> anyhow::Result<Vec<f64>> {
+            MemoryLog::reset_peak(&dev);
+            let mut out = Vec::new();
+            for i in 0..warmup + runs {
+                dev.synchronize()?;
+                let t = Instant::now();
+                f()?;
+                dev.synchronize()?;
+                if i >= warmup {
+                    out.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                bar.inc(1);
             }
-            bar.inc(1);
-        }
-        Ok(out)
-    };
+            peaks.insert(row.into(), MemoryLog::peak(&dev));
+            Ok(out)
+        };
     let pi0 = policy.pi0().clone();
-    let base = timed(&mut || {
-        pi0.sample_actions(&inputs, &noise, None)?
-            .actions
-            .sum_all()?
-            .to_scalar::<f32>()?;
+    let base = timed("base_pi0", &mut || {
+        touch(&pi0.sample_actions(&inputs, &noise, None)?.actions)?;
         Ok(())
     })?;
-    let expert = GeometryEncoder::new(Aggregator::new(&spec.vggt, {
-        let w = random_tensors(
-            &Aggregator::param_spec(&spec.vggt)?,
-            0.02,
-            1,
-            DType::F32,
-            &dev,
-        )?;
-        candle_nn::VarBuilder::from_tensors(w, DType::F32, &dev)
-    })?);
-    let vggt_ms = timed(&mut || {
-        expert
-            .encode_views(&geo_views)?
-            .sum_all()?
-            .to_scalar::<f32>()?;
+    let expert = policy.expert().clone();
+    let vggt_ms = timed("vggt", &mut || {
+        touch(&expert.encode_views(&geo_views)?)?;
+        Ok(())
+    })?;
+    // The aggregator alone, on views already resized to 518² and moved to the device (the
+    // row above includes the host-side Pillow-bicubic resize, as a cache miss does).
+    let prepared = {
+        let p = geo_views
+            .iter()
+            .map(|v| expert.prepare(&v.unsqueeze(0)?))
+            .collect::<strata_models::Result<Vec<_>>>()?;
+        Tensor::cat(&p, 1)?.to_device(&dev)?
+    };
+    let aggregator_ms = timed("vggt_aggregator", &mut || {
+        touch(&expert.memory(&prepared)?)?;
         Ok(())
     })?;
     let mut miss_steps = Vec::new();
-    let miss = timed(&mut || {
+    let miss = timed("miss", &mut || {
         policy.reset();
         miss_steps.push(policy.step(&inputs, &views, &noise)?.telemetry);
         Ok(())
     })?;
     let mut hit_steps = Vec::new();
-    let hit = timed(&mut || {
+    let hit = timed("hit", &mut || {
         hit_steps.push(policy.step(&inputs, &views, &noise)?.telemetry);
         Ok(())
     })?;
@@ -487,75 +684,177 @@ fn strata(b: StrataBench) -> anyhow::Result<()> {
             "the benchmark frames did not route as planned (router gate below tau_route?)"
         );
     }
-    // Adapters with precomputed geometry = a hit step without router and cache lookup.
+    // Adapters with precomputed geometry = a timed hit step without router and cache lookup
+    // (its stage times are read after device synchronisation).
     let ga_only: Vec<f64> = hit_steps
         .iter()
-        .skip(1)
+        .skip(warmup)
         .map(|t| t.latency_ms.vision + t.latency_ms.prefix + t.latency_ms.denoise)
         .collect();
+    let stage = |steps: &[strata_vla::policy::StepTelemetry]| {
+        let pick = |f: fn(&strata_vla::policy::StageMs) -> f64| {
+            summary(
+                &steps
+                    .iter()
+                    .skip(warmup)
+                    .map(|t| f(&t.latency_ms))
+                    .collect::<Vec<_>>(),
+            )
+        };
+        json!({
+            "vision": pick(|l| l.vision), "router": pick(|l| l.router),
+            "geometry": pick(|l| l.geometry), "prefix": pick(|l| l.prefix),
+            "denoise": pick(|l| l.denoise),
+        })
+    };
+    let (miss_stages, hit_stages) = (stage(&miss_steps), stage(&hit_steps));
+    MemoryLog::reset_peak(&dev);
     policy.reset();
     let mut episode_ms = Vec::new();
     let mut routes = Vec::new();
-    for frames in episode() {
-        let inputs = inputs_for(&frames, &spec.pi0, &tokens, &state)?;
+    for frames in &episode_frames {
+        let inputs = inputs_for(frames, &spec.pi0, &tokens, &state)?;
+        dev.synchronize()?;
         let t = Instant::now();
-        let out = policy.step(&inputs, &raw_views(&frames), &noise)?;
+        let out = policy.step(&inputs, &raw_views(frames), &noise)?;
+        dev.synchronize()?;
         episode_ms.push(t.elapsed().as_secs_f64() * 1e3);
         routes.push(out.telemetry.route);
         bar.inc(1);
     }
+    peaks.insert("episode".into(), MemoryLog::peak(&dev));
     bar.finish_and_clear();
+    memory.snapshot(&dev, "after_bench");
     let st = policy.cache_stats().clone();
     let base_med = median(&base);
     let amortized = episode_ms.iter().sum::<f64>() / episode_ms.len() as f64;
+    let p90 = |xs: &[f64]| summary(xs)["p90"].as_f64().unwrap_or(f64::NAN);
+    let n_ep = episode_frames.len();
     let rows = [
-        ("π0 per chunk (prefix + 10 Euler steps)", median(&base)),
-        ("π0 + 3 GAs, precomputed geometry", median(&ga_only)),
-        ("VGGT alone (2 views, 518²)", median(&vggt_ms)),
-        ("cache miss (router + VGGT + GAs + π0)", median(&miss)),
-        ("cache hit (router + dHash + GAs + π0)", median(&hit)),
-        ("amortized over the 16-step episode", amortized),
+        (
+            "π0 per chunk (prefix + 10 Euler steps)",
+            median(&base),
+            p90(&base),
+        ),
+        (
+            "π0 + 3 GAs, precomputed geometry",
+            median(&ga_only),
+            p90(&ga_only),
+        ),
+        (
+            "VGGT alone (2 views, 518²)",
+            median(&vggt_ms),
+            p90(&vggt_ms),
+        ),
+        (
+            "VGGT aggregator only (views resized, on device)",
+            median(&aggregator_ms),
+            p90(&aggregator_ms),
+        ),
+        (
+            "cache miss (router + VGGT + GAs + π0)",
+            median(&miss),
+            p90(&miss),
+        ),
+        (
+            "cache hit (router + dHash + GAs + π0)",
+            median(&hit),
+            p90(&hit),
+        ),
+        (
+            &*format!("amortized over the {n_ep}-step episode (mean)"),
+            amortized,
+            p90(&episode_ms),
+        ),
     ];
-    let mut md = String::from("| configuration | median ms | vs π0 |\n|---|---:|---:|\n");
-    for (name, ms) in &rows {
+    let mut md =
+        String::from("| configuration | median ms | p90 ms | vs π0 |\n|---|---:|---:|---:|\n");
+    for (name, ms, p) in &rows {
         md.push_str(&format!(
-            "| {name} | {ms:.0} | {:+.1}% |\n",
+            "| {name} | {ms:.1} | {p:.1} | {:+.1}% |\n",
             100.0 * (ms / base_med - 1.0)
         ));
     }
+    let where_ = if cuda {
+        format!(
+            "{} ({})",
+            b.device.device,
+            gpu_name().unwrap_or_else(|| "CUDA".into())
+        )
+    } else {
+        format!("CPU, {} threads", candle_core::utils::get_num_threads())
+    };
     md.push_str(&format!(
-        "\nEpisode: {} steps, hit rate {:.0}%, write rate {:.0}% (of {} geometry-active steps), skip rate {:.0}%, peak entries {}, resident {:.1} MiB. CPU, {} threads, f32, random weights.\n",
+        "\nEpisode: {} steps, hit rate {:.0}%, write rate {:.0}% (of {} geometry-active steps), skip rate {:.0}%, peak entries {}, resident {:.1} MiB. {where_}, {}, {} preset ({:.2} B parameters), random weights; {runs} timed runs per row after {warmup} warm-up, p90 of the episode row over its steps.\n",
         st.steps, 100.0 * st.hit_rate(), 100.0 * st.write_rate(), st.active_steps, 100.0 * st.skip_rate(), st.peak_entries,
-        st.resident_bytes as f64 / (1 << 20) as f64, candle_core::utils::get_num_threads()
+        st.resident_bytes as f64 / (1 << 20) as f64, b.device.dtype_name(), b.preset, params as f64 / 1e9
     ));
+    let memory_json: serde_json::Map<String, serde_json::Value> =
+        memory.entries.into_iter().collect();
     let result = json!({
         "benchmark": "strata_efficiency",
-        "device": "cpu",
+        "preset": b.preset,
+        "device": b.device.device.to_string(),
+        "gpu": if cuda { gpu_name() } else { None },
         "cpu": cpu_model(),
         "threads": candle_core::utils::get_num_threads(),
-        "dtype": "f32",
+        "dtype": b.device.dtype_name(),
+        "weights": if full { "random, drawn on the device" } else { "random (seeded, host)" },
+        "parameters": params,
+        "build_ms": build_ms,
         "pi0": spec.pi0,
         "vggt": spec.vggt,
         "strata": spec.strata,
+        "warmup_runs": warmup,
         "runs": runs,
+        "timing": "wall clock between device synchronisations (Device::synchronize before starting and before reading the clock); stage times of steps likewise",
         "base_pi0_ms": base,
         "ga_precomputed_ms": ga_only,
         "vggt_ms": vggt_ms,
+        "vggt_aggregator_ms": aggregator_ms,
         "miss_ms": miss,
         "hit_ms": hit,
+        "miss_stage_ms": miss_stages,
+        "hit_stage_ms": hit_stages,
         "episode_step_ms": episode_ms,
         "episode_routes": routes,
-        "medians_ms": rows.iter().map(|(n, m)| json!({"row": n, "median_ms": m})).collect::<Vec<_>>(),
+        "summary_ms": {
+            "base_pi0": summary(&base), "ga_precomputed": summary(&ga_only),
+            "vggt": summary(&vggt_ms), "vggt_aggregator": summary(&aggregator_ms),
+            "miss": summary(&miss), "hit": summary(&hit), "episode_step": summary(&episode_ms),
+        },
+        "medians_ms": rows.iter().map(|(n, m, p)| json!({"row": n, "median_ms": m, "p90_ms": p})).collect::<Vec<_>>(),
+        "amortized_ms": amortized,
         "cache": st,
         "hit_rate": st.hit_rate(),
         "write_rate": st.write_rate(),
         "skip_rate": st.skip_rate(),
+        "memory": {
+            "method": memory_method(&dev),
+            "snapshots": memory_json,
+            "build_peak": build_peak,
+            "row_peaks": peaks,
+        },
         "peak_rss_bytes": peak_rss_bytes(),
     });
-    write_json(&b.out, &result)?;
-    let md_path = b.out.with_extension("md");
+    write_json(&out_path, &result)?;
+    let md_path = out_path.with_extension("md");
     std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
     print!("{md}");
-    println!("-> {} and {}", b.out.display(), md_path.display());
+    println!("-> {} and {}", out_path.display(), md_path.display());
     Ok(())
+}
+
+/// The GPU's name as `nvidia-smi` reports it (the binary may run where no Rust tooling is).
+fn gpu_name() -> Option<String> {
+    let out = std::process::Command::new("nvidia-smi")
+        .args(["--query-gpu=name", "--format=csv,noheader"])
+        .output()
+        .ok()?;
+    let name = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .next()?
+        .trim()
+        .to_string();
+    (!name.is_empty()).then_some(name)
 }

@@ -11,7 +11,7 @@ use strata_models::pi0::{FlowMatchingSampler, GemmaConfig, Pi0Config, Pi0Inputs}
 use strata_models::processing::{preprocess_cameras, CameraFrames};
 use strata_models::siglip::SiglipVisionConfig;
 use strata_models::vggt::AggregatorConfig;
-use strata_vla::policy::{RandomStrata, StepTelemetry};
+use strata_vla::policy::{RandomStrata, StepTelemetry, WeightSource};
 use strata_vla::{GeometryEncoder, Route, StrataConfig, StrataPolicy};
 
 #[derive(Args)]
@@ -22,6 +22,8 @@ pub struct DemoArgs {
     /// Also write every step's telemetry and the summary as JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
+    #[command(flatten)]
+    device: crate::device::DeviceArgs,
 }
 
 /// The demo model: π0 at 112 px (SigLIP 64×2, Gemma 128×4, expert 64×4), VGGT 64×2 at 112 px,
@@ -169,10 +171,18 @@ fn route_name(r: Route) -> &'static str {
 
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let spec = demo_spec(args.seed);
+    let dev = args.device.open()?;
     let t0 = std::time::Instant::now();
-    let mut policy: StrataPolicy<GeometryEncoder> = StrataPolicy::random(&spec)?;
+    // Host-drawn weights: the same model on every device and dtype.
+    let mut policy: StrataPolicy<GeometryEncoder> =
+        StrataPolicy::random_on(&spec, WeightSource::Host, args.device.dtype, &dev)?;
+    let on = if dev.is_cpu() && args.device.dtype == DType::F32 {
+        String::new()
+    } else {
+        format!(" on {} in {}", args.device.device, args.device.dtype_name())
+    };
     println!(
-        "strata demo: random-weight StrataVLA (seed {}; π0 {}x{} + expert {}x{}, SigLIP {} px, VGGT {}x{} at {} px, adapters after layers {:?}) built in {:.0} ms",
+        "strata demo: random-weight StrataVLA (seed {}; π0 {}x{} + expert {}x{}, SigLIP {} px, VGGT {}x{} at {} px, adapters after layers {:?}){on} built in {:.0} ms",
         args.seed,
         spec.pi0.paligemma.width,
         spec.pi0.paligemma.depth,
@@ -282,7 +292,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         100.0 * st.hit_rate(), 100.0 * st.write_rate(), st.active_steps, 100.0 * st.skip_rate(), st.steps, st.peak_entries, st.resident_bytes / 1024, policy.expert_calls()
     );
     if let Some(path) = &args.out {
-        let v = json!({"seed": args.seed, "instruction": INSTRUCTION, "steps": steps, "cache": st,
+        let v = json!({"seed": args.seed, "device": args.device.device.to_string(),
+            "dtype": args.device.dtype_name(), "instruction": INSTRUCTION, "steps": steps, "cache": st,
             "hit_rate": st.hit_rate(), "write_rate": st.write_rate(), "skip_rate": st.skip_rate(),
             "vggt_calls": policy.expert_calls(), "amortized_step_ms": all});
         std::fs::write(path, serde_json::to_string_pretty(&v)?)

@@ -27,6 +27,8 @@ pub struct ServeArgs {
     /// Largest request frame, in MiB (larger ones get an error reply).
     #[arg(long, default_value_t = 16)]
     max_frame_mb: usize,
+    #[command(flatten)]
+    device: crate::device::DeviceArgs,
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
@@ -37,7 +39,14 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         .with_target(false)
         .init();
     let profile = RobotProfile::load(&a.profile)?;
-    let runner = Runner::from_checkpoint(&a.checkpoint, a.vggt.as_deref(), profile)?;
+    let dev = a.device.open()?;
+    let runner = Runner::from_checkpoint_on(
+        &a.checkpoint,
+        a.vggt.as_deref(),
+        profile,
+        a.device.dtype,
+        &dev,
+    )?;
     let options = ServeOptions {
         host: a.host.clone(),
         port: a.port,

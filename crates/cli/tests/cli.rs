@@ -308,3 +308,64 @@ fn checkpoint_init_writes_a_loadable_strata_checkpoint() {
     // Flat grey frames have no contrast: quality 0.4·1 ≥ τ_q, so geometry runs (a miss).
     assert_eq!(step.telemetry.route, Route::Miss);
 }
+
+/// The default build is CPU-only: every command that takes `--device` refuses CUDA with an error
+/// that names the missing `cuda` feature, before building any model.
+#[test]
+#[cfg(not(feature = "cuda"))]
+fn cuda_device_needs_the_cuda_feature() {
+    let cases: [&[&str]; 4] = [
+        &["golden", "--device", "cuda"],
+        &["demo", "--device", "cuda:0"],
+        &["serve", "--checkpoint", "no-such-dir", "--device", "cuda"],
+        &[
+            "bench",
+            "strata",
+            "--preset",
+            "full",
+            "--random-weights",
+            "--device",
+            "cuda",
+            "--dtype",
+            "bf16",
+        ],
+    ];
+    for args in cases {
+        let out = strata().args(args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {stderr}");
+        assert!(
+            stderr.contains("without the `cuda` feature") && stderr.contains("--features cuda"),
+            "{args:?}: {stderr}"
+        );
+    }
+}
+
+/// The half-precision path (f32 norms, softmax, RoPE and mask; f32 action heads) on the CPU in
+/// f16, held to the low-precision tolerance; bf16, which candle's CPU matmul lacks, is refused.
+#[test]
+fn golden_runs_in_f16_and_refuses_bf16_on_the_cpu() {
+    let out = strata()
+        .args(["golden", "--dtype", "f16"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("dtype f16"), "{stdout}");
+    assert!(
+        stdout.contains("golden: 33 passed, 0 failed, 0 skipped"),
+        "{stdout}"
+    );
+    let out = strata()
+        .args(["golden", "--dtype", "bf16"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("bf16 runs on CUDA only"));
+    // An explicit tolerance overrides every float tolerance (here: impossibly tight for f16).
+    let out = strata()
+        .args(["golden", "--dtype", "f16", "--tolerance", "1e-9"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+}

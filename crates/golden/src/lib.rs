@@ -7,6 +7,10 @@
 //! config and the stored weights, and [`run_fixture`] compares every output it produces with
 //! `max|actual − expected| / max|expected| ≤ tolerance` (integer outputs must match exactly).
 //! A fixture of a known prefix that cannot be run is a failure, never a skip.
+//!
+//! [`RunOptions`] run the models on another device or in a lower precision (the fixtures' weights
+//! and inputs are cast and moved, outputs compared on the host in f64); half-precision runs are
+//! held to [`low_precision_tolerance`] instead of the fixtures' f32 tolerances.
 
 mod fixture;
 mod runners;
@@ -18,7 +22,67 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Tensor};
+use candle_core::{DType, Device, Tensor};
+
+/// Where and in which precision fixtures run, and how their tolerances are chosen.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub device: Device,
+    /// Dtype of the weights and activations (norms, softmax and RoPE still run in f32).
+    pub dtype: DType,
+    /// Replaces every float output's tolerance; `None`: the fixture's own, raised to
+    /// [`low_precision_tolerance`] for half-precision dtypes.
+    pub tolerance: Option<f64>,
+}
+
+impl Default for RunOptions {
+    /// The fixtures' own setting: f32 on the CPU, their tolerances.
+    fn default() -> Self {
+        Self {
+            device: Device::Cpu,
+            dtype: DType::F32,
+            tolerance: None,
+        }
+    }
+}
+
+impl RunOptions {
+    /// The tolerance a float output is held to, given the fixture's (f32) one.
+    pub fn tolerance_for(&self, fixture_tolerance: f64) -> f64 {
+        match (self.tolerance, low_precision_tolerance(self.dtype)) {
+            (Some(t), _) => t,
+            (None, Some(low)) => fixture_tolerance.max(low),
+            (None, None) => fixture_tolerance,
+        }
+    }
+}
+
+/// Relative rounding error of one rounding to nearest (unit roundoff `2^-p` for a `p`-bit
+/// significand): bf16 keeps 8 bits (2^-8 ≈ 3.9e-3), f16 11 bits (2^-11 ≈ 4.9e-4); `None` for f32
+/// and wider, whose fixtures' tolerances apply as they are.
+pub fn unit_roundoff(dtype: DType) -> Option<f64> {
+    match dtype {
+        DType::BF16 => Some(2f64.powi(-8)),
+        DType::F16 => Some(2f64.powi(-11)),
+        _ => None,
+    }
+}
+
+/// Unit roundoffs a half-precision run may accumulate in one output, relative to its largest
+/// value: [`low_precision_tolerance`] is this many `u`.
+pub const LOW_PRECISION_ROUNDINGS: f64 = 16.0;
+
+/// The tolerance of a half-precision run: `16·u` (bf16 6.25e-2, f16 7.8e-3). Weights, inputs and
+/// every layer output are rounded to `u` (norms, softmax, RoPE, the attention mask and π0's action
+/// heads stay in f32), and to first order the error each output accumulates is `c·u`, with an
+/// amplification `c` that belongs to the network, not to the format. Measured on the CPU in f16
+/// (`strata golden --dtype f16`), the worst of the 33 outputs has `c` = 4.1 (π0's first-step
+/// velocity; VGGT ≤ 3.7, adapter 1.3, router ≤ 1.6), which predicts ≈ 1.6e-2 in bf16; 16·u leaves
+/// a 4× margin for the max-over-elements statistic and cuBLAS's other summation order, while a
+/// wrong kernel, mask or rotation still shows up as an O(0.1–1) error.
+pub fn low_precision_tolerance(dtype: DType) -> Option<f64> {
+    unit_roundoff(dtype).map(|u| LOW_PRECISION_ROUNDINGS * u)
+}
 
 /// The repository's own fixture folder.
 pub fn repo_fixture_dir() -> PathBuf {
@@ -161,6 +225,11 @@ fn fail_line(found: &Found, output: &str, note: impl Into<String>) -> Line {
 /// Runs one fixture and compares its outputs. Never panics on bad fixtures: any problem becomes a
 /// `FAIL` line that says what went wrong.
 pub fn run_fixture(found: &Found) -> Vec<Line> {
+    run_fixture_with(found, &RunOptions::default())
+}
+
+/// [`run_fixture`] on `opts`' device and dtype, with its tolerance rule.
+pub fn run_fixture_with(found: &Found, opts: &RunOptions) -> Vec<Line> {
     let name = found.name.as_str();
     let Some(runner) = runner_for(name) else {
         return vec![fail_line(found, "*", "no runner for this fixture's prefix")];
@@ -170,7 +239,17 @@ pub fn run_fixture(found: &Found) -> Vec<Line> {
         Err(e) => return vec![fail_line(found, "*", format!("cannot load fixture: {e:#}"))],
     };
     let expected = match fx.expected() {
-        Ok(x) => x,
+        Ok(x) => x
+            .into_iter()
+            .map(|e| Expected {
+                tolerance: if e.tolerance > 0.0 {
+                    opts.tolerance_for(e.tolerance)
+                } else {
+                    e.tolerance
+                },
+                ..e
+            })
+            .collect::<Vec<_>>(),
         Err(e) => return vec![fail_line(found, "*", format!("bad fixture: {e:#}"))],
     };
     let mut lines = Vec::new();
@@ -183,7 +262,7 @@ pub fn run_fixture(found: &Found) -> Vec<Line> {
             ));
         }
     }
-    let produced: BTreeMap<String, Tensor> = match (runner.run)(&fx) {
+    let produced: BTreeMap<String, Tensor> = match (runner.run)(&fx, opts) {
         Ok(p) => p,
         Err(e) => {
             lines.push(fail_line(
@@ -236,7 +315,11 @@ fn compare(found: &Found, exp: &Expected, actual: &Tensor) -> Line {
         );
         return line;
     }
-    match rel_err(actual, &exp.tensor) {
+    match actual
+        .to_device(&Device::Cpu)
+        .map_err(anyhow::Error::from)
+        .and_then(|a| rel_err(&a, &exp.tensor))
+    {
         Ok(err) => {
             line.rel_err = Some(err);
             if err <= exp.tolerance {
@@ -277,9 +360,14 @@ impl Report {
 
 /// Discovers and runs every fixture in `dirs`.
 pub fn run_dirs(dirs: &[PathBuf]) -> anyhow::Result<Report> {
+    run_dirs_with(dirs, &RunOptions::default())
+}
+
+/// [`run_dirs`] with [`RunOptions`].
+pub fn run_dirs_with(dirs: &[PathBuf], opts: &RunOptions) -> anyhow::Result<Report> {
     let mut report = Report::default();
     for found in discover(dirs)? {
-        report.lines.extend(run_fixture(&found));
+        report.lines.extend(run_fixture_with(&found, opts));
     }
     Ok(report)
 }

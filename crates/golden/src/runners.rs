@@ -1,5 +1,7 @@
 //! One runner per fixture prefix: rebuild the model from the fixture's json config and weights,
-//! run it on the fixture inputs, return the outputs by name (without `output.`).
+//! run it on the fixture inputs, return the outputs by name (without `output.`). Weights and
+//! float inputs go to [`RunOptions`]' device and dtype (the models move their own inputs; the
+//! adapter and router runners move theirs here).
 
 use std::collections::BTreeMap;
 
@@ -17,7 +19,7 @@ use strata_vla::{
     dhash, GeometryAdapter, GeometryAdapterConfig, GeometryEncoder, GeometryRouter, RouterConfig,
 };
 
-use crate::Fixture;
+use crate::{Fixture, RunOptions};
 
 /// Runs fixtures whose name starts with `prefix`.
 pub struct Runner {
@@ -26,7 +28,7 @@ pub struct Runner {
     pub model: &'static str,
     /// Outputs the fixture must hold and the runner must produce.
     pub required: &'static [&'static str],
-    pub run: fn(&Fixture) -> anyhow::Result<BTreeMap<String, Tensor>>,
+    pub run: fn(&Fixture, &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>>,
 }
 
 static RUNNERS: &[Runner] = &[
@@ -87,6 +89,7 @@ static RUNNERS: &[Runner] = &[
 /// tensors its constructor asks for.
 fn build_checked<T>(
     fx: &Fixture,
+    opts: &RunOptions,
     prefix: &str,
     build: impl Fn(VarBuilder) -> strata_models::Result<T>,
 ) -> anyhow::Result<T> {
@@ -106,11 +109,21 @@ fn build_checked<T>(
         prefix,
         &[],
     )?;
-    let vb = VarBuilder::from_tensors(fx.weights(), DType::F32, &Device::Cpu);
+    let vb = VarBuilder::from_tensors(fx.weights(), opts.dtype, &opts.device);
     Ok(build(vb.pp(prefix.trim_end_matches('.')))?)
 }
 
-fn run_ga(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+/// A fixture input on the run's device, floats in the run's dtype.
+fn input(fx: &Fixture, opts: &RunOptions, name: &str) -> anyhow::Result<Tensor> {
+    let t = fx.input(name)?.to_device(&opts.device)?;
+    Ok(if t.dtype().is_float() {
+        t.to_dtype(opts.dtype)?
+    } else {
+        t
+    })
+}
+
+fn run_ga(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>> {
     let c = fx.config()?;
     let cfg = GeometryAdapterConfig {
         hidden_size: usize_of(c, "", "hidden_size")?,
@@ -119,17 +132,19 @@ fn run_ga(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
         num_heads: usize_of(c, "", "num_heads")?,
         layer_norm_eps: f64_of(c, "", "layer_norm_eps")?,
     };
-    let ga = build_checked(fx, "geometry_adapter.", |vb| GeometryAdapter::new(&cfg, vb))?;
+    let ga = build_checked(fx, opts, "geometry_adapter.", |vb| {
+        GeometryAdapter::new(&cfg, vb)
+    })?;
     let (out, _) = ga.forward(
-        fx.input("hidden_states")?,
-        fx.input("image_token_mask")?,
-        fx.input("geometry_memory")?,
-        fx.input("alpha")?,
+        &input(fx, opts, "hidden_states")?,
+        &input(fx, opts, "image_token_mask")?,
+        &input(fx, opts, "geometry_memory")?,
+        &input(fx, opts, "alpha")?,
     )?;
     Ok(BTreeMap::from([("hidden_states".to_string(), out)]))
 }
 
-fn run_router(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+fn run_router(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>> {
     let c = fx.config()?;
     if let Some(act) = c.get("activation").and_then(Value::as_str) {
         if !act.starts_with("gelu (exact") {
@@ -142,17 +157,20 @@ fn run_router(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
         tau_q: f64_of(c, "", "tau_q")?,
         tau_route: f64_of(c, "", "tau_route")?,
     };
-    let router = build_checked(fx, "geometry_router.", |vb| GeometryRouter::new(&cfg, vb))?;
-    let visual = fx.input("visual_tokens")?;
+    let router = build_checked(fx, opts, "geometry_router.", |vb| {
+        GeometryRouter::new(&cfg, vb)
+    })?;
+    let visual = input(fx, opts, "visual_tokens")?;
     let (b, nv, _) = visual.dims3()?;
-    let visual_mask = Tensor::ones((b, nv), DType::U8, &Device::Cpu)?;
+    let visual_mask = Tensor::ones((b, nv), DType::U8, &opts.device)?;
+    // The quality score is computed from the host frames, in f32 (as StrataPolicy does).
     let quality = strata_vla::router::quality_score(fx.input("images")?)?;
     let out = router.forward(
-        fx.input("language_embeddings")?,
-        fx.input("language_mask")?,
-        visual,
+        &input(fx, opts, "language_embeddings")?,
+        &input(fx, opts, "language_mask")?,
+        &visual,
         &visual_mask,
-        &quality,
+        &quality.to_device(&opts.device)?,
     )?;
     Ok(BTreeMap::from([
         ("s_text".to_string(), out.s_text),
@@ -165,7 +183,8 @@ fn run_router(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
     ]))
 }
 
-fn run_dhash(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+/// Host-side (no model weights): the same on every device and dtype.
+fn run_dhash(fx: &Fixture, _: &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>> {
     let c = fx.config()?;
     let (rows, cols) = (usize_of(c, "", "hash_rows")?, usize_of(c, "", "hash_cols")?);
     if (rows, cols) != (HASH_ROWS, HASH_COLS) {
@@ -323,7 +342,7 @@ pub fn vggt_config(config: &Value) -> anyhow::Result<AggregatorConfig> {
     Ok(cfg)
 }
 
-fn run_vggt(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+fn run_vggt(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>> {
     let cfg = vggt_config(fx.config()?).context("reading the fixture config")?;
     let spec = Aggregator::param_spec(&cfg)?;
     let infos = fx.weight_infos();
@@ -334,7 +353,7 @@ fn run_vggt(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
         "aggregator.",
         &[],
     )?;
-    let vb = VarBuilder::from_tensors(fx.weights(), DType::F32, &Device::Cpu);
+    let vb = VarBuilder::from_tensors(fx.weights(), opts.dtype, &opts.device);
     let encoder = GeometryEncoder::new(Aggregator::new(&cfg, vb.pp("aggregator"))?);
     let images = encoder.prepare(fx.input("images")?)?;
     let out = encoder
@@ -418,9 +437,9 @@ pub fn pi0_config(config: &Value) -> anyhow::Result<Pi0Config> {
     Ok(cfg)
 }
 
-fn run_pi0(fx: &Fixture) -> anyhow::Result<BTreeMap<String, Tensor>> {
+fn run_pi0(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>> {
     let cfg = pi0_config(fx.config()?).context("reading the fixture config")?;
-    let vb = VarBuilder::from_tensors(fx.weights(), DType::F32, &Device::Cpu);
+    let vb = VarBuilder::from_tensors(fx.weights(), opts.dtype, &opts.device);
     let model = Pi0::new(&cfg, vb)?;
     let images = fx.input("images")?;
     let masks = fx.input("img_masks")?;

@@ -560,3 +560,72 @@ pub fn random_tensors(
     }
     Ok(out)
 }
+
+/// Random weights created where they will live and directly in `dtype`, for full-size timing
+/// models: π0 + VGGT-1B hold over 4 billion numbers, which must not first be built on the host
+/// (or as f32) and copied. Same law as [`random_tensors`] (1-D `*.weight` = 1, everything else
+/// N(0, `std`²)) but other draws: on an accelerator candle's device generator seeded with `seed`
+/// (f32, cast on the device), on the CPU [`crate::rng::SplitMix64`] streams per tensor chunk,
+/// filled in parallel (reproducible for a seed, yet not [`random_tensors`]'s values).
+pub fn random_tensors_on_device(
+    spec: &ParamSpec,
+    std: f32,
+    seed: u64,
+    dtype: DType,
+    device: &Device,
+) -> Result<std::collections::HashMap<String, Tensor>> {
+    if !device.is_cpu() {
+        device.set_seed(seed)?;
+    }
+    let mut out = std::collections::HashMap::new();
+    for (i, (name, shape)) in spec.iter().enumerate() {
+        let t = if shape.len() == 1 && name.ends_with("weight") {
+            Tensor::ones(shape.as_slice(), dtype, device)?
+        } else if device.is_cpu() {
+            let s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (i as u64 + 1);
+            let n: usize = shape.iter().product();
+            match dtype {
+                DType::F32 => {
+                    Tensor::from_vec(normal_par::<f32>(n, std, s), shape.as_slice(), device)?
+                }
+                DType::F64 => {
+                    Tensor::from_vec(normal_par::<f64>(n, std, s), shape.as_slice(), device)?
+                }
+                DType::F16 => {
+                    Tensor::from_vec(normal_par::<half::f16>(n, std, s), shape.as_slice(), device)?
+                }
+                DType::BF16 => Tensor::from_vec(
+                    normal_par::<half::bf16>(n, std, s),
+                    shape.as_slice(),
+                    device,
+                )?,
+                other => {
+                    return Err(Error::Config(format!(
+                        "random weights in {other:?}: only f32, f64, f16 and bf16 are supported"
+                    )))
+                }
+            }
+        } else {
+            // candle's CUDA generator draws f32/f64 only.
+            Tensor::randn(0f32, std, shape.as_slice(), device)?.to_dtype(dtype)?
+        };
+        out.insert(name.clone(), t);
+    }
+    Ok(out)
+}
+
+/// `n` draws of N(0, `std`²) in `T`, from one SplitMix64 stream per 64 Ki chunk (seeded from
+/// `seed` and the chunk index), filled in parallel.
+fn normal_par<T: candle_core::WithDType>(n: usize, std: f32, seed: u64) -> Vec<T> {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 16;
+    let mut data = vec![T::from_f64(0.0); n];
+    data.par_chunks_mut(CHUNK).enumerate().for_each(|(c, out)| {
+        let mut rng =
+            crate::rng::SplitMix64::new(seed ^ (c as u64).wrapping_mul(0xD1B5_4A32_D192_ED03));
+        for v in out {
+            *v = T::from_f64(rng.normal() * std as f64);
+        }
+    });
+    data
+}

@@ -118,9 +118,26 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
 }
 
+/// The dtype the precision-sensitive steps (norms, softmax, RoPE, the attention mask) run in for a
+/// model of `dtype`: f32 for the half types, the model dtype itself otherwise (so f32 and f64
+/// models compute exactly as before).
+pub fn compute_dtype(dtype: DType) -> DType {
+    match dtype {
+        DType::F16 | DType::BF16 => DType::F32,
+        other => other,
+    }
+}
+
 /// Rotate-half RoPE (`candle_nn::rotary_emb::rope`): x `[B, H, L, D]`, cos/sin `[B, L, D/2]` or
-/// `[L, D/2]`.
+/// `[L, D/2]`. Half-precision `x` is rotated in f32 and cast back, as openpi's `_apply_rope` does
+/// (and VGGT under autocast, whose q/k come out of the f32 q/k LayerNorm): rounding the tables
+/// and the products to bf16 would blur positions.
 pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let up = compute_dtype(x.dtype());
+    if up != x.dtype() {
+        let (cos, sin) = (cos.to_dtype(up)?, sin.to_dtype(up)?);
+        return rope(&x.to_dtype(up)?, &cos, &sin)?.to_dtype(x.dtype());
+    }
     if !tracked(&[x, cos, sin]) {
         return candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin);
     }
@@ -160,10 +177,15 @@ pub fn patch_embed(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor>
         .reshape((n, gh * gw, out))
 }
 
-/// Largest score block (elements) one attention step materialises: query rows are processed in
-/// chunks whose `[B, H, rows, Nk]` scores stay small enough (16 MiB in f32) for the allocator to
-/// reuse, instead of faulting in fresh pages for a full `N×N` matrix per head every call.
+/// Largest score block (elements) one attention step materialises on the CPU: query rows are
+/// processed in chunks whose `[B, H, rows, Nk]` scores stay small enough (16 MiB in f32) for the
+/// allocator to reuse, instead of faulting in fresh pages for a full `N×N` matrix per head every
+/// call.
 const MAX_SCORE_ELEMS: usize = 4 << 20;
+
+/// The same bound on an accelerator (256 MiB of f32 scores): there every chunk costs kernel
+/// launches and memory is plentiful, so VGGT-1B's global attention over two views takes 2 chunks.
+const MAX_SCORE_ELEMS_ACCEL: usize = 64 << 20;
 
 /// `softmax(q·kᵀ·scale)·v` without a mask (PyTorch `F.scaled_dot_product_attention`), for
 /// q [B,H,Nq,D], k/v [B,H,Nk,D]. The scale is folded into q; softmax is taken in f32.
@@ -172,7 +194,12 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
     let nk = k.dim(2)?;
     let q = (q * scale)?;
     let kt = k.t()?;
-    let rows_per_chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).max(1);
+    let max_elems = if q.device().is_cpu() {
+        MAX_SCORE_ELEMS
+    } else {
+        MAX_SCORE_ELEMS_ACCEL
+    };
+    let rows_per_chunk = (max_elems / (b * h * nk).max(1)).max(1);
     let attend = |q: &Tensor| -> Result<Tensor> {
         let scores = q.matmul(&kt)?.to_dtype(DType::F32)?;
         let p = if scores.track_op() {
@@ -422,6 +449,28 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn half_precision_rope_rotates_in_f32() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1f32, (1, 2, 5, 8), &dev).unwrap();
+        let angles = Tensor::randn(0f32, 3f32, (5, 4), &dev).unwrap();
+        let (cos, sin) = (angles.cos().unwrap(), angles.sin().unwrap());
+        for dt in [DType::F16, DType::BF16] {
+            let xh = x.to_dtype(dt).unwrap();
+            let got = rope(&xh, &cos, &sin).unwrap();
+            assert_eq!(got.dtype(), dt);
+            let want = rope(&xh.to_dtype(DType::F32).unwrap(), &cos, &sin)
+                .unwrap()
+                .to_dtype(dt)
+                .unwrap();
+            let err = max_abs(
+                &got.to_dtype(DType::F32).unwrap(),
+                &want.to_dtype(DType::F32).unwrap(),
+            );
+            assert_eq!(err, 0.0, "{dt:?}");
         }
     }
 

@@ -335,7 +335,8 @@ pub struct KvCache {
 
 /// What π0 conditions on. Images are per camera `[B, 3, H, W]` in [-1, 1] with a `[B]` mask
 /// (u8/bool: camera present); language tokens `[B, L]` with a `[B, L]` mask; state `[B, ≤ max_state_dim]`
-/// (zero-padded to the max dim).
+/// (zero-padded to the max dim). They may live on any device (host frames, typically): the model
+/// moves them to its own.
 #[derive(Debug, Clone)]
 pub struct Pi0Inputs {
     pub images: Vec<Tensor>,
@@ -460,6 +461,9 @@ impl Pi0 {
         let expert_layers = (0..e.depth)
             .map(|i| StreamLayer::load(e, eps, ex.pp(format!("layers.{i}"))))
             .collect::<candle_core::Result<Vec<_>>>()?;
+        // The state/action/time projections live outside `paligemma_with_expert`, which openpi
+        // keeps in f32 in a bf16 model (the suffix is embedded and the velocity read out in f32).
+        let heads = vb.to_dtype(crate::nn::compute_dtype(vb.dtype()));
         Ok(Self {
             vision: SiglipVision::load(&cfg.vision, pg.pp("vision_tower.vision_model"))?,
             projector: Linear::load(
@@ -473,30 +477,30 @@ impl Pi0 {
             expert_layers,
             prefix_norm: GemmaRmsNorm::load(p.width, eps, lm.pp("norm"))?,
             expert_norm: GemmaRmsNorm::load(e.width, eps, ex.pp("norm"))?,
-            state_proj: Linear::load(cfg.max_state_dim, e.width, true, vb.pp("state_proj"))?,
+            state_proj: Linear::load(cfg.max_state_dim, e.width, true, heads.pp("state_proj"))?,
             action_in_proj: Linear::load(
                 cfg.max_action_dim,
                 e.width,
                 true,
-                vb.pp("action_in_proj"),
+                heads.pp("action_in_proj"),
             )?,
             action_time_mlp_in: Linear::load(
                 2 * e.width,
                 e.width,
                 true,
-                vb.pp("action_time_mlp_in"),
+                heads.pp("action_time_mlp_in"),
             )?,
             action_time_mlp_out: Linear::load(
                 e.width,
                 e.width,
                 true,
-                vb.pp("action_time_mlp_out"),
+                heads.pp("action_time_mlp_out"),
             )?,
             action_out_proj: Linear::load(
                 e.width,
                 cfg.max_action_dim,
                 true,
-                vb.pp("action_out_proj"),
+                heads.pp("action_out_proj"),
             )?,
             cfg: cfg.clone(),
         })
@@ -547,6 +551,19 @@ impl Pi0 {
         device: &Device,
         others: &[&str],
     ) -> Result<Self> {
+        let names = Self::checkpoint_names(cfg, ckpt, others)?;
+        Self::new(cfg, ckpt.var_builder_renamed(names, dtype, device))
+    }
+
+    /// Canonical name → stored name for every π0 tensor of `ckpt` (legacy layouts renamed,
+    /// `embed_tokens` tied to `lm_head` when absent), after checking that the set is exactly
+    /// π0's: each missing, unexpected, duplicate or mis-shaped tensor is named. Tensors under
+    /// `others` prefixes belong to other modules and are skipped.
+    pub fn checkpoint_names(
+        cfg: &Pi0Config,
+        ckpt: &Checkpoint,
+        others: &[&str],
+    ) -> Result<BTreeMap<String, String>> {
         let spec = Self::used_params(cfg)?;
         let mut names: BTreeMap<String, String> = BTreeMap::new();
         let mut duplicates = Vec::new();
@@ -586,7 +603,8 @@ impl Pi0 {
             e.other = duplicates;
             return Err(Box::new(e).into());
         }
-        Self::new(cfg, ckpt.var_builder_renamed(names, dtype, device))
+        names.retain(|canon, _| spec.contains_key(canon));
+        Ok(names)
     }
 
     fn device(&self) -> &Device {
@@ -595,6 +613,12 @@ impl Pi0 {
 
     fn dtype(&self) -> DType {
         self.embed_tokens.dtype()
+    }
+
+    /// Dtype of the state/action/time projections and of the flow-matching arithmetic: the
+    /// model dtype, or f32 for a half-precision model (as openpi computes them).
+    fn head_dtype(&self) -> DType {
+        crate::nn::compute_dtype(self.dtype())
     }
 
     /// Loads a published π0 checkpoint folder (openpi PyTorch conversion or lerobot
@@ -615,22 +639,22 @@ impl Pi0 {
         Self::from_checkpoint(&cfg, &Checkpoint::open(dir)?, dtype, device)
     }
 
-    /// Zero-pads the last dim to `max` (error if longer).
+    /// Zero-pads the last dim to `max` (error if longer), on the model's device in
+    /// [`Self::head_dtype`].
     fn pad_last(&self, x: &Tensor, max: usize, what: &str) -> Result<Tensor> {
+        let x = &x.to_device(self.device())?;
+        let dtype = self.head_dtype();
         let n = x.dim(D::Minus1)?;
         if n > max {
             bail_input!("{what} has {n} dims, more than the model's maximum {max}");
         }
         if n == max {
-            return Ok(x.to_dtype(self.dtype())?);
+            return Ok(x.to_dtype(dtype)?);
         }
         let mut shape = x.dims().to_vec();
         *shape.last_mut().unwrap() = max - n;
-        let zeros = Tensor::zeros(shape, self.dtype(), x.device())?;
-        Ok(Tensor::cat(
-            &[&x.to_dtype(self.dtype())?, &zeros],
-            D::Minus1,
-        )?)
+        let zeros = Tensor::zeros(shape, dtype, x.device())?;
+        Ok(Tensor::cat(&[&x.to_dtype(dtype)?, &zeros], D::Minus1)?)
     }
 
     fn check_inputs(&self, inp: &Pi0Inputs) -> Result<usize> {
@@ -682,14 +706,21 @@ impl Pi0 {
         let np = self.cfg.vision.num_patches();
         let mut embs = Vec::new();
         let mut pads = Vec::new();
+        let dev = self.device();
         for (img, mask) in inp.images.iter().zip(&inp.image_masks) {
-            let feats = self.vision.forward(&img.to_dtype(self.dtype())?)?;
+            let feats = self
+                .vision
+                .forward(&img.to_device(dev)?.to_dtype(self.dtype())?)?;
             embs.push(self.projector.forward(&feats)?);
-            let m = mask.to_dtype(DType::F32)?.reshape((b, 1))?;
+            let m = mask.to_device(dev)?.to_dtype(DType::F32)?.reshape((b, 1))?;
             pads.push(m.broadcast_as((b, np))?.contiguous()?);
         }
         let (_, l) = inp.lang_tokens.dims2()?;
-        let ids = inp.lang_tokens.to_dtype(DType::U32)?.flatten_all()?;
+        let ids = inp
+            .lang_tokens
+            .to_device(dev)?
+            .to_dtype(DType::U32)?
+            .flatten_all()?;
         let width = self.cfg.paligemma.width;
         // transformers' GemmaTextScaledWordEmbedding: scale = sqrt(width) as a float32 buffer.
         let scale = (width as f32).sqrt() as f64;
@@ -699,7 +730,7 @@ impl Pi0 {
             .reshape((b, l, width))?
             * scale)?;
         embs.push(lang);
-        pads.push(inp.lang_masks.to_dtype(DType::F32)?);
+        pads.push(inp.lang_masks.to_device(dev)?.to_dtype(DType::F32)?);
         let embs = Tensor::cat(&embs, 1)?;
         let pad_masks = Tensor::cat(&pads, 1)?;
         let att_masks = pad_masks.zeros_like()?;
@@ -733,7 +764,7 @@ impl Pi0 {
             out.extend(args.iter().map(|a| a.sin() as f32));
             out.extend(args.iter().map(|a| a.cos() as f32));
         }
-        Ok(Tensor::from_vec(out, (t.len(), dim), self.device())?.to_dtype(self.dtype())?)
+        Ok(Tensor::from_vec(out, (t.len(), dim), self.device())?.to_dtype(self.head_dtype())?)
     }
 
     /// `embed_suffix`: the state token, then one token per action step from the noisy actions
@@ -742,7 +773,8 @@ impl Pi0 {
         let (b, chunk, _) = x_t.dims3()?;
         let state = self.pad_last(state, self.cfg.max_state_dim, "state")?;
         let state_emb = self.state_proj.forward(&state)?.unsqueeze(1)?;
-        let action_emb = self.action_in_proj.forward(x_t)?;
+        let x_t = x_t.to_device(self.device())?.to_dtype(self.head_dtype())?;
+        let action_emb = self.action_in_proj.forward(&x_t)?;
         let w = self.cfg.action_expert.width;
         let time_emb = self
             .time_embedding(time)?
@@ -753,7 +785,7 @@ impl Pi0 {
         let at = self
             .action_time_mlp_out
             .forward(&candle_nn::ops::silu(&at)?)?;
-        let embs = Tensor::cat(&[&state_emb, &at], 1)?;
+        let embs = Tensor::cat(&[&state_emb, &at], 1)?.to_dtype(self.dtype())?;
         let dev = self.device();
         let pad_masks = Tensor::ones((b, 1 + chunk), DType::F32, dev)?;
         let mut att = vec![0f32; 1 + chunk];
@@ -770,7 +802,8 @@ impl Pi0 {
     }
 
     /// RoPE cos/sin `[B, L, head_dim/2]` for f32 positions `[B, L]` (angles in f32, as the
-    /// official code computes them).
+    /// official code computes them), kept in f32 for half-precision models
+    /// ([`crate::nn::rope`] rotates those in f32).
     fn rope_tables(&self, positions: &Tensor) -> Result<(Tensor, Tensor)> {
         let hd = self.cfg.paligemma.head_dim;
         let inv: Vec<f32> = (0..hd / 2)
@@ -778,9 +811,10 @@ impl Pi0 {
             .collect();
         let inv = Tensor::from_vec(inv, (1, 1, hd / 2), self.device())?;
         let angles = positions.unsqueeze(D::Minus1)?.broadcast_mul(&inv)?;
+        let dtype = crate::nn::compute_dtype(self.dtype());
         Ok((
-            angles.cos()?.to_dtype(self.dtype())?,
-            angles.sin()?.to_dtype(self.dtype())?,
+            angles.cos()?.to_dtype(dtype)?,
+            angles.sin()?.to_dtype(dtype)?,
         ))
     }
 
@@ -804,7 +838,10 @@ impl Pi0 {
         let g = &self.cfg.paligemma;
         let (h, kvh, hd) = (g.num_heads, g.num_kv_heads, g.head_dim);
         let (cos, sin) = self.rope_tables(positions)?;
-        let mask = mask.to_dtype(self.dtype())?.unsqueeze(1)?;
+        // Added to the scores after they are upcast (see `grouped_attention`).
+        let mask = mask
+            .to_dtype(crate::nn::compute_dtype(self.dtype()))?
+            .unsqueeze(1)?;
         let mut recorded = Vec::new();
         for (l, (pl, el)) in self
             .prefix_layers
@@ -905,7 +942,8 @@ impl Pi0 {
             );
         }
         let t = time
-            .to_dtype(self.dtype())?
+            .to_device(self.device())?
+            .to_dtype(self.head_dtype())?
             .reshape((time.elem_count(), 1, 1))?;
         let x_t = (t.broadcast_mul(&noise)? + (1.0 - &t)?.broadcast_mul(&actions)?)?;
         let u_t = (&noise - &actions)?;
@@ -928,7 +966,9 @@ impl Pi0 {
         let out = out.expect("suffix stream present");
         let chunk = actions.dim(1)?;
         let last = out.narrow(1, out.dim(1)? - chunk, chunk)?;
-        let v_t = self.action_out_proj.forward(&last.to_dtype(DType::F32)?)?;
+        let v_t = self
+            .action_out_proj
+            .forward(&last.to_dtype(self.head_dtype())?)?;
         let loss = (&u_t.to_dtype(DType::F32)? - &v_t)?.sqr()?;
         Ok(TrainOutput {
             loss,
@@ -1000,7 +1040,9 @@ impl Pi0 {
         let out = out.expect("suffix stream present");
         let chunk = x_t.dim(1)?;
         let last = out.narrow(1, ls - chunk, chunk)?;
-        Ok(self.action_out_proj.forward(&last.to_dtype(DType::F32)?)?)
+        Ok(self
+            .action_out_proj
+            .forward(&last.to_dtype(self.head_dtype())?)?)
     }
 
     /// `sample_actions`: Euler integration from `noise` (x at t = 1) to t = 0 in `num_steps`
@@ -1029,6 +1071,7 @@ impl Pi0 {
             bail_input!("num_steps must be positive");
         }
         let noise = self.pad_last(noise, self.cfg.max_action_dim, "noise")?;
+        let state = &state.to_device(self.device())?;
         let b = noise.dim(0)?;
         let dt = -1.0f64 / steps as f64;
         let mut x = noise.to_dtype(DType::F32)?;
@@ -1036,9 +1079,16 @@ impl Pi0 {
         for k in 0..steps {
             // t_k is a float32 tensor in the official loop: 1 + k·dt rounded to f32.
             let t = (1.0 + k as f64 * dt) as f32;
-            let time = Tensor::from_vec(vec![t; b], b, self.device())?;
-            let v =
-                self.denoise_step(cache, prefix_pad, state, &x.to_dtype(self.dtype())?, &time)?;
+            // On the host: the time embedding is computed there (in f64), so a device copy would
+            // only cost a round trip and a synchronisation per step.
+            let time = Tensor::from_vec(vec![t; b], b, &Device::Cpu)?;
+            let v = self.denoise_step(
+                cache,
+                prefix_pad,
+                state,
+                &x.to_dtype(self.head_dtype())?,
+                &time,
+            )?;
             x = (x + (&v * dt)?)?;
             velocities.push(v);
         }
@@ -1115,7 +1165,8 @@ pub fn additive_mask(allowed: &Tensor) -> Result<Tensor> {
 }
 
 /// Eager attention with grouped kv heads: q `[B, H, Lq, hd]`, k/v `[B, KV, Lk, hd]`, additive
-/// mask `[B, 1, Lq, Lk]`, scale applied to the scores, softmax in f32. Returns `[B, Lq, H·hd]`.
+/// mask `[B, 1, Lq, Lk]` (in [`crate::nn::compute_dtype`] of q's dtype), scale applied to the
+/// scores, softmax in f32. Returns `[B, Lq, H·hd]`.
 fn grouped_attention(
     q: &Tensor,
     k: &Tensor,
@@ -1130,7 +1181,12 @@ fn grouped_attention(
     // Heads j·g .. (j+1)·g share kv head j (repeat_kv): fold them into the row dim.
     let qg = q.reshape((b, kvh, g * lq, hd))?;
     let scores = (qg.matmul(&k.t()?)? * scale)?.reshape((b, h, lq, lk))?;
-    let scores = scores.broadcast_add(mask)?.to_dtype(DType::F32)?;
+    // Half-precision scores are upcast before the mask is added (as openpi's f32 logits are):
+    // f16 cannot hold the mask value (it would become −inf, and fully masked pad rows NaN).
+    let scores = scores
+        .to_dtype(crate::nn::compute_dtype(scores.dtype()))?
+        .broadcast_add(mask)?
+        .to_dtype(DType::F32)?;
     let probs = crate::nn::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
     let out = probs
         .reshape((b, kvh, g * lq, lk))?

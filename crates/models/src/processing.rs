@@ -68,6 +68,44 @@ impl TokenizedPrompt {
     }
 }
 
+/// A word-level Hugging Face `tokenizer.json` for random-weight checkpoints and tests:
+/// `<pad>` 0, `<eos>` 1, `<bos>` 2, `\n` 3, `<unk>` 4 (PaliGemma's ids for the special tokens),
+/// then the distinct words of `words`; text is split on spaces. Not PaliGemma's vocabulary.
+pub fn word_level_tokenizer_json(words: &str, vocab_size: usize) -> Result<String> {
+    let mut vocab: Vec<String> = ["<pad>", "<eos>", "<bos>", "\n", "<unk>"]
+        .map(String::from)
+        .to_vec();
+    for w in words.split_whitespace() {
+        if !vocab.iter().any(|v| v == w) {
+            vocab.push(w.to_string());
+        }
+    }
+    if vocab.len() > vocab_size {
+        bail_config!(
+            "the word list ({} tokens) exceeds the model's vocabulary of {vocab_size}",
+            vocab.len()
+        );
+    }
+    let map: serde_json::Map<String, serde_json::Value> = vocab
+        .iter()
+        .enumerate()
+        .map(|(i, w)| (w.clone(), i.into()))
+        .collect();
+    let tokenizer = serde_json::json!({
+        "version": "1.0",
+        "truncation": null,
+        "padding": null,
+        "added_tokens": [],
+        "normalizer": null,
+        // Split on spaces only: "\n" stays a token of its own (pi0 ends every prompt with it).
+        "pre_tokenizer": {"type": "Split", "pattern": {"String": " "}, "behavior": "Removed", "invert": false},
+        "post_processor": null,
+        "decoder": null,
+        "model": {"type": "WordLevel", "vocab": map, "unk_token": "<unk>"}
+    });
+    Ok(serde_json::to_string_pretty(&tokenizer).expect("json serialises"))
+}
+
 /// The PaliGemma prompt tokenizer, loaded from a Hugging Face `tokenizer.json`.
 ///
 /// Mirrors `PaligemmaTokenizer.tokenize(prompt, state=None)` (the pi0 format) in openpi's

@@ -373,8 +373,14 @@ impl Rope2d {
         })
     }
 
-    /// `t`: [B, H, N, head_dim].
+    /// `t`: [B, H, N, head_dim]. Half-precision `t` is rotated in f32 (the tables are f32 then)
+    /// and cast back: in the official bf16 (autocast) run, q/k reach the RoPE in f32 straight from
+    /// the f32 q/k LayerNorm.
     fn apply(&self, t: &Tensor) -> candle_core::Result<Tensor> {
+        let up = crate::nn::compute_dtype(t.dtype());
+        if up != t.dtype() {
+            return self.apply(&t.to_dtype(up)?)?.to_dtype(t.dtype());
+        }
         let half = t.dim(D::Minus1)? / 2;
         let y = t.narrow(D::Minus1, 0, half)?.contiguous()?;
         let x = t.narrow(D::Minus1, half, half)?.contiguous()?;
@@ -781,6 +787,8 @@ impl Aggregator {
         }
         let half = self.cfg.head_dim() / 2;
         let base = self.cfg.rope_freq;
+        // f32 tables for half-precision models (see `Rope2d::apply`).
+        let dtype = crate::nn::compute_dtype(dtype);
         let frame = Rope2d::new(&pos, half, base, dev)?.to_dtype(dtype)?;
         let all: Vec<_> = (0..views).flat_map(|_| pos.iter().copied()).collect();
         let global = Rope2d::new(&all, half, base, dev)?.to_dtype(dtype)?;
@@ -792,7 +800,8 @@ impl Aggregator {
         self.forward_layers(images, &[self.cfg.depth - 1])
     }
 
-    /// Runs the aggregator and keeps the outputs of `layers` (0-based; at least one).
+    /// Runs the aggregator and keeps the outputs of `layers` (0-based; at least one). `images`
+    /// may be on any device (prepared on the host, typically); they are moved to the weights'.
     pub fn forward_layers(&self, images: &Tensor, layers: &[usize]) -> Result<AggregatorOutput> {
         let (b, s, h, w) = self.check_images(images)?;
         if layers.is_empty() {
@@ -801,7 +810,8 @@ impl Aggregator {
         if let Some(bad) = layers.iter().find(|&&l| l >= self.cfg.depth) {
             bail_input!("layer {bad} does not exist (depth {})", self.cfg.depth);
         }
-        let dev = images.device();
+        let dev = self.camera_token.device();
+        let images = &images.to_device(dev)?;
         let dtype = self.camera_token.dtype();
         let c = self.cfg.embed_dim;
         let p = self.cfg.patch_size;

@@ -121,22 +121,27 @@ impl Runner {
         vggt: Option<&Path>,
         profile: RobotProfile,
     ) -> anyhow::Result<Self> {
+        Self::from_checkpoint_on(dir, vggt, profile, DType::F32, &Device::Cpu)
+    }
+
+    /// [`Self::from_checkpoint`] with the weights in `dtype` on `device`. Requests are decoded
+    /// and preprocessed on the host; the models move their inputs, and the actions come back.
+    pub fn from_checkpoint_on(
+        dir: &Path,
+        vggt: Option<&Path>,
+        profile: RobotProfile,
+        dtype: DType,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
         let vggt = vggt
             .map(Path::to_path_buf)
             .unwrap_or_else(|| dir.join("vggt"));
         let policy = if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() {
             Model::Strata(Box::new(StrataPolicy::from_pretrained(
-                dir,
-                &vggt,
-                DType::F32,
-                &Device::Cpu,
+                dir, &vggt, dtype, device,
             )?))
         } else {
-            Model::Pi0(Box::new(Pi0::from_pretrained(
-                dir,
-                DType::F32,
-                &Device::Cpu,
-            )?))
+            Model::Pi0(Box::new(Pi0::from_pretrained(dir, dtype, device)?))
         };
         let tokenizer = PromptTokenizer::from_file(
             dir.join("tokenizer.json"),
@@ -301,7 +306,9 @@ impl Runner {
                     }
                     Model::Pi0(p) => (p.sample_actions(&inputs, &noise, None)?.actions, None),
                 };
-                let actions = self.processor.postprocess_actions(&actions.squeeze(0)?)?;
+                let actions = self
+                    .processor
+                    .postprocess_actions(&actions.squeeze(0)?.to_device(&Device::Cpu)?)?;
                 Ok((actions, telemetry))
             };
         let (actions, tel) = run().map_err(|e| e.to_string())?;

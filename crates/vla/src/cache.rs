@@ -6,6 +6,10 @@
 //! `[c·W/9, (c+1)·W/9)`, integer division); bit `r·8 + c` is `box[r][c+1] > box[r][c]`. The joint
 //! key is the views' hashes in view order. Entries are kept least-recently-used first out, up to
 //! a capacity (8), and cleared at every episode reset.
+//!
+//! Memories stay on the device the expert computed them on (GPU memory in a CUDA run): a hit
+//! hands back the stored tensor itself (a reference-counted handle), never a host copy; only the
+//! key is computed on the host, from the host frames.
 
 use candle_core::{DType, Tensor};
 use strata_models::{Error, Result};

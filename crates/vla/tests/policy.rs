@@ -293,3 +293,51 @@ fn loads_a_strata_checkpoint_folder_with_vggt_beside() {
         "{err}"
     );
 }
+
+/// The full-size benchmark draws its weights on the device in the target dtype
+/// (`WeightSource::Device`, never built on the host first). The same path on the CPU, at the
+/// tiny sizes, in f32 and f16: the policy builds, its tensors have the requested dtype, norm
+/// scales are 1, and a step runs the geometry expert and returns finite actions.
+#[test]
+fn device_drawn_random_weights_build_a_working_policy() {
+    use strata_vla::policy::{RandomStrata, WeightSource};
+    let s = setup();
+    let spec = RandomStrata {
+        pi0: pi0_config(),
+        vggt: AggregatorConfig::reduced(98, 64, 4, 2, 3),
+        strata: strata_config(),
+        seed: 5,
+    };
+    for dtype in [DType::F32, DType::F16] {
+        let (main, vggt_w) = spec
+            .tensors_in(false, WeightSource::Device, dtype, &Device::Cpu)
+            .unwrap();
+        assert!(main
+            .values()
+            .chain(vggt_w.values())
+            .all(|t| t.dtype() == dtype));
+        let norm = main
+            .iter()
+            .find(|(n, t)| n.ends_with("input_layernorm.weight") && t.rank() == 1)
+            .map(|(_, t)| t.to_dtype(DType::F32).unwrap())
+            .expect("a Gemma norm weight");
+        // Rank-1 `…weight` tensors (norm scales) are drawn as ones.
+        assert_eq!(norm.min(0).unwrap().to_scalar::<f32>().unwrap(), 1.0);
+        let mut p =
+            StrataPolicy::random_on(&spec, WeightSource::Device, dtype, &Device::Cpu).unwrap();
+        let out = p.step(&s.inputs, &frames(3), &s.noise).unwrap();
+        assert_eq!(out.telemetry.route, Route::Miss, "{dtype:?}");
+        let a: Vec<f32> = out
+            .actions
+            .to_dtype(DType::F32)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(
+            a.iter().all(|v| v.is_finite()),
+            "{dtype:?}: non-finite actions"
+        );
+    }
+}

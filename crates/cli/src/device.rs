@@ -1,0 +1,177 @@
+//! `--device` / `--dtype`, shared by every command that runs a model.
+
+use candle_core::{DType, Device};
+use clap::Args;
+
+/// Where the models run and in which precision.
+#[derive(Args, Clone, Debug)]
+pub struct DeviceArgs {
+    /// `cpu`, or `cuda` / `cuda:N` (needs a build with the `cuda` feature).
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    pub device: DeviceSpec,
+    /// Weights and activations: f32, bf16 or f16 (norms, softmax and RoPE run in f32 whatever
+    /// is chosen). bf16 needs CUDA: candle's CPU matmul has no bf16 kernel.
+    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    pub dtype: DType,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeviceSpec {
+    Cpu,
+    Cuda(usize),
+}
+
+impl std::fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DeviceSpec::Cpu => f.write_str("cpu"),
+            DeviceSpec::Cuda(n) => write!(f, "cuda:{n}"),
+        }
+    }
+}
+
+fn parse_device(s: &str) -> Result<DeviceSpec, String> {
+    match s {
+        "cpu" => Ok(DeviceSpec::Cpu),
+        "cuda" => Ok(DeviceSpec::Cuda(0)),
+        _ => s
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(DeviceSpec::Cuda)
+            .ok_or_else(|| format!("unknown device {s:?} (cpu, cuda, cuda:N)")),
+    }
+}
+
+fn parse_dtype(s: &str) -> Result<DType, String> {
+    match s {
+        "f32" => Ok(DType::F32),
+        "bf16" => Ok(DType::BF16),
+        "f16" => Ok(DType::F16),
+        _ => Err(format!("unknown dtype {s:?} (f32, bf16, f16)")),
+    }
+}
+
+/// Short name of a dtype for reports and JSON.
+pub fn dtype_name(dtype: DType) -> &'static str {
+    match dtype {
+        DType::F32 => "f32",
+        DType::BF16 => "bf16",
+        DType::F16 => "f16",
+        DType::F64 => "f64",
+        _ => "other",
+    }
+}
+
+impl DeviceArgs {
+    /// Opens the device; refuses combinations this build cannot run, before any model is built.
+    pub fn open(&self) -> anyhow::Result<Device> {
+        let dev = match self.device {
+            DeviceSpec::Cpu => Device::Cpu,
+            DeviceSpec::Cuda(n) => open_cuda(n)?,
+        };
+        if dev.is_cpu() && self.dtype == DType::BF16 {
+            anyhow::bail!(
+                "--dtype bf16 runs on CUDA only (candle's CPU matmul has no bf16 kernel); use f32 or f16 on the CPU"
+            );
+        }
+        Ok(dev)
+    }
+
+    pub fn dtype_name(&self) -> &'static str {
+        dtype_name(self.dtype)
+    }
+}
+
+#[cfg(feature = "cuda")]
+fn open_cuda(ordinal: usize) -> anyhow::Result<Device> {
+    use anyhow::Context;
+    Device::new_cuda(ordinal).with_context(|| format!("opening CUDA device {ordinal}"))
+}
+
+#[cfg(not(feature = "cuda"))]
+fn open_cuda(ordinal: usize) -> anyhow::Result<Device> {
+    anyhow::bail!(
+        "--device cuda:{ordinal}: this strata was built without the `cuda` feature (CPU only); rebuild with `cargo build --release --features cuda -p strata-cli` (or tools/gpu/build_cuda.sh)"
+    )
+}
+
+/// Device-wide memory of a CUDA device (`cuMemGetInfo`) and the high-water marks of its default
+/// stream-ordered memory pool, which candle allocates every tensor from (cudarc uses
+/// `cuMemAllocAsync` where the device supports memory pools).
+#[cfg(feature = "cuda")]
+pub mod gpu_memory {
+    use candle_core::cuda_backend::cudarc::driver::sys;
+    use candle_core::Device;
+    use serde_json::{json, Value};
+
+    fn ctx(
+        dev: &Device,
+    ) -> Option<std::sync::Arc<candle_core::cuda_backend::cudarc::driver::CudaContext>> {
+        Some(dev.as_cuda_device().ok()?.cuda_stream().context().clone())
+    }
+
+    /// (free, total) bytes on the whole device, every process included.
+    pub fn info(dev: &Device) -> Option<(usize, usize)> {
+        ctx(dev)?.mem_get_info().ok()
+    }
+
+    fn pool(dev: &Device) -> Option<sys::CUmemoryPool> {
+        let ctx = ctx(dev)?;
+        ctx.bind_to_thread().ok()?;
+        let mut pool: sys::CUmemoryPool = std::ptr::null_mut();
+        unsafe { sys::cuDeviceGetDefaultMemPool(&mut pool, ctx.cu_device()) }
+            .result()
+            .ok()?;
+        Some(pool)
+    }
+
+    fn attr(dev: &Device, a: sys::CUmemPool_attribute) -> Option<u64> {
+        let pool = pool(dev)?;
+        let mut v: u64 = 0;
+        unsafe { sys::cuMemPoolGetAttribute(pool, a, &mut v as *mut u64 as *mut std::ffi::c_void) }
+            .result()
+            .ok()?;
+        Some(v)
+    }
+
+    /// Whether candle's allocations come from the pool (else the pool marks stay at 0).
+    pub fn pooled(dev: &Device) -> bool {
+        ctx(dev).is_some_and(|c| c.has_async_alloc())
+    }
+
+    /// Restarts both high-water marks (only resets to 0 are allowed by the driver).
+    pub fn reset_peaks(dev: &Device) {
+        let Some(pool) = pool(dev) else { return };
+        for a in [
+            sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_USED_MEM_HIGH,
+            sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RESERVED_MEM_HIGH,
+        ] {
+            let mut zero: u64 = 0;
+            let _ = unsafe {
+                sys::cuMemPoolSetAttribute(pool, a, &mut zero as *mut u64 as *mut std::ffi::c_void)
+            };
+        }
+    }
+
+    /// Bytes held by live tensors at the peak since the last reset, and reserved by the pool then.
+    pub fn peaks(dev: &Device) -> (Option<u64>, Option<u64>) {
+        (
+            attr(dev, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_USED_MEM_HIGH),
+            attr(
+                dev,
+                sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RESERVED_MEM_HIGH,
+            ),
+        )
+    }
+
+    /// One snapshot: device free/used (cuMemGetInfo) and the pool's current use.
+    pub fn snapshot(dev: &Device) -> Value {
+        let (free, total) = info(dev).unwrap_or((0, 0));
+        json!({
+            "free_bytes": free,
+            "used_bytes": total.saturating_sub(free),
+            "pool_used_bytes": attr(dev, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_USED_MEM_CURRENT),
+            "pool_reserved_bytes": attr(dev, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RESERVED_MEM_CURRENT),
+        })
+    }
+}
