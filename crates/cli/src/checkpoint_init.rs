@@ -65,42 +65,11 @@ fn spec_for(preset: &str, seed: u64) -> anyhow::Result<RandomStrata> {
     Ok(spec)
 }
 
-/// Writes a word-level `tokenizer.json`: `<pad>` 0, `<eos>` 1, `<bos>` 2, `\n` 3, `<unk>` 4, then
-/// the words; split on spaces, with PaliGemma's ids for the special tokens.
+/// Writes a word-level `tokenizer.json` of the demo vocabulary (see
+/// [`strata_models::processing::word_level_tokenizer_json`]).
 pub fn write_tokenizer(path: &Path, vocab_size: usize) -> anyhow::Result<()> {
-    let mut vocab: Vec<String> = ["<pad>", "<eos>", "<bos>", "\n", "<unk>"]
-        .map(String::from)
-        .to_vec();
-    for w in WORDS.split_whitespace() {
-        if !vocab.iter().any(|v| v == w) {
-            vocab.push(w.to_string());
-        }
-    }
-    if vocab.len() > vocab_size {
-        bail!(
-            "the demo vocabulary ({} tokens) exceeds the model's {vocab_size}",
-            vocab.len()
-        );
-    }
-    let map: serde_json::Map<String, serde_json::Value> = vocab
-        .iter()
-        .enumerate()
-        .map(|(i, w)| (w.clone(), i.into()))
-        .collect();
-    let tokenizer = json!({
-        "version": "1.0",
-        "truncation": null,
-        "padding": null,
-        "added_tokens": [],
-        "normalizer": null,
-        // Split on spaces only: "\n" stays a token of its own (pi0 ends every prompt with it).
-        "pre_tokenizer": {"type": "Split", "pattern": {"String": " "}, "behavior": "Removed", "invert": false},
-        "post_processor": null,
-        "decoder": null,
-        "model": {"type": "WordLevel", "vocab": map, "unk_token": "<unk>"}
-    });
-    std::fs::write(path, serde_json::to_string_pretty(&tokenizer)?)?;
-    Ok(())
+    let text = strata_models::processing::word_level_tokenizer_json(WORDS, vocab_size)?;
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
 fn identity_stats(dim: usize) -> serde_json::Value {

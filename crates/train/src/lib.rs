@@ -1,9 +1,17 @@
 //! Two-stage StrataVLA training (paper Appendix "Two-Stage Optimization", "Router Warm-up and
 //! Weak Supervision"): parameters and stages ([`params`]), AdamW groups and schedules
-//! ([`optim`]), the loss ([`forward`]), weak router labels ([`labels`]), crash-safe files ([`io`]).
+//! ([`optim`]), the loss ([`forward`]), weak router labels ([`labels`]) and geometry gains
+//! ([`gain`]), batches from LeRobot datasets ([`data`]), the loop with checkpoints and exact
+//! resume ([`trainer`]), crash-safe files ([`io`]).
 
+pub mod config;
+pub mod data;
 pub mod forward;
+pub mod gain;
 pub mod io;
 pub mod labels;
 pub mod optim;
 pub mod params;
+pub mod plot;
+pub mod synthetic;
+pub mod trainer;

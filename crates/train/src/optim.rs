@@ -76,6 +76,10 @@ pub struct UpdateStats {
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     pub clipped: bool,
+    /// Parameters the loss did not reach this update (left untouched, moments included, as
+    /// PyTorch does for a `None` gradient) — e.g. the router while α is forced and the batch
+    /// has no gate label.
+    pub without_grad: usize,
 }
 
 pub struct AdamW {
@@ -121,14 +125,14 @@ impl AdamW {
             .collect()
     }
 
-    /// Global L2 norm over the gradients of this optimizer's parameters. A parameter without a
-    /// gradient is an error naming it: a trainable tensor the loss does not reach is a bug.
+    /// Global L2 norm over the gradients of this optimizer's parameters (those without one
+    /// count as zero).
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
         let mut sq = 0f64;
         for s in &self.slots {
-            let g = grads.get(s.var.as_tensor()).ok_or_else(|| {
-                Error::Input(format!("trainable tensor {} received no gradient", s.name))
-            })?;
+            let Some(g) = grads.get(s.var.as_tensor()) else {
+                continue;
+            };
             sq += g
                 .to_dtype(DType::F64)?
                 .sqr()?
@@ -156,11 +160,15 @@ impl AdamW {
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let bc1 = 1.0 - b1.powi(t);
         let bc2 = 1.0 - b2.powi(t);
+        let mut without_grad = 0;
         for s in &mut self.slots {
             let lr = *lrs.get(&s.group).ok_or_else(|| {
                 Error::Config(format!("no learning rate for group {}", s.group.name()))
             })?;
-            let g = grads.get(s.var.as_tensor()).expect("checked in grad_norm");
+            let Some(g) = grads.get(s.var.as_tensor()) else {
+                without_grad += 1;
+                continue;
+            };
             let g = if clipped { (g * coef)? } else { g.clone() };
             s.m = ((&s.m * b1)? + (&g * (1.0 - b1))?)?;
             s.v = ((&s.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
@@ -178,6 +186,7 @@ impl AdamW {
         Ok(UpdateStats {
             grad_norm: norm,
             clipped,
+            without_grad,
         })
     }
 

@@ -167,7 +167,7 @@ impl ParamStore {
                 )
             })
             .collect::<Vec<_>>();
-        check_tensors("training parameters", infos.into_iter(), &spec, "", &[])?;
+        check_tensors("training parameters", infos, &spec, "", &[])?;
         let vars = tensors
             .into_iter()
             .map(|(k, t)| {
@@ -180,6 +180,59 @@ impl ParamStore {
             pi0_cfg,
             strata_cfg,
         })
+    }
+
+    /// From a checkpoint folder (`config.json` + weights, single or sharded, any official π0
+    /// layout). A StrataVLA checkpoint (`strata_config.json` beside it) brings its adapters and
+    /// router; a π0-only one gets fresh ones as the paper initialises them (W_up = 0, so the
+    /// start is exactly the base policy) for a geometry memory of width `geometry_dim`.
+    /// Returns the store and π0's `config.json` text.
+    pub fn from_checkpoint(dir: &Path, geometry_dim: usize, seed: u64) -> Result<(Self, String)> {
+        use strata_models::checkpoint::Checkpoint;
+        let read = |name: &str| -> Result<String> {
+            let p = dir.join(name);
+            std::fs::read_to_string(&p).map_err(|source| Error::Io {
+                path: p.display().to_string(),
+                source,
+            })
+        };
+        let cfg_text = read("config.json")?;
+        let pi0_cfg = Pi0Config::from_config_json(&cfg_text)?;
+        let ckpt = Checkpoint::open(dir)?;
+        let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
+        let names = Pi0::checkpoint_names(&pi0_cfg, &ckpt, &[&ours[0], &ours[1]])?;
+        let vb = ckpt.var_builder_renamed(names, DType::F32, &Device::Cpu);
+        let mut tensors = HashMap::new();
+        for (name, shape) in Pi0::used_params(&pi0_cfg)? {
+            let t = vb.get(shape.as_slice(), &name)?;
+            tensors.insert(name, t);
+        }
+        let strata_path = dir.join(strata_vla::policy::STRATA_CONFIG_FILE);
+        let strata_cfg: StrataConfig = if strata_path.is_file() {
+            let cfg: StrataConfig =
+                serde_json::from_str(&read(strata_vla::policy::STRATA_CONFIG_FILE)?)
+                    .map_err(|e| Error::Config(format!("{}: {e}", strata_path.display())))?;
+            cfg.check_checkpoint(&ckpt)?;
+            let vb = ckpt.var_builder(DType::F32, &Device::Cpu);
+            for (name, shape) in cfg.param_spec()? {
+                let t = vb.get(shape.as_slice(), &name)?;
+                tensors.insert(name, t);
+            }
+            cfg
+        } else {
+            let p = &pi0_cfg.paligemma;
+            let cfg = StrataConfig::new(p.width, p.depth, geometry_dim);
+            tensors.extend(strata_vla::policy::init_strata_tensors(&cfg, seed, true)?);
+            cfg
+        };
+        if strata_cfg.adapter.geometry_dim != geometry_dim {
+            return Err(Error::Config(format!(
+                "{}: adapters expect geometry width {}, the geometry expert gives {geometry_dim}",
+                strata_path.display(),
+                strata_cfg.adapter.geometry_dim
+            )));
+        }
+        Ok((Self::new(tensors, pi0_cfg, strata_cfg)?, cfg_text))
     }
 
     pub fn pi0_config(&self) -> &Pi0Config {
@@ -212,11 +265,20 @@ impl ParamStore {
     /// The model of `stage`: its trainable tensors are the variables themselves, the others
     /// detached views of them (no gradient, no update).
     pub fn build(&self, stage: Stage) -> Result<Model> {
+        self.assemble(|name| self.is_trained(stage, name))
+    }
+
+    /// The model with every tensor detached: evaluation without a graph (fused kernels).
+    pub fn build_frozen(&self) -> Result<Model> {
+        self.assemble(|_| false)
+    }
+
+    fn assemble(&self, tracked: impl Fn(&str) -> bool) -> Result<Model> {
         let map: HashMap<String, Tensor> = self
             .vars
             .iter()
             .map(|(k, v)| {
-                let t = if self.is_trained(stage, k) {
+                let t = if tracked(k) {
                     v.as_tensor().clone()
                 } else {
                     v.as_tensor().detach()

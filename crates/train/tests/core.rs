@@ -1,41 +1,27 @@
 //! Gradients, stages, weight-decay groups and the schedule on a tiny StrataVLA (π0 tiny + one
 //! adapter + router), with synthetic batches.
 
-#[path = "../../../tests/support/tiny.rs"]
-mod tiny;
+mod support;
 
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Tensor};
-use strata_models::pi0::{Pi0, Pi0Inputs};
+use strata_models::pi0::Pi0Inputs;
 use strata_models::rng::SplitMix64;
 use strata_train::forward::{loss, Batch, Gate, GATE_LOSS_WEIGHT};
 use strata_train::optim::{AdamW, AdamWConfig, Schedule};
 use strata_train::params::{decays, reaches_loss, Group, ParamStore, Stage};
-use strata_vla::policy::{init_strata_tensors, StrataConfig};
-
-fn strata_cfg() -> StrataConfig {
-    let mut c = StrataConfig::new(64, 2, 16);
-    c.layers = vec![0];
-    c.adapter.interaction_dim = 16;
-    c.adapter.num_heads = 2;
-    c.router.router_hidden = 8;
-    c
-}
+use support::bits;
 
 /// π0 tiny + adapter + router; `zero_up` as the paper initialises the adapter.
 fn store(zero_up: bool, seed: u64) -> ParamStore {
-    let cfg = tiny::pi0_tiny_config();
-    let mut t = strata_models::checkpoint::random_tensors(
-        &Pi0::used_params(&cfg).unwrap(),
+    support::store(
+        support::pi0_cfg(6),
+        support::strata_cfg(16),
         0.2,
+        zero_up,
         seed,
-        DType::F32,
-        &Device::Cpu,
     )
-    .unwrap();
-    t.extend(init_strata_tensors(&strata_cfg(), seed + 1, zero_up).unwrap());
-    ParamStore::new(t, cfg, strata_cfg()).unwrap()
 }
 
 fn randn(rng: &mut SplitMix64, shape: &[usize], std: f64) -> Tensor {
@@ -326,16 +312,6 @@ fn stage_one_leaves_every_base_tensor_bit_identical() {
         s.vars().keys().any(|k| k.contains(".up_proj.")),
         "adapter present"
     );
-}
-
-fn bits(t: &Tensor) -> Vec<u32> {
-    t.flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap()
-        .into_iter()
-        .map(f32::to_bits)
-        .collect()
 }
 
 #[test]

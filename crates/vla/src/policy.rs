@@ -96,6 +96,28 @@ impl StrataConfig {
     }
 }
 
+impl StrataConfig {
+    /// Checks that `ckpt`'s `geometry_adapters.*` / `geometry_router.*` tensors are exactly
+    /// this config's (each missing, unexpected or mis-shaped one named); the rest of the file is
+    /// π0's business.
+    pub fn check_checkpoint(&self, ckpt: &strata_models::checkpoint::Checkpoint) -> Result<()> {
+        let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
+        let stored = ckpt
+            .infos()
+            .iter()
+            .filter(|(k, _)| ours.iter().any(|p| k.starts_with(p.as_str())))
+            .map(|(k, v)| (k.as_str(), v.clone()));
+        strata_models::checkpoint::check_tensors(
+            &ckpt.path().display().to_string(),
+            stored,
+            &self.param_spec()?,
+            "",
+            &[],
+        )?;
+        Ok(())
+    }
+}
+
 /// Checkpoint prefixes of the StrataVLA modules.
 pub const ADAPTERS_PREFIX: &str = "geometry_adapters";
 pub const ROUTER_PREFIX: &str = "geometry_router";
@@ -341,15 +363,7 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         let visual_mask = prefix.pad_masks.narrow(1, 0, n_img)?.ne(0f32)?;
         let lang = prefix.embs.narrow(1, n_img, lp - n_img)?;
         let geo_views = self.geometry_views(inputs, views)?;
-        let quality = if geo_views.is_empty() {
-            Tensor::zeros(1, DType::F32, &Device::Cpu)?
-        } else {
-            let qs = geo_views
-                .iter()
-                .map(|v| quality_score(&to_float_chw(v)?.unsqueeze(0)?.unsqueeze(0)?))
-                .collect::<Result<Vec<_>>>()?;
-            Tensor::cat(&qs, 0)?.mean_keepdim(0)?
-        };
+        let quality = views_quality(&geo_views)?;
         let routed = self.router.forward(
             &lang,
             &inputs.lang_masks.to_device(&dev)?,
@@ -434,6 +448,19 @@ impl<E: GeometryExpert> StrataPolicy<E> {
     }
 }
 
+/// The router's quality score `[1]` of one observation's geometry views (uint8 HWC or float
+/// CHW, any sizes): the mean of the per-view scores; 0 without views (geometry off).
+pub fn views_quality(views: &[Tensor]) -> Result<Tensor> {
+    if views.is_empty() {
+        return Ok(Tensor::zeros(1, DType::F32, &Device::Cpu)?);
+    }
+    let qs = views
+        .iter()
+        .map(|v| quality_score(&to_float_chw(v)?.unsqueeze(0)?.unsqueeze(0)?))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::cat(&qs, 0)?.mean_keepdim(0)?)
+}
+
 /// Milliseconds since `t`, once `dev` has finished its queued work.
 fn lap(dev: &Device, t: Instant) -> Result<f64> {
     dev.synchronize()?;
@@ -454,7 +481,7 @@ impl StrataPolicy<GeometryEncoder> {
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
-        use strata_models::checkpoint::{check_tensors, Checkpoint};
+        use strata_models::checkpoint::Checkpoint;
         use strata_models::pi0::Pi0Config;
         let read = |name: &str| -> Result<String> {
             let p = dir.join(name);
@@ -471,14 +498,7 @@ impl StrataPolicy<GeometryEncoder> {
         let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
         let pi0 =
             Pi0::from_checkpoint_sharing(&pi0_cfg, &ckpt, dtype, device, &[&ours[0], &ours[1]])?;
-        // The StrataVLA tensors: exactly the spec, everything else is π0's (checked above).
-        let spec = cfg.param_spec()?;
-        let stored = ckpt
-            .infos()
-            .iter()
-            .filter(|(k, _)| ours.iter().any(|p| k.starts_with(p.as_str())))
-            .map(|(k, v)| (k.as_str(), v.clone()));
-        check_tensors(&ckpt.path().display().to_string(), stored, &spec, "", &[])?;
+        cfg.check_checkpoint(&ckpt)?;
         let (adapters, router) = build_modules(&cfg, ckpt.var_builder(dtype, device))?;
         let aggregator = strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?;
         Self::new(pi0, adapters, router, GeometryEncoder::new(aggregator), cfg)

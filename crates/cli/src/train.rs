@@ -1,0 +1,525 @@
+//! `strata train`, `strata gain` and `strata bench train`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device};
+use clap::Args;
+use strata_train::config::TrainConfig;
+use strata_train::data::TrainData;
+use strata_train::labels::{GainTable, WeakLabeler};
+use strata_train::params::ParamStore;
+use strata_train::trainer::{train, CheckpointFiles, RunOptions};
+use strata_vla::geometry::GeometryEncoder;
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Checkpoint to start from: π0 (adapters and router are added, zero-initialised) or a
+    /// StrataVLA checkpoint. Needs `config.json`, the weights and `tokenizer.json`.
+    #[arg(long)]
+    init: PathBuf,
+    /// LeRobot dataset (v3.0 or v2.1) folder.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Run folder (metrics.jsonl, loss.svg, checkpoints/, best/, summary.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// `libero`, `simplerenv`, `real_world` or `tiny`; `--config` overrides it.
+    #[arg(long, default_value = "libero")]
+    preset: String,
+    /// A full TrainConfig as JSON (see `config.json` in any run folder).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Continue the run in `--out` from its newest checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// `strata gain`'s table: weak gate labels from measured geometry gains.
+    #[arg(long)]
+    gains: Option<PathBuf>,
+    /// VGGT checkpoint for the geometry memory (default: INIT/vggt).
+    #[arg(long)]
+    vggt: Option<PathBuf>,
+    #[arg(long)]
+    stage1_steps: Option<u64>,
+    #[arg(long)]
+    stage2_steps: Option<u64>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Geometry disabled (no adapters, router untrained): the baseline run. Implies no Stage I.
+    #[arg(long)]
+    no_geometry: bool,
+    /// Step folders kept besides best/.
+    #[arg(long, default_value_t = 2)]
+    keep_last: usize,
+}
+
+#[derive(Args)]
+pub struct GainArgs {
+    /// The model to measure (StrataVLA checkpoint, or π0: adapters then start at zero).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Output table (the trainer's `--gains`).
+    #[arg(long)]
+    out: PathBuf,
+    /// Data settings (sampler and dev split) from a TrainConfig JSON; default: the preset's.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, default_value = "libero")]
+    preset: String,
+    #[arg(long)]
+    vggt: Option<PathBuf>,
+    #[arg(long, default_value_t = 8)]
+    batch_size: usize,
+}
+
+fn load_config(preset: &str, file: Option<&Path>) -> anyhow::Result<TrainConfig> {
+    Ok(match file {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?
+        }
+        None => TrainConfig::preset(preset)?,
+    })
+}
+
+fn vggt_expert(init: &Path, vggt: Option<&Path>) -> anyhow::Result<(GeometryEncoder, PathBuf)> {
+    let path = vggt
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| init.join("vggt"));
+    let agg = strata_models::vggt::Aggregator::from_pretrained(&path, DType::F32, &Device::Cpu)
+        .with_context(|| format!("loading the VGGT geometry checkpoint {}", path.display()))?;
+    Ok((GeometryEncoder::new(agg), path))
+}
+
+pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
+    let mut cfg = load_config(&a.preset, a.config.as_deref())?;
+    if let Some(n) = a.stage1_steps {
+        cfg.stage1.steps = n;
+    }
+    if let Some(n) = a.stage2_steps {
+        cfg.stage2.steps = n;
+    }
+    if let Some(b) = a.batch_size {
+        cfg.batch_size = b;
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    if a.no_geometry {
+        cfg.geometry = false;
+        cfg.stage1.steps = 0;
+    }
+    cfg.validate()?;
+    let (expert, vggt_path) = vggt_expert(&a.init, a.vggt.as_deref())?;
+    let (store, pi0_config) = ParamStore::from_checkpoint(&a.init, expert.dim(), cfg.seed)?;
+    let gains = a.gains.as_deref().map(GainTable::load).transpose()?;
+    let tokenizer = a.init.join("tokenizer.json");
+    let data = TrainData::new(
+        &a.dataset,
+        &cfg.data,
+        store.pi0_config(),
+        store.strata_config(),
+        &tokenizer,
+        &expert,
+        WeakLabeler::new(gains),
+    )?;
+    eprintln!(
+        "training on {} ({} episodes, {} frames; {} train / {} dev episodes), {} + {} updates",
+        a.dataset.display(),
+        data.dataset().num_episodes(),
+        data.dataset().num_frames(),
+        data.sampler().train_episodes().len(),
+        data.sampler().dev_episodes().len(),
+        cfg.stage1.steps,
+        cfg.stage2.steps
+    );
+    let summary = train(
+        &cfg,
+        &store,
+        &data,
+        &CheckpointFiles {
+            pi0_config,
+            tokenizer,
+            vggt: Some(vggt_path),
+        },
+        &RunOptions {
+            out: a.out.clone(),
+            resume: a.resume,
+            progress: true,
+            stop_after: None,
+            keep_last: a.keep_last,
+        },
+    )?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    println!(
+        "run folder {}: metrics.jsonl, loss.svg, latest checkpoint in latest.json{}",
+        a.out.display(),
+        if summary.best.is_some() {
+            ", best dev checkpoint in best/"
+        } else {
+            ""
+        }
+    );
+    Ok(())
+}
+
+pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
+    let cfg = load_config(&a.preset, a.config.as_deref())?;
+    let (expert, _) = vggt_expert(&a.checkpoint, a.vggt.as_deref())?;
+    let (store, _) = ParamStore::from_checkpoint(&a.checkpoint, expert.dim(), cfg.seed)?;
+    let data = TrainData::new(
+        &a.dataset,
+        &cfg.data,
+        store.pi0_config(),
+        store.strata_config(),
+        &a.checkpoint.join("tokenizer.json"),
+        &expert,
+        WeakLabeler::new(None),
+    )?;
+    let table = strata_train::gain::compute_gains(&store, &data, a.batch_size, cfg.seed)?;
+    strata_train::io::write_json_atomic(&a.out, &table)?;
+    println!("| task | L_base | L_geo | g_k | samples |\n|---|---:|---:|---:|---:|");
+    for (task, g) in &table.tasks {
+        println!(
+            "| {task} | {:.5} | {:.5} | {:+.4} | {} |",
+            g.l_base, g.l_geo, g.gain, g.samples
+        );
+    }
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct TrainBench {
+    /// Updates timed per stage at the mid config (after one untimed warm-up update).
+    #[arg(long, default_value_t = 3)]
+    updates: u64,
+    #[arg(long, default_value_t = 4)]
+    batch_size: usize,
+    /// Updates per run of the synthetic geometry comparison (0 skips it).
+    #[arg(long, default_value_t = 600)]
+    synthetic_updates: u64,
+    /// Seeds of the synthetic comparison (each seed: one run with, one without geometry).
+    #[arg(long, default_value_t = 2)]
+    seeds: u64,
+    #[arg(long, default_value = "bench/results/train_cpu.json")]
+    out: PathBuf,
+}
+
+/// Seconds per update at the mid config, and the synthetic geometry comparison.
+pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
+    use strata_train::synthetic::{write_dataset, SyntheticSpec};
+    let tmp = tempfile::tempdir()?;
+    let mut report = serde_json::Map::new();
+    report.insert(
+        "machine".into(),
+        serde_json::json!({"threads": rayon_threads(), "device": "cpu", "dtype": "f32"}),
+    );
+
+    // 1. Mid config: π0 mid (SigLIP 384×6 @224, Gemma 512×6, expert 256×6, full vocabulary),
+    //    VGGT mid as the geometry expert, three adapters; seconds per update per stage.
+    let spec = crate::bench::mid_strata_spec();
+    let (tensors, vggt_w) = spec.tensors(true)?;
+    let store = ParamStore::new(tensors, spec.pi0.clone(), spec.strata.clone())?;
+    let agg = strata_models::vggt::Aggregator::new(
+        &spec.vggt,
+        candle_nn::VarBuilder::from_tensors(vggt_w, DType::F32, &Device::Cpu),
+    )?;
+    let expert = GeometryEncoder::new(agg);
+    let ds = tmp.path().join("mid_data");
+    let size = 224;
+    let oracle = write_dataset(
+        &ds,
+        &SyntheticSpec {
+            episodes: 4,
+            length: 8,
+            size,
+            seed: 1,
+        },
+        16,
+    )?;
+    drop(oracle);
+    let tok = tmp.path().join("tokenizer.json");
+    std::fs::write(
+        &tok,
+        strata_models::processing::word_level_tokenizer_json(
+            strata_train::synthetic::INSTRUCTION,
+            spec.pi0.vocab_size,
+        )?,
+    )?;
+    let mut cfg = TrainConfig::preset("tiny")?;
+    cfg.batch_size = b.batch_size;
+    cfg.data.sampler = strata_data::sampler::SamplerConfig::Uniform(Default::default());
+    let data = TrainData::new(
+        &ds,
+        &cfg.data,
+        store.pi0_config(),
+        store.strata_config(),
+        &tok,
+        &expert,
+        WeakLabeler::new(None),
+    )?;
+    // VGGT cost per sample (no gradient), measured once per frame; training memoises it.
+    let t = Instant::now();
+    let items: Vec<(usize, usize)> = (0..b.batch_size).map(|i| (i % 4, i / 4)).collect();
+    data.batch(&items)?;
+    let first_batch_s = t.elapsed().as_secs_f64();
+    let mut stages = serde_json::Map::new();
+    for (stage, name) in [
+        (strata_train::params::Stage::One, "stage_1"),
+        (strata_train::params::Stage::Two, "stage_2"),
+    ] {
+        let secs = time_updates(&store, &data, &cfg, stage, &items, b.updates)?;
+        eprintln!(
+            "mid {name}: {:.2} s per update (batch {})",
+            median(&secs),
+            b.batch_size
+        );
+        stages.insert(
+            name.into(),
+            serde_json::json!({"seconds_per_update_median": median(&secs), "runs": secs,
+                "trainable_params": store.trainable(stage).iter().map(|(_, v)| v.elem_count()).sum::<usize>()}),
+        );
+    }
+    report.insert(
+        "mid".into(),
+        serde_json::json!({
+            "config": "pi0 mid (SigLIP 384x6 @224, Gemma 512x6, expert 256x6, vocab 257152, chunk 50) + VGGT mid (embed 384, depth 4, 518px) + adapters {1,3,5} + router",
+            "batch_size": b.batch_size,
+            "first_batch_seconds_incl_vggt": first_batch_s,
+            "note": "updates timed with the geometry memory memoised (VGGT is frozen and runs once per frame)",
+            "stages": stages,
+        }),
+    );
+
+    // 2. The geometry-dependent synthetic task: dev loss with adapters (oracle geometry through
+    //    the GeometryExpert trait) against the same run with geometry disabled.
+    if b.synthetic_updates > 0 {
+        let mut rows = Vec::new();
+        for seed in 0..b.seeds {
+            let root = tmp.path().join(format!("syn_{seed}"));
+            let oracle = write_dataset(
+                &root.join("data"),
+                &SyntheticSpec {
+                    episodes: 60,
+                    length: 12,
+                    size: 32,
+                    seed: 100 + seed,
+                },
+                16,
+            )?;
+            let mut row = serde_json::Map::new();
+            row.insert("seed".into(), seed.into());
+            for geometry in [true, false] {
+                let store = synthetic_store(seed)?;
+                std::fs::write(
+                    root.join("tokenizer.json"),
+                    strata_models::processing::word_level_tokenizer_json(
+                        strata_train::synthetic::INSTRUCTION,
+                        300,
+                    )?,
+                )?;
+                let mut cfg = TrainConfig::preset("tiny")?;
+                cfg.seed = seed;
+                cfg.batch_size = 8;
+                cfg.geometry = geometry;
+                let n = b.synthetic_updates;
+                // Same number of updates either way: with geometry, a short Stage I first.
+                cfg.stage1.steps = if geometry { n / 5 } else { 0 };
+                cfg.stage1.warmup = 10.min(cfg.stage1.steps);
+                cfg.stage2.steps = n - cfg.stage1.steps;
+                cfg.stage2.warmup = 20;
+                cfg.n_force = n / 10;
+                cfg.best_window = n;
+                cfg.eval_every = (n / 6).max(1);
+                cfg.save_every = n;
+                cfg.log_every = 10;
+                cfg.data.sampler = strata_data::sampler::SamplerConfig::Uniform(
+                    strata_data::sampler::UniformConfig {
+                        dev_fraction: 0.2,
+                        split_seed: seed,
+                    },
+                );
+                cfg.data.dev_stride = 3;
+                let data = TrainData::new(
+                    &root.join("data"),
+                    &cfg.data,
+                    store.pi0_config(),
+                    store.strata_config(),
+                    &root.join("tokenizer.json"),
+                    &oracle,
+                    WeakLabeler::new(None),
+                )?;
+                let label = if geometry {
+                    "with_geometry"
+                } else {
+                    "geometry_disabled"
+                };
+                let t = Instant::now();
+                let s = train(
+                    &cfg,
+                    &store,
+                    &data,
+                    &CheckpointFiles {
+                        pi0_config: serde_json::to_string(store.pi0_config())?,
+                        tokenizer: root.join("tokenizer.json"),
+                        vggt: None,
+                    },
+                    &RunOptions {
+                        out: root.join(label),
+                        progress: true,
+                        keep_last: 1,
+                        ..RunOptions::default()
+                    },
+                )?;
+                let final_dev = s.dev_losses.last().map(|d| d.1);
+                eprintln!(
+                    "synthetic seed {seed} {label}: final dev loss {final_dev:?}, best {:?}",
+                    s.best.as_ref().map(|b| b.dev_loss)
+                );
+                row.insert(
+                    label.into(),
+                    serde_json::json!({"dev_losses": s.dev_losses, "best": s.best, "final_dev_loss": final_dev,
+                        "seconds": t.elapsed().as_secs_f64()}),
+                );
+            }
+            rows.push(serde_json::Value::Object(row));
+        }
+        report.insert(
+            "synthetic".into(),
+            serde_json::json!({
+                "task": "target at image position (u, v) and hidden depth d in [0.5, 2]; 3-dim actions 0.3*(p - g) toward p = (u d, v d, d); the oracle geometry expert gives d as sinusoidal memory tokens",
+                "model": "small pi0 (SigLIP 32x2 @42, Gemma 64x3, expert 32x3, chunk 4) + one adapter after layer 0 (D_s 32, 4 heads) + router",
+                "updates": b.synthetic_updates,
+                "dataset": {"episodes": 60, "length": 12, "image": 32, "dev_fraction": 0.2},
+                "runs": rows,
+            }),
+        );
+    }
+    if let Some(dir) = b.out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(
+        &b.out,
+        serde_json::to_string_pretty(&serde_json::Value::Object(report))?,
+    )?;
+    println!("wrote {}", b.out.display());
+    Ok(())
+}
+
+/// The synthetic comparison's model: a small π0 (SigLIP 32×2 at 42 px, Gemma 64×3, expert
+/// 32×3, chunk 4, max dims 4) + one adapter after layer 0 + router.
+fn synthetic_pi0() -> strata_models::pi0::Pi0Config {
+    use strata_models::pi0::{GemmaConfig, Pi0Config};
+    let gemma = |width, mlp_dim| GemmaConfig {
+        width,
+        depth: 3,
+        mlp_dim,
+        num_heads: 8,
+        num_kv_heads: 1,
+        head_dim: 8,
+    };
+    Pi0Config {
+        paligemma: gemma(64, 128),
+        action_expert: gemma(32, 64),
+        vision: strata_models::siglip::SiglipVisionConfig {
+            hidden_size: 32,
+            intermediate_size: 64,
+            num_hidden_layers: 2,
+            num_attention_heads: 2,
+            num_channels: 3,
+            image_size: 42,
+            patch_size: 14,
+            layer_norm_eps: 1e-6,
+        },
+        vocab_size: 300,
+        chunk_size: 4,
+        max_state_dim: 4,
+        max_action_dim: 4,
+        ..Pi0Config::default()
+    }
+}
+
+fn synthetic_store(seed: u64) -> anyhow::Result<ParamStore> {
+    let cfg = synthetic_pi0();
+    let mut strata =
+        strata_vla::policy::StrataConfig::new(cfg.paligemma.width, cfg.paligemma.depth, 16);
+    strata.layers = vec![0];
+    strata.adapter.interaction_dim = 32;
+    strata.adapter.num_heads = 4;
+    strata.router.router_hidden = 16;
+    let mut t = strata_models::checkpoint::random_tensors(
+        &strata_models::pi0::Pi0::used_params(&cfg)?,
+        0.05,
+        seed,
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    t.extend(strata_vla::policy::init_strata_tensors(
+        &strata,
+        seed + 1,
+        true,
+    )?);
+    Ok(ParamStore::new(t, cfg, strata)?)
+}
+
+fn time_updates(
+    store: &ParamStore,
+    data: &TrainData,
+    cfg: &TrainConfig,
+    stage: strata_train::params::Stage,
+    items: &[(usize, usize)],
+    updates: u64,
+) -> anyhow::Result<Vec<f64>> {
+    use strata_train::forward::{loss, Gate};
+    use strata_train::optim::AdamW;
+    let model = store.build(stage)?;
+    let mut opt = AdamW::new(store.trainable(stage), cfg.adamw.clone())?;
+    let mut flow = strata_models::pi0::FlowMatchingSampler::new(0);
+    let lrs = cfg.stage2.lr.scaled(1e-3);
+    let mut out = Vec::new();
+    for i in 0..=updates {
+        let t = Instant::now();
+        let batch = data.batch(items)?;
+        let noise = flow.noise(
+            &[items.len(), batch.actions.dim(1)?, data.action_dim()],
+            &Device::Cpu,
+        )?;
+        let time = flow.time(items.len(), &Device::Cpu)?;
+        let l = loss(
+            &model,
+            &batch,
+            Gate::Router,
+            &noise,
+            &time,
+            cfg.gate_loss_weight,
+        )?;
+        let grads = l.total.backward()?;
+        opt.step(&grads, &lrs)?;
+        if i > 0 {
+            out.push(t.elapsed().as_secs_f64());
+        }
+    }
+    if out.is_empty() {
+        bail!("--updates must be ≥ 1");
+    }
+    Ok(out)
+}
+
+fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}

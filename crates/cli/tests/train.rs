@@ -1,0 +1,169 @@
+//! `strata gain` and `strata train` from a `strata checkpoint init --preset tiny` checkpoint on a
+//! LeRobot v3.0 dataset with mp4 cameras, and the trained checkpoint served by `StrataPolicy`.
+
+use std::path::Path;
+use std::process::Command;
+
+use candle_core::{DType, Device};
+use strata_data::{DatasetWriter, Image, ImageStorage};
+
+#[path = "support/run.rs"]
+mod run;
+use run::strata;
+
+/// Six LIBERO-like episodes (state 8, action 7, two 64×64 cameras as H.264 mp4), two tasks.
+fn write_dataset(root: &Path) {
+    let mut w = DatasetWriter::create(
+        root,
+        10.0,
+        8,
+        7,
+        &[
+            ("observation.images.image", 64, 64),
+            ("observation.images.wrist_image", 64, 64),
+        ],
+        ImageStorage::Video,
+        "panda",
+    )
+    .unwrap();
+    for ep in 0..6 {
+        let task = if ep % 2 == 0 {
+            "pick up the black bowl between the plate and the ramekin"
+        } else {
+            "pick up the bowl"
+        };
+        for t in 0..6 {
+            let mut img = Image::filled(64, 64, [40 * ep as u8, 30 * t as u8, 120]);
+            for (i, px) in img.data.chunks_mut(3).enumerate() {
+                px[2] = ((i * 7 + ep * 13) % 256) as u8;
+            }
+            let state: Vec<f32> = (0..8).map(|k| (ep * 10 + t + k) as f32 * 0.01).collect();
+            let action: Vec<f32> = (0..7).map(|k| ((ep + k) as f32 * 0.1).sin()).collect();
+            w.add_frame(&state, &action, &[img.clone(), img], task)
+                .unwrap();
+        }
+        w.end_episode().unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn gain_then_two_stage_training_then_the_checkpoint_serves() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    let data = dir.path().join("data");
+    strata(&[
+        "checkpoint",
+        "init",
+        "--preset",
+        "tiny",
+        ckpt.to_str().unwrap(),
+    ]);
+    write_dataset(&data);
+
+    // A config with a 2-episode dev split so that gains have dev samples.
+    let mut cfg: serde_json::Value =
+        serde_json::to_value(strata_train::config::TrainConfig::preset("tiny").unwrap()).unwrap();
+    cfg["data"]["sampler"] =
+        serde_json::json!({"kind": "instruction_temperature", "dev_fraction": 0.34});
+    cfg["batch_size"] = 2.into();
+    let cfg_path = dir.path().join("train.json");
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+
+    let gains = dir.path().join("gains.json");
+    let out = strata(&[
+        "gain",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--dataset",
+        data.to_str().unwrap(),
+        "--config",
+        cfg_path.to_str().unwrap(),
+        "--out",
+        gains.to_str().unwrap(),
+    ]);
+    let table: strata_train::labels::GainTable =
+        serde_json::from_str(&std::fs::read_to_string(&gains).unwrap()).unwrap();
+    assert!(
+        !table.tasks.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    for g in table.tasks.values() {
+        // Fresh adapters have W_up = 0: geometry cannot change the loss yet.
+        assert_eq!(g.l_base, g.l_geo);
+        assert_eq!(g.gain, 0.0);
+    }
+
+    let run = dir.path().join("run");
+    let train = |extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--init",
+            ckpt.to_str().unwrap(),
+            "--dataset",
+            data.to_str().unwrap(),
+            "--config",
+            cfg_path.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        strata(&args)
+    };
+    train(&["--gains", gains.to_str().unwrap()]);
+    for f in [
+        "metrics.jsonl",
+        "loss.svg",
+        "summary.json",
+        "latest.json",
+        "config.json",
+    ] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let train_lines = lines
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"train\""))
+        .count();
+    assert_eq!(train_lines, 12);
+    // Weak labels reached the gate loss (the 'between' instruction is prior-positive).
+    assert!(
+        lines.contains("\"labelled\":1") || lines.contains("\"labelled\":2"),
+        "{lines}"
+    );
+
+    let latest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("latest.json")).unwrap()).unwrap();
+    let trained = run.join(latest["path"].as_str().unwrap());
+    // The trained checkpoint loads as `strata serve` loads it (VGGT through the `vggt` link).
+    let policy = strata_vla::policy::StrataPolicy::from_pretrained(
+        &trained,
+        &trained.join("vggt"),
+        DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(policy.config().layers, vec![2]);
+    strata_models::processing::NormStatsFile::from_openpi_json(trained.join("norm_stats.json"))
+        .unwrap();
+
+    // Resuming the finished run is a no-op that reports the same summary; a bad dataset path is
+    // named.
+    train(&["--resume"]);
+    let bad = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args([
+            "train",
+            "--init",
+            ckpt.to_str().unwrap(),
+            "--dataset",
+            "/nonexistent/ds",
+            "--out",
+            dir.path().join("run2").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("/nonexistent/ds"), "{err}");
+}

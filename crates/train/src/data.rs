@@ -1,0 +1,320 @@
+//! From a LeRobot dataset to training batches: the sampler's (episode, anchor) draws become
+//! π0 inputs (openpi preprocessing), clipped + normalized state and action chunks, the geometry
+//! memory of the same frames (no gradient, memoised per frame), their quality score and the
+//! weak gate label of their instruction.
+
+use std::cell::RefCell;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+use strata_data::sampler::{EpisodeDesc, Sampler, SamplerConfig, Split, TemperatureConfig};
+use strata_data::stats::ClipNorm;
+use strata_data::LeRobotDataset;
+use strata_models::pi0::{Pi0Config, Pi0Inputs};
+use strata_models::processing::{
+    pad_to_dim, preprocess_cameras, CameraFrames, PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
+};
+use strata_models::{Error, Result};
+use strata_vla::policy::{views_quality, GeometryExpert, StrataConfig};
+
+use crate::forward::Batch;
+use crate::labels::WeakLabeler;
+
+/// What to read and how to draw from it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    pub sampler: SamplerConfig,
+    /// Dataset camera keys for π0's slots (base, left wrist, right wrist), in that order;
+    /// default: the dataset's cameras in `info.json` order.
+    pub cameras: Option<Vec<String>>,
+    /// Optional JSON `{episode_index: {"suite", "category", "scene"}}` for the suite and
+    /// category samplers (LeRobot episodes carry no suite or scene).
+    pub episode_meta: Option<PathBuf>,
+    /// Dev anchors every `dev_stride` frames of each dev episode, at most `max_dev_samples`.
+    pub dev_stride: usize,
+    pub max_dev_samples: usize,
+    /// Geometry memories kept in memory (frames repeat across epochs; VGGT is frozen).
+    pub memory_cache_entries: usize,
+    pub max_token_len: usize,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            sampler: SamplerConfig::InstructionTemperature(TemperatureConfig::default()),
+            cameras: None,
+            episode_meta: None,
+            dev_stride: 5,
+            max_dev_samples: 256,
+            memory_cache_entries: 4096,
+            max_token_len: DEFAULT_MAX_TOKEN_LEN,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EpisodeExtra {
+    suite: Option<String>,
+    category: Option<String>,
+    scene: Option<String>,
+}
+
+fn data_err(e: strata_data::Error) -> Error {
+    Error::Input(e.to_string())
+}
+
+/// A dataset prepared for one model.
+pub struct TrainData<'a> {
+    ds: LeRobotDataset,
+    sampler: Sampler,
+    pub state_norm: ClipNorm,
+    pub action_norm: ClipNorm,
+    tokenizer: PromptTokenizer,
+    /// Dataset camera index per π0 slot.
+    slots: [Option<usize>; 3],
+    geometry_slots: Vec<usize>,
+    expert: &'a dyn GeometryExpert,
+    labeler: WeakLabeler,
+    memories: RefCell<HashMap<(usize, usize), Tensor>>,
+    max_memories: usize,
+    resolution: usize,
+    max_state_dim: usize,
+    horizon: usize,
+    cfg: DataConfig,
+}
+
+impl<'a> TrainData<'a> {
+    pub fn new(
+        dataset: &Path,
+        cfg: &DataConfig,
+        pi0: &Pi0Config,
+        strata: &StrataConfig,
+        tokenizer: &Path,
+        expert: &'a dyn GeometryExpert,
+        labeler: WeakLabeler,
+    ) -> Result<Self> {
+        let ds = LeRobotDataset::open(dataset).map_err(data_err)?;
+        if ds.state_dim() > pi0.max_state_dim || ds.action_dim() > pi0.max_action_dim {
+            return Err(Error::Config(format!(
+                "{}: state {} / action {} dims exceed the model's max {} / {}",
+                dataset.display(),
+                ds.state_dim(),
+                ds.action_dim(),
+                pi0.max_state_dim,
+                pi0.max_action_dim
+            )));
+        }
+        let keys = cfg
+            .cameras
+            .clone()
+            .unwrap_or_else(|| ds.camera_keys().to_vec());
+        if keys.is_empty() || keys.len() > 3 {
+            return Err(Error::Config(format!(
+                "{}: {} cameras {keys:?}; π0 takes 1 to 3 (set data.cameras)",
+                dataset.display(),
+                keys.len()
+            )));
+        }
+        let mut slots = [None; 3];
+        for (slot, key) in keys.iter().enumerate() {
+            let i = ds
+                .camera_keys()
+                .iter()
+                .position(|k| k == key)
+                .ok_or_else(|| {
+                    Error::Config(format!(
+                        "camera {key:?} is not in {} (it has {:?})",
+                        dataset.display(),
+                        ds.camera_keys()
+                    ))
+                })?;
+            slots[slot] = Some(i);
+        }
+        let geometry_slots: Vec<usize> = match &strata.geometry_cameras {
+            Some(list) => list.clone(),
+            None => (0..3).filter(|&s| slots[s].is_some()).collect(),
+        };
+        if let Some(&bad) = geometry_slots
+            .iter()
+            .find(|&&s| s >= 3 || slots[s].is_none())
+        {
+            return Err(Error::Config(format!(
+                "geometry camera slot {bad} has no dataset camera (slots: {keys:?})"
+            )));
+        }
+        let extra: BTreeMap<String, EpisodeExtra> = match &cfg.episode_meta {
+            Some(p) => crate::io::read_json(p)?,
+            None => BTreeMap::new(),
+        };
+        let descs: Vec<EpisodeDesc> = ds
+            .episodes()
+            .iter()
+            .enumerate()
+            .map(|(pos, e)| {
+                let mut d =
+                    EpisodeDesc::new(pos, e.length, e.tasks.first().cloned().unwrap_or_default());
+                if let Some(x) = extra.get(&e.index.to_string()) {
+                    d.suite = x.suite.clone();
+                    d.category = x.category.clone();
+                    d.scene = x.scene.clone();
+                }
+                d
+            })
+            .collect();
+        let sampler = cfg.sampler.build(&descs).map_err(data_err)?;
+        let train = sampler.train_episodes().to_vec();
+        let state_norm = ClipNorm::fit(&ds.state_rows(&train)).map_err(data_err)?;
+        let action_norm = ClipNorm::fit(&ds.action_rows(&train)).map_err(data_err)?;
+        let tokenizer = PromptTokenizer::from_file(tokenizer, cfg.max_token_len)?;
+        Ok(Self {
+            ds,
+            sampler,
+            state_norm,
+            action_norm,
+            tokenizer,
+            slots,
+            geometry_slots,
+            expert,
+            labeler,
+            memories: RefCell::new(HashMap::new()),
+            max_memories: cfg.memory_cache_entries,
+            resolution: pi0.vision.image_size,
+            max_state_dim: pi0.max_state_dim,
+            horizon: pi0.chunk_size,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn dataset(&self) -> &LeRobotDataset {
+        &self.ds
+    }
+
+    pub fn sampler(&self) -> &Sampler {
+        &self.sampler
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.ds.action_dim()
+    }
+
+    /// The dev anchors evaluated for dev loss (deterministic).
+    pub fn dev_items(&self) -> Result<Vec<(usize, usize)>> {
+        Ok(self
+            .sampler
+            .anchors(Split::Dev, self.cfg.dev_stride.max(1))
+            .map_err(data_err)?
+            .take(self.cfg.max_dev_samples)
+            .collect())
+    }
+
+    /// Instruction of episode position `ep` at frame `t`.
+    pub fn task(&self, ep: usize, t: usize) -> Result<String> {
+        Ok(self.ds.task(ep, t).map_err(data_err)?.to_string())
+    }
+
+    fn memory(&self, key: (usize, usize), views: &[Tensor]) -> Result<Tensor> {
+        if let Some(m) = self.memories.borrow().get(&key) {
+            return Ok(m.clone());
+        }
+        let m = self.expert.encode_views(views)?.detach();
+        let mut cache = self.memories.borrow_mut();
+        if cache.len() < self.max_memories {
+            cache.insert(key, m.clone());
+        }
+        Ok(m)
+    }
+
+    /// The batch of `items` (episode position, anchor frame).
+    pub fn batch(&self, items: &[(usize, usize)]) -> Result<Batch> {
+        let dev = Device::Cpu;
+        let b = items.len();
+        if b == 0 {
+            return Err(Error::Input("empty batch".into()));
+        }
+        let ad = self.ds.action_dim();
+        let mut slot_images: [Vec<Tensor>; 3] = Default::default();
+        let mut slot_masks: [Vec<u8>; 3] = Default::default();
+        let (mut tokens, mut tmasks) = (Vec::new(), Vec::new());
+        let (mut states, mut actions, mut pads) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut memories, mut qualities) = (Vec::new(), Vec::new());
+        let (mut labels, mut labelled) = (Vec::new(), Vec::new());
+        for &(ep, t) in items {
+            let images = self.ds.images(ep, t).map_err(data_err)?;
+            let frame = |slot: usize| -> Result<Option<Tensor>> {
+                self.slots[slot]
+                    .map(|i| {
+                        let im = &images[i];
+                        Tensor::from_slice(&im.data, (im.height, im.width, 3), &dev)
+                    })
+                    .transpose()
+                    .map_err(Error::from)
+            };
+            let frames = CameraFrames {
+                base_0_rgb: frame(0)?,
+                left_wrist_0_rgb: frame(1)?,
+                right_wrist_0_rgb: frame(2)?,
+            };
+            let views: Vec<Tensor> = frames
+                .slots()
+                .iter()
+                .enumerate()
+                .filter(|(s, _)| self.geometry_slots.contains(s))
+                .filter_map(|(_, (_, f))| f.cloned())
+                .collect();
+            let pre = preprocess_cameras(&frames, (self.resolution, self.resolution))?;
+            for s in 0..3 {
+                slot_images[s].push(pre.images.narrow(0, s, 1)?);
+                slot_masks[s].push(pre.masks[s] as u8);
+            }
+            let task = self.ds.task(ep, t).map_err(data_err)?.to_string();
+            let tok = self.tokenizer.tokenize(&task)?;
+            tokens.extend(tok.tokens.iter().copied());
+            tmasks.extend(tok.mask.iter().map(|&m| m as u8));
+            let state = self
+                .state_norm
+                .apply(self.ds.state(ep, t).map_err(data_err)?)
+                .map_err(data_err)?;
+            states.extend(pad_to_dim(&state, self.max_state_dim)?);
+            let (chunk, pad) = self
+                .ds
+                .action_chunk(ep, t, self.horizon)
+                .map_err(data_err)?;
+            for a in &chunk {
+                actions.extend(self.action_norm.apply(a).map_err(data_err)?);
+            }
+            pads.extend(pad.iter().map(|&p| p as u8 as f32));
+            memories.push(self.memory((ep, t), &views)?);
+            qualities.push(views_quality(&views)?);
+            let y = self.labeler.label(&task);
+            labels.push(y.unwrap_or(0.0));
+            labelled.push(y.is_some() as u8 as f32);
+        }
+        let l = tokens.len() / b;
+        let inputs = Pi0Inputs {
+            images: slot_images
+                .iter()
+                .map(|v| Tensor::cat(v, 0))
+                .collect::<candle_core::Result<_>>()?,
+            image_masks: slot_masks
+                .iter()
+                .map(|m| Tensor::from_slice(m, b, &dev))
+                .collect::<candle_core::Result<_>>()?,
+            lang_tokens: Tensor::from_vec(tokens, (b, l), &dev)?,
+            lang_masks: Tensor::from_vec(tmasks, (b, l), &dev)?,
+            state: Tensor::from_vec(states, (b, self.max_state_dim), &dev)?,
+        };
+        Ok(Batch {
+            inputs,
+            actions: Tensor::from_vec(actions, (b, self.horizon, ad), &dev)?,
+            action_pad: Tensor::from_vec(pads, (b, self.horizon), &dev)?,
+            memory: Tensor::cat(&memories, 0)?.to_dtype(DType::F32)?,
+            quality: Tensor::cat(&qualities, 0)?,
+            gate_label: Tensor::from_vec(labels, b, &dev)?,
+            gate_labelled: Tensor::from_vec(labelled, b, &dev)?,
+        })
+    }
+}

@@ -1,0 +1,589 @@
+//! The two-stage training loop, its checkpoints and exact resume.
+//!
+//! Run folder:
+//! ```text
+//! RUN/config.json            resolved TrainConfig
+//! RUN/metrics.jsonl          one line per update ({"kind":"train",…}) and per dev evaluation
+//! RUN/loss.svg               train / dev loss curves
+//! RUN/summary.json           first/last losses, best checkpoint, seconds per update
+//! RUN/latest.json            the newest complete checkpoint
+//! RUN/checkpoints/step_N/    model.safetensors (checkpoint names), optimizer.safetensors
+//!                            (AdamW moments), trainer_state.json (stage, steps, RNG states,
+//!                            best), config.json, strata_config.json, norm_stats.json,
+//!                            tokenizer.json, vggt → the geometry checkpoint
+//! RUN/best/                  the best dev-loss checkpoint within the final window
+//! ```
+//! Every file is written atomically and a checkpoint folder appears by one rename, so a
+//! stopped run resumes from its last complete checkpoint; `--resume` then reproduces the
+//! uninterrupted run's losses bit for bit on CPU (same thread count), because everything random
+//! (sampling, flow noise and time) comes from saved generator states.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+use strata_models::pi0::FlowMatchingSampler;
+use strata_models::rng::SplitMix64;
+use strata_models::{Error, Result};
+
+use crate::config::{StageConfig, TrainConfig};
+use crate::data::TrainData;
+use crate::forward::{loss, per_sample_flow, Gate};
+use crate::io::{
+    io_err, load_safetensors, read_json, save_safetensors, sync_dir, write_atomic,
+    write_json_atomic,
+};
+use crate::optim::{AdamW, Schedule};
+use crate::params::{Group, ParamStore, Stage};
+
+/// Where the loop's state stands after `global_step` updates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainerState {
+    pub global_step: u64,
+    /// The stage the next update belongs to.
+    pub stage: Stage,
+    /// Updates already taken in `stage` (0: its optimizer starts fresh).
+    pub stage_step: u64,
+    pub sampler_rng: u64,
+    pub flow_rng: u64,
+    pub best: Option<BestCheckpoint>,
+    pub finished: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BestCheckpoint {
+    pub step: u64,
+    pub dev_loss: f64,
+}
+
+/// Files every checkpoint carries besides the weights, so that `strata serve` loads it.
+#[derive(Debug, Clone)]
+pub struct CheckpointFiles {
+    /// π0's `config.json` text.
+    pub pi0_config: String,
+    pub tokenizer: PathBuf,
+    /// The geometry checkpoint (VGGT folder) linked as `vggt`, if any.
+    pub vggt: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    pub out: PathBuf,
+    pub resume: bool,
+    pub progress: bool,
+    /// Stop (as if interrupted) after this many updates — for resume tests.
+    pub stop_after: Option<u64>,
+    /// Checkpoints kept besides `best/` (older ones are removed).
+    pub keep_last: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub steps: u64,
+    pub first_flow_losses: Vec<f64>,
+    pub last_flow_losses: Vec<f64>,
+    pub dev_losses: Vec<(u64, f64)>,
+    pub best: Option<BestCheckpoint>,
+    pub seconds_per_update: f64,
+    pub stopped_early: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Record {
+    Train {
+        step: u64,
+        stage: Stage,
+        stage_step: u64,
+        loss: f64,
+        flow: f64,
+        gate: Option<f64>,
+        labelled: usize,
+        gate_mode: String,
+        alpha_mean: f64,
+        router_alpha_mean: f64,
+        lr: std::collections::BTreeMap<String, f64>,
+        grad_norm: f64,
+        clipped: bool,
+        /// Trainable tensors the loss did not reach this update.
+        without_grad: usize,
+        seconds: f64,
+    },
+    Dev {
+        step: u64,
+        dev_loss: f64,
+        samples: usize,
+        in_best_window: bool,
+        best: bool,
+    },
+}
+
+impl Record {
+    fn step(&self) -> u64 {
+        match self {
+            Record::Train { step, .. } | Record::Dev { step, .. } => *step,
+        }
+    }
+}
+
+fn mean(t: &Tensor) -> Result<f64> {
+    Ok(t.mean_all()?.to_scalar::<f32>()? as f64)
+}
+
+fn stage_cfg(cfg: &TrainConfig, stage: Stage) -> &StageConfig {
+    match stage {
+        Stage::One => &cfg.stage1,
+        Stage::Two => &cfg.stage2,
+    }
+}
+
+/// The gate of the next update.
+fn gate_for(cfg: &TrainConfig, global_step: u64) -> Gate {
+    if !cfg.geometry {
+        Gate::Off
+    } else if global_step < cfg.n_force {
+        Gate::Forced(1.0)
+    } else {
+        Gate::Router
+    }
+}
+
+/// Trains `store` on `data` per `cfg`, writing the run folder `opts.out`.
+pub fn train(
+    cfg: &TrainConfig,
+    store: &ParamStore,
+    data: &TrainData,
+    files: &CheckpointFiles,
+    opts: &RunOptions,
+) -> Result<Summary> {
+    cfg.validate()?;
+    if !cfg.geometry && cfg.stage1.steps > 0 {
+        return Err(Error::Config(
+            "geometry disabled: Stage I (adapters + router only) has nothing to train; set stage1.steps to 0".into(),
+        ));
+    }
+    let out = &opts.out;
+    std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| io_err(out, e))?;
+    let metrics_path = out.join("metrics.jsonl");
+    let mut st = if opts.resume {
+        let st = resume_state(out, store)?;
+        truncate_metrics(&metrics_path, st.global_step)?;
+        st
+    } else {
+        if out.join("latest.json").exists() {
+            return Err(Error::Config(format!(
+                "{} already holds a run (pass --resume to continue it, or choose another folder)",
+                out.display()
+            )));
+        }
+        std::fs::write(&metrics_path, b"").map_err(|e| io_err(&metrics_path, e))?;
+        TrainerState {
+            global_step: 0,
+            stage: if cfg.stage1.steps > 0 {
+                Stage::One
+            } else {
+                Stage::Two
+            },
+            stage_step: 0,
+            sampler_rng: cfg.seed ^ 0x5EED_5A3F_0000_0001,
+            flow_rng: cfg.seed.wrapping_add(0x0F10_3000),
+            best: None,
+            finished: false,
+        }
+    };
+    write_json_atomic(&out.join("config.json"), cfg)?;
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)
+        .map_err(|e| io_err(&metrics_path, e))?;
+    let mut log = |r: &Record| -> Result<()> {
+        let line = serde_json::to_string(r).map_err(|e| Error::Input(e.to_string()))?;
+        writeln!(metrics, "{line}").map_err(|e| io_err(&metrics_path, e))
+    };
+
+    let total = cfg.total_steps();
+    let window_start = total.saturating_sub(cfg.best_window);
+    let dev_items = data.dev_items()?;
+    let bar = if opts.progress {
+        let b = indicatif::ProgressBar::new(total);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} stage {prefix} [{bar:30}] {pos}/{len} {msg} ({eta})",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b.set_position(st.global_step);
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let started = Instant::now();
+    let steps_at_start = st.global_step;
+    let mut stopped_early = false;
+    for stage in [Stage::One, Stage::Two] {
+        let sc = *stage_cfg(cfg, stage);
+        if st.finished || sc.steps == 0 || (stage == Stage::One && st.stage == Stage::Two) {
+            continue;
+        }
+        bar.set_prefix(stage.label());
+        let model = store.build(stage)?;
+        let trainable: Vec<_> = store
+            .trainable(stage)
+            .into_iter()
+            .filter(|(k, _)| {
+                cfg.geometry || !matches!(Group::of(k), Group::Adapter | Group::Router)
+            })
+            .collect();
+        let mut opt = AdamW::new(trainable, cfg.adamw.clone())?;
+        if st.stage_step > 0 {
+            let dir = latest_dir(out)?;
+            opt.load_state(
+                &load_safetensors(&dir.join("optimizer.safetensors"))?,
+                st.stage_step,
+            )?;
+        }
+        let schedule = Schedule {
+            warmup: sc.warmup,
+            total: sc.steps,
+            min_ratio: cfg.min_lr_ratio,
+        };
+        let mut rng = SplitMix64::new(st.sampler_rng);
+        let mut flow = FlowMatchingSampler::new(st.flow_rng);
+        while st.stage_step < sc.steps {
+            let t0 = Instant::now();
+            let items: Vec<(usize, usize)> = (0..cfg.batch_size)
+                .map(|_| data.sampler().sample(&mut rng))
+                .collect();
+            let batch = data.batch(&items)?;
+            let gate = gate_for(cfg, st.global_step);
+            let horizon = batch.actions.dim(1)?;
+            let noise = flow.noise(
+                &[cfg.batch_size, horizon, data.action_dim()],
+                &candle_core::Device::Cpu,
+            )?;
+            let time = flow.time(cfg.batch_size, &candle_core::Device::Cpu)?;
+            let gate_weight = if cfg.geometry {
+                cfg.gate_loss_weight
+            } else {
+                0.0
+            };
+            let out_l = loss(&model, &batch, gate, &noise, &time, gate_weight)?;
+            let grads = out_l.total.backward()?;
+            let factor = schedule.factor(st.stage_step);
+            let lrs = sc.lr.scaled(factor);
+            let upd = opt.step(&grads, &lrs)?;
+            st.stage_step += 1;
+            st.global_step += 1;
+            st.sampler_rng = rng.state();
+            st.flow_rng = flow.state();
+            let flow_loss = out_l.flow.to_scalar::<f32>()? as f64;
+            log(&Record::Train {
+                step: st.global_step,
+                stage,
+                stage_step: st.stage_step,
+                loss: out_l.total.to_scalar::<f32>()? as f64,
+                flow: flow_loss,
+                gate: out_l
+                    .gate
+                    .as_ref()
+                    .map(|g| g.to_scalar::<f32>().map(f64::from))
+                    .transpose()?,
+                labelled: out_l.labelled,
+                gate_mode: match gate {
+                    Gate::Forced(_) => "forced",
+                    Gate::Router => "router",
+                    Gate::Off => "off",
+                }
+                .into(),
+                alpha_mean: mean(&out_l.alpha)?,
+                router_alpha_mean: mean(&out_l.router_alpha)?,
+                lr: lrs
+                    .iter()
+                    .map(|(g, v)| (g.name().to_string(), *v))
+                    .collect(),
+                grad_norm: upd.grad_norm,
+                clipped: upd.clipped,
+                without_grad: upd.without_grad,
+                seconds: t0.elapsed().as_secs_f64(),
+            })?;
+            bar.set_position(st.global_step);
+            bar.set_message(format!("flow {flow_loss:.4}"));
+
+            let stage_done = st.stage_step == sc.steps;
+            let run_done = st.global_step == total;
+            if st.global_step % cfg.eval_every == 0 || run_done {
+                let dev = dev_loss(store, data, &dev_items, cfg, st.global_step)?;
+                let in_window = st.global_step > window_start;
+                let mut is_best = false;
+                if let (Some(dev), true) = (dev, in_window) {
+                    if st.best.as_ref().is_none_or(|b| dev < b.dev_loss) {
+                        st.best = Some(BestCheckpoint {
+                            step: st.global_step,
+                            dev_loss: dev,
+                        });
+                        is_best = true;
+                    }
+                }
+                if let Some(dev) = dev {
+                    log(&Record::Dev {
+                        step: st.global_step,
+                        dev_loss: dev,
+                        samples: dev_items.len(),
+                        in_best_window: in_window,
+                        best: is_best,
+                    })?;
+                }
+                if is_best {
+                    save_checkpoint(&out.join("best"), store, None, &st, files, data)?;
+                }
+            }
+            if stage_done {
+                st.stage = Stage::Two;
+                st.stage_step = if stage == Stage::One {
+                    0
+                } else {
+                    st.stage_step
+                };
+                st.finished = run_done;
+            }
+            if st.global_step % cfg.save_every == 0 || stage_done {
+                let opt_state = (!stage_done).then_some(&opt);
+                let dir = out
+                    .join("checkpoints")
+                    .join(format!("step_{:06}", st.global_step));
+                save_checkpoint(&dir, store, opt_state, &st, files, data)?;
+                write_json_atomic(
+                    &out.join("latest.json"),
+                    &serde_json::json!({"step": st.global_step, "path": dir.strip_prefix(out).unwrap_or(&dir)}),
+                )?;
+                prune_checkpoints(out, opts.keep_last.max(1))?;
+                plot_losses(&metrics_path, &out.join("loss.svg"))?;
+            }
+            if opts.stop_after == Some(st.global_step) && !run_done {
+                stopped_early = true;
+                break;
+            }
+            if stage_done {
+                break;
+            }
+        }
+        if stopped_early {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    plot_losses(&metrics_path, &out.join("loss.svg"))?;
+    let records = read_metrics(&metrics_path)?;
+    let flows: Vec<f64> = records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Train { flow, .. } => Some(*flow),
+            _ => None,
+        })
+        .collect();
+    let k = flows.len().min(10);
+    let done = st.global_step - steps_at_start;
+    let summary = Summary {
+        steps: st.global_step,
+        first_flow_losses: flows[..k].to_vec(),
+        last_flow_losses: flows[flows.len() - k..].to_vec(),
+        dev_losses: records
+            .iter()
+            .filter_map(|r| match r {
+                Record::Dev { step, dev_loss, .. } => Some((*step, *dev_loss)),
+                _ => None,
+            })
+            .collect(),
+        best: st.best.clone(),
+        seconds_per_update: started.elapsed().as_secs_f64() / done.max(1) as f64,
+        stopped_early,
+    };
+    write_json_atomic(&out.join("summary.json"), &summary)?;
+    Ok(summary)
+}
+
+/// Mean per-sample dev flow loss with fixed noise and times (the same draws at every
+/// evaluation), through a frozen copy of the model (no graph).
+pub fn dev_loss(
+    store: &ParamStore,
+    data: &TrainData,
+    items: &[(usize, usize)],
+    cfg: &TrainConfig,
+    global_step: u64,
+) -> Result<Option<f64>> {
+    if items.is_empty() {
+        return Ok(None);
+    }
+    let model = store.build_frozen()?;
+    let gate = gate_for(cfg, global_step.saturating_sub(1));
+    let mut flow = FlowMatchingSampler::new(cfg.seed ^ 0xDE7_0000);
+    let mut sum = 0.0;
+    for chunk in items.chunks(cfg.batch_size.max(1)) {
+        let batch = data.batch(chunk)?;
+        let b = chunk.len();
+        let noise = flow.noise(
+            &[b, batch.actions.dim(1)?, data.action_dim()],
+            &candle_core::Device::Cpu,
+        )?;
+        let time = flow.time(b, &candle_core::Device::Cpu)?;
+        sum += per_sample_flow(&model, &batch, gate, &noise, &time)?
+            .iter()
+            .sum::<f64>();
+    }
+    Ok(Some(sum / items.len() as f64))
+}
+
+fn latest_dir(out: &Path) -> Result<PathBuf> {
+    #[derive(Deserialize)]
+    struct Latest {
+        path: PathBuf,
+    }
+    let l: Latest = read_json(&out.join("latest.json"))?;
+    Ok(out.join(l.path))
+}
+
+/// Restores weights and returns the trainer state of the run's newest checkpoint.
+fn resume_state(out: &Path, store: &ParamStore) -> Result<TrainerState> {
+    if !out.join("latest.json").is_file() {
+        return Err(Error::Config(format!(
+            "--resume: {} has no checkpoint (latest.json missing)",
+            out.display()
+        )));
+    }
+    let dir = latest_dir(out)?;
+    store.assign(&load_safetensors(&dir.join("model.safetensors"))?)?;
+    read_json(&dir.join("trainer_state.json"))
+}
+
+fn read_metrics(path: &Path) -> Result<Vec<Record>> {
+    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .map_err(|e| Error::Input(format!("{} line {}: {e}", path.display(), i + 1)))
+        })
+        .collect()
+}
+
+/// Drops metric lines logged after the checkpoint a resumed run restarts from.
+fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
+    let kept: Vec<String> = read_metrics(path)?
+        .into_iter()
+        .filter(|r| r.step() <= step)
+        .map(|r| serde_json::to_string(&r).expect("records serialise"))
+        .collect();
+    let mut text = kept.join("\n");
+    if !text.is_empty() {
+        text.push('\n');
+    }
+    write_atomic(path, text.as_bytes())
+}
+
+/// Writes one checkpoint folder atomically: everything into a temporary sibling, fsync, then
+/// one rename (an existing folder of that name is replaced).
+fn save_checkpoint(
+    dir: &Path,
+    store: &ParamStore,
+    opt: Option<&AdamW>,
+    st: &TrainerState,
+    files: &CheckpointFiles,
+    data: &TrainData,
+) -> Result<()> {
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = parent.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    store.save(&tmp.join("model.safetensors"))?;
+    if let Some(opt) = opt {
+        save_safetensors(&tmp.join("optimizer.safetensors"), &opt.state_tensors())?;
+    }
+    write_json_atomic(&tmp.join("trainer_state.json"), st)?;
+    write_atomic(&tmp.join("config.json"), files.pi0_config.as_bytes())?;
+    write_json_atomic(
+        &tmp.join(strata_vla::policy::STRATA_CONFIG_FILE),
+        store.strata_config(),
+    )?;
+    strata_data::stats::write_openpi_norm_stats(
+        tmp.join("norm_stats.json"),
+        &data.state_norm,
+        &data.action_norm,
+    )
+    .map_err(|e| Error::Input(e.to_string()))?;
+    let tok = tmp.join("tokenizer.json");
+    std::fs::copy(&files.tokenizer, &tok).map_err(|e| io_err(&files.tokenizer, e))?;
+    if let Some(vggt) = &files.vggt {
+        let target = std::fs::canonicalize(vggt).map_err(|e| io_err(vggt, e))?;
+        #[cfg(unix)]
+        std::os::unix::fs::symlink(&target, tmp.join("vggt")).map_err(|e| io_err(&target, e))?;
+    }
+    sync_dir(&tmp)?;
+    let old = parent.join(format!(".{name}.old"));
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| io_err(&old, e))?;
+        }
+        std::fs::rename(dir, &old).map_err(|e| io_err(dir, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| io_err(dir, e))?;
+    sync_dir(parent)?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(|e| io_err(&old, e))?;
+    }
+    Ok(())
+}
+
+/// Keeps the newest `keep` step folders.
+fn prune_checkpoints(out: &Path, keep: usize) -> Result<()> {
+    let dir = out.join("checkpoints");
+    let mut steps: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .map_err(|e| io_err(&dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("step_"))
+        })
+        .collect();
+    steps.sort();
+    let n = steps.len();
+    for p in steps.into_iter().take(n.saturating_sub(keep)) {
+        std::fs::remove_dir_all(&p).map_err(|e| io_err(&p, e))?;
+    }
+    Ok(())
+}
+
+/// Train (flow) and dev loss against updates, as an SVG line chart.
+pub fn plot_losses(metrics: &Path, svg: &Path) -> Result<()> {
+    let records = read_metrics(metrics)?;
+    let train: Vec<(f64, f64)> = records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Train { step, flow, .. } => Some((*step as f64, *flow)),
+            _ => None,
+        })
+        .collect();
+    let dev: Vec<(f64, f64)> = records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Dev { step, dev_loss, .. } => Some((*step as f64, *dev_loss)),
+            _ => None,
+        })
+        .collect();
+    let text = crate::plot::line_chart(
+        "StrataVLA training",
+        "update",
+        "flow-matching loss",
+        &[("train", "#1f77b4", &train), ("dev", "#d62728", &dev)],
+    );
+    write_atomic(svg, text.as_bytes())
+}

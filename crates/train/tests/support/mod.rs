@@ -1,0 +1,58 @@
+//! The tiny StrataVLA both training test files use: π0 tiny (the golden fixture's sizes) + one
+//! adapter after layer 0 + router, widths shrunk to match.
+
+#![allow(dead_code)]
+
+#[path = "../../../../tests/support/tiny.rs"]
+mod tiny;
+
+use candle_core::{DType, Device, Tensor};
+use strata_models::pi0::{Pi0, Pi0Config};
+use strata_train::params::ParamStore;
+use strata_vla::policy::{init_strata_tensors, StrataConfig};
+
+pub fn strata_cfg(geometry_dim: usize) -> StrataConfig {
+    let mut c = StrataConfig::new(64, 2, geometry_dim);
+    c.layers = vec![0];
+    c.adapter.interaction_dim = 16;
+    c.adapter.num_heads = 2;
+    c.router.router_hidden = 8;
+    c
+}
+
+pub fn pi0_cfg(max_dim: usize) -> Pi0Config {
+    let mut cfg = tiny::pi0_tiny_config();
+    cfg.max_state_dim = max_dim;
+    cfg.max_action_dim = max_dim;
+    cfg
+}
+
+/// Random π0 weights (N(0, std²)) + adapters at the paper's init (`zero_up`: W_up = 0).
+pub fn store(
+    pi0: Pi0Config,
+    strata: StrataConfig,
+    std: f32,
+    zero_up: bool,
+    seed: u64,
+) -> ParamStore {
+    let mut t = strata_models::checkpoint::random_tensors(
+        &Pi0::used_params(&pi0).unwrap(),
+        std,
+        seed,
+        DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    t.extend(init_strata_tensors(&strata, seed + 1, zero_up).unwrap());
+    ParamStore::new(t, pi0, strata).unwrap()
+}
+
+pub fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .into_iter()
+        .map(f32::to_bits)
+        .collect()
+}

@@ -1,0 +1,276 @@
+//! End-to-end training on a LeRobot v3.0 dataset written in the real layout (parquet frames with
+//! PNG images, meta/*.parquet, info.json, stats.json): loss falls, Stage I leaves the base policy
+//! bit-identical, a stopped run resumes to the uninterrupted run's losses bit for bit, and the
+//! checkpoints carry what serving needs.
+
+mod support;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use strata_data::sampler::{SamplerConfig, UniformConfig};
+use strata_train::config::TrainConfig;
+use strata_train::data::{DataConfig, TrainData};
+use strata_train::labels::WeakLabeler;
+use strata_train::params::{Group, ParamStore};
+use strata_train::synthetic::{write_dataset, OracleGeometry, SyntheticSpec, INSTRUCTION};
+use strata_train::trainer::{train, CheckpointFiles, Record, RunOptions};
+use support::bits;
+
+const GEO_DIM: usize = 16;
+
+fn store(seed: u64) -> ParamStore {
+    support::store(
+        support::pi0_cfg(4),
+        support::strata_cfg(GEO_DIM),
+        0.05,
+        true,
+        seed,
+    )
+}
+
+struct Fixture {
+    dir: tempfile::TempDir,
+    oracle: OracleGeometry,
+}
+
+impl Fixture {
+    fn new() -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = SyntheticSpec {
+            episodes: 10,
+            length: 8,
+            size: 32,
+            seed: 3,
+        };
+        let oracle = write_dataset(&dir.path().join("data"), &spec, GEO_DIM).unwrap();
+        let words = format!("{INSTRUCTION} pick");
+        std::fs::write(
+            dir.path().join("tokenizer.json"),
+            strata_models::processing::word_level_tokenizer_json(&words, 300).unwrap(),
+        )
+        .unwrap();
+        Self { dir, oracle }
+    }
+
+    fn data(&self, cfg: &TrainConfig, store: &ParamStore) -> TrainData<'_> {
+        TrainData::new(
+            &self.dir.path().join("data"),
+            &cfg.data,
+            store.pi0_config(),
+            store.strata_config(),
+            &self.dir.path().join("tokenizer.json"),
+            &self.oracle,
+            WeakLabeler::new(None),
+        )
+        .unwrap()
+    }
+
+    fn files(&self, store: &ParamStore) -> CheckpointFiles {
+        CheckpointFiles {
+            pi0_config: serde_json::to_string(store.pi0_config()).unwrap(),
+            tokenizer: self.dir.path().join("tokenizer.json"),
+            vggt: None,
+        }
+    }
+
+    fn run(
+        &self,
+        cfg: &TrainConfig,
+        name: &str,
+        resume: bool,
+        stop_after: Option<u64>,
+        s: &ParamStore,
+    ) {
+        let data = self.data(cfg, s);
+        train(
+            cfg,
+            s,
+            &data,
+            &self.files(s),
+            &RunOptions {
+                out: self.dir.path().join(name),
+                resume,
+                progress: false,
+                stop_after,
+                keep_last: 2,
+            },
+        )
+        .unwrap();
+    }
+}
+
+fn config() -> TrainConfig {
+    let mut c = TrainConfig::preset("tiny").unwrap();
+    c.data = DataConfig {
+        sampler: SamplerConfig::Uniform(UniformConfig {
+            dev_fraction: 0.2,
+            split_seed: 1,
+        }),
+        dev_stride: 2,
+        ..DataConfig::default()
+    };
+    c.save_every = 1;
+    c
+}
+
+fn train_records(run: &Path) -> Vec<Record> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn losses(records: &[Record]) -> Vec<(u64, u64)> {
+    records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Train { step, loss, .. } => Some((*step, loss.to_bits())),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn resume_after_a_stop_reproduces_the_uninterrupted_losses_bit_for_bit() {
+    let fx = Fixture::new();
+    let cfg = config();
+    fx.run(&cfg, "full", false, None, &store(1));
+    let full = losses(&train_records(&fx.dir.path().join("full")));
+    assert_eq!(full.len() as u64, cfg.total_steps());
+    // Stop inside Stage I (optimizer moments saved mid-stage) and inside Stage II.
+    for stop in [3u64, 8] {
+        let name = format!("stopped_{stop}");
+        fx.run(&cfg, &name, false, Some(stop), &store(1));
+        assert_eq!(
+            losses(&train_records(&fx.dir.path().join(&name))).len() as u64,
+            stop
+        );
+        // A fresh process: new parameter store, weights come from the checkpoint.
+        fx.run(&cfg, &name, true, None, &store(999));
+        let resumed = losses(&train_records(&fx.dir.path().join(&name)));
+        assert_eq!(resumed, full, "stop at {stop}: resumed losses differ");
+        let a =
+            strata_train::io::load_safetensors(&fx.dir.path().join("full/best/model.safetensors"))
+                .unwrap();
+        let b = strata_train::io::load_safetensors(
+            &fx.dir.path().join(format!("{name}/best/model.safetensors")),
+        )
+        .unwrap();
+        assert_eq!(a.len(), b.len());
+        for (k, t) in &a {
+            assert_eq!(bits(t), bits(&b[k]), "best checkpoint tensor {k} differs");
+        }
+    }
+    // Resuming a finished run, or starting over an existing one, are clear errors / no-ops.
+    let data = fx.data(&cfg, &store(1));
+    let err = train(
+        &cfg,
+        &store(1),
+        &data,
+        &fx.files(&store(1)),
+        &RunOptions {
+            out: fx.dir.path().join("full"),
+            ..RunOptions::default()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(err.contains("already holds a run"), "{err}");
+}
+
+#[test]
+fn stage_one_keeps_the_base_policy_and_checkpoints_hold_what_serving_needs() {
+    let fx = Fixture::new();
+    let mut cfg = config();
+    cfg.stage2.steps = 0;
+    cfg.n_force = 2;
+    let s = store(2);
+    let before: HashMap<String, Vec<u32>> = s
+        .tensors()
+        .iter()
+        .map(|(k, t)| (k.clone(), bits(t)))
+        .collect();
+    fx.run(&cfg, "stage1", false, None, &s);
+    let ckpt = fx.dir.path().join("stage1/checkpoints/step_000006");
+    let after = strata_train::io::load_safetensors(&ckpt.join("model.safetensors")).unwrap();
+    let mut changed = 0;
+    for (k, b) in &before {
+        let same = &bits(&after[k]) == b;
+        match Group::of(k) {
+            Group::Backbone | Group::ActionExpert => assert!(same, "Stage I changed {k}"),
+            _ => changed += !same as usize,
+        }
+    }
+    assert!(changed > 0);
+    for f in [
+        "config.json",
+        "strata_config.json",
+        "norm_stats.json",
+        "tokenizer.json",
+        "trainer_state.json",
+    ] {
+        assert!(ckpt.join(f).is_file(), "{f} missing");
+    }
+    // Normalization stats load as the server reads them.
+    strata_models::processing::NormStatsFile::from_openpi_json(ckpt.join("norm_stats.json"))
+        .unwrap();
+    // The log has forced then router-gated updates.
+    let modes: Vec<String> = train_records(&fx.dir.path().join("stage1"))
+        .into_iter()
+        .filter_map(|r| match r {
+            Record::Train { gate_mode, .. } => Some(gate_mode),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        modes,
+        ["forced", "forced", "router", "router", "router", "router"]
+    );
+    assert!(fx.dir.path().join("stage1/loss.svg").is_file());
+}
+
+#[test]
+fn loss_falls_on_the_synthetic_task() {
+    let fx = Fixture::new();
+    let mut cfg = config();
+    cfg.stage1.steps = 0;
+    cfg.stage2.steps = 150;
+    cfg.stage2.warmup = 5;
+    cfg.batch_size = 4;
+    cfg.best_window = 150;
+    cfg.eval_every = 50;
+    cfg.save_every = 150;
+    cfg.n_force = 0;
+    let s = store(4);
+    let data = fx.data(&cfg, &s);
+    let summary = train(
+        &cfg,
+        &s,
+        &data,
+        &fx.files(&s),
+        &RunOptions {
+            out: fx.dir.path().join("run"),
+            keep_last: 1,
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    let avg = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (
+        avg(&summary.first_flow_losses),
+        avg(&summary.last_flow_losses),
+    );
+    println!(
+        "flow loss: first 10 updates {first:.4}, last 10 {last:.4}; dev {:?}",
+        summary.dev_losses
+    );
+    assert!(last < 0.8 * first, "loss did not fall: {first} → {last}");
+    let dev: Vec<f64> = summary.dev_losses.iter().map(|d| d.1).collect();
+    assert!(
+        dev.last().unwrap() < dev.first().unwrap(),
+        "dev loss {dev:?}"
+    );
+}
