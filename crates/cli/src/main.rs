@@ -3,8 +3,11 @@
 mod bench;
 mod checkpoint_init;
 mod demo;
+mod device;
+mod eval;
 mod geometry;
 mod serve;
+mod train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -35,6 +38,12 @@ enum Command {
     Golden {
         /// Fixture folders to run instead of the repository's own.
         dirs: Vec<PathBuf>,
+        #[command(flatten)]
+        device: device::DeviceArgs,
+        /// Hold every float output to this tolerance instead (default: the fixture's own, raised
+        /// to 16 unit roundoffs for bf16/f16: 6.25e-2 / 7.8e-3).
+        #[arg(long)]
+        tolerance: Option<f64>,
     },
     /// Compute the StrataVLA geometry memory (paper Eq. 1) of camera images with a VGGT checkpoint.
     Geometry(geometry::GeometryArgs),
@@ -46,17 +55,33 @@ enum Command {
     /// Benchmarks (write JSON results).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Two-stage StrataVLA training on a LeRobot dataset (paper Appendix "Two-Stage
+    /// Optimization"): Stage I adapters + router, Stage II everything except VGGT.
+    Train(train::TrainArgs),
+    /// Per-task geometry gain g_k on the dev split (geometry disabled vs enabled): the weak
+    /// router labels `strata train --gains` reads.
+    Gain(train::GainArgs),
+    /// Evaluation in the LIBERO simulator, and cache statistics of recorded frames.
+    #[command(subcommand)]
+    Eval(eval::EvalCommand),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo(args) => demo::run(args).map(|()| ExitCode::SUCCESS),
-        Command::Golden { dirs } => golden(dirs),
+        Command::Golden {
+            dirs,
+            device,
+            tolerance,
+        } => golden(dirs, device, tolerance),
         Command::Geometry(args) => geometry::run(args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(cmd).map(|()| ExitCode::SUCCESS),
         Command::Serve(args) => serve::run(args).map(|()| ExitCode::SUCCESS),
         Command::Checkpoint(cmd) => checkpoint_init::run(cmd).map(|()| ExitCode::SUCCESS),
+        Command::Eval(cmd) => eval::run(cmd).map(|()| ExitCode::SUCCESS),
+        Command::Train(args) => train::run_train(args).map(|()| ExitCode::SUCCESS),
+        Command::Gain(args) => train::run_gain(args).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,
@@ -67,14 +92,41 @@ fn main() -> ExitCode {
     }
 }
 
-fn golden(dirs: Vec<PathBuf>) -> anyhow::Result<ExitCode> {
+fn golden(
+    dirs: Vec<PathBuf>,
+    device: device::DeviceArgs,
+    tolerance: Option<f64>,
+) -> anyhow::Result<ExitCode> {
+    let opts = strata_golden::RunOptions {
+        device: device.open()?,
+        dtype: device.dtype,
+        tolerance,
+    };
     let mut dirs = if dirs.is_empty() {
         vec![strata_golden::repo_fixture_dir()]
     } else {
         dirs
     };
     dirs.extend(strata_golden::env_fixture_dirs());
-    let report = strata_golden::run_dirs(&dirs)?;
+    if opts.device.is_cuda() || opts.dtype != candle_core::DType::F32 || tolerance.is_some() {
+        println!(
+            "# device {}, dtype {}, float tolerance {}",
+            device.device,
+            device.dtype_name(),
+            match (
+                tolerance,
+                strata_golden::low_precision_tolerance(opts.dtype)
+            ) {
+                (Some(t), _) => format!("{t:.1e} (--tolerance)"),
+                (None, Some(t)) => format!(
+                    "max(fixture, {t:.2e} = {} unit roundoffs)",
+                    strata_golden::LOW_PRECISION_ROUNDINGS
+                ),
+                (None, None) => "the fixtures'".into(),
+            }
+        );
+    }
+    let report = strata_golden::run_dirs_with(&dirs, &opts)?;
     let mut dir = None;
     for line in &report.lines {
         if dir != Some(&line.dir) {

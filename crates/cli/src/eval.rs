@@ -1,0 +1,766 @@
+//! `strata eval …`: LIBERO in the loop.
+//!
+//! - `strata eval libero` starts `strata serve` (this same binary) on a free port, runs the
+//!   Python LIBERO client (`tools/libero/eval_libero.py`, openpi's LIBERO protocol; compiled into
+//!   this binary) against it, prints the suite table and always stops the server, also on errors
+//!   and Ctrl-C.
+//! - `strata eval cache-stats` replays frames recorded with `--record` through the real
+//!   geometry cache (dHash keys, LRU, and with a checkpoint the full StrataVLA step, so router
+//!   skips are real) and prints hits / writes / skips / peak entries per episode and overall.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use candle_core::{Device, Tensor};
+use clap::{Args, Subcommand};
+use serde_json::{json, Value as Json};
+use strata_serve::msgpack::{NdArray, Value};
+use strata_serve::server::{RobotProfile, Runner};
+use strata_vla::{dhash, CacheStats, GeometryCache};
+
+/// The Python side, compiled in so the binary does not depend on where the repository is.
+const CLIENT_FILES: [(&str, &str); 2] = [
+    ("sim.py", include_str!("../../../tools/libero/sim.py")),
+    (
+        "eval_libero.py",
+        include_str!("../../../tools/libero/eval_libero.py"),
+    ),
+];
+
+/// The venv `tools/libero/make_venv.sh target/libero-venv` makes in this repository.
+const REPO_VENV_PYTHON: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../target/libero-venv/bin/python"
+);
+
+#[derive(Subcommand)]
+pub enum EvalCommand {
+    /// Evaluate a checkpoint in the LIBERO simulator (openpi's LIBERO protocol, or lerobot's):
+    /// serves it with `strata serve`, runs the Python LIBERO client against it and prints the
+    /// suite table.
+    ///
+    /// Needs the LIBERO venv: `tools/libero/make_venv.sh target/libero-venv` (and
+    /// `apt-get install -y libosmesa6`).
+    Libero(LiberoArgs),
+    /// Replay frames recorded by `strata eval libero --record DIR` through the geometry cache
+    /// and print hits / writes / router skips / peak entries per episode and overall.
+    ///
+    /// With --checkpoint every frame pair runs the checkpoint's full StrataVLA step (router,
+    /// dHash cache, VGGT on misses), so skips and hits are the policy's own; without it only the
+    /// dHash keys and the LRU cache run and every step counts as geometry-active.
+    CacheStats(CacheStatsArgs),
+}
+
+#[derive(Args)]
+pub struct LiberoArgs {
+    /// Checkpoint folder to serve (as for `strata serve`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// VGGT checkpoint (folder or file); default CHECKPOINT/vggt.
+    #[arg(long)]
+    vggt: Option<PathBuf>,
+    /// LIBERO suite: libero_spatial, libero_object, libero_goal, libero_10 (or libero_90).
+    #[arg(long, default_value = "libero_spatial")]
+    suite: String,
+    /// Task ids, comma-separated (default: every task of the suite).
+    #[arg(long)]
+    tasks: Option<String>,
+    /// Episodes per task, from the task's init states in order (default: the protocol's, 50
+    /// for openpi, 10 for lerobot).
+    #[arg(long)]
+    trials: Option<usize>,
+    /// Step budget per episode, settle steps not counted (default: the protocol's per suite).
+    #[arg(long)]
+    max_steps: Option<usize>,
+    /// Camera resolution (default: the protocol's, 256 for openpi, 360 for lerobot).
+    #[arg(long)]
+    render_size: Option<usize>,
+    /// `openpi` (render 256, resize-with-pad 224, success = done) or `lerobot` (render 360,
+    /// spatial max steps 280, success = done or check_success()).
+    #[arg(long, default_value = "openpi")]
+    protocol: String,
+    /// Actions executed per policy query (default 5).
+    #[arg(long)]
+    replan_steps: Option<usize>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Save every observation sent to the policy here (PNG frames, states and prompt per
+    /// episode), for `strata eval cache-stats`.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Write one mp4 per episode here (renders every step: slower).
+    #[arg(long)]
+    video_dir: Option<PathBuf>,
+    /// Python of the LIBERO venv. Default: $STRATA_LIBERO_PYTHON, else the venv that
+    /// `tools/libero/make_venv.sh target/libero-venv` makes in this repository.
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// Where to write the results JSON (episodes, tasks, suite); default: not kept.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// How long to wait for the server to load the checkpoint and answer /healthz.
+    #[arg(long, default_value_t = 300)]
+    server_timeout_s: u64,
+}
+
+#[derive(Args)]
+pub struct CacheStatsArgs {
+    /// Folder written by `strata eval libero --record` (searched recursively for episode.json).
+    #[arg(long)]
+    frames: PathBuf,
+    /// Run the checkpoint's StrataVLA step on every frame pair (real router and cache).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// VGGT checkpoint (folder or file); default CHECKPOINT/vggt.
+    #[arg(long)]
+    vggt: Option<PathBuf>,
+    /// Cache capacity without --checkpoint (with one, the checkpoint's own).
+    #[arg(long, default_value_t = GeometryCache::DEFAULT_CAPACITY)]
+    capacity: usize,
+    /// Without --checkpoint: the recorded cameras whose dHashes form the key, comma-separated
+    /// (default: all of them, in order, as StrataVLA keys its cache by default).
+    #[arg(long, value_delimiter = ',')]
+    views: Vec<String>,
+    /// Also write the table as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
+    match cmd {
+        EvalCommand::Libero(a) => libero(a),
+        EvalCommand::CacheStats(a) => cache_stats(a),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// strata eval libero
+
+/// Set by SIGINT / SIGTERM while an evaluation runs.
+fn interrupt_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = flag.clone();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    std::thread::spawn(move || {
+        rt.block_on(async {
+            let ctrl_c = tokio::signal::ctrl_c();
+            #[cfg(unix)]
+            {
+                use tokio::signal::unix::{signal, SignalKind};
+                match signal(SignalKind::terminate()) {
+                    Ok(mut term) => {
+                        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+                    }
+                    Err(_) => {
+                        let _ = ctrl_c.await;
+                    }
+                }
+            }
+            #[cfg(not(unix))]
+            let _ = ctrl_c.await;
+        });
+        f.store(true, Ordering::SeqCst);
+    });
+    Ok(flag)
+}
+
+/// A child process that is killed when this goes out of scope (error paths and interrupts
+/// included).
+struct ChildGuard {
+    child: Child,
+    name: &'static str,
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+        }
+        let _ = self.child.wait();
+    }
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+/// Whether `GET /healthz` answers 200.
+fn healthy(port: u16) -> bool {
+    let Ok(mut s) = std::net::TcpStream::connect(("127.0.0.1", port)) else {
+        return false;
+    };
+    let _ = s.set_read_timeout(Some(Duration::from_secs(2)));
+    if s.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
+        .is_err()
+    {
+        return false;
+    }
+    let mut buf = [0u8; 64];
+    let n = s.read(&mut buf).unwrap_or(0);
+    buf[..n].starts_with(b"HTTP/1.1 200")
+}
+
+fn tail(path: &Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n")
+}
+
+fn python_for(arg: Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    let py = arg
+        .or_else(|| std::env::var_os("STRATA_LIBERO_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from(REPO_VENV_PYTHON));
+    if !py.exists() {
+        bail!(
+            "no LIBERO Python at {}: make the venv with `tools/libero/make_venv.sh target/libero-venv` \
+             (and `apt-get install -y libosmesa6 ffmpeg`), or pass --python / set STRATA_LIBERO_PYTHON",
+            py.display()
+        );
+    }
+    Ok(py)
+}
+
+fn libero(a: LiberoArgs) -> anyhow::Result<()> {
+    if !["openpi", "lerobot"].contains(&a.protocol.as_str()) {
+        bail!("--protocol {}: use openpi or lerobot", a.protocol);
+    }
+    let python = python_for(a.python.clone())?;
+    let interrupted = interrupt_flag()?;
+    let work = tempfile::tempdir()?;
+    for (name, text) in CLIENT_FILES {
+        std::fs::write(work.path().join(name), text)?;
+    }
+
+    // The server: this binary, on a free port, logging to a file shown on failure.
+    let port = free_port()?;
+    let log_path = work.path().join("serve.log");
+    let log = std::fs::File::create(&log_path)?;
+    let exe = std::env::current_exe().context("locating the strata binary")?;
+    let mut serve = Command::new(&exe);
+    serve
+        .args(["serve", "--checkpoint"])
+        .arg(&a.checkpoint)
+        .args(["--port", &port.to_string()]);
+    if let Some(v) = &a.vggt {
+        serve.arg("--vggt").arg(v);
+    }
+    let mut server = ChildGuard {
+        child: serve
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .spawn()
+            .with_context(|| format!("starting {} serve", exe.display()))?,
+        name: "strata serve",
+    };
+    let deadline = Instant::now() + Duration::from_secs(a.server_timeout_s);
+    while !healthy(port) {
+        if let Some(status) = server.child.try_wait()? {
+            bail!(
+                "{} exited ({status}) before answering /healthz:\n{}",
+                server.name,
+                tail(&log_path, 20)
+            );
+        }
+        if interrupted.load(Ordering::SeqCst) {
+            bail!("interrupted");
+        }
+        if Instant::now() > deadline {
+            bail!(
+                "{} did not answer /healthz within {} s:\n{}",
+                server.name,
+                a.server_timeout_s,
+                tail(&log_path, 20)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    eprintln!(
+        "strata serve: {} on 127.0.0.1:{port}",
+        a.checkpoint.display()
+    );
+
+    // The client.
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| work.path().join("results.json"));
+    let mut client = Command::new(&python);
+    client
+        .arg(work.path().join("eval_libero.py"))
+        .args(["--port", &port.to_string()])
+        .args(["--suite", &a.suite, "--protocol", &a.protocol])
+        .arg("--out")
+        .arg(&out);
+    let opt = |c: &mut Command, flag: &str, v: Option<String>| {
+        if let Some(v) = v {
+            c.arg(flag).arg(v);
+        }
+    };
+    opt(&mut client, "--tasks", a.tasks.clone());
+    opt(&mut client, "--trials", a.trials.map(|v| v.to_string()));
+    opt(
+        &mut client,
+        "--max-steps",
+        a.max_steps.map(|v| v.to_string()),
+    );
+    opt(
+        &mut client,
+        "--render-size",
+        a.render_size.map(|v| v.to_string()),
+    );
+    opt(
+        &mut client,
+        "--replan-steps",
+        a.replan_steps.map(|v| v.to_string()),
+    );
+    opt(&mut client, "--seed", a.seed.map(|v| v.to_string()));
+    opt(
+        &mut client,
+        "--record",
+        a.record.as_ref().map(|p| p.display().to_string()),
+    );
+    opt(
+        &mut client,
+        "--video-dir",
+        a.video_dir.as_ref().map(|p| p.display().to_string()),
+    );
+    let _ = std::fs::remove_file(&out);
+    let mut client = ChildGuard {
+        child: client
+            .stdin(Stdio::null())
+            .stdout(Stdio::inherit())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("starting the LIBERO client with {}", python.display()))?,
+        name: "LIBERO client",
+    };
+    let status = loop {
+        if let Some(status) = client.child.try_wait()? {
+            break status;
+        }
+        if interrupted.load(Ordering::SeqCst) {
+            bail!("interrupted: stopped the LIBERO client and the server");
+        }
+        if let Some(s) = server.child.try_wait()? {
+            bail!(
+                "{} exited ({s}) during the evaluation:\n{}",
+                server.name,
+                tail(&log_path, 20)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    drop(server);
+    if !status.success() {
+        bail!(
+            "the {} failed ({status}); server log:\n{}",
+            client.name,
+            tail(&log_path, 10)
+        );
+    }
+    let text = std::fs::read_to_string(&out)
+        .with_context(|| format!("reading the client's results {}", out.display()))?;
+    let results: Json = serde_json::from_str(&text)
+        .with_context(|| format!("parsing the client's results {}", out.display()))?;
+    print!("{}", results_table(&results)?);
+    if a.out.is_some() {
+        println!("results: {}", out.display());
+    }
+    Ok(())
+}
+
+fn num(v: &Json, key: &str) -> f64 {
+    v.get(key).and_then(Json::as_f64).unwrap_or(0.0)
+}
+
+/// The per-task table and the suite table (suite, tasks, trials, success rate, mean steps,
+/// policy ms per query, sim ms per env step) of a results JSON.
+pub fn results_table(r: &Json) -> anyhow::Result<String> {
+    let suite = r
+        .get("suite_summary")
+        .context("results without suite_summary")?;
+    let mut s = String::new();
+    s.push_str("| task | successes | success % | mean steps | policy ms/step | sim ms/step |\n");
+    s.push_str("|---:|---:|---:|---:|---:|---:|\n");
+    for t in r
+        .get("tasks")
+        .and_then(Json::as_array)
+        .map(Vec::as_slice)
+        .unwrap_or(&[])
+    {
+        s.push_str(&format!(
+            "| {} | {}/{} | {:.1} | {:.1} | {:.0} | {:.0} |\n",
+            num(t, "task_id"),
+            num(t, "successes"),
+            num(t, "trials"),
+            100.0 * num(t, "success_rate"),
+            num(t, "mean_steps"),
+            num(t, "policy_ms_per_step"),
+            num(t, "sim_ms_per_step"),
+        ));
+    }
+    s.push('\n');
+    s.push_str(
+        "| suite | tasks | trials | success rate % | mean steps | policy ms/step | sim ms/step |\n",
+    );
+    s.push_str("|---|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str(&format!(
+        "| {} | {} | {} | {:.1} | {:.1} | {:.0} | {:.0} |\n",
+        suite.get("suite").and_then(Json::as_str).unwrap_or("?"),
+        num(suite, "tasks"),
+        num(suite, "trials"),
+        100.0 * num(suite, "success_rate"),
+        num(suite, "mean_steps"),
+        num(suite, "policy_ms_per_step"),
+        num(suite, "sim_ms_per_step"),
+    ));
+    if let Some(routes) = suite.get("routes").and_then(Json::as_object) {
+        if !routes.is_empty() {
+            let parts: Vec<String> = routes.iter().map(|(k, v)| format!("{k} {v}")).collect();
+            s.push_str(&format!("routes: {}\n", parts.join(", ")));
+        }
+    }
+    s.push_str(
+        "(policy ms/step: round trip of one policy query; sim ms/step: one env step, rendering included)\n",
+    );
+    Ok(s)
+}
+
+// ---------------------------------------------------------------------------------------------
+// strata eval cache-stats
+
+/// One recorded episode: `episode.json` (prompt, steps, states) and its PNG frames.
+struct Recorded {
+    name: String,
+    dir: PathBuf,
+    prompt: String,
+    steps: Vec<u64>,
+    states: Vec<Vec<f32>>,
+    cameras: Vec<String>,
+}
+
+fn find_episodes(root: &Path) -> anyhow::Result<Vec<Recorded>> {
+    let mut dirs = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).with_context(|| format!("reading {}", d.display()))? {
+            let p = entry?.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.file_name().is_some_and(|n| n == "episode.json") {
+                dirs.push(d.clone());
+            }
+        }
+    }
+    dirs.sort();
+    dirs.into_iter()
+        .map(|dir| {
+            let path = dir.join("episode.json");
+            let meta: Json = serde_json::from_str(&std::fs::read_to_string(&path)?)
+                .with_context(|| format!("parsing {}", path.display()))?;
+            let steps: Vec<u64> = meta["steps"]
+                .as_array()
+                .context("episode.json without steps")?
+                .iter()
+                .filter_map(Json::as_u64)
+                .collect();
+            let states: Vec<Vec<f32>> = meta["states"]
+                .as_array()
+                .context("episode.json without states")?
+                .iter()
+                .map(|s| {
+                    s.as_array()
+                        .map(|v| {
+                            v.iter()
+                                .filter_map(|x| x.as_f64())
+                                .map(|x| x as f32)
+                                .collect()
+                        })
+                        .unwrap_or_default()
+                })
+                .collect();
+            if states.len() != steps.len() {
+                bail!(
+                    "{}: {} steps but {} states",
+                    path.display(),
+                    steps.len(),
+                    states.len()
+                );
+            }
+            let cameras = meta["cameras"]
+                .as_array()
+                .map(|c| {
+                    c.iter()
+                        .filter_map(|x| x.as_str().map(String::from))
+                        .collect()
+                })
+                .unwrap_or_else(|| vec!["image".to_string(), "wrist_image".to_string()]);
+            let name = dir.strip_prefix(root).unwrap_or(&dir).display().to_string();
+            Ok(Recorded {
+                name: if name.is_empty() { ".".into() } else { name },
+                dir,
+                prompt: meta["prompt"].as_str().unwrap_or("").to_string(),
+                steps,
+                states,
+                cameras,
+            })
+        })
+        .collect()
+}
+
+fn load_png(path: &Path) -> anyhow::Result<(Vec<u8>, usize, usize)> {
+    let img = image::open(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .to_rgb8();
+    let (w, h) = img.dimensions();
+    Ok((img.into_raw(), h as usize, w as usize))
+}
+
+#[derive(Default)]
+struct EpisodeStats {
+    stats: CacheStats,
+    routes: [u64; 3],
+    policy_ms: f64,
+    /// Per recorded camera: Hamming distances between the dHashes of consecutive steps.
+    distances: Vec<Vec<u32>>,
+}
+
+/// (mean, min, share of zeros) of consecutive-step Hamming distances.
+fn distance_summary(d: &[u32]) -> (f64, u32, f64) {
+    if d.is_empty() {
+        return (0.0, 0, 0.0);
+    }
+    let mean = d.iter().map(|&x| x as f64).sum::<f64>() / d.len() as f64;
+    let zeros = d.iter().filter(|&&x| x == 0).count() as f64 / d.len() as f64;
+    (mean, *d.iter().min().expect("non-empty"), zeros)
+}
+
+fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
+    let episodes = find_episodes(&a.frames)?;
+    if episodes.is_empty() {
+        bail!(
+            "no episode.json under {} (record frames with `strata eval libero --record DIR`)",
+            a.frames.display()
+        );
+    }
+    let mut runner = match &a.checkpoint {
+        Some(dir) => Some(Runner::from_checkpoint(
+            dir,
+            a.vggt.as_deref(),
+            RobotProfile::libero(),
+        )?),
+        None => None,
+    };
+    let mode = if runner.is_some() {
+        "StrataVLA step (router + dHash cache + VGGT on misses)"
+    } else {
+        "dHash keys + LRU cache only (no router: every step geometry-active)"
+    };
+    let keys = ["observation/image", "observation/wrist_image"];
+    let mut rows = Vec::new();
+    for ep in &episodes {
+        let mut cache = match &runner {
+            Some(r) => r.new_cache(),
+            None => GeometryCache::new(a.capacity),
+        };
+        let mut out = EpisodeStats {
+            distances: vec![Vec::new(); ep.cameras.len()],
+            ..EpisodeStats::default()
+        };
+        let chosen: Vec<usize> = if a.views.is_empty() {
+            (0..ep.cameras.len()).collect()
+        } else {
+            a.views
+                .iter()
+                .map(|v| {
+                    ep.cameras.iter().position(|c| c == v).with_context(|| {
+                        format!("--views {v}: {} recorded {:?}", ep.name, ep.cameras)
+                    })
+                })
+                .collect::<anyhow::Result<_>>()?
+        };
+        let mut prev: Vec<Option<u64>> = vec![None; ep.cameras.len()];
+        for (i, step) in ep.steps.iter().enumerate() {
+            let frames = ep
+                .cameras
+                .iter()
+                .map(|c| load_png(&ep.dir.join(format!("{step:04}_{c}.png"))))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let mut hashes = Vec::with_capacity(frames.len());
+            for (c, (data, h, w)) in frames.iter().enumerate() {
+                let view = Tensor::from_slice(data.as_slice(), (1, *h, *w, 3), &Device::Cpu)?;
+                let hash = dhash(&view)?[0];
+                if let Some(p) = prev[c] {
+                    out.distances[c].push((p ^ hash).count_ones());
+                }
+                prev[c] = Some(hash);
+                hashes.push(hash);
+            }
+            match runner.as_mut() {
+                Some(r) => {
+                    let mut obs: Vec<(String, Value)> = Vec::new();
+                    for (key, (data, h, w)) in keys.iter().zip(&frames) {
+                        obs.push((
+                            key.to_string(),
+                            Value::NdArray(NdArray::from_u8(&[*h, *w, 3], data)?),
+                        ));
+                    }
+                    let state = &ep.states[i];
+                    obs.push((
+                        "observation/state".into(),
+                        Value::NdArray(NdArray::from_f32(&[state.len()], state)?),
+                    ));
+                    obs.push(("prompt".into(), Value::String(ep.prompt.clone())));
+                    let t = Instant::now();
+                    let reply = r
+                        .infer(&mut cache, &Value::Map(obs))
+                        .map_err(|e| anyhow::anyhow!("{}: step {step}: {e}", ep.name))?;
+                    out.policy_ms += t.elapsed().as_secs_f64() * 1e3;
+                    match reply
+                        .get("strata")
+                        .and_then(|s| s.get("route"))
+                        .and_then(Value::as_str)
+                    {
+                        Some("bypass") => out.routes[0] += 1,
+                        Some("hit") => out.routes[1] += 1,
+                        Some("miss") => out.routes[2] += 1,
+                        _ => {}
+                    }
+                }
+                None => {
+                    let key: Vec<u64> = chosen.iter().map(|&c| hashes[c]).collect();
+                    cache.get_or_compute(key, || {
+                        Ok(Tensor::zeros(1, candle_core::DType::U8, &Device::Cpu)?)
+                    })?;
+                }
+            }
+        }
+        out.stats = cache.stats().clone();
+        rows.push((ep, out));
+    }
+
+    let mut total = CacheStats::default();
+    let mut routes = [0u64; 3];
+    let mut policy_ms = 0.0;
+    let mut table = String::new();
+    table.push_str(&format!("cache statistics: {mode}\n"));
+    table.push_str(
+        "| episode | steps | hits | writes | skips | peak entries | hit % | write % | skip % |\n",
+    );
+    table.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    let line = |name: &str, s: &CacheStats| {
+        format!(
+            "| {name} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} |\n",
+            s.steps,
+            s.hits,
+            s.writes,
+            s.router_skips,
+            s.peak_entries,
+            100.0 * s.hit_rate(),
+            100.0 * s.write_rate(),
+            100.0 * s.skip_rate()
+        )
+    };
+    let mut json_rows = Vec::new();
+    for (ep, out) in &rows {
+        let s = &out.stats;
+        table.push_str(&line(&ep.name, s));
+        total.steps += s.steps;
+        total.active_steps += s.active_steps;
+        total.hits += s.hits;
+        total.writes += s.writes;
+        total.router_skips += s.router_skips;
+        total.peak_entries = total.peak_entries.max(s.peak_entries);
+        for (t, r) in routes.iter_mut().zip(out.routes) {
+            *t += r;
+        }
+        policy_ms += out.policy_ms;
+        json_rows.push(json!({
+            "episode": ep.name,
+            "stats": s,
+            "hit_rate": s.hit_rate(),
+            "write_rate": s.write_rate(),
+            "skip_rate": s.skip_rate(),
+            "routes": {"bypass": out.routes[0], "hit": out.routes[1], "miss": out.routes[2]},
+            "policy_ms_per_step": if s.steps > 0 { out.policy_ms / s.steps as f64 } else { 0.0 },
+            "hamming_to_previous": out.distances,
+        }));
+    }
+    table.push_str(&line("**all**", &total));
+    table.push_str("(skips: steps that did not run the geometry expert, hits + router bypasses; peak entries: the largest of the episodes)\n");
+    // How far consecutive observations are from hitting: dHash Hamming distance per camera.
+    table.push_str(
+        "\n| episode | camera | mean Hamming distance to the previous step | min | identical % |\n",
+    );
+    table.push_str("|---|---|---:|---:|---:|\n");
+    let cameras = rows
+        .first()
+        .map(|(ep, _)| ep.cameras.clone())
+        .unwrap_or_default();
+    let mut all_d: Vec<Vec<u32>> = vec![Vec::new(); cameras.len()];
+    for (ep, out) in &rows {
+        for (c, d) in out.distances.iter().enumerate() {
+            let (mean, min, zeros) = distance_summary(d);
+            table.push_str(&format!(
+                "| {} | {} | {mean:.1} | {min} | {:.1} |\n",
+                ep.name,
+                ep.cameras[c],
+                100.0 * zeros
+            ));
+            if let Some(acc) = all_d.get_mut(c) {
+                acc.extend(d);
+            }
+        }
+    }
+    let mut distance_json = serde_json::Map::new();
+    for (c, d) in all_d.iter().enumerate() {
+        let (mean, min, zeros) = distance_summary(d);
+        table.push_str(&format!(
+            "| **all** | {} | {mean:.1} | {min} | {:.1} |\n",
+            cameras[c],
+            100.0 * zeros
+        ));
+        distance_json.insert(
+            cameras[c].clone(),
+            json!({"pairs": d.len(), "mean": mean, "min": min, "identical_rate": zeros}),
+        );
+    }
+    print!("{table}");
+    if let Some(path) = &a.out {
+        let doc = json!({
+            "frames": a.frames.display().to_string(),
+            "checkpoint": a.checkpoint.as_ref().map(|p| p.display().to_string()),
+            "mode": mode,
+            "capacity": if a.checkpoint.is_some() { Json::Null } else { json!(a.capacity) },
+            "episodes": json_rows,
+            "overall": {
+                "episodes": rows.len(),
+                "stats": total,
+                "hit_rate": total.hit_rate(),
+                "write_rate": total.write_rate(),
+                "skip_rate": total.skip_rate(),
+                "routes": {"bypass": routes[0], "hit": routes[1], "miss": routes[2]},
+                "policy_ms_per_step": if total.steps > 0 { policy_ms / total.steps as f64 } else { 0.0 },
+                "hamming_to_previous": distance_json,
+            },
+            "views": if a.checkpoint.is_some() { Json::Null } else { json!(if a.views.is_empty() { cameras.clone() } else { a.views.clone() }) },
+            "table": table,
+        });
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent)?;
+        }
+        std::fs::write(path, serde_json::to_string_pretty(&doc)?)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}

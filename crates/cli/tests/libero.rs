@@ -1,0 +1,263 @@
+//! LIBERO in the loop: `strata eval libero` against `strata serve` on a tiny checkpoint, the
+//! recorded frames through `strata eval cache-stats`, and one scripted demonstration written
+//! as a LeRobot v3.0 dataset and read back with `strata_data::lerobot`.
+//!
+//! The Python comes from `$STRATA_LIBERO_PYTHON` (`.ci/run` makes that venv) or, when unset, from
+//! `target/libero-venv`, which this test makes with `tools/libero/make_venv.sh` if it is missing
+//! (PyPI needed, ~2 GB). Rendering needs `apt-get install -y libosmesa6`, the dataset writer the
+//! ffmpeg CLI.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use serde_json::Value;
+
+const REPO: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+
+fn python() -> PathBuf {
+    static PY: OnceLock<PathBuf> = OnceLock::new();
+    PY.get_or_init(|| {
+        if let Some(p) = std::env::var_os("STRATA_LIBERO_PYTHON") {
+            return PathBuf::from(p);
+        }
+        let venv = Path::new(REPO).join("target/libero-venv");
+        let st = Command::new("bash")
+            .arg(Path::new(REPO).join("tools/libero/make_venv.sh"))
+            .arg(&venv)
+            .status()
+            .expect("bash is needed to make the LIBERO venv");
+        assert!(
+            st.success(),
+            "could not make the LIBERO venv: run `tools/libero/make_venv.sh target/libero-venv` \
+             (needs PyPI and CPython 3.10/3.11) and `apt-get install -y libosmesa6 ffmpeg`, or set \
+             STRATA_LIBERO_PYTHON to a Python that has tools/libero/requirements.txt"
+        );
+        venv.join("bin/python")
+    })
+    .clone()
+}
+
+#[path = "support/run.rs"]
+mod run;
+use run::strata;
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn eval_libero_smoke_and_cache_stats() {
+    let py = python();
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("tiny");
+    let (rec, res, stats) = (
+        dir.path().join("rec"),
+        dir.path().join("results.json"),
+        dir.path().join("cache.json"),
+    );
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    strata(&["checkpoint", "init", "--preset", "tiny", &s(&ckpt)]);
+    let out = strata(&[
+        "eval",
+        "libero",
+        "--checkpoint",
+        &s(&ckpt),
+        "--suite",
+        "libero_spatial",
+        "--tasks",
+        "0",
+        "--trials",
+        "1",
+        "--max-steps",
+        "20",
+        "--render-size",
+        "128",
+        "--python",
+        &s(&py),
+        "--record",
+        &s(&rec),
+        "--out",
+        &s(&res),
+    ]);
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table.contains("| suite | tasks | trials | success rate % | mean steps | policy ms/step | sim ms/step |"),
+        "{table}"
+    );
+    assert!(table.contains("| libero_spatial | 1 | 1 |"), "{table}");
+
+    let r = read_json(&res);
+    assert_eq!(r["protocol"], "openpi");
+    assert_eq!(r["settings"]["render_size"], 128);
+    assert_eq!(r["settings"]["resize"], 224);
+    assert_eq!(r["settings"]["max_steps"], 20);
+    let eps = r["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 1);
+    let ep = &eps[0];
+    for key in [
+        "task_id",
+        "task",
+        "trial",
+        "success",
+        "steps",
+        "env_steps",
+        "queries",
+        "policy_ms",
+        "sim_ms",
+        "policy_ms_per_step",
+        "sim_ms_per_step",
+        "routes",
+        "cache",
+    ] {
+        assert!(ep.get(key).is_some(), "episode record without {key}: {ep}");
+    }
+    assert!(ep["error"].is_null(), "{ep}");
+    let steps = ep["steps"].as_u64().unwrap();
+    let success = ep["success"].as_bool().unwrap();
+    assert!(steps <= 20 && (success || steps == 20), "{ep}");
+    // 10 settle steps, then one query per 5 actions.
+    assert_eq!(ep["env_steps"].as_u64().unwrap(), 10 + steps);
+    let queries = ep["queries"].as_u64().unwrap();
+    assert_eq!(queries, steps.div_ceil(5));
+    assert!(ep["policy_ms_per_step"].as_f64().unwrap() > 0.0);
+    assert!(ep["sim_ms_per_step"].as_f64().unwrap() > 0.0);
+    let routed: u64 = ep["routes"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(routed, queries, "every reply carries StrataVLA telemetry");
+    assert_eq!(ep["cache"]["steps"].as_u64().unwrap(), queries);
+    let task = &r["tasks"][0];
+    assert_eq!(task["trials"], 1);
+    let suite = &r["suite_summary"];
+    assert_eq!(suite["tasks"], 1);
+    assert_eq!(suite["trials"], 1);
+    assert_eq!(suite["queries"].as_u64().unwrap(), queries);
+    assert!(suite["policy_ms_per_step"].as_f64().unwrap() > 0.0);
+
+    // The recorded observations: one PNG per camera and query, 224x224 after resize-with-pad.
+    let ep_dir = rec.join("libero_spatial/task00_trial000");
+    let meta = read_json(&ep_dir.join("episode.json"));
+    assert_eq!(meta["steps"].as_array().unwrap().len() as u64, queries);
+    let frame = image::open(ep_dir.join("0000_image.png")).unwrap();
+    assert_eq!((frame.width(), frame.height()), (224, 224));
+
+    // Replayed through the checkpoint's StrataVLA step, the cache sees the same sequence the
+    // server saw during the episode.
+    let out = strata(&[
+        "eval",
+        "cache-stats",
+        "--frames",
+        &s(&rec),
+        "--checkpoint",
+        &s(&ckpt),
+        "--out",
+        &s(&stats),
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("| episode | steps | hits | writes | skips | peak entries |"),
+        "{text}"
+    );
+    let cs = read_json(&stats);
+    let all = &cs["overall"]["stats"];
+    assert_eq!(all["steps"].as_u64().unwrap(), queries);
+    assert_eq!(
+        all["hits"].as_u64().unwrap()
+            + all["writes"].as_u64().unwrap()
+            + all["router_skips"].as_u64().unwrap(),
+        queries
+    );
+    assert_eq!(all["hits"], ep["cache"]["hits"], "{cs}\n{ep}");
+    assert_eq!(all["writes"], ep["cache"]["writes"], "{cs}\n{ep}");
+    // Without a checkpoint: dHash keys and the LRU only.
+    let out = strata(&["eval", "cache-stats", "--frames", &s(&rec)]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("dHash keys + LRU cache only"));
+}
+
+#[test]
+fn oracle_demo_round_trips_through_the_lerobot_reader() {
+    use strata_data::lerobot::LeRobotDataset;
+
+    let py = python();
+    let dir = tempfile::tempdir().unwrap();
+    let (ds, report) = (dir.path().join("ds"), dir.path().join("report.json"));
+    let out = Command::new(&py)
+        .arg(Path::new(REPO).join("tools/libero/lerobot_dataset.py"))
+        .args([
+            "--tasks",
+            "0",
+            "--episodes-per-task",
+            "1",
+            "--max-attempts",
+            "2",
+        ])
+        .args(["--render-size", "128", "--out"])
+        .arg(&ds)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "lerobot_dataset.py failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rep = read_json(&report);
+    let episode = &rep["episodes"][0];
+    let len = episode["length"].as_u64().unwrap() as usize;
+    assert!(len > 20, "{rep}");
+
+    let data = LeRobotDataset::open(&ds).unwrap();
+    assert_eq!(data.version(), "v3.0");
+    assert_eq!(data.num_episodes(), 1);
+    assert_eq!(data.num_frames(), len);
+    assert_eq!(data.state_dim(), 8);
+    assert_eq!(data.action_dim(), 7);
+    assert_eq!(
+        data.camera_keys(),
+        ["observation.images.image", "observation.images.wrist_image"]
+    );
+    let meta = &data.episodes()[0];
+    assert_eq!(meta.length, len);
+    assert_eq!(meta.tasks, [episode["task"].as_str().unwrap()]);
+    assert_eq!(
+        data.task(0, len - 1).unwrap(),
+        episode["task"].as_str().unwrap()
+    );
+    let as_f32 = |v: &Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect()
+    };
+    assert_eq!(data.state(0, 0).unwrap(), as_f32(&episode["first_state"]));
+    assert_eq!(data.action(0, 0).unwrap(), as_f32(&episode["first_action"]));
+    assert_eq!(
+        data.action(0, len - 1).unwrap(),
+        as_f32(&episode["last_action"])
+    );
+    assert!(data.state(0, len).is_err());
+
+    let first = data.images(0, 0).unwrap();
+    assert_eq!(first.len(), 2);
+    for img in &first {
+        assert_eq!(
+            (img.height, img.width, img.data.len()),
+            (128, 128, 128 * 128 * 3)
+        );
+        let mean = img.data.iter().map(|&v| v as f64).sum::<f64>() / img.data.len() as f64;
+        assert!(mean > 10.0, "a decoded frame is black (mean {mean})");
+    }
+    for key in data.camera_keys().to_vec() {
+        let frames = data.episode_images(0, &key).unwrap();
+        assert_eq!(frames.len(), len, "{key}");
+        // The scene moves: the first and the last frame differ.
+        assert_ne!(frames[0].data, frames[len - 1].data, "{key}");
+    }
+}

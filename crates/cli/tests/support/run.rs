@@ -1,0 +1,18 @@
+//! Runs the `strata` binary and fails the test, with its output, unless it succeeds (included
+//! with `#[path]`).
+
+use std::process::Command;
+
+pub fn strata(args: &[&str]) -> std::process::Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "strata {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
