@@ -79,7 +79,8 @@ pub struct TrainData<'a> {
     geometry_slots: Vec<usize>,
     expert: &'a dyn GeometryExpert,
     labeler: WeakLabeler,
-    memories: RefCell<HashMap<(usize, usize), Tensor>>,
+    /// (geometry memory, image quality q) per frame: both depend only on the frame.
+    memories: RefCell<HashMap<(usize, usize), (Tensor, Tensor)>>,
     max_memories: usize,
     resolution: usize,
     max_state_dim: usize,
@@ -216,11 +217,16 @@ impl<'a> TrainData<'a> {
         Ok(self.ds.task(ep, t).map_err(data_err)?.to_string())
     }
 
-    fn memory(&self, key: (usize, usize), views: &[Tensor]) -> Result<Tensor> {
+    /// The frame's geometry memory and quality score, computed once per frame while the
+    /// memo has room.
+    fn memory(&self, key: (usize, usize), views: &[Tensor]) -> Result<(Tensor, Tensor)> {
         if let Some(m) = self.memories.borrow().get(&key) {
             return Ok(m.clone());
         }
-        let m = self.expert.encode_views(views)?.detach();
+        let m = (
+            self.expert.encode_views(views)?.detach(),
+            views_quality(views)?,
+        );
         let mut cache = self.memories.borrow_mut();
         if cache.len() < self.max_memories {
             cache.insert(key, m.clone());
@@ -287,8 +293,9 @@ impl<'a> TrainData<'a> {
                 actions.extend(self.action_norm.apply(a).map_err(data_err)?);
             }
             pads.extend(pad.iter().map(|&p| p as u8 as f32));
-            memories.push(self.memory((ep, t), &views)?);
-            qualities.push(views_quality(&views)?);
+            let (memory, quality) = self.memory((ep, t), &views)?;
+            memories.push(memory);
+            qualities.push(quality);
             let y = self.labeler.label(&task);
             labels.push(y.unwrap_or(0.0));
             labelled.push(y.is_some() as u8 as f32);
