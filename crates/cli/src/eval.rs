@@ -519,11 +519,9 @@ fn find_episodes(root: &Path) -> anyhow::Result<Vec<Recorded>> {
 }
 
 fn load_png(path: &Path) -> anyhow::Result<(Vec<u8>, usize, usize)> {
-    let img = image::open(path)
-        .with_context(|| format!("reading {}", path.display()))?
-        .to_rgb8();
-    let (w, h) = img.dimensions();
-    Ok((img.into_raw(), h as usize, w as usize))
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let img = strata_data::Image::decode(&bytes, &path.display())?;
+    Ok((img.data, img.height, img.width))
 }
 
 #[derive(Default)]
