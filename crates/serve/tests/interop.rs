@@ -1,24 +1,41 @@
-//! Manual interop check against the real Python client; ignored by default so that the suite
-//! never needs Python. To run it:
-//!
-//! ```text
-//! python -m venv /tmp/v && /tmp/v/bin/pip install openpi-client==0.1.2 typing_extensions
-//! mkdir -p /tmp/interop   # then write /tmp/interop/py.msgpack with msgpack_numpy.packb(...)
-//! STRATA_INTEROP_DIR=/tmp/interop cargo test -p strata-serve --test interop -- --ignored
-//! ```
-//!
-//! It decodes `py.msgpack`, writes it back re-encoded as `py_roundtrip.msgpack` (which must
-//! equal `py.msgpack` byte for byte) and writes `rust.msgpack`, a message with one array of
-//! every dtype and one scalar of every dtype, for Python to `unpackb`.
+//! Byte-level interop with the real Python client (openpi-client 0.1.2's `msgpack_numpy`), run by
+//! the test suite: `tests/openpi_client/msgpack_interop.py write` makes `py.msgpack` (every dtype
+//! as array and scalar, strings, bytes, big ints, nesting); strata decodes it and writes it back
+//! re-encoded as `py_roundtrip.msgpack` (which must equal `py.msgpack` byte for byte) and writes
+//! `rust.msgpack`, a message with one array and one scalar of every dtype; `... check` verifies
+//! both on the Python side. The Python comes from `tests/support/openpi_python.rs`.
+
+use std::path::Path;
+use std::process::Command;
 
 use strata_serve::msgpack::{decode, encode, DType, Limits, NdArray, Value};
 
-#[test]
-#[ignore = "needs STRATA_INTEROP_DIR prepared by a Python peer"]
-fn python_interop() {
-    let dir = std::path::PathBuf::from(
-        std::env::var("STRATA_INTEROP_DIR").expect("set STRATA_INTEROP_DIR"),
+#[path = "../../../tests/support/openpi_python.rs"]
+mod openpi_python;
+
+const REPO: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+
+fn run_peer(mode: &str, dir: &Path) {
+    let python = openpi_python::openpi_python(Path::new(REPO));
+    let out = Command::new(&python)
+        .arg(Path::new(REPO).join("tests/openpi_client/msgpack_interop.py"))
+        .arg(mode)
+        .arg(dir)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e}", python.display()));
+    assert!(
+        out.status.success(),
+        "msgpack_interop.py {mode} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
     );
+}
+
+#[test]
+fn python_interop() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    run_peer("write", dir);
     let py = std::fs::read(dir.join("py.msgpack")).expect("py.msgpack");
     let value = decode(&py, &Limits::default()).expect("decode py.msgpack");
     eprintln!("{value:#?}");
@@ -64,4 +81,5 @@ fn python_interop() {
         ),
     ]);
     std::fs::write(dir.join("rust.msgpack"), encode(&msg)).unwrap();
+    run_peer("check", dir);
 }
