@@ -30,8 +30,9 @@ export CUDAFORGE_THREADS=${CUDAFORGE_THREADS:-2}
 echo "CUDA_HOME=$CUDA_HOME CUDA_COMPUTE_CAP=$CUDA_COMPUTE_CAP ($(nvcc --version | tail -1))"
 
 start=$(date +%s)
-# No FFmpeg (default feature `video`): the GPU image lacks Debian's libav*, which the binary would
-# otherwise need to start at all; datasets with images in parquet still load there.
+# Without the optional `video` feature (FFmpeg's libraries, which the GPU image lacks and the binary
+# would need to start at all): AV1 mp4 datasets (LeRobot's default) still decode there through the
+# built-in rav1d decoder, as do datasets with images in parquet.
 nice -n "${NICE:-10}" cargo build --release --no-default-features --features cuda --target-dir target/cuda -p strata-cli
 echo "build: $(( $(date +%s) - start )) s"
 

@@ -31,7 +31,13 @@ pub enum BenchCommand {
     /// Training: seconds per update at the mid config (Stage I and II), and dev loss with and
     /// without geometry on a geometry-dependent synthetic task.
     Train(crate::train::TrainBench),
+    /// AV1 decoding: frames/s of this build's decoders (rav1d ± asm, ffmpeg-next with
+    /// `--features video`) and their max pixel difference from FFmpeg's rgb24 output.
+    Video(video::VideoBench),
 }
+
+#[path = "bench_video.rs"]
+mod video;
 
 #[derive(Args)]
 pub struct StrataBench {
@@ -131,6 +137,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Pi0(b) => pi0(b),
         BenchCommand::Strata(b) => strata(b),
         BenchCommand::Train(b) => crate::train::run_bench(b),
+        BenchCommand::Video(b) => video::run(b),
     }
 }
 

@@ -205,7 +205,7 @@ fn v30_video_round_trip() {
         assert!(root.join(f).is_file(), "{f} missing");
     }
     let ds = LeRobotDataset::open(&root).unwrap();
-    // Flat colours survive yuv420p + H.264 within a few levels.
+    // Flat colours survive yuv420p + AV1 (CRF 30) within a few levels.
     check_dataset(&ds, 6.0);
     let seg = ds.episodes()[2].videos[0].as_ref().unwrap();
     assert!((seg.from_timestamp - 2.1).abs() < 1e-9 && (seg.to_timestamp - 3.6).abs() < 1e-9);
@@ -571,7 +571,8 @@ const LEROBOT_AV1: &[&str] = &["-c:v", "libsvtav1", "-g", "2", "-crf", "30"];
 
 /// Clips made by the ffmpeg CLI — AV1 as lerobot makes its videos (libsvtav1, g=2, crf 30), H.264
 /// with x264's defaults (GOP 250, B-frames) and MPEG-4 part 2 — decode frame-exact, and a seek
-/// gives exactly the frames of a full decode.
+/// gives exactly the frames of a full decode. AV1 decodes in every build (rav1d); H.264 and
+/// MPEG-4 need the `ffmpeg` feature and are otherwise errors naming file, codec and feature.
 #[test]
 fn clips_from_ffmpeg_cli() {
     let dir = tempfile::tempdir().unwrap();
@@ -590,6 +591,16 @@ fn clips_from_ffmpeg_cli() {
             (codec, 64, 64)
         );
         assert_eq!(info.fps, 10.0);
+        if codec != "av1" && !cfg!(feature = "ffmpeg") {
+            let e = video::decode_all(&clip).unwrap_err().to_string();
+            assert!(
+                e.contains(&format!("testsrc2_64_{}.mp4", args[1]))
+                    && e.contains(codec)
+                    && e.contains("`ffmpeg` feature"),
+                "{e}"
+            );
+            continue;
+        }
         let all = video::decode_all(&clip).unwrap();
         assert_eq!(all.len(), 20, "{codec}");
         for (i, (t, img)) in all.iter().enumerate() {
@@ -629,15 +640,15 @@ fn time_ms(f: impl FnOnce()) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// Decode cost at LIBERO's size (run with `--ignored --nocapture`; the numbers are quoted in the
-/// `video` module docs).
+/// Decode cost at LIBERO's size through the public API and the dataset reader (run with
+/// `--ignored --nocapture`; `strata bench video` measures the decoders themselves).
 #[test]
 #[ignore]
 fn decode_timing() {
     let dir = tempfile::tempdir().unwrap();
     let n = 100;
-    let h264 = dir.path().join("h264.mp4");
-    let mut enc = VideoEncoder::create(&h264, 256, 256, 10.0, &VideoOptions::default()).unwrap();
+    let ours = dir.path().join("encoder.mp4");
+    let mut enc = VideoEncoder::create(&ours, 256, 256, 10.0, &VideoOptions::default()).unwrap();
     for t in 0..n {
         let mut img = Image::filled(256, 256, [0, 0, 0]);
         for (i, px) in img.data.iter_mut().enumerate() {
@@ -645,8 +656,9 @@ fn decode_timing() {
         }
         enc.push(&img).unwrap();
     }
+    let name = format!("{} (VideoEncoder)", enc.codec());
     enc.finish().unwrap();
-    let mut clips = vec![("h264 (VideoEncoder)", h264)];
+    let mut clips = vec![(name.as_str(), ours)];
     if let Some(av1) = ffmpeg_clip(dir.path(), 256, n, LEROBOT_AV1) {
         clips.push(("av1 (libsvtav1 -g 2 -crf 30)", av1));
     }

@@ -1,4 +1,5 @@
-//! The FFmpeg side of [`super`]: probing, decoding and encoding through `ffmpeg-next`.
+//! The FFmpeg side of [`super`] (the `ffmpeg` feature): probing, decoding and encoding through
+//! `ffmpeg-next` for every codec and container libavcodec / libavformat handle.
 
 use std::path::{Path, PathBuf};
 use std::sync::Once;
@@ -8,7 +9,7 @@ use ffmpeg_next::format::Pixel;
 use ffmpeg_next::software::scaling;
 use ffmpeg_next::{codec, encoder, format, frame, media, Dictionary, Packet, Rational};
 
-use super::{missing_frame, verr, Image, VideoInfo, VideoOptions};
+use super::{match_time, verr, Image, VideoInfo, VideoOptions};
 use crate::{Error, Result};
 
 pub(crate) fn init() {
@@ -21,9 +22,8 @@ pub(crate) fn init() {
 }
 
 /// Reads the first video stream's parameters.
-pub fn probe(path: impl AsRef<Path>) -> Result<VideoInfo> {
+pub(crate) fn probe(path: &Path) -> Result<VideoInfo> {
     init();
-    let path = path.as_ref();
     let ictx = open_input(path)?;
     let stream = ictx
         .streams()
@@ -78,9 +78,11 @@ fn open_input(path: &Path) -> Result<format::context::Input> {
     format::input(&path).map_err(|e| verr(path, format!("cannot open: {e}")))
 }
 
-/// Converts decoded frames of any pixel format / size to RGB24 (same size).
+/// Converts decoded frames of any pixel format / size to RGB24 (same size), with the YUV matrix
+/// of the frame's colour space and the pixel format's default range, as torchcodec's swscale call
+/// does (`FFMPEGCommon.cpp`, `sws_getCoefficients(frame->colorspace)`); see [`super::yuv`].
 struct ToRgb {
-    scaler: Option<(Pixel, u32, u32, scaling::Context)>,
+    scaler: Option<(Pixel, u32, u32, ffmpeg::color::Space, scaling::Context)>,
     rgb: frame::Video,
 }
 
@@ -93,19 +95,20 @@ impl ToRgb {
     }
 
     fn convert(&mut self, path: &Path, src: &frame::Video) -> Result<Image> {
-        let (fmt, w, h) = (src.format(), src.width(), src.height());
-        let stale =
-            !matches!(&self.scaler, Some((f, sw, sh, _)) if *f == fmt && *sw == w && *sh == h);
+        let (fmt, w, h, space) = (src.format(), src.width(), src.height(), src.color_space());
+        let stale = !matches!(&self.scaler,
+            Some((f, sw, sh, sp, _)) if *f == fmt && *sw == w && *sh == h && *sp == space);
         if stale {
-            let ctx =
+            let mut ctx =
                 scaling::Context::get(fmt, w, h, Pixel::RGB24, w, h, scaling::Flags::BILINEAR)
                     .map_err(|e| {
                         verr(path, format!("no RGB conversion from {fmt:?} {w}x{h}: {e}"))
                     })?;
-            self.scaler = Some((fmt, w, h, ctx));
+            use_matrix_of(&mut ctx, space);
+            self.scaler = Some((fmt, w, h, space, ctx));
             self.rgb = frame::Video::new(Pixel::RGB24, w, h);
         }
-        let (_, _, _, ctx) = self.scaler.as_mut().expect("scaler set above");
+        let (_, _, _, _, ctx) = self.scaler.as_mut().expect("scaler set above");
         ctx.run(src, &mut self.rgb)
             .map_err(|e| verr(path, format!("RGB conversion failed: {e}")))?;
         let (w, h) = (w as usize, h as usize);
@@ -120,6 +123,43 @@ impl ToRgb {
             width: w,
             data,
         })
+    }
+}
+
+/// Sets the YUV→RGB matrix of `space` on a fresh swscale context, keeping its ranges.
+fn use_matrix_of(ctx: &mut scaling::Context, space: ffmpeg::color::Space) {
+    let space: ffmpeg::ffi::AVColorSpace = space.into();
+    let (mut inv, mut table) = (std::ptr::null_mut(), std::ptr::null_mut());
+    let (mut src_range, mut dst_range, mut brightness, mut contrast, mut saturation) =
+        (0, 0, 0, 0, 0);
+    // SAFETY: `ctx` is a valid, initialised SwsContext; the out-pointers are valid locals, and
+    // `sws_getCoefficients` returns a pointer to a static table swscale copies from.
+    unsafe {
+        let c = ctx.as_mut_ptr();
+        if ffmpeg::ffi::sws_getColorspaceDetails(
+            c,
+            &mut inv,
+            &mut src_range,
+            &mut table,
+            &mut dst_range,
+            &mut brightness,
+            &mut contrast,
+            &mut saturation,
+        ) < 0
+        {
+            return;
+        }
+        let coefficients = ffmpeg::ffi::sws_getCoefficients(space as i32);
+        ffmpeg::ffi::sws_setColorspaceDetails(
+            c,
+            coefficients,
+            src_range,
+            coefficients,
+            dst_range,
+            brightness,
+            contrast,
+            saturation,
+        );
     }
 }
 
@@ -198,37 +238,6 @@ fn packet_time(p: &Packet, tb: f64) -> f64 {
     p.pts().or(p.dts()).unwrap_or(0) as f64 * tb
 }
 
-/// The index in `times` (ascending) nearest to `t`, if within `tol`.
-fn match_time(times: &[f64], t: f64, tol: f64) -> Option<usize> {
-    let i = times.partition_point(|&x| x < t);
-    let mut best: Option<(usize, f64)> = None;
-    for j in [i.wrapping_sub(1), i] {
-        if let Some(&x) = times.get(j) {
-            let d = (x - t).abs();
-            if d <= tol && best.is_none_or(|(_, bd)| d < bd) {
-                best = Some((j, d));
-            }
-        }
-    }
-    best.map(|(j, _)| j)
-}
-
-/// Decodes the frames at the given presentation times (seconds, ascending) of the file; each
-/// decoded frame within `tolerance` of a wanted time fills that slot. Any slot left empty is an
-/// error naming the file and the timestamp.
-pub fn decode_frames(path: impl AsRef<Path>, times: &[f64], tolerance: f64) -> Result<Vec<Image>> {
-    let path = path.as_ref();
-    let mut out = decode_times(path, times, tolerance, None)?;
-    let mut images = Vec::with_capacity(times.len());
-    for (i, slot) in out.iter_mut().enumerate() {
-        match slot.take() {
-            Some(img) => images.push(img),
-            None => return Err(missing_frame(path, times[i], tolerance)),
-        }
-    }
-    Ok(images)
-}
-
 /// Decodes around `times[target]`: from the keyframe at or before it up to the next keyframe after
 /// it (the whole GOP), filling every slot of `times` that a decoded frame matches. With
 /// `target == None` it decodes every wanted time. Slots not decoded stay `None`.
@@ -283,8 +292,7 @@ pub(crate) fn decode_times(
 }
 
 /// Every frame of the file with its presentation time (seconds), in presentation order.
-pub fn decode_all(path: impl AsRef<Path>) -> Result<Vec<(f64, Image)>> {
-    let path = path.as_ref();
+pub(crate) fn decode_all(path: &Path) -> Result<Vec<(f64, Image)>> {
     let mut conv = ToRgb::new();
     let mut frames = Vec::new();
     decode_from(path, 0.0, |t, _, f| {
@@ -295,6 +303,59 @@ pub fn decode_all(path: impl AsRef<Path>) -> Result<Vec<(f64, Image)>> {
         return Err(verr(path, "no decodable video frame"));
     }
     Ok(frames)
+}
+
+/// Opens `codec` for yuv420p frames with lerobot's random-access settings (GOP `opts.gop`, no
+/// B-frames) and the codec's rate control from `opts`.
+fn open_encoder(
+    codec: ffmpeg::Codec,
+    width: usize,
+    height: usize,
+    rate: Rational,
+    global_header: bool,
+    opts: &VideoOptions,
+) -> std::result::Result<encoder::Video, ffmpeg::Error> {
+    let mut enc = codec::context::Context::new_with_codec(codec)
+        .encoder()
+        .video()?;
+    enc.set_width(width as u32);
+    enc.set_height(height as u32);
+    enc.set_format(Pixel::YUV420P);
+    enc.set_time_base(rate.invert());
+    enc.set_frame_rate(Some(rate));
+    enc.set_gop(opts.gop.max(1));
+    enc.set_max_b_frames(0);
+    let header = if global_header {
+        codec::Flags::GLOBAL_HEADER
+    } else {
+        codec::Flags::empty()
+    };
+    enc.set_flags(header);
+    let mut dict = Dictionary::new();
+    let crf = opts.crf.to_string();
+    match codec.name() {
+        "libx264" => {
+            dict.set("crf", &crf);
+            dict.set("preset", opts.preset.as_deref().unwrap_or("veryfast"));
+            dict.set("bf", "0");
+        }
+        "libsvtav1" => {
+            dict.set("crf", &crf);
+            dict.set("preset", opts.preset.as_deref().unwrap_or("8"));
+        }
+        "libaom-av1" => {
+            dict.set("crf", &crf);
+            dict.set("b", "0");
+            dict.set("cpu-used", opts.preset.as_deref().unwrap_or("8"));
+            dict.set("row-mt", "1");
+        }
+        _ => {
+            // MPEG-4 part 2 and others: a fixed quantiser (qscale 3 ≈ visually lossless).
+            enc.set_flags(codec::Flags::QSCALE | header);
+            enc.set_global_quality(3 * ffmpeg::ffi::FF_QP2LAMBDA);
+        }
+    }
+    enc.open_with(dict)
 }
 
 /// Writes RGB frames into an mp4 at a constant frame rate: frame `i` has presentation time
@@ -324,29 +385,7 @@ impl VideoEncoder {
     ) -> Result<Self> {
         init();
         let path = path.as_ref().to_path_buf();
-        if width == 0 || height == 0 || width % 2 == 1 || height % 2 == 1 {
-            return Err(verr(
-                &path,
-                format!("yuv420p video needs even, non-zero sizes; got {width}x{height} (W×H)"),
-            ));
-        }
-        if !(fps > 0.0 && fps.is_finite()) {
-            return Err(verr(&path, format!("bad frame rate {fps}")));
-        }
-        let codec = opts
-            .codecs
-            .iter()
-            .find_map(|n| encoder::find_by_name(n))
-            .ok_or_else(|| {
-                verr(
-                    &path,
-                    format!(
-                        "none of the encoders {:?} is in this libavcodec",
-                        opts.codecs
-                    ),
-                )
-            })?;
-        let codec_name = codec.name().to_string();
+        super::check_encoder_args(&path, width, height, fps)?;
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
@@ -355,47 +394,33 @@ impl VideoEncoder {
         let global_header = octx.format().flags().contains(format::Flags::GLOBAL_HEADER);
         let rate = Rational::from(fps).reduce();
         let enc_tb = rate.invert();
-        let mut enc = codec::context::Context::new_with_codec(codec)
-            .encoder()
-            .video()
-            .map_err(|e| verr(&path, format!("{codec_name}: {e}")))?;
-        enc.set_width(width as u32);
-        enc.set_height(height as u32);
-        enc.set_format(Pixel::YUV420P);
-        enc.set_time_base(enc_tb);
-        enc.set_frame_rate(Some(rate));
-        enc.set_gop(opts.gop.max(1));
-        enc.set_max_b_frames(0);
-        if global_header {
-            enc.set_flags(codec::Flags::GLOBAL_HEADER);
-        }
-        let mut dict = Dictionary::new();
-        match codec_name.as_str() {
-            "libx264" => {
-                dict.set("crf", &opts.crf.to_string());
-                dict.set("preset", opts.preset.as_deref().unwrap_or("veryfast"));
-                dict.set("bf", "0");
-            }
-            "libsvtav1" => {
-                dict.set("crf", &opts.crf.to_string());
-                dict.set("preset", opts.preset.as_deref().unwrap_or("8"));
-            }
-            _ => {
-                // MPEG-4 part 2 and others: a fixed quantiser (qscale 3 ≈ visually lossless).
-                enc.set_flags(
-                    codec::Flags::QSCALE
-                        | if global_header {
-                            codec::Flags::GLOBAL_HEADER
-                        } else {
-                            codec::Flags::empty()
-                        },
-                );
-                enc.set_global_quality(3 * ffmpeg::ffi::FF_QP2LAMBDA);
+        // The first encoder of the list that libavcodec has and that opens at this size.
+        let mut refused = Vec::new();
+        let mut opened = None;
+        for name in &opts.codecs {
+            let Some(codec) = encoder::find_by_name(name) else {
+                refused.push(format!("{name}: not in this libavcodec"));
+                continue;
+            };
+            match open_encoder(codec, width, height, rate, global_header, opts) {
+                Ok(enc) => {
+                    opened = Some((codec, enc));
+                    break;
+                }
+                Err(e) => refused.push(format!("{name}: {e}")),
             }
         }
-        let enc = enc
-            .open_with(dict)
-            .map_err(|e| verr(&path, format!("cannot open encoder {codec_name}: {e}")))?;
+        let (codec, enc) = opened.ok_or_else(|| {
+            verr(
+                &path,
+                format!(
+                    "cannot encode {width}x{height} video with any of {:?} ({})",
+                    opts.codecs,
+                    refused.join("; ")
+                ),
+            )
+        })?;
+        let codec_name = codec.name().to_string();
         {
             let mut ost = octx
                 .add_stream(codec)
@@ -445,16 +470,7 @@ impl VideoEncoder {
 
     /// Appends one frame (its presentation time is `frames() / fps`).
     pub fn push(&mut self, img: &Image) -> Result<()> {
-        img.check_len(&format!("{}", self.path.display()))?;
-        if img.width != self.width || img.height != self.height {
-            return Err(verr(
-                &self.path,
-                format!(
-                    "frame {} is {}x{} (H×W), the video is {}x{}",
-                    self.frames, img.height, img.width, self.height, self.width
-                ),
-            ));
-        }
+        super::check_frame(&self.path, img, self.width, self.height, self.frames)?;
         let mut rgb = frame::Video::new(Pixel::RGB24, self.width as u32, self.height as u32);
         let stride = rgb.stride(0);
         let row = self.width * 3;
