@@ -2,6 +2,7 @@
 
 mod bench;
 mod checkpoint_init;
+mod dataset;
 mod demo;
 mod device;
 mod eval;
@@ -64,6 +65,12 @@ enum Command {
     /// Evaluation in the LIBERO simulator, and cache statistics of recorded frames.
     #[command(subcommand)]
     Eval(eval::EvalCommand),
+    /// openpi's compute_norm_stats: per-dimension mean, std, q01, q99 of a LeRobot dataset's
+    /// state and actions, written as openpi's norm_stats.json.
+    NormStats(dataset::NormStatsArgs),
+    /// LeRobot dataset tools: info, validate, frame.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCommand),
 }
 
 fn main() -> ExitCode {
@@ -82,6 +89,8 @@ fn main() -> ExitCode {
         Command::Eval(cmd) => eval::run(cmd).map(|()| ExitCode::SUCCESS),
         Command::Train(args) => train::run_train(args).map(|()| ExitCode::SUCCESS),
         Command::Gain(args) => train::run_gain(args).map(|()| ExitCode::SUCCESS),
+        Command::NormStats(args) => dataset::run_norm_stats(args).map(|()| ExitCode::SUCCESS),
+        Command::Dataset(cmd) => dataset::run_dataset(cmd),
     };
     match result {
         Ok(code) => code,

@@ -1,9 +1,12 @@
 //! Training data for strata: LeRobot datasets and the samplers of the paper's Appendix.
 
 pub mod error;
+pub mod inspect;
 pub mod lerobot;
+pub mod norm_stats;
 pub mod sampler;
 pub mod stats;
+pub mod validate;
 pub mod video;
 pub mod writer;
 

@@ -31,7 +31,11 @@ fn quantile_linear(sorted: &[f64], q: f64) -> f64 {
     let gamma = virtual_index - lo;
     let lo = lo as usize;
     let hi = (lo + 1).min(sorted.len() - 1);
-    let (a, b) = (sorted[lo], sorted[hi]);
+    numpy_lerp(sorted[lo], sorted[hi], gamma)
+}
+
+/// numpy's `_lerp(a, b, γ)` as `np.quantile` uses it: `b - (b - a)(1 - γ)` for `γ ≥ 0.5`.
+pub(crate) fn numpy_lerp(a: f64, b: f64, gamma: f64) -> f64 {
     let diff = b - a;
     if gamma >= 0.5 {
         b - diff * (1.0 - gamma)
@@ -145,11 +149,11 @@ impl ClipNorm {
 /// One feature of openpi's file, fields in `NormStats` order. Values are the f64 of each f32, as
 /// numpy's `tolist()` gives them (and written in their shortest round-trip form, as Python does).
 #[derive(Serialize, Deserialize)]
-struct OpenPiFeature {
-    mean: Vec<f64>,
-    std: Vec<f64>,
-    q01: Option<Vec<f64>>,
-    q99: Option<Vec<f64>>,
+pub(crate) struct OpenPiFeature {
+    pub(crate) mean: Vec<f64>,
+    pub(crate) std: Vec<f64>,
+    pub(crate) q01: Option<Vec<f64>>,
+    pub(crate) q99: Option<Vec<f64>>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -189,11 +193,22 @@ pub fn write_openpi_norm_stats(
     state: &ClipNorm,
     actions: &ClipNorm,
 ) -> Result<()> {
-    let path = path.as_ref();
-    for (key, stats) in [("state", state), ("actions", actions)] {
-        stats.check(stats.dim(), key)?;
-        let all = [&stats.mean, &stats.std, &stats.q01, &stats.q99];
-        if let Some(v) = all.iter().flat_map(|v| v.iter()).find(|v| !v.is_finite()) {
+    state.check(state.dim(), "state")?;
+    actions.check(actions.dim(), "actions")?;
+    write_openpi_file(path.as_ref(), state.into(), actions.into())
+}
+
+/// Writes `{"norm_stats": {"state": ..., "actions": ...}}` (indent 2) at `path`, creating its
+/// folder; a non-finite value is an error (JSON has no NaN / inf).
+pub(crate) fn write_openpi_file(
+    path: &Path,
+    state: OpenPiFeature,
+    actions: OpenPiFeature,
+) -> Result<()> {
+    for (key, f) in [("state", &state), ("actions", &actions)] {
+        let quantiles = f.q01.iter().chain(f.q99.iter());
+        let all = [&f.mean, &f.std].into_iter().chain(quantiles);
+        if let Some(v) = all.flat_map(|v| v.iter()).find(|v| !v.is_finite()) {
             return Err(Error::Input(format!(
                 "{}: `{key}` stats hold {v}, which JSON cannot represent",
                 path.display()
@@ -201,10 +216,7 @@ pub fn write_openpi_norm_stats(
         }
     }
     let file = OpenPiFile {
-        norm_stats: OpenPiStats {
-            state: state.into(),
-            actions: actions.into(),
-        },
+        norm_stats: OpenPiStats { state, actions },
     };
     let text = serde_json::to_string_pretty(&file)
         .map_err(|e| Error::Format(format!("{}: cannot serialize: {e}", path.display())))?;
