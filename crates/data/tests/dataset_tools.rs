@@ -695,8 +695,53 @@ fn norm_stats_need_state_and_actions() {
     );
 }
 
-/// Writes this file's dataset (images in parquet) under `$STRATA_SAMPLE_DIR/dataset_tools` to
-/// compute its statistics with numpy / openpi's RunningStats:
+/// A LIBERO-sized-per-episode synthetic set without cameras (40 episodes of 100..180 frames,
+/// state 8, action 7): arm-like smooth joints with noise, a gripper that is open or closed
+/// (±1 / two finger widths), 7-dof delta actions. For comparing quantile methods.
+fn write_trajectories(root: &Path) {
+    let mut w =
+        DatasetWriter::create(root, 20.0, 8, 7, &[], ImageStorage::Parquet, "panda").unwrap();
+    let mut seed = 0x2545_f491_u64;
+    let mut noise = move || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((seed >> 33) as f64 / (1u64 << 31) as f64) - 0.5
+    };
+    for e in 0..40 {
+        let len = 100 + (e * 37) % 80;
+        let phase = e as f64 * 0.61;
+        let mut prev = [0f64; 6];
+        for t in 0..len {
+            let u = t as f64 / len as f64;
+            let closed = u > 0.35 && u < 0.8;
+            let mut s = [0f32; 8];
+            let mut a = [0f32; 7];
+            for d in 0..6 {
+                let x = (0.4 + 0.1 * d as f64) * (2.0 * u + phase + d as f64).sin()
+                    + 0.3 * u * (d as f64 - 2.5)
+                    + 0.01 * noise();
+                if t > 0 {
+                    a[d] = ((x - prev[d]) * 20.0 + 0.05 * noise()) as f32;
+                }
+                prev[d] = x;
+                s[d] = x as f32;
+            }
+            let width = if closed { 0.004 } else { 0.039 } + 0.0005 * noise();
+            s[6] = width as f32;
+            s[7] = -width as f32;
+            a[6] = if closed { 1.0 } else { -1.0 };
+            w.add_frame(&s, &a, &[], "put the bowl on the plate")
+                .unwrap();
+        }
+        w.end_episode().unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// Writes this file's dataset (images in parquet) and [`write_trajectories`] under
+/// `$STRATA_SAMPLE_DIR/{dataset_tools,trajectories}` to compute their statistics with numpy /
+/// openpi's RunningStats:
 /// `STRATA_SAMPLE_DIR=/tmp/s cargo test -p strata-data --test dataset_tools write_sample -- --ignored`.
 #[test]
 #[ignore]
@@ -705,9 +750,7 @@ fn write_sample() {
         println!("skipped: STRATA_SAMPLE_DIR is not set");
         return;
     };
-    write_dataset(
-        &PathBuf::from(dir).join("dataset_tools"),
-        ImageStorage::Parquet,
-        &LENGTHS,
-    );
+    let dir = PathBuf::from(dir);
+    write_dataset(&dir.join("dataset_tools"), ImageStorage::Parquet, &LENGTHS);
+    write_trajectories(&dir.join("trajectories"));
 }
