@@ -182,8 +182,15 @@ impl Pi0Config {
         };
         let text_field = |k: &str| obj.get(k).and_then(Value::as_str);
         if obj.get("paligemma").is_some_and(Value::is_object) {
-            // strata's own form (reduced or random models it writes).
-            let cfg: Self = serde_json::from_value(v.clone()).map_err(|e| {
+            // strata's own form (reduced or random models it writes); it may name the prompt
+            // limit under openpi's or lerobot's key (see `prompt_max_len_from_config_json`).
+            let mut v = v.clone();
+            if let Some(o) = v.as_object_mut() {
+                for k in PROMPT_LIMIT_KEYS {
+                    o.remove(k);
+                }
+            }
+            let cfg: Self = serde_json::from_value(v).map_err(|e| {
                 crate::Error::Config(format!("config.json (strata Pi0Config): {e}"))
             })?;
             cfg.validate()?;
@@ -238,6 +245,34 @@ impl Pi0Config {
         cfg.validate()?;
         Ok(cfg)
     }
+}
+
+/// Where a `config.json` names the prompt token limit: openpi's `Pi0Config.max_token_len`
+/// (`src/openpi/models/pi0_config.py`) and lerobot's `PI0Config.tokenizer_max_length`.
+const PROMPT_LIMIT_KEYS: [&str; 2] = ["max_token_len", "tokenizer_max_length"];
+
+/// The prompt token limit a `config.json` names, `None` when it names none: openpi's PyTorch
+/// conversion (`examples/convert_jax_model_to_pytorch.py`) writes none, and pi0's default
+/// ([`crate::processing::DEFAULT_MAX_TOKEN_LEN`], openpi `__post_init__`) then applies.
+pub fn prompt_max_len_from_config_json(text: &str) -> Result<Option<usize>> {
+    let v: serde_json::Value = serde_json::from_str(text)
+        .map_err(|e| crate::Error::Config(format!("config.json: {e}")))?;
+    let mut found: Option<(&str, usize)> = None;
+    for k in PROMPT_LIMIT_KEYS {
+        let Some(x) = v.get(k).filter(|x| !x.is_null()) else {
+            continue;
+        };
+        let Some(n) = x.as_u64().filter(|&n| n > 0) else {
+            bail_config!("config.json: {k} is {x}, not a positive integer");
+        };
+        if let Some((other, m)) = found {
+            if m != n as usize {
+                bail_config!("config.json: {other} = {m} and {k} = {n} disagree");
+            }
+        }
+        found = Some((k, n as usize));
+    }
+    Ok(found.map(|(_, n)| n))
 }
 
 /// Gemma RMSNorm: `x · rsqrt(mean(x²) + eps) · (1 + w)`, in f32. `1 + w` is formed per call

@@ -16,6 +16,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor, D};
+use serde::{Deserialize, Serialize};
 
 use crate::error::{bail_config, bail_input};
 use crate::image::{resize_u8_grid, to_float_chw, Filter};
@@ -474,17 +475,39 @@ pub enum NormMode {
     MeanStd,
     /// `q01`/`q99` to [-1, 1] (openpi's `use_quantiles=True`, used by pi0.5; lerobot's `QUANTILES`).
     Quantiles,
+    /// `q10`/`q90` to [-1, 1] (lerobot's `QUANTILE10`; openpi has no such mode).
+    Quantile10,
     /// `min`/`max` to [-1, 1] (lerobot's `MIN_MAX`; openpi has no such mode).
     MinMax,
+    /// Passed through unchanged (lerobot's `IDENTITY`, its choice for camera images).
+    Identity,
 }
 
 impl NormMode {
-    fn stat_names(self) -> [&'static str; 2] {
+    /// The two stats a mode reads (none for [`NormMode::Identity`]).
+    fn stat_names(self) -> Option<[&'static str; 2]> {
         match self {
-            NormMode::MeanStd => ["mean", "std"],
-            NormMode::Quantiles => ["q01", "q99"],
-            NormMode::MinMax => ["min", "max"],
+            NormMode::MeanStd => Some(["mean", "std"]),
+            NormMode::Quantiles => Some(["q01", "q99"]),
+            NormMode::Quantile10 => Some(["q10", "q90"]),
+            NormMode::MinMax => Some(["min", "max"]),
+            NormMode::Identity => None,
         }
+    }
+
+    /// lerobot's `NormalizationMode` value (`src/lerobot/configs/types.py`) as saved in a
+    /// processor's `norm_map`.
+    pub fn from_lerobot(name: &str) -> Result<Self> {
+        Ok(match name {
+            "MEAN_STD" => NormMode::MeanStd,
+            "QUANTILES" => NormMode::Quantiles,
+            "QUANTILE10" => NormMode::Quantile10,
+            "MIN_MAX" => NormMode::MinMax,
+            "IDENTITY" => NormMode::Identity,
+            other => bail_config!(
+                "unknown lerobot normalization mode {other:?} (MEAN_STD, MIN_MAX, QUANTILES, QUANTILE10, IDENTITY)"
+            ),
+        })
     }
 }
 
@@ -493,6 +516,8 @@ impl NormMode {
 pub struct NormStatsFile {
     source: String,
     format: StatsFormat,
+    /// lerobot's `eps` (its processor config may set another than [`LEROBOT_EPS`]).
+    eps: f64,
     /// feature -> stat name -> values (flattened).
     features: BTreeMap<String, BTreeMap<String, Vec<f64>>>,
 }
@@ -540,6 +565,7 @@ impl NormStatsFile {
         Ok(Self {
             source: source.to_string(),
             format: StatsFormat::OpenPi,
+            eps: OPENPI_EPS,
             features,
         })
     }
@@ -571,8 +597,21 @@ impl NormStatsFile {
         Ok(Self {
             source,
             format: StatsFormat::LeRobot,
+            eps: LEROBOT_EPS,
             features,
         })
+    }
+
+    /// lerobot stats with the `eps` of the processor step that owns them (its saved `config.eps`).
+    pub fn with_lerobot_eps(mut self, eps: f64) -> Result<Self> {
+        if self.format != StatsFormat::LeRobot {
+            bail_config!("{}: only lerobot normalizer stats take an eps", self.source);
+        }
+        if !(eps.is_finite() && eps >= 0.0) {
+            bail_config!("{}: eps {eps} is not a non-negative number", self.source);
+        }
+        self.eps = eps;
+        Ok(self)
     }
 
     pub fn format(&self) -> StatsFormat {
@@ -610,13 +649,17 @@ impl NormStatsFile {
 
     /// The normalizer for one feature in one mode, with this file's formulas.
     pub fn normalizer(&self, key: &str, mode: NormMode) -> Result<Normalizer> {
-        if self.format == StatsFormat::OpenPi && mode == NormMode::MinMax {
+        if self.format == StatsFormat::OpenPi
+            && matches!(mode, NormMode::MinMax | NormMode::Quantile10)
+        {
             bail_config!(
-                "{}: openpi normalizes with mean/std or quantiles, not min/max",
+                "{}: openpi normalizes with mean/std or q01/q99 quantiles, not {mode:?}",
                 self.source
             );
         }
-        let [a, b] = mode.stat_names();
+        let Some([a, b]) = mode.stat_names() else {
+            return Ok(Normalizer::identity(key, &self.source, self.format));
+        };
         let lo = self.stat(key, a)?.to_vec();
         let hi = self.stat(key, b)?;
         if lo.len() != hi.len() || lo.is_empty() {
@@ -639,10 +682,10 @@ impl NormStatsFile {
                     (d, d)
                 }
                 // normalize_processor.py: (x - mean) / (std + eps), but x * std + mean back.
-                (StatsFormat::LeRobot, NormMode::MeanStd) => (hi + LEROBOT_EPS, hi),
+                (StatsFormat::LeRobot, NormMode::MeanStd) => (hi + self.eps, hi),
                 // normalize_processor.py: a zero range becomes eps, both ways.
                 (StatsFormat::LeRobot, _) => {
-                    let d = if hi - lo == 0.0 { LEROBOT_EPS } else { hi - lo };
+                    let d = if hi - lo == 0.0 { self.eps } else { hi - lo };
                     (d, d)
                 }
             })
@@ -677,7 +720,20 @@ pub struct Normalizer {
 }
 
 impl Normalizer {
-    /// Number of dims the stats cover.
+    /// [`NormMode::Identity`]: values pass unchanged, whatever their length.
+    pub fn identity(key: &str, source: &str, format: StatsFormat) -> Self {
+        Self {
+            key: key.to_string(),
+            source: source.to_string(),
+            format,
+            mode: NormMode::Identity,
+            lo: Vec::new(),
+            den: Vec::new(),
+            inv_den: Vec::new(),
+        }
+    }
+
+    /// Number of dims the stats cover (0 for [`NormMode::Identity`]).
     pub fn dim(&self) -> usize {
         self.lo.len()
     }
@@ -691,7 +747,7 @@ impl Normalizer {
     }
 
     fn is_range(&self) -> bool {
-        self.mode != NormMode::MeanStd
+        !matches!(self.mode, NormMode::MeanStd | NormMode::Identity)
     }
 
     /// Length check shared by both directions: openpi accepts `openpi_ok`, lerobot needs the
@@ -712,8 +768,11 @@ impl Normalizer {
         Ok(())
     }
 
-    /// Normalizes one vector (openpi: `len <= dim`; lerobot: `len == dim`).
+    /// Normalizes one vector (openpi: `len <= dim`; lerobot: `len == dim`; identity: any).
     pub fn normalize(&self, x: &[f32]) -> Result<Vec<f32>> {
+        if self.mode == NormMode::Identity {
+            return Ok(x.to_vec());
+        }
         self.check_len(x.len(), x.len() <= self.dim())?;
         Ok(x.iter()
             .enumerate()
@@ -726,6 +785,9 @@ impl Normalizer {
 
     /// Inverts [`Self::normalize`] on one vector (openpi: `len >= dim`; lerobot: `len == dim`).
     pub fn unnormalize(&self, x: &[f32]) -> Result<Vec<f32>> {
+        if self.mode == NormMode::Identity {
+            return Ok(x.to_vec());
+        }
         self.check_len(x.len(), x.len() >= self.dim())?;
         Ok(x.iter()
             .enumerate()
@@ -765,6 +827,8 @@ pub struct StateActionProcessor {
     actions: Normalizer,
     max_state_dim: usize,
     action_dim: usize,
+    /// Actions the model predicts relative to the state (see [`DeltaActions`]).
+    delta: Option<DeltaActions>,
 }
 
 impl StateActionProcessor {
@@ -786,7 +850,28 @@ impl StateActionProcessor {
             actions,
             max_state_dim,
             action_dim,
+            delta: None,
         })
+    }
+
+    /// The model predicts `delta` actions: [`Self::robot_actions`] adds the state back
+    /// (openpi's `AbsoluteActions` after `Unnormalize`). The mask must fit the robot's actions.
+    pub fn with_delta_actions(mut self, delta: Option<DeltaActions>) -> Result<Self> {
+        if let Some(d) = &delta {
+            if d.mask().len() > self.action_dim {
+                bail_config!(
+                    "the delta-action mask covers {} dims but the robot has {} action dims",
+                    d.mask().len(),
+                    self.action_dim
+                );
+            }
+        }
+        self.delta = delta.filter(|d| !d.is_noop());
+        Ok(self)
+    }
+
+    pub fn delta_actions(&self) -> Option<&DeltaActions> {
+        self.delta.as_ref()
     }
 
     /// Takes the state and action normalizers from a stats file under its format's standard
@@ -864,5 +949,451 @@ impl StateActionProcessor {
         let mut shape = dims;
         *shape.last_mut().unwrap() = self.action_dim;
         Ok(Tensor::from_vec(out, shape, actions.device())?)
+    }
+
+    /// What the robot executes: [`Self::postprocess_actions`], then, for a delta-action model,
+    /// the raw (unnormalized) `state` of the observation added back ([`DeltaActions::to_absolute`]).
+    pub fn robot_actions(&self, actions: &Tensor, state: &[f32]) -> Result<Tensor> {
+        let out = self.postprocess_actions(actions)?;
+        let Some(delta) = &self.delta else {
+            return Ok(out);
+        };
+        let shape = out.dims().to_vec();
+        let mut flat: Vec<f32> = out.flatten_all()?.to_vec1()?;
+        delta.to_absolute(&mut flat, self.action_dim, state)?;
+        Ok(Tensor::from_vec(flat, shape, out.device())?)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Delta actions
+// ---------------------------------------------------------------------------------------------
+
+/// Actions stored relative to the current state on some dims: openpi's `DeltaActions` /
+/// `AbsoluteActions` (`src/openpi/transforms.py`; `pi0_libero` uses `make_bool_mask(6, -1)`
+/// under `extra_delta_transform=True`) and lerobot's `RelativeActionsProcessorStep` /
+/// `AbsoluteActionsProcessorStep` (`src/lerobot/processor/relative_action_processor.py`).
+///
+/// The mask may be shorter than the action; dim `i < mask.len()` with `mask[i]` is
+/// `action[i] - state[i]` in delta space. Both upstreams use the raw state (before
+/// normalization) and apply the delta before normalizing targets and after unnormalizing
+/// outputs; training and serving here share this one type so they cannot disagree.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DeltaActions {
+    mask: Vec<bool>,
+}
+
+impl DeltaActions {
+    /// Delta on the first `n` dims (openpi `make_bool_mask(n)`; the rest stay absolute).
+    pub fn first(n: usize) -> Self {
+        Self {
+            mask: vec![true; n],
+        }
+    }
+
+    pub fn from_mask(mask: Vec<bool>) -> Self {
+        Self { mask }
+    }
+
+    pub fn mask(&self) -> &[bool] {
+        &self.mask
+    }
+
+    /// The action dims that are relative to the state.
+    pub fn indices(&self) -> Vec<usize> {
+        (0..self.mask.len()).filter(|&i| self.mask[i]).collect()
+    }
+
+    /// No dim is relative: the transform changes nothing.
+    pub fn is_noop(&self) -> bool {
+        !self.mask.contains(&true)
+    }
+
+    /// Checks rows of `action_dim` against the mask and the state.
+    fn check(&self, actions: &[f32], action_dim: usize, state: &[f32]) -> Result<()> {
+        let dims = self.mask.len();
+        if action_dim < dims || !actions.len().is_multiple_of(action_dim.max(1)) {
+            bail_input!(
+                "delta actions: the mask covers {dims} dims but actions have {action_dim} ({} values)",
+                actions.len()
+            );
+        }
+        if state.len() < dims {
+            bail_input!(
+                "delta actions: the mask covers {dims} action dims but the state has only {} values",
+                state.len()
+            );
+        }
+        Ok(())
+    }
+
+    fn shift(
+        &self,
+        actions: &mut [f32],
+        action_dim: usize,
+        state: &[f32],
+        sign: f32,
+    ) -> Result<()> {
+        self.check(actions, action_dim, state)?;
+        for row in actions.chunks_mut(action_dim) {
+            for (i, &m) in self.mask.iter().enumerate() {
+                if m {
+                    row[i] += sign * state[i];
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Absolute → delta on rows of `action_dim` (every row of a chunk relative to the same
+    /// state: openpi's `actions[..., :dims] -= state[..., :dims]`).
+    pub fn to_delta(&self, actions: &mut [f32], action_dim: usize, state: &[f32]) -> Result<()> {
+        self.shift(actions, action_dim, state, -1.0)
+    }
+
+    /// Delta → absolute: the inverse of [`Self::to_delta`].
+    pub fn to_absolute(&self, actions: &mut [f32], action_dim: usize, state: &[f32]) -> Result<()> {
+        self.shift(actions, action_dim, state, 1.0)
+    }
+}
+
+/// What a strata-trained checkpoint records about the data pipeline it was trained with, so that
+/// serving undoes exactly that ([`PROCESSING_FILE`] in the checkpoint folder).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessingRecord {
+    /// Targets were [`DeltaActions::first`] of this many dims (0: absolute actions).
+    pub delta_action_dims: usize,
+    /// Prompts were tokenized to this many tokens.
+    pub max_token_len: usize,
+}
+
+/// The file a [`ProcessingRecord`] lives in.
+pub const PROCESSING_FILE: &str = "strata_processing.json";
+
+impl ProcessingRecord {
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let path = dir.join(PROCESSING_FILE);
+        let text = serde_json::to_string_pretty(self).expect("json serialises");
+        std::fs::write(&path, text).map_err(|source| Error::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+
+    /// The record in `dir`, `None` when the checkpoint has none (openpi, lerobot, `strata
+    /// checkpoint init`).
+    pub fn read(dir: &Path) -> Result<Option<Self>> {
+        let path = dir.join(PROCESSING_FILE);
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&path).map_err(|source| Error::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// lerobot processor pipelines
+// ---------------------------------------------------------------------------------------------
+
+/// The pipelines lerobot saves beside a policy (`PolicyProcessorPipeline.save_pretrained`,
+/// `src/lerobot/processor/pipeline.py`): `{"name", "steps": [{"registry_name", "config",
+/// "state_file"?}]}`, stateful steps' tensors in `{name}_step_{i}_{registry_name}.safetensors`.
+pub const LEROBOT_PREPROCESSOR_FILE: &str = "policy_preprocessor.json";
+pub const LEROBOT_POSTPROCESSOR_FILE: &str = "policy_postprocessor.json";
+
+/// Steps of lerobot's π0 pipelines (`src/lerobot/policies/pi0/processor_pi0.py`) that change
+/// nothing strata has to redo: key renaming (the robot profile maps keys), batching, device
+/// moves, and the newline the PaliGemma prompt format ends with (which [`PromptTokenizer`]
+/// adds).
+const LEROBOT_PASSIVE_STEPS: [&str; 4] = [
+    "rename_observations_processor",
+    "to_batch_processor",
+    "device_processor",
+    "pi0_new_line_processor",
+];
+
+/// What a lerobot π0 checkpoint's processor files say about state, actions and prompts.
+#[derive(Debug, Clone)]
+pub struct LeRobotProcessors {
+    /// `observation.state` as the `normalizer_processor` step maps it.
+    pub state: Normalizer,
+    /// `action` as the `unnormalizer_processor` step maps it back.
+    pub actions: Normalizer,
+    /// The action width the unnormalizer's `action` feature declares.
+    pub action_dim: Option<usize>,
+    /// `tokenizer_processor`'s `max_length`.
+    pub max_token_len: Option<usize>,
+    /// `tokenizer_processor`'s `tokenizer_name` (a Hub id, or a folder saved beside the files).
+    pub tokenizer_name: Option<String>,
+    /// `relative_actions_processor` when enabled (lerobot's `use_relative_actions`).
+    pub delta: Option<DeltaActions>,
+}
+
+/// One parsed step: its registry name, config and the stats it owns.
+struct LeRobotStep<'a> {
+    name: &'a str,
+    config: &'a serde_json::Value,
+    state_file: Option<&'a str>,
+}
+
+fn read_pipeline(path: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    serde_json::from_str(&text)
+        .map_err(|e| Error::Config(format!("{}: not JSON: {e}", path.display())))
+}
+
+fn pipeline_steps<'a>(root: &'a serde_json::Value, path: &Path) -> Result<Vec<LeRobotStep<'a>>> {
+    let Some(steps) = root.get("steps").and_then(|s| s.as_array()) else {
+        bail_config!(
+            "{}: no `steps` list (not a lerobot processor pipeline?)",
+            path.display()
+        );
+    };
+    let null = &serde_json::Value::Null;
+    steps
+        .iter()
+        .enumerate()
+        .map(|(i, step)| {
+            let Some(name) = step
+                .get("registry_name")
+                .and_then(|n| n.as_str())
+                .or_else(|| step.get("class").and_then(|n| n.as_str()))
+            else {
+                bail_config!("{} step {i}: no `registry_name`", path.display());
+            };
+            Ok(LeRobotStep {
+                name,
+                config: step.get("config").unwrap_or(null),
+                state_file: step.get("state_file").and_then(|f| f.as_str()),
+            })
+        })
+        .collect()
+}
+
+/// `config.eps` and the stats file of a (un)normalizer step, as a [`NormStatsFile`].
+fn step_stats(dir: &Path, pipeline: &Path, step: &LeRobotStep) -> Result<NormStatsFile> {
+    let Some(file) = step.state_file else {
+        bail_config!(
+            "{}: the `{}` step names no `state_file` with its stats",
+            pipeline.display(),
+            step.name
+        );
+    };
+    let stats = NormStatsFile::from_lerobot_safetensors(dir.join(file))?;
+    match step.config.get("eps") {
+        None | Some(serde_json::Value::Null) => Ok(stats),
+        Some(v) => match v.as_f64() {
+            Some(eps) => stats.with_lerobot_eps(eps),
+            None => bail_config!(
+                "{}: `{}` eps is not a number",
+                pipeline.display(),
+                step.name
+            ),
+        },
+    }
+}
+
+/// The mode a (un)normalizer step applies to `key` (`_NormalizationMixin`): the feature's type
+/// looked up in `norm_map` (default `IDENTITY`); observations it does not list, or that
+/// `normalize_observation_keys` leaves out, pass unchanged. Actions always use the `ACTION`
+/// entry.
+fn step_mode(pipeline: &Path, step: &LeRobotStep, key: &str, is_action: bool) -> Result<NormMode> {
+    let cfg = step.config;
+    let feature_type = if is_action {
+        Some("ACTION")
+    } else {
+        let listed = cfg
+            .get("normalize_observation_keys")
+            .and_then(|k| k.as_array())
+            .is_none_or(|keys| keys.iter().any(|k| k.as_str() == Some(key)));
+        cfg.get("features")
+            .and_then(|f| f.get(key))
+            .filter(|_| listed)
+            .and_then(|f| f.get("type"))
+            .and_then(|t| t.as_str())
+    };
+    let Some(feature_type) = feature_type else {
+        return Ok(NormMode::Identity);
+    };
+    match cfg.get("norm_map").and_then(|m| m.get(feature_type)) {
+        None => Ok(NormMode::Identity),
+        Some(mode) => match mode.as_str() {
+            Some(mode) => NormMode::from_lerobot(mode).map_err(|e| {
+                Error::Config(format!(
+                    "{} `{}` norm_map.{feature_type}: {e}",
+                    pipeline.display(),
+                    step.name
+                ))
+            }),
+            None => bail_config!(
+                "{} `{}`: norm_map.{feature_type} is not a string",
+                pipeline.display(),
+                step.name
+            ),
+        },
+    }
+}
+
+/// lerobot's `RelativeActionsProcessorStep._build_mask`: every action dim is relative unless
+/// its name (lower-cased) equals or contains one of `exclude_joints`; without names or
+/// exclusions, all are.
+fn relative_mask(cfg: &serde_json::Value, action_dim: usize) -> Vec<bool> {
+    let strings = |k: &str| -> Option<Vec<String>> {
+        cfg.get(k).and_then(|v| v.as_array()).map(|a| {
+            a.iter()
+                .filter_map(|s| s.as_str())
+                .map(str::to_lowercase)
+                .collect()
+        })
+    };
+    let exclude: Vec<String> = strings("exclude_joints")
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|s| !s.is_empty())
+        .collect();
+    let Some(names) = strings("action_names").filter(|_| !exclude.is_empty()) else {
+        return vec![true; action_dim];
+    };
+    let mut mask: Vec<bool> = names
+        .iter()
+        .take(action_dim)
+        .map(|n| !exclude.iter().any(|t| n == t || n.contains(t.as_str())))
+        .collect();
+    mask.resize(action_dim, true);
+    mask
+}
+
+impl LeRobotProcessors {
+    /// Whether `dir` holds lerobot's processor files.
+    pub fn present(dir: &Path) -> bool {
+        dir.join(LEROBOT_PREPROCESSOR_FILE).is_file()
+    }
+
+    /// Reads `policy_preprocessor.json` and `policy_postprocessor.json` in `dir` and the
+    /// normalizer safetensors they name. A step strata does not implement is an error naming
+    /// it, so that nothing the checkpoint's pipeline does is silently skipped.
+    pub fn from_dir(dir: &Path) -> Result<Self> {
+        let pre_path = dir.join(LEROBOT_PREPROCESSOR_FILE);
+        let post_path = dir.join(LEROBOT_POSTPROCESSOR_FILE);
+        let pre_root = read_pipeline(&pre_path)?;
+        let post_root = read_pipeline(&post_path)?;
+        let pre = pipeline_steps(&pre_root, &pre_path)?;
+        let post = pipeline_steps(&post_root, &post_path)?;
+
+        let mut state = None;
+        let mut max_token_len = None;
+        let mut tokenizer_name = None;
+        let mut relative = None;
+        for step in &pre {
+            match step.name {
+                "normalizer_processor" => {
+                    let mode = step_mode(&pre_path, step, LEROBOT_STATE_KEY, false)?;
+                    let stats = step_stats(dir, &pre_path, step)?;
+                    state = Some(stats.normalizer(LEROBOT_STATE_KEY, mode)?);
+                }
+                "tokenizer_processor" => {
+                    if let Some(n) = step.config.get("max_length") {
+                        let Some(n) = n.as_u64().filter(|&n| n > 0) else {
+                            bail_config!(
+                                "{}: tokenizer_processor max_length {n} is not a positive integer",
+                                pre_path.display()
+                            );
+                        };
+                        max_token_len = Some(n as usize);
+                    }
+                    tokenizer_name = step
+                        .config
+                        .get("tokenizer_name")
+                        .and_then(|n| n.as_str())
+                        .map(str::to_string);
+                }
+                "relative_actions_processor" => relative = Some(step.config),
+                name if LEROBOT_PASSIVE_STEPS.contains(&name) => {}
+                other => bail_config!(
+                    "{}: step `{other}` is not one strata implements (π0's pipeline has {:?}, normalizer_processor, tokenizer_processor, relative_actions_processor)",
+                    pre_path.display(),
+                    LEROBOT_PASSIVE_STEPS
+                ),
+            }
+        }
+        let mut actions = None;
+        let mut action_dim = None;
+        let mut absolute = false;
+        for step in &post {
+            match step.name {
+                "unnormalizer_processor" => {
+                    let mode = step_mode(&post_path, step, LEROBOT_ACTION_KEY, true)?;
+                    let stats = step_stats(dir, &post_path, step)?;
+                    actions = Some(stats.normalizer(LEROBOT_ACTION_KEY, mode)?);
+                    action_dim = step
+                        .config
+                        .get("features")
+                        .and_then(|f| f.get(LEROBOT_ACTION_KEY))
+                        .and_then(|f| f.get("shape"))
+                        .and_then(|s| s.as_array())
+                        .and_then(|s| s.first())
+                        .and_then(|d| d.as_u64())
+                        .map(|d| d as usize);
+                }
+                "absolute_actions_processor" => {
+                    absolute = step.config.get("enabled").and_then(|e| e.as_bool()) == Some(true);
+                }
+                "device_processor" => {}
+                other => bail_config!(
+                    "{}: step `{other}` is not one strata implements (π0's postprocessor has unnormalizer_processor, absolute_actions_processor, device_processor)",
+                    post_path.display()
+                ),
+            }
+        }
+        // No (un)normalizer step: lerobot passes the values through.
+        let identity = |key: &str, source: &Path| {
+            Normalizer::identity(key, &source.display().to_string(), StatsFormat::LeRobot)
+        };
+        let state = state.unwrap_or_else(|| identity(LEROBOT_STATE_KEY, &pre_path));
+        let actions = actions.unwrap_or_else(|| identity(LEROBOT_ACTION_KEY, &post_path));
+        // The relative step converts targets in training; its absolute partner undoes it at
+        // inference. Served outputs need the latter; a pipeline with one but not the other
+        // cannot have been saved by lerobot's π0 factory.
+        let relative_on = relative
+            .and_then(|c| c.get("enabled"))
+            .and_then(|e| e.as_bool())
+            == Some(true);
+        if relative_on != absolute {
+            bail_config!(
+                "{} has relative_actions_processor enabled={relative_on} but {} has absolute_actions_processor enabled={absolute}",
+                pre_path.display(),
+                post_path.display()
+            );
+        }
+        let delta = match (relative_on, relative) {
+            (true, Some(cfg)) => {
+                let Some(dim) = action_dim.or((actions.dim() > 0).then(|| actions.dim())) else {
+                    bail_config!(
+                        "{}: relative actions are enabled but no action width is declared (unnormalizer features.action.shape)",
+                        post_path.display()
+                    );
+                };
+                Some(DeltaActions::from_mask(relative_mask(cfg, dim)))
+            }
+            _ => None,
+        };
+        Ok(Self {
+            state,
+            actions,
+            action_dim,
+            max_token_len,
+            tokenizer_name,
+            delta,
+        })
     }
 }

@@ -804,3 +804,217 @@ fn lerobot_missing_stats_are_named() {
         NormStatsFile::from_lerobot_safetensors(dir.path().join("nope.safetensors")).unwrap_err();
     assert!(matches!(err, Error::Io { .. }));
 }
+
+// ---------------------------------------------------------------------------------------------
+// lerobot processor files, delta actions, prompt limits
+// ---------------------------------------------------------------------------------------------
+
+/// `policy_preprocessor.json` / `policy_postprocessor.json` as lerobot's π0 factory saves them
+/// (`make_pi0_pre_post_processors`, `DataProcessorPipeline.get_config`), with `state_mode` and
+/// `action_mode` in `norm_map` and the relative-action steps `relative` (enabled or not).
+fn write_lerobot_pipelines(
+    dir: &Path,
+    state_mode: &str,
+    action_mode: &str,
+    relative: bool,
+    extra_pre_step: Option<&str>,
+) {
+    write_lerobot(dir, true);
+    let norm = |features: serde_json::Value, name: &str| {
+        serde_json::json!({
+            "registry_name": name,
+            "config": {
+                "eps": 1e-5,
+                "features": features,
+                "norm_map": {"VISUAL": "IDENTITY", "STATE": state_mode, "ACTION": action_mode}
+            },
+            "state_file": if name == "normalizer_processor" {
+                "policy_preprocessor_step_3_normalizer_processor.safetensors"
+            } else {
+                "policy_postprocessor_step_0_unnormalizer_processor.safetensors"
+            }
+        })
+    };
+    let all = serde_json::json!({
+        "observation.images.top": {"type": "VISUAL", "shape": [3, 256, 256]},
+        "observation.state": {"type": "STATE", "shape": [8]},
+        "action": {"type": "ACTION", "shape": [7]}
+    });
+    let mut pre_steps = vec![
+        serde_json::json!({"registry_name": "rename_observations_processor", "config": {"rename_map": {}}}),
+        serde_json::json!({"registry_name": "to_batch_processor", "config": {}}),
+        serde_json::json!({"registry_name": "pi0_new_line_processor", "config": {}}),
+        serde_json::json!({"registry_name": "tokenizer_processor", "config": {
+            "max_length": 64, "task_key": "task", "padding_side": "right", "padding": "max_length",
+            "truncation": true, "tokenizer_name": "google/paligemma-3b-pt-224"}}),
+        serde_json::json!({"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}}),
+        serde_json::json!({"registry_name": "relative_actions_processor", "config": {
+            "enabled": relative, "exclude_joints": ["gripper"],
+            "action_names": ["x", "y", "z", "rx", "ry", "rz", "gripper"]}}),
+        norm(all.clone(), "normalizer_processor"),
+    ];
+    if let Some(name) = extra_pre_step {
+        pre_steps.push(serde_json::json!({"registry_name": name, "config": {}}));
+    }
+    let post_steps = vec![
+        norm(
+            serde_json::json!({"action": {"type": "ACTION", "shape": [7]}}),
+            "unnormalizer_processor",
+        ),
+        serde_json::json!({"registry_name": "absolute_actions_processor", "config": {"enabled": relative}}),
+        serde_json::json!({"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}}),
+    ];
+    let write = |name: &str, pipeline: &str, steps: Vec<serde_json::Value>| {
+        let v = serde_json::json!({"name": pipeline, "steps": steps});
+        std::fs::write(dir.join(name), serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    };
+    write("policy_preprocessor.json", "policy_preprocessor", pre_steps);
+    write(
+        "policy_postprocessor.json",
+        "policy_postprocessor",
+        post_steps,
+    );
+    std::fs::copy(
+        dir.join("policy_preprocessor_step_3_normalizer_processor.safetensors"),
+        dir.join("policy_postprocessor_step_0_unnormalizer_processor.safetensors"),
+    )
+    .unwrap();
+}
+
+#[test]
+fn lerobot_processor_files_declare_modes_eps_tokens_and_relative_actions() {
+    use strata_models::processing::LeRobotProcessors;
+    let dir = tempfile::tempdir().unwrap();
+    write_lerobot_pipelines(dir.path(), "MEAN_STD", "MIN_MAX", true, None);
+    let p = LeRobotProcessors::from_dir(dir.path()).unwrap();
+    assert_eq!(
+        (p.state.mode(), p.actions.mode()),
+        (NormMode::MeanStd, NormMode::MinMax)
+    );
+    assert_eq!(p.max_token_len, Some(64));
+    assert_eq!(p.action_dim, Some(7));
+    assert_eq!(
+        p.tokenizer_name.as_deref(),
+        Some("google/paligemma-3b-pt-224")
+    );
+    // exclude_joints ["gripper"] keeps the last dim absolute (`_build_mask`).
+    assert_eq!(p.delta.as_ref().unwrap().indices(), vec![0, 1, 2, 3, 4, 5]);
+    // The step's eps (1e-5), not lerobot's default: (x - mean) / (std + eps).
+    let n = p.state.normalize(&STATE).unwrap();
+    let want = ((STATE[0] as f64 - 0.0) / (0.5 + 1e-5)) as f32;
+    assert_eq!(n[0], want);
+    // MIN_MAX with the unnormalizer's stats.
+    let a = p.actions.unnormalize(&[1.0; 7]).unwrap();
+    assert_close(&a, &[0.3, 0.3, 0.6, 0.8, 0.2, 1e-5, 1.0], 1e-6);
+
+    // IDENTITY passes values through; QUANTILES needs q01/q99, which these stats lack.
+    write_lerobot_pipelines(dir.path(), "IDENTITY", "MEAN_STD", false, None);
+    let p = LeRobotProcessors::from_dir(dir.path()).unwrap();
+    assert_eq!(p.state.normalize(&STATE).unwrap(), STATE.to_vec());
+    assert!(p.delta.is_none());
+    write_lerobot_pipelines(dir.path(), "QUANTILES", "MEAN_STD", false, None);
+    let err = LeRobotProcessors::from_dir(dir.path()).unwrap_err();
+    assert!(err.to_string().contains("`observation.state.q01`"), "{err}");
+    write_lerobot_pipelines(dir.path(), "ROBUST", "MEAN_STD", false, None);
+    let err = LeRobotProcessors::from_dir(dir.path()).unwrap_err();
+    assert!(err.to_string().contains("\"ROBUST\""), "{err}");
+    // A step strata does not implement is named, never skipped.
+    write_lerobot_pipelines(
+        dir.path(),
+        "MEAN_STD",
+        "MEAN_STD",
+        false,
+        Some("image_crop"),
+    );
+    let err = LeRobotProcessors::from_dir(dir.path()).unwrap_err();
+    assert!(
+        err.to_string().contains("`image_crop`")
+            && err.to_string().contains("policy_preprocessor.json"),
+        "{err}"
+    );
+}
+
+#[test]
+fn delta_actions_follow_openpi_and_serving_adds_the_state_back() {
+    use strata_models::processing::DeltaActions;
+    // openpi make_bool_mask(2, -2, 2): dims 0, 1, 4, 5 relative.
+    let d = DeltaActions::from_mask(vec![true, true, false, false, true, true]);
+    assert_eq!(d.indices(), vec![0, 1, 4, 5]);
+    let state = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0];
+    let mut chunk = vec![10.0f32; 14]; // two rows of 7
+    d.to_delta(&mut chunk, 7, &state).unwrap();
+    assert_eq!(
+        &chunk[..7],
+        &[9.0, 8.0, 10.0, 10.0, 5.0, 4.0, 10.0],
+        "every row relative to the same state"
+    );
+    assert_eq!(chunk[..7], chunk[7..]);
+    d.to_absolute(&mut chunk, 7, &state).unwrap();
+    assert_eq!(chunk, vec![10.0; 14]);
+    let err = DeltaActions::first(6)
+        .to_absolute(&mut [0.0; 7], 7, &[0.0; 4])
+        .unwrap_err();
+    assert!(err.to_string().contains("only 4"), "{err}");
+
+    // The processor: unnormalize, cut, then AbsoluteActions with the raw state.
+    let stats =
+        NormStatsFile::from_openpi_str(&openpi_json(true, true), "norm_stats.json").unwrap();
+    let plain = StateActionProcessor::from_stats(&stats, NormMode::MeanStd, 32, 7).unwrap();
+    let delta = plain
+        .clone()
+        .with_delta_actions(Some(DeltaActions::first(6)))
+        .unwrap();
+    let an = stats.normalizer("actions", NormMode::MeanStd).unwrap();
+    let model = model_actions(|a| an.normalize(a).unwrap());
+    let base: Vec<f32> = plain
+        .robot_actions(&model, &STATE)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let got: Vec<f32> = delta
+        .robot_actions(&model, &STATE)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    for (i, (g, b)) in got.iter().zip(&base).enumerate() {
+        let d = i % 7;
+        let want = if d < 6 { b + STATE[d] } else { *b };
+        assert_eq!(*g, want, "value {i}");
+    }
+    assert!(plain
+        .clone()
+        .with_delta_actions(Some(DeltaActions::first(8)))
+        .is_err());
+}
+
+#[test]
+fn prompt_limits_come_from_config_json() {
+    use strata_models::pi0::{prompt_max_len_from_config_json, Pi0Config};
+    let lerobot = r#"{"type": "pi0", "chunk_size": 50, "tokenizer_max_length": 64}"#;
+    assert_eq!(prompt_max_len_from_config_json(lerobot).unwrap(), Some(64));
+    let openpi = r#"{"action_dim": 32, "action_horizon": 50, "paligemma_variant": "gemma_2b",
+        "action_expert_variant": "gemma_300m", "precision": "bfloat16"}"#;
+    assert_eq!(prompt_max_len_from_config_json(openpi).unwrap(), None);
+    assert_eq!(
+        prompt_max_len_from_config_json(r#"{"max_token_len": 180}"#).unwrap(),
+        Some(180)
+    );
+    let err =
+        prompt_max_len_from_config_json(r#"{"max_token_len": 40, "tokenizer_max_length": 64}"#)
+            .unwrap_err();
+    assert!(err.to_string().contains("disagree"), "{err}");
+    assert!(prompt_max_len_from_config_json(r#"{"tokenizer_max_length": 0}"#).is_err());
+    // strata's own config form may carry the limit too.
+    let mut v = serde_json::to_value(Pi0Config::default()).unwrap();
+    v["tokenizer_max_length"] = 64.into();
+    let text = v.to_string();
+    assert_eq!(
+        Pi0Config::from_config_json(&text).unwrap(),
+        Pi0Config::default()
+    );
+    assert_eq!(prompt_max_len_from_config_json(&text).unwrap(), Some(64));
+}
