@@ -1,7 +1,7 @@
 //! From a LeRobot dataset to training batches: the sampler's (episode, anchor) draws become
-//! π0 inputs (openpi preprocessing), clipped + normalized state and action chunks, the geometry
-//! memory of the same frames (no gradient, memoised per frame), their quality score and the
-//! weak gate label of their instruction.
+//! π0 inputs (openpi preprocessing), clipped + normalized state and action chunks (made relative
+//! to the state first when configured), the geometry memory of the same frames (no gradient,
+//! memoised per frame), their quality score and the weak gate label of their instruction.
 
 use std::cell::RefCell;
 use std::collections::{BTreeMap, HashMap};
@@ -14,7 +14,8 @@ use strata_data::stats::ClipNorm;
 use strata_data::LeRobotDataset;
 use strata_models::pi0::{Pi0Config, Pi0Inputs};
 use strata_models::processing::{
-    pad_to_dim, preprocess_cameras, CameraFrames, PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
+    pad_to_dim, preprocess_cameras, CameraFrames, DeltaActions, ProcessingRecord, PromptTokenizer,
+    DEFAULT_MAX_TOKEN_LEN,
 };
 use strata_models::{Error, Result};
 use strata_vla::policy::{views_quality, GeometryExpert, StrataConfig};
@@ -39,6 +40,11 @@ pub struct DataConfig {
     /// Geometry memories kept in memory (frames repeat across epochs; VGGT is frozen).
     pub memory_cache_entries: usize,
     pub max_token_len: usize,
+    /// Train on delta actions in the first N dims (openpi `DeltaActions`, see
+    /// `strata_models::processing::DeltaActions`): targets `a[..N] - state[..N]` before
+    /// normalization, and the action stats fitted on such chunks. `strata train --profile`
+    /// sets it from the robot profile; 0 = absolute actions.
+    pub delta_action_dims: usize,
 }
 
 impl Default for DataConfig {
@@ -51,6 +57,7 @@ impl Default for DataConfig {
             max_dev_samples: 256,
             memory_cache_entries: 4096,
             max_token_len: DEFAULT_MAX_TOKEN_LEN,
+            delta_action_dims: 0,
         }
     }
 }
@@ -85,7 +92,34 @@ pub struct TrainData<'a> {
     resolution: usize,
     max_state_dim: usize,
     horizon: usize,
+    delta: Option<DeltaActions>,
     cfg: DataConfig,
+}
+
+/// Delta targets of every real (not padded) chunk entry of `episodes`: `a_{t+k} - s_t` on the
+/// mask, as openpi's norm stats see them (`compute_norm_stats.py` runs the data transforms,
+/// `DeltaActions` included) and lerobot's `compute_relative_action_stats` computes them.
+fn delta_action_rows(
+    ds: &LeRobotDataset,
+    episodes: &[usize],
+    horizon: usize,
+    delta: &DeltaActions,
+) -> Result<Vec<f32>> {
+    let ad = ds.action_dim();
+    let mut out = Vec::new();
+    for &ep in episodes {
+        let len = ds.episodes()[ep].length;
+        for t in 0..len {
+            let state = ds.state(ep, t).map_err(data_err)?;
+            let (chunk, pad) = ds.action_chunk(ep, t, horizon).map_err(data_err)?;
+            for (a, _) in chunk.iter().zip(&pad).filter(|(_, &p)| !p) {
+                let start = out.len();
+                out.extend_from_slice(a);
+                delta.to_delta(&mut out[start..], ad, state)?;
+            }
+        }
+    }
+    Ok(out)
 }
 
 impl<'a> TrainData<'a> {
@@ -169,7 +203,24 @@ impl<'a> TrainData<'a> {
         let sampler = cfg.sampler.build(&descs).map_err(data_err)?;
         let train = sampler.train_episodes().to_vec();
         let state_norm = ClipNorm::fit(&ds.state_rows(&train)).map_err(data_err)?;
-        let action_norm = ClipNorm::fit(&ds.action_rows(&train)).map_err(data_err)?;
+        let delta = match cfg.delta_action_dims {
+            0 => None,
+            n if n > ds.action_dim() || n > ds.state_dim() => return Err(Error::Config(format!(
+                "{}: delta_action_dims {n} exceeds the dataset's action ({}) or state ({}) dims",
+                dataset.display(),
+                ds.action_dim(),
+                ds.state_dim()
+            ))),
+            n => Some(DeltaActions::first(n)),
+        };
+        let action_norm = match &delta {
+            None => ClipNorm::fit(&ds.action_rows(&train)),
+            Some(d) => {
+                let rows = delta_action_rows(&ds, &train, pi0.chunk_size, d)?;
+                ClipNorm::fit(&rows.chunks(ds.action_dim()).collect::<Vec<_>>())
+            }
+        }
+        .map_err(data_err)?;
         let tokenizer = PromptTokenizer::from_file(tokenizer, cfg.max_token_len)?;
         Ok(Self {
             ds,
@@ -186,8 +237,17 @@ impl<'a> TrainData<'a> {
             resolution: pi0.vision.image_size,
             max_state_dim: pi0.max_state_dim,
             horizon: pi0.chunk_size,
+            delta,
             cfg: cfg.clone(),
         })
+    }
+
+    /// What serving must know about this pipeline (written into every checkpoint).
+    pub fn processing_record(&self) -> ProcessingRecord {
+        ProcessingRecord {
+            delta_action_dims: self.cfg.delta_action_dims,
+            max_token_len: self.tokenizer.max_len(),
+        }
     }
 
     pub fn dataset(&self) -> &LeRobotDataset {
@@ -280,17 +340,19 @@ impl<'a> TrainData<'a> {
             let tok = self.tokenizer.tokenize(&task)?;
             tokens.extend(tok.tokens.iter().copied());
             tmasks.extend(tok.mask.iter().map(|&m| m as u8));
-            let state = self
-                .state_norm
-                .apply(self.ds.state(ep, t).map_err(data_err)?)
-                .map_err(data_err)?;
+            let raw_state = self.ds.state(ep, t).map_err(data_err)?;
+            let state = self.state_norm.apply(raw_state).map_err(data_err)?;
             states.extend(pad_to_dim(&state, self.max_state_dim)?);
             let (chunk, pad) = self
                 .ds
                 .action_chunk(ep, t, self.horizon)
                 .map_err(data_err)?;
-            for a in &chunk {
-                actions.extend(self.action_norm.apply(a).map_err(data_err)?);
+            for mut a in chunk {
+                // openpi's order: DeltaActions on the raw values, then Normalize.
+                if let Some(d) = &self.delta {
+                    d.to_delta(&mut a, ad, raw_state)?;
+                }
+                actions.extend(self.action_norm.apply(&a).map_err(data_err)?);
             }
             pads.extend(pad.iter().map(|&p| p as u8 as f32));
             let (memory, quality) = self.memory((ep, t), &views)?;

@@ -10,6 +10,7 @@
 //! RUN/checkpoints/step_N/    model.safetensors (checkpoint names), optimizer.safetensors
 //!                            (AdamW moments), trainer_state.json (stage, steps, RNG states,
 //!                            best), config.json, strata_config.json, norm_stats.json,
+//!                            strata_processing.json (delta actions, prompt limit),
 //!                            tokenizer.json, vggt → the geometry checkpoint
 //! RUN/best/                  the best dev-loss checkpoint within the final window
 //! ```
@@ -519,6 +520,8 @@ fn save_checkpoint(
         &data.action_norm,
     )
     .map_err(|e| Error::Input(e.to_string()))?;
+    // Delta actions and the prompt limit, so that `strata serve` undoes what training did.
+    data.processing_record().write(&tmp)?;
     let tok = tmp.join("tokenizer.json");
     std::fs::copy(&files.tokenizer, &tok).map_err(|e| io_err(&files.tokenizer, e))?;
     if let Some(vggt) = &files.vggt {

@@ -211,9 +211,15 @@ fn stage_one_keeps_the_base_policy_and_checkpoints_hold_what_serving_needs() {
         "norm_stats.json",
         "tokenizer.json",
         "trainer_state.json",
+        "strata_processing.json",
     ] {
         assert!(ckpt.join(f).is_file(), "{f} missing");
     }
+    // What serving needs to undo the pipeline: absolute actions, the prompt limit trained with.
+    let record = strata_models::processing::ProcessingRecord::read(&ckpt)
+        .unwrap()
+        .unwrap();
+    assert_eq!((record.delta_action_dims, record.max_token_len), (0, 48));
     // Normalization stats load as the server reads them.
     strata_models::processing::NormStatsFile::from_openpi_json(ckpt.join("norm_stats.json"))
         .unwrap();
