@@ -3,26 +3,42 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use strata_serve::server::{serve, shutdown_signal, RobotProfile, Runner, ServeOptions};
+use strata_serve::server::{
+    serve, shutdown_signal, CheckpointOptions, RobotProfile, Runner, ServeOptions,
+};
 
 #[derive(Args)]
 pub struct ServeArgs {
-    /// StrataVLA checkpoint folder (weights, config.json, strata_config.json, norm_stats.json,
-    /// tokenizer.json), e.g. from `strata checkpoint init`.
+    /// Checkpoint folder: strata's (from `strata train` or `strata checkpoint init`), openpi's
+    /// PyTorch π0 (config.json, model.safetensors, norm_stats.json or assets/*/norm_stats.json)
+    /// or lerobot's π0 (config.json, model.safetensors, policy_preprocessor.json +
+    /// policy_postprocessor.json and their normalizer safetensors). StrataVLA when it holds
+    /// strata_config.json, plain π0 otherwise.
     #[arg(long)]
     checkpoint: PathBuf,
-    /// VGGT checkpoint (folder or file); default CHECKPOINT/vggt.
+    /// VGGT checkpoint (folder or file) for StrataVLA's geometry; default CHECKPOINT/vggt.
     #[arg(long)]
     vggt: Option<PathBuf>,
+    /// PaliGemma's tokenizer.json, when CHECKPOINT has none (lerobot folders name
+    /// google/paligemma-3b-pt-224 instead of shipping it); default CHECKPOINT/tokenizer.json.
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    /// Prompt used for observations without one (openpi serve_policy.py --default-prompt);
+    /// without it such observations get an error reply.
+    #[arg(long)]
+    default_prompt: Option<String>,
+    /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1")]
     host: String,
+    /// Port to listen on (openpi's default).
     #[arg(long, default_value_t = 8000)]
     port: u16,
-    /// Robot profile: `libero`, or a JSON file mapping observation keys to camera slots.
+    /// Robot profile: `libero` (built in), or a JSON file {name, images, state, prompt,
+    /// action_dim, delta_action_dims} mapping observation keys to π0's camera slots.
     #[arg(long, default_value = "libero")]
     profile: String,
     /// Require `Authorization: Api-Key <KEY>` on every connection.
-    #[arg(long)]
+    #[arg(long, env = "STRATA_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
     /// Largest request frame, in MiB (larger ones get an error reply).
     #[arg(long, default_value_t = 16)]
@@ -40,12 +56,16 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         .init();
     let profile = RobotProfile::load(&a.profile)?;
     let dev = a.device.open()?;
-    let runner = Runner::from_checkpoint_on(
+    let runner = Runner::open(
         &a.checkpoint,
-        a.vggt.as_deref(),
         profile,
-        a.device.dtype,
-        &dev,
+        &CheckpointOptions {
+            vggt: a.vggt.clone(),
+            tokenizer: a.tokenizer.clone(),
+            default_prompt: a.default_prompt.clone(),
+            dtype: a.device.dtype,
+            device: dev,
+        },
     )?;
     let options = ServeOptions {
         host: a.host.clone(),

@@ -54,6 +54,10 @@ pub struct TrainArgs {
     /// Step folders kept besides best/.
     #[arg(long, default_value_t = 2)]
     keep_last: usize,
+    /// Robot profile (`libero` or a JSON file, as `strata serve --profile`): its
+    /// `delta_action_dims` sets `data.delta_action_dims` (delta-action targets).
+    #[arg(long)]
+    profile: Option<String>,
 }
 
 #[derive(Args)]
@@ -114,6 +118,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     if a.no_geometry {
         cfg.geometry = false;
         cfg.stage1.steps = 0;
+    }
+    if let Some(p) = &a.profile {
+        cfg.data.delta_action_dims = strata_serve::server::RobotProfile::load(p)?.delta_action_dims;
     }
     cfg.validate()?;
     let (expert, vggt_path) = vggt_expert(&a.init, a.vggt.as_deref())?;

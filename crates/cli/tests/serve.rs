@@ -1,6 +1,10 @@
 //! `strata serve` end to end over a real websocket: the openpi protocol, bad input that never
-//! breaks the connection, episodes, API keys, health and metrics, concurrent clients.
+//! breaks the connection, episodes, API keys, health and metrics (JSON and Prometheus),
+//! concurrent clients; lerobot π0 folders as lerobot saves them, openpi's delta actions, default
+//! prompts and prompt limits taken from the checkpoint.
 
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -12,7 +16,7 @@ use tokio_tungstenite::tungstenite::Message;
 #[path = "support/server.rs"]
 mod server;
 
-use server::{start, start_with};
+use server::{init_checkpoint, serve_checkpoint, start, start_with};
 
 fn obs(gray: u8, state: f64) -> Value {
     let img =
@@ -199,25 +203,80 @@ async fn openpi_protocol_errors_and_episodes() {
     }
 
     // Health and metrics over plain HTTP on the same port.
-    let http = |path: &str| {
+    let http = |path: &str, headers: &str| {
         use std::io::{Read, Write};
         let mut s = std::net::TcpStream::connect(("127.0.0.1", server.port)).unwrap();
         write!(
             s,
-            "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+            "GET {path} HTTP/1.1\r\nHost: x\r\n{headers}Connection: close\r\n\r\n"
         )
         .unwrap();
         let mut out = String::new();
         s.read_to_string(&mut out).unwrap();
-        out
+        let (head, body) = out.split_once("\r\n\r\n").unwrap();
+        (head.to_string(), body.to_string())
     };
-    assert!(http("/healthz").starts_with("HTTP/1.1 200"));
-    let m = http("/metrics");
-    let body: serde_json::Value =
-        serde_json::from_str(m.split("\r\n\r\n").nth(1).unwrap()).unwrap();
-    assert!(body["requests"].as_u64().unwrap() >= 20);
+    assert!(http("/healthz", "").0.starts_with("HTTP/1.1 200"));
+    let (head, body) = http("/metrics", "");
+    assert!(head.contains("content-type: application/json"), "{head}");
+    let body: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let requests = body["requests"].as_u64().unwrap();
+    assert!(requests >= 20);
     assert_eq!(body["errors"].as_u64().unwrap(), 8);
     assert!(body["latency_ms"]["p50"].as_f64().unwrap() > 0.0);
+
+    // The same counters in Prometheus' text format, by query or by a scraper's Accept header.
+    let (head, text) = http("/metrics?format=prometheus", "");
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    assert!(
+        head.contains("content-type: text/plain; version=0.0.4"),
+        "{head}"
+    );
+    let (_, scraped) = http(
+        "/metrics",
+        "Accept: application/openmetrics-text;version=1.0.0;q=0.5,text/plain;version=0.0.4;q=0.4,*/*;q=0.1\r\n",
+    );
+    assert_eq!(scraped, text);
+    let samples = prometheus_samples(&text);
+    assert_eq!(samples["strata_requests_total"], requests as f64);
+    assert_eq!(samples["strata_request_errors_total"], 8.0);
+    assert_eq!(samples["strata_connections_total"], 4.0);
+    // This test's first connection is still open; the three clients' may still be closing.
+    let open = samples["strata_connections_open"];
+    assert!((1.0..=4.0).contains(&open), "{open}");
+    let route = |r: &str| samples[&format!("strata_geometry_routes_total{{route=\"{r}\"}}")];
+    assert_eq!(
+        route("bypass") + route("hit") + route("miss"),
+        requests as f64
+    );
+    assert_eq!(route("hit"), body["routes"]["hit"].as_u64().unwrap() as f64);
+    assert_eq!(
+        samples["strata_request_duration_seconds_count"],
+        requests as f64
+    );
+    let p50 = samples["strata_request_duration_seconds{quantile=\"0.5\"}"];
+    assert!((p50 * 1e3 - body["latency_ms"]["p50"].as_f64().unwrap()).abs() < 1e-9);
+    for (name, kind) in [
+        ("strata_requests_total", "counter"),
+        ("strata_connections_open", "gauge"),
+        ("strata_request_duration_seconds", "summary"),
+    ] {
+        assert!(text.contains(&format!("# TYPE {name} {kind}\n")), "{text}");
+        assert!(text.contains(&format!("# HELP {name} ")), "{text}");
+    }
+    let (head, _) = http("/metrics?format=xml", "");
+    assert!(head.starts_with("HTTP/1.1 400"), "{head}");
+}
+
+/// `name{labels} value` lines of a Prometheus text exposition (comments checked apart).
+fn prometheus_samples(text: &str) -> HashMap<String, f64> {
+    text.lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+        .map(|l| {
+            let (name, v) = l.rsplit_once(' ').unwrap();
+            (name.to_string(), v.parse().unwrap())
+        })
+        .collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -230,6 +289,263 @@ async fn api_key_is_enforced() {
     assert!(connect(server.port, Some("wrong")).await.is_err());
     let (mut ws, _) = connect(server.port, Some("s3cret")).await.unwrap();
     assert!(infer(&mut ws, &obs(90, 0.0)).await.get("actions").is_some());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn api_key_can_come_from_the_environment() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = init_checkpoint(dir.path(), &["--pi0-only"]);
+    let server = serve_checkpoint(&ckpt, &[], &[("STRATA_API_KEY", "fr0m-env")]);
+    assert!(connect(server.port, None).await.is_err());
+    let (mut ws, _) = connect(server.port, Some("fr0m-env")).await.unwrap();
+    assert!(infer(&mut ws, &obs(90, 0.0)).await.get("actions").is_some());
+}
+
+fn actions_of(v: &Value) -> Vec<f32> {
+    v.get("actions").unwrap().as_ndarray().unwrap().to_f32_vec()
+}
+
+fn ints(v: &Value, key: &str) -> Vec<i64> {
+    v.get(key)
+        .unwrap_or_else(|| panic!("metadata has no {key}"))
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_i64().unwrap())
+        .collect()
+}
+
+/// The first reply of a fresh server to `o` (every server draws the same first noise).
+async fn first_reply(server: &server::Server, o: &Value) -> (Value, Value) {
+    let (mut ws, meta) = connect(server.port, None).await.unwrap();
+    (meta, infer(&mut ws, o).await)
+}
+
+fn write_json(path: &Path, v: &serde_json::Value) {
+    std::fs::write(path, serde_json::to_string_pretty(v).unwrap()).unwrap();
+}
+
+/// Adds `tokenizer_max_length` to a checkpoint's config.json (lerobot's PI0Config key).
+fn set_prompt_limit(ckpt: &Path, n: usize) {
+    let path = ckpt.join("config.json");
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    cfg["tokenizer_max_length"] = n.into();
+    write_json(&path, &cfg);
+}
+
+/// A `checkpoint init --pi0-only` folder turned into what lerobot's `PI0Policy.save_pretrained`
+/// leaves: weights under lerobot's `model.` prefix, `policy_preprocessor.json` /
+/// `policy_postprocessor.json` with their normalizer safetensors (state MEAN_STD with mean 0,
+/// std 1, eps 1e-6; actions QUANTILES with q01 -2, q99 4; relative actions on every dim but the
+/// gripper; 64 prompt tokens), and no norm_stats.json or tokenizer.json.
+fn lerobot_folder(src: &Path, dst: &Path) -> PathBuf {
+    std::fs::create_dir_all(dst).unwrap();
+    let weights =
+        candle_core::safetensors::load(src.join("model.safetensors"), &candle_core::Device::Cpu)
+            .unwrap();
+    let renamed: HashMap<String, candle_core::Tensor> = weights
+        .into_iter()
+        .map(|(k, v)| (format!("model.{k}"), v))
+        .collect();
+    candle_core::safetensors::save(&renamed, dst.join("model.safetensors")).unwrap();
+    std::fs::copy(src.join("config.json"), dst.join("config.json")).unwrap();
+    let t = |v: f32, n: usize| {
+        candle_core::Tensor::from_vec(vec![v; n], n, &candle_core::Device::Cpu).unwrap()
+    };
+    let stats: HashMap<String, candle_core::Tensor> = [
+        ("observation.state.mean", t(0.0, 8)),
+        ("observation.state.std", t(1.0, 8)),
+        ("observation.state.min", t(-1.0, 8)),
+        ("observation.state.max", t(1.0, 8)),
+        ("action.mean", t(0.5, 7)),
+        ("action.std", t(2.0, 7)),
+        ("action.q01", t(-2.0, 7)),
+        ("action.q99", t(4.0, 7)),
+        (
+            "observation.images.image.mean",
+            candle_core::Tensor::zeros(
+                (3, 1, 1),
+                candle_core::DType::F32,
+                &candle_core::Device::Cpu,
+            )
+            .unwrap(),
+        ),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    candle_core::safetensors::save(
+        &stats,
+        dst.join("policy_preprocessor_step_6_normalizer_processor.safetensors"),
+    )
+    .unwrap();
+    candle_core::safetensors::save(
+        &stats,
+        dst.join("policy_postprocessor_step_0_unnormalizer_processor.safetensors"),
+    )
+    .unwrap();
+    let features = serde_json::json!({
+        "observation.images.image": {"type": "VISUAL", "shape": [3, 256, 256]},
+        "observation.images.image2": {"type": "VISUAL", "shape": [3, 256, 256]},
+        "observation.state": {"type": "STATE", "shape": [8]},
+        "action": {"type": "ACTION", "shape": [7]}
+    });
+    let norm_map =
+        serde_json::json!({"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ACTION": "QUANTILES"});
+    let device = serde_json::json!({"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}});
+    write_json(
+        &dst.join("policy_preprocessor.json"),
+        &serde_json::json!({"name": "policy_preprocessor", "steps": [
+            {"registry_name": "rename_observations_processor", "config": {"rename_map": {}}},
+            {"registry_name": "to_batch_processor", "config": {}},
+            {"registry_name": "pi0_new_line_processor", "config": {}},
+            {"registry_name": "tokenizer_processor", "config": {"max_length": 64, "task_key": "task",
+                "padding_side": "right", "padding": "max_length", "truncation": true,
+                "tokenizer_name": "google/paligemma-3b-pt-224"}},
+            device,
+            {"registry_name": "relative_actions_processor", "config": {"enabled": true,
+                "exclude_joints": ["gripper"],
+                "action_names": ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]}},
+            {"registry_name": "normalizer_processor", "config": {"eps": 1e-6, "features": features,
+                "norm_map": norm_map},
+             "state_file": "policy_preprocessor_step_6_normalizer_processor.safetensors"}
+        ]}),
+    );
+    write_json(
+        &dst.join("policy_postprocessor.json"),
+        &serde_json::json!({"name": "policy_postprocessor", "steps": [
+            {"registry_name": "unnormalizer_processor", "config": {"eps": 1e-6,
+                "features": {"action": {"type": "ACTION", "shape": [7]}}, "norm_map": norm_map},
+             "state_file": "policy_postprocessor_step_0_unnormalizer_processor.safetensors"},
+            {"registry_name": "absolute_actions_processor", "config": {"enabled": true}},
+            device
+        ]}),
+    );
+    set_prompt_limit(dst, 64);
+    dst.to_path_buf()
+}
+
+/// A state whose entries differ, so that a wrong dim added back shows.
+fn obs_with_state(state: &[f64], prompt: Option<&str>) -> Value {
+    let mut o = obs(90, 0.0);
+    if let Value::Map(m) = &mut o {
+        m[2].1 = Value::NdArray(NdArray::from_slice(&[state.len()], state).unwrap());
+        match prompt {
+            Some(p) => m[3].1 = Value::String(p.into()),
+            None => {
+                m.pop();
+            }
+        }
+    }
+    o
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lerobot_folders_delta_actions_and_default_prompts() {
+    const PROMPT: &str = "pick up the black bowl";
+    let state = [0.25, -0.5, 0.75, 0.1, -0.2, 0.3, 0.02, -0.02];
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = init_checkpoint(dir.path(), &["--pi0-only"]);
+    // The same prompt limit as the lerobot folder below, so that both see the same tokens.
+    set_prompt_limit(&ckpt, 64);
+    let absolute = dir.path().join("absolute.json");
+    write_json(
+        &absolute,
+        &serde_json::json!({"name": "libero-absolute", "images": [["observation/image", "base_0_rgb"],
+            ["observation/wrist_image", "left_wrist_0_rgb"]], "state": "observation/state",
+            "prompt": "prompt", "action_dim": 7, "delta_action_dims": 0}),
+    );
+
+    // openpi layout (norm_stats.json, identity stats): absolute actions vs the built-in libero
+    // profile, which adds the state back to the first 6 dims (openpi's pi0_libero).
+    let plain = serve_checkpoint(&ckpt, &["--profile", absolute.to_str().unwrap()], &[]);
+    let (meta, out) = first_reply(&plain, &obs_with_state(&state, Some(PROMPT))).await;
+    drop(plain);
+    assert_eq!(ints(&meta, "delta_action_indices"), Vec::<i64>::new());
+    assert_eq!(meta.get("max_token_len").unwrap().as_i64(), Some(64));
+    let base = actions_of(&out);
+    let libero = serve_checkpoint(&ckpt, &["--default-prompt", PROMPT], &[]);
+    // No prompt in the observation: the default stands in for it.
+    let (meta, out) = first_reply(&libero, &obs_with_state(&state, None)).await;
+    drop(libero);
+    assert_eq!(ints(&meta, "delta_action_indices"), vec![0, 1, 2, 3, 4, 5]);
+    let delta = actions_of(&out);
+    assert_eq!(base.len(), 10 * 7);
+    for (i, (d, b)) in delta.iter().zip(&base).enumerate() {
+        let want = if i % 7 < 6 {
+            b + state[i % 7] as f32
+        } else {
+            *b
+        };
+        assert_eq!(*d, want, "action value {i}");
+    }
+
+    // The lerobot folder as lerobot saves it. No tokenizer.json: the error names both ways.
+    let lr = lerobot_folder(&ckpt, &dir.path().join("lerobot"));
+    let out = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["serve", "--checkpoint"])
+        .arg(&lr)
+        .args(["--port", &server::free_port().to_string()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--tokenizer")
+            && err.contains("lerobot/tokenizer.json")
+            && err.contains("google/paligemma-3b-pt-224"),
+        "{err}"
+    );
+    let tok = ckpt.join("tokenizer.json");
+    let server = serve_checkpoint(&lr, &["--tokenizer", tok.to_str().unwrap()], &[]);
+    let (meta, out) = first_reply(&server, &obs_with_state(&state, Some(PROMPT))).await;
+    drop(server);
+    assert_eq!(meta.get("max_token_len").unwrap().as_i64(), Some(64));
+    assert_eq!(ints(&meta, "delta_action_indices"), vec![0, 1, 2, 3, 4, 5]);
+    // Same weights and normalized state (mean 0, std 1 + eps 1e-6 as openpi's z-score), so the
+    // model output y is the reference's base / (1 + 1e-6); the QUANTILES unnormalizer maps it to
+    // (y + 1) / 2 * 6 - 2, and the relative step adds the raw state back except to the gripper.
+    let got = actions_of(&out);
+    for (i, (g, b)) in got.iter().zip(&base).enumerate() {
+        let y = *b as f64 / (1.0 + 1e-6);
+        let mut want = (y + 1.0) / 2.0 * 6.0 - 2.0;
+        if i % 7 < 6 {
+            want += state[i % 7];
+        }
+        assert!(
+            (*g as f64 - want).abs() < 1e-5,
+            "action value {i}: {g} vs {want}"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn strata_trained_checkpoints_record_their_pipeline() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = init_checkpoint(dir.path(), &["--pi0-only"]);
+    // What `strata train` writes: absolute actions, 40 prompt tokens. It wins over the libero
+    // profile's 6 delta dims and over config.json.
+    write_json(
+        &ckpt.join("strata_processing.json"),
+        &serde_json::json!({"delta_action_dims": 0, "max_token_len": 40}),
+    );
+    set_prompt_limit(&ckpt, 64);
+    let server = serve_checkpoint(&ckpt, &[], &[]);
+    let (meta, out) = first_reply(&server, &obs(90, 0.5)).await;
+    assert_eq!(meta.get("max_token_len").unwrap().as_i64(), Some(40));
+    assert_eq!(ints(&meta, "delta_action_indices"), Vec::<i64>::new());
+    assert_eq!(actions_of(&out).len(), 70);
+    drop(server);
+    // Without the record, config.json's limit is used; without either, pi0's 48.
+    std::fs::remove_file(ckpt.join("strata_processing.json")).unwrap();
+    let server = serve_checkpoint(&ckpt, &[], &[]);
+    let (meta, _) = first_reply(&server, &obs(90, 0.5)).await;
+    assert_eq!(meta.get("max_token_len").unwrap().as_i64(), Some(64));
+    drop(server);
+    let plain = start_with(&["--pi0-only"], &[]);
+    let (meta, _) = first_reply(&plain, &obs(90, 0.5)).await;
+    assert_eq!(meta.get("max_token_len").unwrap().as_i64(), Some(48));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

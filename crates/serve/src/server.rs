@@ -6,7 +6,8 @@
 //! observation) and every reply a binary msgpack map with the policy outputs plus
 //! `server_timing.infer_ms` (and `prev_total_ms` from the second request on) and
 //! `policy_timing.infer_ms`. StrataVLA's telemetry rides along under `strata`, which openpi
-//! clients ignore. `GET /healthz` answers 200; `GET /metrics` answers JSON counters.
+//! clients ignore. `GET /healthz` answers 200; `GET /metrics` answers JSON counters, or
+//! Prometheus' text format (`?format=prometheus`, or an `Accept: text/plain` scrape).
 //!
 //! Unlike openpi, a bad request does not end the connection: the client gets a text frame that
 //! says what is wrong (openpi-client raises it as `RuntimeError`) and can send the next request.
@@ -15,22 +16,23 @@
 //! the observation's `episode_id` changes.
 
 use std::collections::VecDeque;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
-use axum::http::{HeaderMap, StatusCode};
+use axum::http::{HeaderMap, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
-use strata_models::pi0::{FlowMatchingSampler, Pi0};
+use strata_models::pi0::{prompt_max_len_from_config_json, FlowMatchingSampler, Pi0};
 use strata_models::processing::{
-    preprocess_cameras, CameraFrames, NormMode, NormStatsFile, PromptTokenizer,
-    StateActionProcessor,
+    preprocess_cameras, CameraFrames, DeltaActions, LeRobotProcessors, NormMode, NormStatsFile,
+    ProcessingRecord, PromptTokenizer, StateActionProcessor, DEFAULT_MAX_TOKEN_LEN,
+    LEROBOT_POSTPROCESSOR_FILE, LEROBOT_PREPROCESSOR_FILE, PROCESSING_FILE,
 };
 use strata_vla::{GeometryCache, GeometryEncoder, Route, StrataPolicy};
 
@@ -48,6 +50,14 @@ pub struct RobotProfile {
     pub prompt: String,
     /// Actions are truncated to this many dims.
     pub action_dim: usize,
+    /// The first N action dims are predicted relative to the state (openpi's `DeltaActions`
+    /// mask `make_bool_mask(N)`): training subtracts `state[..N]` from the targets before
+    /// normalizing, serving adds it back after unnormalizing (`AbsoluteActions`). A checkpoint
+    /// that records its own choice (`strata_processing.json` from `strata train`, or lerobot's
+    /// `relative_actions_processor` step) overrides this; it applies to checkpoints that record
+    /// nothing, i.e. openpi's. Default 0 (absolute actions).
+    #[serde(default)]
+    pub delta_action_dims: usize,
 }
 
 impl RobotProfile {
@@ -62,6 +72,9 @@ impl RobotProfile {
             state: "observation/state".into(),
             prompt: "prompt".into(),
             action_dim: 7,
+            // openpi's `pi0_libero` / `pi0_fast_libero` train with `extra_delta_transform=True`
+            // (`src/openpi/training/config.py`): `make_bool_mask(6, -1)`, the gripper absolute.
+            delta_action_dims: 6,
         }
     }
 
@@ -79,6 +92,13 @@ impl RobotProfile {
             if !strata_models::processing::IMAGE_KEYS.contains(&slot.as_str()) {
                 anyhow::bail!("robot profile {name_or_path}: {key} maps to unknown slot {slot:?}");
             }
+        }
+        if p.delta_action_dims > p.action_dim {
+            anyhow::bail!(
+                "robot profile {name_or_path}: delta_action_dims {} exceeds action_dim {}",
+                p.delta_action_dims,
+                p.action_dim
+            );
         }
         Ok(p)
     }
@@ -106,16 +126,202 @@ pub struct Runner {
     processor: StateActionProcessor,
     sampler: FlowMatchingSampler,
     profile: RobotProfile,
+    default_prompt: Option<String>,
 }
 
 fn bad(msg: impl Into<String>) -> String {
     msg.into()
 }
 
+/// How to open a checkpoint, besides its folder.
+#[derive(Debug, Clone)]
+pub struct CheckpointOptions {
+    /// VGGT checkpoint (StrataVLA only); default `DIR/vggt`.
+    pub vggt: Option<PathBuf>,
+    /// PaliGemma's `tokenizer.json`, for folders without one (lerobot's name the Hub's
+    /// `google/paligemma-3b-pt-224` instead of shipping it).
+    pub tokenizer: Option<PathBuf>,
+    /// The prompt of observations that carry none (openpi `serve_policy.py --default-prompt`,
+    /// `InjectDefaultPrompt`).
+    pub default_prompt: Option<String>,
+    pub dtype: DType,
+    pub device: Device,
+}
+
+impl Default for CheckpointOptions {
+    fn default() -> Self {
+        Self {
+            vggt: None,
+            tokenizer: None,
+            default_prompt: None,
+            dtype: DType::F32,
+            device: Device::Cpu,
+        }
+    }
+}
+
+/// The normalization a checkpoint folder ships.
+enum Stats {
+    /// openpi's `norm_stats.json` (also strata's, from `strata train` / `checkpoint init`).
+    OpenPi(NormStatsFile),
+    /// lerobot's `policy_{pre,post}processor.json` and their normalizer safetensors.
+    LeRobot(Box<LeRobotProcessors>),
+}
+
+/// openpi's `norm_stats.json`: beside the weights, or where openpi keeps it in a checkpoint,
+/// `assets/<asset_id>/norm_stats.json` (`policy_config.create_trained_policy`; the PyTorch
+/// conversion copies `assets/`). The asset id may hold a `/` (`physical-intelligence/libero`).
+fn find_openpi_stats(dir: &Path) -> anyhow::Result<Option<PathBuf>> {
+    let top = dir.join("norm_stats.json");
+    if top.is_file() {
+        return Ok(Some(top));
+    }
+    let mut found = Vec::new();
+    let mut stack = vec![(dir.join("assets"), 0)];
+    while let Some((d, depth)) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() && depth < 3 {
+                stack.push((p, depth + 1));
+            } else if p.file_name().is_some_and(|n| n == "norm_stats.json") {
+                found.push(p);
+            }
+        }
+    }
+    found.sort();
+    match found.len() {
+        0 => Ok(None),
+        1 => Ok(found.pop()),
+        _ => anyhow::bail!(
+            "{}: several openpi norm_stats.json under assets/ ({}); copy the one to serve with to {}",
+            dir.display(),
+            found.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
+            top.display()
+        ),
+    }
+}
+
+fn load_stats(dir: &Path) -> anyhow::Result<Stats> {
+    let openpi = find_openpi_stats(dir)?;
+    let lerobot = LeRobotProcessors::present(dir);
+    match (openpi, lerobot) {
+        (Some(path), false) => Ok(Stats::OpenPi(NormStatsFile::from_openpi_json(path)?)),
+        (None, true) => Ok(Stats::LeRobot(Box::new(LeRobotProcessors::from_dir(dir)?))),
+        (Some(path), true) => anyhow::bail!(
+            "{}: both openpi stats ({}) and lerobot processor files ({LEROBOT_PREPROCESSOR_FILE}) are present and may disagree; remove the one not to serve with",
+            dir.display(),
+            path.display()
+        ),
+        (None, false) => anyhow::bail!(
+            "{}: no normalization stats: neither openpi's norm_stats.json (beside the weights or under assets/) nor lerobot's {LEROBOT_PREPROCESSOR_FILE} + {LEROBOT_POSTPROCESSOR_FILE}",
+            dir.display()
+        ),
+    }
+}
+
+/// The PaliGemma tokenizer: `--tokenizer`, else `DIR/tokenizer.json`, else the folder lerobot's
+/// tokenizer step saved it to (`tokenizer_name` relative to the checkpoint).
+fn find_tokenizer(
+    dir: &Path,
+    given: Option<&Path>,
+    lerobot_name: Option<&str>,
+) -> anyhow::Result<PathBuf> {
+    if let Some(p) = given {
+        return Ok(p.to_path_buf());
+    }
+    let top = dir.join("tokenizer.json");
+    if top.is_file() {
+        return Ok(top);
+    }
+    if let Some(saved) = lerobot_name
+        .map(|n| dir.join(n).join("tokenizer.json"))
+        .filter(|p| p.is_file())
+    {
+        return Ok(saved);
+    }
+    let hint = match lerobot_name {
+        Some(name) => format!(
+            " (the checkpoint's {LEROBOT_PREPROCESSOR_FILE} names `{name}`: its tokenizer.json)"
+        ),
+        None => " (google/paligemma-3b-pt-224's)".to_string(),
+    };
+    anyhow::bail!(
+        "no prompt tokenizer: {} does not exist; put PaliGemma's tokenizer.json there or pass --tokenizer PATH{hint}",
+        top.display()
+    )
+}
+
+/// Where the served delta-action mask comes from, for the log.
+fn resolve_delta(
+    dir: &Path,
+    profile: &RobotProfile,
+    record: Option<&ProcessingRecord>,
+    lerobot: Option<&LeRobotProcessors>,
+) -> Option<DeltaActions> {
+    let (delta, source) = match (record, lerobot) {
+        (Some(r), _) => (
+            DeltaActions::first(r.delta_action_dims),
+            format!("{}", dir.join(PROCESSING_FILE).display()),
+        ),
+        (None, Some(l)) => (
+            l.delta
+                .clone()
+                .unwrap_or_else(|| DeltaActions::from_mask(Vec::new())),
+            format!(
+                "{} relative_actions_processor",
+                dir.join(LEROBOT_PREPROCESSOR_FILE).display()
+            ),
+        ),
+        (None, None) => {
+            let d = DeltaActions::first(profile.delta_action_dims);
+            tracing::info!(
+                event = "delta actions",
+                dims = ?d.indices(),
+                source = %format!("robot profile {}", profile.name),
+            );
+            return Some(d);
+        }
+    };
+    let profile_mask = DeltaActions::first(profile.delta_action_dims);
+    if profile_mask.indices() != delta.indices() {
+        tracing::warn!(
+            event = "delta actions",
+            dims = ?delta.indices(),
+            source = %source,
+            overrides = %format!("robot profile {}: delta_action_dims {}", profile.name, profile.delta_action_dims),
+        );
+    } else {
+        tracing::info!(event = "delta actions", dims = ?delta.indices(), source = %source);
+    }
+    Some(delta)
+}
+
+/// The prompt token limit: what `strata train` recorded, else lerobot's tokenizer step, else
+/// `config.json` (`max_token_len` / `tokenizer_max_length`), else pi0's 48.
+fn prompt_limit(
+    dir: &Path,
+    record: Option<&ProcessingRecord>,
+    lerobot: Option<&LeRobotProcessors>,
+) -> anyhow::Result<usize> {
+    if let Some(r) = record {
+        return Ok(r.max_token_len);
+    }
+    if let Some(n) = lerobot.and_then(|l| l.max_token_len) {
+        return Ok(n);
+    }
+    let path = dir.join("config.json");
+    let text =
+        std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(prompt_max_len_from_config_json(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
+        .unwrap_or(DEFAULT_MAX_TOKEN_LEN))
+}
+
 impl Runner {
-    /// A checkpoint folder with `tokenizer.json` and `norm_stats.json` beside the weights:
-    /// StrataVLA when it holds `strata_config.json` (VGGT from `vggt`, default `DIR/vggt`),
-    /// plain π0 otherwise.
+    /// A checkpoint folder served on the CPU in f32 (see [`Self::open`]).
     pub fn from_checkpoint(
         dir: &Path,
         vggt: Option<&Path>,
@@ -124,8 +330,7 @@ impl Runner {
         Self::from_checkpoint_on(dir, vggt, profile, DType::F32, &Device::Cpu)
     }
 
-    /// [`Self::from_checkpoint`] with the weights in `dtype` on `device`. Requests are decoded
-    /// and preprocessed on the host; the models move their inputs, and the actions come back.
+    /// [`Self::from_checkpoint`] with the weights in `dtype` on `device`.
     pub fn from_checkpoint_on(
         dir: &Path,
         vggt: Option<&Path>,
@@ -133,9 +338,27 @@ impl Runner {
         dtype: DType,
         device: &Device,
     ) -> anyhow::Result<Self> {
-        let vggt = vggt
-            .map(Path::to_path_buf)
-            .unwrap_or_else(|| dir.join("vggt"));
+        let options = CheckpointOptions {
+            vggt: vggt.map(Path::to_path_buf),
+            dtype,
+            device: device.clone(),
+            ..CheckpointOptions::default()
+        };
+        Self::open(dir, profile, &options)
+    }
+
+    /// A checkpoint folder as strata, openpi or lerobot writes it: StrataVLA when it holds
+    /// `strata_config.json`, plain π0 otherwise; the stats from openpi's `norm_stats.json` or
+    /// lerobot's processor files; the prompt limit and delta actions from what the checkpoint
+    /// records (see [`RobotProfile::delta_action_dims`]). Requests are decoded and preprocessed
+    /// on the host; the models move their inputs, and the actions come back.
+    pub fn open(
+        dir: &Path,
+        profile: RobotProfile,
+        options: &CheckpointOptions,
+    ) -> anyhow::Result<Self> {
+        let vggt = options.vggt.clone().unwrap_or_else(|| dir.join("vggt"));
+        let (dtype, device) = (options.dtype, &options.device);
         let policy = if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() {
             Model::Strata(Box::new(StrataPolicy::from_pretrained(
                 dir, &vggt, dtype, device,
@@ -143,25 +366,68 @@ impl Runner {
         } else {
             Model::Pi0(Box::new(Pi0::from_pretrained(dir, dtype, device)?))
         };
-        let tokenizer = PromptTokenizer::from_file(
-            dir.join("tokenizer.json"),
-            strata_models::processing::DEFAULT_MAX_TOKEN_LEN,
-        )?;
-        let stats = NormStatsFile::from_openpi_json(dir.join("norm_stats.json"))?;
         let cfg = policy.pi0().config().clone();
-        let processor = StateActionProcessor::from_stats(
-            &stats,
-            NormMode::MeanStd,
-            cfg.max_state_dim,
-            profile.action_dim,
+        let record = ProcessingRecord::read(dir)?;
+        let stats = load_stats(dir)?;
+        let lerobot = match &stats {
+            Stats::LeRobot(l) => Some(l.as_ref()),
+            Stats::OpenPi(_) => None,
+        };
+        let processor = match &stats {
+            Stats::OpenPi(file) => StateActionProcessor::from_stats(
+                file,
+                NormMode::MeanStd,
+                cfg.max_state_dim,
+                profile.action_dim,
+            )?,
+            Stats::LeRobot(l) => {
+                if let Some(d) = l.action_dim.filter(|&d| d != profile.action_dim) {
+                    anyhow::bail!(
+                        "{}: the checkpoint's action feature has {d} dims but robot profile {} has action_dim {}",
+                        dir.join(LEROBOT_POSTPROCESSOR_FILE).display(),
+                        profile.name,
+                        profile.action_dim
+                    );
+                }
+                StateActionProcessor::new(
+                    l.state.clone(),
+                    l.actions.clone(),
+                    cfg.max_state_dim,
+                    profile.action_dim,
+                )?
+            }
+        };
+        let delta = resolve_delta(dir, &profile, record.as_ref(), lerobot);
+        let processor = processor
+            .with_delta_actions(delta)
+            .map_err(|e| anyhow::anyhow!("robot profile {}: {e}", profile.name))?;
+        let max_token_len = prompt_limit(dir, record.as_ref(), lerobot)?;
+        let tokenizer_path = find_tokenizer(
+            dir,
+            options.tokenizer.as_deref(),
+            lerobot.and_then(|l| l.tokenizer_name.as_deref()),
         )?;
+        let tokenizer = PromptTokenizer::from_file(&tokenizer_path, max_token_len)?;
+        tracing::info!(
+            event = "checkpoint",
+            dir = %dir.display(),
+            stats = %match &stats { Stats::OpenPi(f) => f.source().to_string(), Stats::LeRobot(_) => dir.join(LEROBOT_PREPROCESSOR_FILE).display().to_string() },
+            tokenizer = %tokenizer_path.display(),
+            max_token_len,
+        );
         Ok(Self {
             policy,
             tokenizer,
             processor,
             sampler: FlowMatchingSampler::new(0),
             profile,
+            default_prompt: options.default_prompt.clone(),
         })
+    }
+
+    /// The prompt token limit the checkpoint was trained with.
+    pub fn max_token_len(&self) -> usize {
+        self.tokenizer.max_len()
     }
 
     pub fn new_cache(&self) -> GeometryCache {
@@ -196,6 +462,20 @@ impl Runner {
             (
                 "geometry_adapter_layers",
                 Value::Array(layers.iter().map(|&l| Value::Int(l as i64)).collect()),
+            ),
+            ("max_token_len", Value::Int(self.tokenizer.max_len() as i64)),
+            (
+                // Action dims the server adds the observation's state to (openpi AbsoluteActions).
+                "delta_action_indices",
+                Value::Array(
+                    self.processor
+                        .delta_actions()
+                        .map(DeltaActions::indices)
+                        .unwrap_or_default()
+                        .into_iter()
+                        .map(|i| Value::Int(i as i64))
+                        .collect(),
+                ),
             ),
         ])
     }
@@ -267,20 +547,26 @@ impl Runner {
                 sa.shape()
             )));
         }
-        let state = sa.to_f32_vec();
-        if state.iter().any(|x| !x.is_finite()) {
+        let raw_state = sa.to_f32_vec();
+        if raw_state.iter().any(|x| !x.is_finite()) {
             return Err(bad(format!("{key}: contains NaN or infinite values")));
         }
         let key = &self.profile.prompt;
-        let prompt = obs
-            .get(key)
-            .ok_or_else(|| bad(format!("missing key {key:?}")))?
-            .as_str()
-            .ok_or_else(|| bad(format!("{key}: expected a string")))?;
+        // openpi's `InjectDefaultPrompt`: the default only stands in for a missing prompt.
+        let prompt = match obs.get(key) {
+            Some(v) => v
+                .as_str()
+                .ok_or_else(|| bad(format!("{key}: expected a string")))?,
+            None => self.default_prompt.as_deref().ok_or_else(|| {
+                bad(format!(
+                    "missing key {key:?} (the server has no --default-prompt)"
+                ))
+            })?,
+        };
         let cfg = self.policy.pi0().config().clone();
         let state = self
             .processor
-            .prepare_state(&state)
+            .prepare_state(&raw_state)
             .map_err(|e| e.to_string())?;
         let state = Tensor::from_vec(state, (1, cfg.max_state_dim), &Device::Cpu)
             .map_err(|e| e.to_string())?;
@@ -308,7 +594,7 @@ impl Runner {
                 };
                 let actions = self
                     .processor
-                    .postprocess_actions(&actions.squeeze(0)?.to_device(&Device::Cpu)?)?;
+                    .robot_actions(&actions.squeeze(0)?.to_device(&Device::Cpu)?, &raw_state)?;
                 Ok((actions, telemetry))
             };
         let (actions, tel) = run().map_err(|e| e.to_string())?;
@@ -394,10 +680,13 @@ impl Default for ServeOptions {
 #[derive(Default)]
 struct Metrics {
     connections: u64,
+    open_connections: u64,
     requests: u64,
     errors: u64,
     routes: [u64; 3],
     latencies_ms: VecDeque<f64>,
+    /// Over all requests (the quantiles cover the last [`Self::WINDOW`]).
+    latency_sum_ms: f64,
 }
 
 impl Metrics {
@@ -405,6 +694,7 @@ impl Metrics {
 
     fn record(&mut self, ms: f64, route: Option<&str>) {
         self.requests += 1;
+        self.latency_sum_ms += ms;
         if self.latencies_ms.len() == Self::WINDOW {
             self.latencies_ms.pop_front();
         }
@@ -438,6 +728,104 @@ impl Metrics {
             "skip_rate": (self.routes[0] + self.routes[1]) as f64 / served,
         })
     }
+
+    /// The same numbers in Prometheus' text exposition format (version 0.0.4): counters end in
+    /// `_total`, latency is a summary in seconds over the recent window.
+    fn prometheus(&self) -> String {
+        use std::fmt::Write;
+        let mut out = String::new();
+        let mut family = |name: &str, kind: &str, help: &str, samples: &[(String, f64)]| {
+            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
+            for (labels, v) in samples {
+                let _ = writeln!(out, "{name}{labels} {v}");
+            }
+        };
+        let one = |v: f64| [(String::new(), v)];
+        family(
+            "strata_connections_total",
+            "counter",
+            "Websocket connections accepted.",
+            &one(self.connections as f64),
+        );
+        family(
+            "strata_connections_open",
+            "gauge",
+            "Websocket connections open now.",
+            &one(self.open_connections as f64),
+        );
+        family(
+            "strata_requests_total",
+            "counter",
+            "Inference requests answered with actions.",
+            &one(self.requests as f64),
+        );
+        family(
+            "strata_request_errors_total",
+            "counter",
+            "Requests answered with an error message.",
+            &one(self.errors as f64),
+        );
+        let routes = ["bypass", "hit", "miss"]
+            .iter()
+            .zip(self.routes)
+            .map(|(r, n)| (format!("{{route=\"{r}\"}}"), n as f64))
+            .collect::<Vec<_>>();
+        family(
+            "strata_geometry_routes_total",
+            "counter",
+            "StrataVLA requests by geometry route (bypass, cache hit, miss).",
+            &routes,
+        );
+        let mut latency: Vec<(String, f64)> = [0.5, 0.9, 0.99]
+            .iter()
+            .filter_map(|&q| {
+                self.percentile(q)
+                    .map(|ms| (format!("{{quantile=\"{q}\"}}"), ms / 1e3))
+            })
+            .collect();
+        latency.push(("_sum".into(), self.latency_sum_ms / 1e3));
+        latency.push(("_count".into(), self.requests as f64));
+        // `_sum` / `_count` are suffixes of the metric name, not labels.
+        let _ = writeln!(
+            out,
+            "# HELP strata_request_duration_seconds Request time from receipt to reply sent (quantiles over the last {} requests).\n# TYPE strata_request_duration_seconds summary",
+            Self::WINDOW
+        );
+        for (suffix, v) in latency {
+            let (name, labels) = match suffix.strip_prefix('_') {
+                Some(s) => (
+                    format!("strata_request_duration_seconds_{s}"),
+                    String::new(),
+                ),
+                None => ("strata_request_duration_seconds".to_string(), suffix),
+            };
+            let _ = writeln!(out, "{name}{labels} {v}");
+        }
+        out
+    }
+}
+
+/// Which `/metrics` format a request asks for: `?format=json|prometheus`, else Prometheus when
+/// `Accept` names `text/plain` or OpenMetrics (what Prometheus' scraper sends) and not JSON,
+/// else JSON.
+fn wants_prometheus(uri: &Uri, headers: &HeaderMap) -> Result<bool, String> {
+    let format = uri
+        .query()
+        .unwrap_or("")
+        .split('&')
+        .find_map(|kv| kv.strip_prefix("format="));
+    match format {
+        Some("prometheus") => return Ok(true),
+        Some("json") => return Ok(false),
+        Some(other) => return Err(format!("unknown format {other:?} (json, prometheus)")),
+        None => {}
+    }
+    let accept = headers
+        .get(axum::http::header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    Ok(!accept.contains("application/json")
+        && (accept.contains("text/plain") || accept.contains("application/openmetrics-text")))
 }
 
 struct AppState {
@@ -472,8 +860,19 @@ fn app(runner: Runner, options: ServeOptions) -> Router {
         .with_state(state)
 }
 
-async fn metrics(State(state): State<Arc<AppState>>) -> Response {
-    axum::Json(state.metrics.lock().unwrap().json()).into_response()
+async fn metrics(State(state): State<Arc<AppState>>, uri: Uri, headers: HeaderMap) -> Response {
+    match wants_prometheus(&uri, &headers) {
+        Ok(true) => (
+            [(
+                axum::http::header::CONTENT_TYPE,
+                "text/plain; version=0.0.4; charset=utf-8",
+            )],
+            state.metrics.lock().unwrap().prometheus(),
+        )
+            .into_response(),
+        Ok(false) => axum::Json(state.metrics.lock().unwrap().json()).into_response(),
+        Err(msg) => (StatusCode::BAD_REQUEST, format!("{msg}\n")).into_response(),
+    }
 }
 
 async fn ws_handler(
@@ -500,8 +899,18 @@ async fn ws_handler(
         .on_upgrade(move |socket| connection(socket, state))
 }
 
-async fn connection(mut socket: WebSocket, state: Arc<AppState>) {
-    state.metrics.lock().unwrap().connections += 1;
+async fn connection(socket: WebSocket, state: Arc<AppState>) {
+    {
+        let mut m = state.metrics.lock().unwrap();
+        m.connections += 1;
+        m.open_connections += 1;
+    }
+    serve_connection(socket, &state).await;
+    state.metrics.lock().unwrap().open_connections -= 1;
+    tracing::info!(event = "disconnected");
+}
+
+async fn serve_connection(mut socket: WebSocket, state: &Arc<AppState>) {
     tracing::info!(event = "connected");
     if socket
         .send(Message::Binary(state.metadata.clone().into()))
@@ -632,7 +1041,6 @@ async fn connection(mut socket: WebSocket, state: Arc<AppState>) {
             }
         }
     }
-    tracing::info!(event = "disconnected");
 }
 
 /// Serves until `shutdown` resolves (then finishes in-flight requests and returns).

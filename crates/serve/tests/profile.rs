@@ -13,6 +13,8 @@ fn libero_and_json_profiles() {
         (p.state.as_str(), p.prompt.as_str(), p.action_dim),
         ("observation/state", "prompt", 7)
     );
+    // openpi's pi0_libero: extra_delta_transform=True, make_bool_mask(6, -1).
+    assert_eq!(p.delta_action_dims, 6);
 
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("aloha.json");
@@ -24,6 +26,19 @@ fn libero_and_json_profiles() {
     .unwrap();
     let p = RobotProfile::load(path.to_str().unwrap()).unwrap();
     assert_eq!((p.images.len(), p.action_dim), (3, 14));
+    assert_eq!(
+        p.delta_action_dims, 0,
+        "absolute actions unless a profile says otherwise"
+    );
+
+    std::fs::write(&path, r#"{"name": "x", "images": [["cam", "base_0_rgb"]], "state": "s", "prompt": "p", "action_dim": 7, "delta_action_dims": 8}"#).unwrap();
+    let err = RobotProfile::load(path.to_str().unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("delta_action_dims 8 exceeds action_dim 7"),
+        "{err}"
+    );
 
     std::fs::write(&path, r#"{"name": "x", "images": [["cam", "top_rgb"]], "state": "s", "prompt": "p", "action_dim": 7}"#).unwrap();
     let err = RobotProfile::load(path.to_str().unwrap())
