@@ -518,6 +518,41 @@ async fn lerobot_folders_delta_actions_and_default_prompts() {
             "action value {i}: {g} vs {want}"
         );
     }
+
+    // A tokenizer lerobot saved beside the files (`tokenizer_name` relative to the folder).
+    let pre = lr.join("policy_preprocessor.json");
+    let text = std::fs::read_to_string(&pre).unwrap();
+    std::fs::write(
+        &pre,
+        text.replace("google/paligemma-3b-pt-224", "tokenizer"),
+    )
+    .unwrap();
+    std::fs::create_dir(lr.join("tokenizer")).unwrap();
+    std::fs::copy(&tok, lr.join("tokenizer/tokenizer.json")).unwrap();
+    let server = serve_checkpoint(&lr, &[], &[]);
+    let (_, out) = first_reply(&server, &obs_with_state(&state, Some(PROMPT))).await;
+    assert_eq!(actions_of(&out), got);
+}
+
+#[test]
+fn every_serve_argument_has_a_help_line() {
+    let out = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["serve", "--help"])
+        .output()
+        .unwrap();
+    let help = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = help.lines().collect();
+    let mut options = 0;
+    for (i, line) in lines.iter().enumerate() {
+        if line.trim_start().starts_with("--") {
+            options += 1;
+            let next = lines.get(i + 1).copied().unwrap_or("");
+            let described = next.starts_with("          ") && !next.trim().is_empty();
+            assert!(described, "{line} has no help line:\n{help}");
+        }
+    }
+    assert!(options >= 11, "{help}");
+    assert!(help.contains("[env: STRATA_API_KEY]"), "{help}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -204,6 +204,56 @@ fn find_openpi_stats(dir: &Path) -> anyhow::Result<Option<PathBuf>> {
     }
 }
 
+impl Stats {
+    fn lerobot(&self) -> Option<&LeRobotProcessors> {
+        match self {
+            Stats::LeRobot(l) => Some(l),
+            Stats::OpenPi(_) => None,
+        }
+    }
+
+    fn source(&self, dir: &Path) -> String {
+        match self {
+            Stats::OpenPi(f) => f.source().to_string(),
+            Stats::LeRobot(_) => dir.join(LEROBOT_PREPROCESSOR_FILE).display().to_string(),
+        }
+    }
+
+    /// State in, actions out: openpi's z-score (pi0 configs use no quantiles), or the modes
+    /// lerobot's files declare.
+    fn processor(
+        &self,
+        dir: &Path,
+        max_state_dim: usize,
+        profile: &RobotProfile,
+    ) -> anyhow::Result<StateActionProcessor> {
+        Ok(match self {
+            Stats::OpenPi(file) => StateActionProcessor::from_stats(
+                file,
+                NormMode::MeanStd,
+                max_state_dim,
+                profile.action_dim,
+            )?,
+            Stats::LeRobot(l) => {
+                if let Some(d) = l.action_dim.filter(|&d| d != profile.action_dim) {
+                    anyhow::bail!(
+                        "{}: the checkpoint's action feature has {d} dims but robot profile {} has action_dim {}",
+                        dir.join(LEROBOT_POSTPROCESSOR_FILE).display(),
+                        profile.name,
+                        profile.action_dim
+                    );
+                }
+                StateActionProcessor::new(
+                    l.state.clone(),
+                    l.actions.clone(),
+                    max_state_dim,
+                    profile.action_dim,
+                )?
+            }
+        })
+    }
+}
+
 fn load_stats(dir: &Path) -> anyhow::Result<Stats> {
     let openpi = find_openpi_stats(dir)?;
     let lerobot = LeRobotProcessors::present(dir);
@@ -254,19 +304,22 @@ fn find_tokenizer(
     )
 }
 
-/// Where the served delta-action mask comes from, for the log.
+/// The served delta-action mask. What the checkpoint records (strata's [`PROCESSING_FILE`],
+/// lerobot's `relative_actions_processor`) describes its weights and wins; the robot profile
+/// speaks for checkpoints that record nothing (openpi's, whose training config holds it).
 fn resolve_delta(
     dir: &Path,
     profile: &RobotProfile,
     record: Option<&ProcessingRecord>,
     lerobot: Option<&LeRobotProcessors>,
-) -> Option<DeltaActions> {
-    let (delta, source) = match (record, lerobot) {
-        (Some(r), _) => (
+) -> DeltaActions {
+    let from_profile = DeltaActions::first(profile.delta_action_dims);
+    let recorded = match (record, lerobot) {
+        (Some(r), _) => Some((
             DeltaActions::first(r.delta_action_dims),
-            format!("{}", dir.join(PROCESSING_FILE).display()),
-        ),
-        (None, Some(l)) => (
+            dir.join(PROCESSING_FILE).display().to_string(),
+        )),
+        (None, Some(l)) => Some((
             l.delta
                 .clone()
                 .unwrap_or_else(|| DeltaActions::from_mask(Vec::new())),
@@ -274,29 +327,24 @@ fn resolve_delta(
                 "{} relative_actions_processor",
                 dir.join(LEROBOT_PREPROCESSOR_FILE).display()
             ),
-        ),
-        (None, None) => {
-            let d = DeltaActions::first(profile.delta_action_dims);
-            tracing::info!(
-                event = "delta actions",
-                dims = ?d.indices(),
-                source = %format!("robot profile {}", profile.name),
-            );
-            return Some(d);
-        }
+        )),
+        (None, None) => None,
     };
-    let profile_mask = DeltaActions::first(profile.delta_action_dims);
-    if profile_mask.indices() != delta.indices() {
-        tracing::warn!(
-            event = "delta actions",
-            dims = ?delta.indices(),
-            source = %source,
-            overrides = %format!("robot profile {}: delta_action_dims {}", profile.name, profile.delta_action_dims),
-        );
+    let Some((delta, source)) = recorded else {
+        let source = format!("robot profile {}", profile.name);
+        tracing::info!(event = "delta actions", dims = ?from_profile.indices(), %source);
+        return from_profile;
+    };
+    if delta.indices() == from_profile.indices() {
+        tracing::info!(event = "delta actions", dims = ?delta.indices(), %source);
     } else {
-        tracing::info!(event = "delta actions", dims = ?delta.indices(), source = %source);
+        let overrides = format!(
+            "robot profile {}: delta_action_dims {}",
+            profile.name, profile.delta_action_dims
+        );
+        tracing::warn!(event = "delta actions", dims = ?delta.indices(), %source, %overrides);
     }
-    Some(delta)
+    delta
 }
 
 /// The prompt token limit: what `strata train` recorded, else lerobot's tokenizer step, else
@@ -357,6 +405,19 @@ impl Runner {
         profile: RobotProfile,
         options: &CheckpointOptions,
     ) -> anyhow::Result<Self> {
+        // The files around the weights first: their errors come before a long weight load.
+        let record = ProcessingRecord::read(dir)?;
+        let stats = load_stats(dir)?;
+        let lerobot = stats.lerobot();
+        let max_token_len = prompt_limit(dir, record.as_ref(), lerobot)?;
+        let tokenizer_path = find_tokenizer(
+            dir,
+            options.tokenizer.as_deref(),
+            lerobot.and_then(|l| l.tokenizer_name.as_deref()),
+        )?;
+        let tokenizer = PromptTokenizer::from_file(&tokenizer_path, max_token_len)?;
+        let delta = resolve_delta(dir, &profile, record.as_ref(), lerobot);
+
         let vggt = options.vggt.clone().unwrap_or_else(|| dir.join("vggt"));
         let (dtype, device) = (options.dtype, &options.device);
         let policy = if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() {
@@ -366,52 +427,14 @@ impl Runner {
         } else {
             Model::Pi0(Box::new(Pi0::from_pretrained(dir, dtype, device)?))
         };
-        let cfg = policy.pi0().config().clone();
-        let record = ProcessingRecord::read(dir)?;
-        let stats = load_stats(dir)?;
-        let lerobot = match &stats {
-            Stats::LeRobot(l) => Some(l.as_ref()),
-            Stats::OpenPi(_) => None,
-        };
-        let processor = match &stats {
-            Stats::OpenPi(file) => StateActionProcessor::from_stats(
-                file,
-                NormMode::MeanStd,
-                cfg.max_state_dim,
-                profile.action_dim,
-            )?,
-            Stats::LeRobot(l) => {
-                if let Some(d) = l.action_dim.filter(|&d| d != profile.action_dim) {
-                    anyhow::bail!(
-                        "{}: the checkpoint's action feature has {d} dims but robot profile {} has action_dim {}",
-                        dir.join(LEROBOT_POSTPROCESSOR_FILE).display(),
-                        profile.name,
-                        profile.action_dim
-                    );
-                }
-                StateActionProcessor::new(
-                    l.state.clone(),
-                    l.actions.clone(),
-                    cfg.max_state_dim,
-                    profile.action_dim,
-                )?
-            }
-        };
-        let delta = resolve_delta(dir, &profile, record.as_ref(), lerobot);
-        let processor = processor
-            .with_delta_actions(delta)
+        let processor = stats
+            .processor(dir, policy.pi0().config().max_state_dim, &profile)?
+            .with_delta_actions(Some(delta))
             .map_err(|e| anyhow::anyhow!("robot profile {}: {e}", profile.name))?;
-        let max_token_len = prompt_limit(dir, record.as_ref(), lerobot)?;
-        let tokenizer_path = find_tokenizer(
-            dir,
-            options.tokenizer.as_deref(),
-            lerobot.and_then(|l| l.tokenizer_name.as_deref()),
-        )?;
-        let tokenizer = PromptTokenizer::from_file(&tokenizer_path, max_token_len)?;
         tracing::info!(
             event = "checkpoint",
             dir = %dir.display(),
-            stats = %match &stats { Stats::OpenPi(f) => f.source().to_string(), Stats::LeRobot(_) => dir.join(LEROBOT_PREPROCESSOR_FILE).display().to_string() },
+            stats = %stats.source(dir),
             tokenizer = %tokenizer_path.display(),
             max_token_len,
         );

@@ -205,13 +205,14 @@ impl<'a> TrainData<'a> {
         let state_norm = ClipNorm::fit(&ds.state_rows(&train)).map_err(data_err)?;
         let delta = match cfg.delta_action_dims {
             0 => None,
-            n if n > ds.action_dim() || n > ds.state_dim() => return Err(Error::Config(format!(
-                "{}: delta_action_dims {n} exceeds the dataset's action ({}) or state ({}) dims",
-                dataset.display(),
-                ds.action_dim(),
-                ds.state_dim()
-            ))),
-            n => Some(DeltaActions::first(n)),
+            n if n <= ds.action_dim() && n <= ds.state_dim() => Some(DeltaActions::first(n)),
+            n => {
+                let (a, st) = (ds.action_dim(), ds.state_dim());
+                return Err(Error::Config(format!(
+                    "{}: delta_action_dims {n} exceeds the action ({a}) or state ({st}) dims",
+                    dataset.display()
+                )));
+            }
         };
         let action_norm = match &delta {
             None => ClipNorm::fit(&ds.action_rows(&train)),
