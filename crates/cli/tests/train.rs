@@ -111,7 +111,8 @@ fn gain_then_two_stage_training_then_the_checkpoint_serves() {
         args.extend_from_slice(extra);
         strata(&args)
     };
-    train(&["--gains", gains.to_str().unwrap()]);
+    // The libero profile: openpi's delta actions on the first 6 dims.
+    train(&["--gains", gains.to_str().unwrap(), "--profile", "libero"]);
     for f in [
         "metrics.jsonl",
         "loss.svg",
@@ -147,6 +148,24 @@ fn gain_then_two_stage_training_then_the_checkpoint_serves() {
     assert_eq!(policy.config().layers, vec![2]);
     strata_models::processing::NormStatsFile::from_openpi_json(trained.join("norm_stats.json"))
         .unwrap();
+    // It records the delta actions it was trained on, and serving follows the record even under
+    // a profile that says otherwise.
+    let record = strata_models::processing::ProcessingRecord::read(&trained)
+        .unwrap()
+        .unwrap();
+    assert_eq!((record.delta_action_dims, record.max_token_len), (6, 48));
+    let mut absolute = strata_serve::server::RobotProfile::libero();
+    absolute.delta_action_dims = 0;
+    let runner = strata_serve::server::Runner::from_checkpoint(&trained, None, absolute).unwrap();
+    let served: Vec<i64> = runner
+        .metadata()
+        .get("delta_action_indices")
+        .and_then(|v| v.as_array())
+        .unwrap()
+        .iter()
+        .map(|v| v.as_i64().unwrap())
+        .collect();
+    assert_eq!(served, [0, 1, 2, 3, 4, 5]);
 
     // Resuming the finished run is a no-op that reports the same summary; a bad dataset path is
     // named.
