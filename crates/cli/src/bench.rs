@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use strata_models::checkpoint::{num_params, random_tensors, Checkpoint};
@@ -33,13 +33,32 @@ pub enum BenchCommand {
     Train(crate::train::TrainBench),
 }
 
+/// Model size of the π0 and StrataVLA benches.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SizePreset {
+    /// Reduced sizes that run on a laptop CPU.
+    Mid,
+    /// The official sizes (π0: So400m + gemma_2b + gemma_300m; VGGT-1B).
+    Full,
+}
+
+impl std::fmt::Display for SizePreset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SizePreset::Mid => "mid",
+            SizePreset::Full => "full",
+        })
+    }
+}
+
 #[derive(Args)]
 pub struct StrataBench {
     /// `mid` (the π0 bench's mid π0, VGGT embed 384 × depth 4, adapters after {1, 3, 5}) or
     /// `full` (π0 = SigLIP So400m + gemma_2b + gemma_300m expert, official config; VGGT-1B
     /// aggregator; three adapters after {2, 8, 13} with D_s 512; router).
-    #[arg(long, default_value = "mid")]
-    preset: String,
+    #[arg(long, value_enum, default_value_t = SizePreset::Mid)]
+    preset: SizePreset,
     /// Random weights (N(0, 0.02²)): the only source here, so no checkpoint is needed. With
     /// `--preset full` (required there) they are drawn on the device, in the model dtype.
     #[arg(long)]
@@ -62,8 +81,8 @@ pub struct StrataBench {
 pub struct Pi0Bench {
     /// Model size: `mid` (SigLIP 384×6 layers, Gemma 512×6, expert 256×6, full vocabulary) or
     /// `full` (π0: So400m + gemma_2b + gemma_300m).
-    #[arg(long, default_value = "mid")]
-    preset: String,
+    #[arg(long, value_enum, default_value_t = SizePreset::Mid)]
+    preset: SizePreset,
     /// Load this π0 checkpoint folder (config.json + weights) instead of random weights.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
@@ -224,10 +243,9 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
             (dir.clone(), Pi0Config::from_config_json(&text)?)
         }
         None => {
-            let cfg = match b.preset.as_str() {
-                "mid" => mid_pi0_config(),
-                "full" => Pi0Config::default(),
-                other => anyhow::bail!("unknown preset {other:?} (mid, full)"),
+            let cfg = match b.preset {
+                SizePreset::Mid => mid_pi0_config(),
+                SizePreset::Full => Pi0Config::default(),
             };
             let spec = Pi0::used_params(&cfg)?;
             let weights = random_tensors(&spec, 0.02, 0, DType::F32, &Device::Cpu)?;
@@ -296,7 +314,7 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
         "cpu": cpu_model(),
         "threads": candle_core::utils::get_num_threads(),
         "dtype": b.device.dtype_name(),
-        "preset": if b.checkpoint.is_some() { "checkpoint" } else { b.preset.as_str() },
+        "preset": if b.checkpoint.is_some() { "checkpoint".to_string() } else { b.preset.to_string() },
         "config": cfg,
         "cameras": b.cameras,
         "language_tokens": b.tokens,
@@ -544,11 +562,7 @@ fn memory_method(dev: &Device) -> &'static str {
 fn strata(b: StrataBench) -> anyhow::Result<()> {
     use crate::demo::{demo_tokens, episode, inputs_for, raw_views, scene};
     use strata_vla::policy::GeometryExpert;
-    let full = match b.preset.as_str() {
-        "mid" => false,
-        "full" => true,
-        other => anyhow::bail!("unknown preset {other:?} (mid, full)"),
-    };
+    let full = b.preset == SizePreset::Full;
     if full && !b.random_weights {
         anyhow::bail!(
             "--preset full needs --random-weights (π0 + VGGT-1B drawn on the device; this bench loads no checkpoint)"

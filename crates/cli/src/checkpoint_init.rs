@@ -11,7 +11,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
 use strata_vla::policy::{RandomStrata, STRATA_CONFIG_FILE};
 
@@ -21,11 +21,30 @@ pub enum CheckpointCommand {
     Init(InitArgs),
 }
 
+/// Sizes of a random-weight checkpoint.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitPreset {
+    /// The demo's sizes (~2 MB).
+    Tiny,
+    /// The benchmarks' mid configs (~0.8 GB).
+    Mid,
+}
+
+impl std::fmt::Display for InitPreset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            InitPreset::Tiny => "tiny",
+            InitPreset::Mid => "mid",
+        })
+    }
+}
+
 #[derive(Args)]
 pub struct InitArgs {
-    /// `tiny` (the demo's sizes, ~2 MB) or `mid` (the benchmarks' mid configs, ~0.8 GB).
-    #[arg(long, default_value = "tiny")]
-    preset: String,
+    /// Model sizes.
+    #[arg(long, value_enum, default_value_t = InitPreset::Tiny)]
+    preset: InitPreset,
     /// Seed of the random weights.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -35,6 +54,7 @@ pub struct InitArgs {
     /// Plain π0 only (no adapters, router, strata_config.json or VGGT): the base policy.
     #[arg(long)]
     pi0_only: bool,
+    /// The checkpoint folder to write.
     dir: PathBuf,
 }
 
@@ -55,11 +75,10 @@ pub fn run(cmd: CheckpointCommand) -> anyhow::Result<()> {
     }
 }
 
-fn spec_for(preset: &str, seed: u64) -> anyhow::Result<RandomStrata> {
+fn spec_for(preset: InitPreset, seed: u64) -> anyhow::Result<RandomStrata> {
     let mut spec = match preset {
-        "tiny" => crate::demo::demo_spec(seed),
-        "mid" => crate::bench::mid_strata_spec(),
-        other => bail!("unknown preset {other:?} (tiny, mid)"),
+        InitPreset::Tiny => crate::demo::demo_spec(seed),
+        InitPreset::Mid => crate::bench::mid_strata_spec(),
     };
     spec.seed = seed;
     Ok(spec)
@@ -82,7 +101,7 @@ fn save(path: &Path, tensors: &HashMap<String, candle_core::Tensor>) -> anyhow::
 }
 
 fn init(a: InitArgs) -> anyhow::Result<()> {
-    let spec = spec_for(&a.preset, a.seed)?;
+    let spec = spec_for(a.preset, a.seed)?;
     if a.dir.exists() && std::fs::read_dir(&a.dir)?.next().is_some() && !a.force {
         bail!(
             "{} exists and is not empty (pass --force to replace it)",

@@ -1,6 +1,7 @@
 //! `--device` / `--dtype`, shared by every command that runs a model.
 
 use candle_core::{DType, Device};
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::Args;
 
 /// Where the models run and in which precision.
@@ -9,10 +10,18 @@ pub struct DeviceArgs {
     /// `cpu`, or `cuda` / `cuda:N` (needs a build with the `cuda` feature).
     #[arg(long, default_value = "cpu", value_parser = parse_device)]
     pub device: DeviceSpec,
-    /// Weights and activations: f32, bf16 or f16 (norms, softmax and RoPE run in f32 whatever
-    /// is chosen). bf16 needs CUDA: candle's CPU matmul has no bf16 kernel.
-    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    /// Weights and activations (norms, softmax and RoPE run in f32 whatever is chosen). bf16
+    /// needs CUDA: candle's CPU matmul has no bf16 kernel. Training and `strata gain` run in
+    /// f32 only.
+    #[arg(long, default_value = "f32", value_parser = dtype_parser())]
     pub dtype: DType,
+}
+
+/// The dtypes `--dtype` accepts, listed by `--help`.
+pub const DTYPES: [&str; 3] = ["f32", "bf16", "f16"];
+
+fn dtype_parser() -> impl TypedValueParser<Value = DType> {
+    PossibleValuesParser::new(DTYPES).map(|s| parse_dtype(&s).expect("one of DTYPES"))
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -79,6 +88,32 @@ impl DeviceArgs {
 
     pub fn dtype_name(&self) -> &'static str {
         dtype_name(self.dtype)
+    }
+
+    /// [`Self::open`] for training and gain measurement, which keep f32 master weights, f32
+    /// AdamW moments and compute in f32: candle has no autocast (no f32 master copy behind a
+    /// bf16 forward), and updating bf16 weights in place would round away updates smaller than
+    /// 2⁻⁸ of a weight. Any other `--dtype` is refused before anything is loaded.
+    pub fn open_for_training(&self, command: &str) -> anyhow::Result<Device> {
+        if self.dtype != DType::F32 {
+            anyhow::bail!(
+                "--dtype {}: {command} runs in f32 only (f32 master weights, AdamW moments and \
+                 compute; no mixed precision yet); supported: f32",
+                self.dtype_name()
+            );
+        }
+        self.open()
+    }
+
+    /// The flags that give a child `strata` process (e.g. the server `strata eval libero`
+    /// starts) this device and dtype.
+    pub fn to_args(&self) -> [String; 4] {
+        [
+            "--device".into(),
+            self.device.to_string(),
+            "--dtype".into(),
+            self.dtype_name().into(),
+        ]
     }
 }
 

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use serde_json::{json, Value as Json};
 use strata_serve::msgpack::{NdArray, Value};
 use strata_serve::server::{RobotProfile, Runner};
@@ -32,11 +32,65 @@ const CLIENT_FILES: [(&str, &str); 2] = [
     ),
 ];
 
-/// The venv `tools/libero/make_venv.sh target/libero-venv` makes in this repository.
-const REPO_VENV_PYTHON: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../target/libero-venv/bin/python"
-);
+/// `tools/libero/make_venv.sh` and its pinned requirements, for `strata eval libero-venv`.
+const VENV_FILES: [(&str, &str); 2] = [
+    (
+        "make_venv.sh",
+        include_str!("../../../tools/libero/make_venv.sh"),
+    ),
+    (
+        "requirements.txt",
+        include_str!("../../../tools/libero/requirements.txt"),
+    ),
+];
+
+/// Where a strata checkout keeps its LIBERO venv (`tools/libero/make_venv.sh target/libero-venv`),
+/// relative to the checkout's root.
+const REPO_VENV: &str = "target/libero-venv";
+
+/// LIBERO benchmark suites (LIBERO's `benchmark.get_benchmark_dict()` names).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+#[value(rename_all = "snake_case")]
+pub enum Suite {
+    LiberoSpatial,
+    LiberoObject,
+    LiberoGoal,
+    #[value(name = "libero_10")]
+    Libero10,
+    #[value(name = "libero_90")]
+    Libero90,
+}
+
+impl Suite {
+    fn name(self) -> &'static str {
+        match self {
+            Suite::LiberoSpatial => "libero_spatial",
+            Suite::LiberoObject => "libero_object",
+            Suite::LiberoGoal => "libero_goal",
+            Suite::Libero10 => "libero_10",
+            Suite::Libero90 => "libero_90",
+        }
+    }
+}
+
+/// Which evaluation protocol the LIBERO client follows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Protocol {
+    /// openpi's examples/libero/main.py: render 256, resize-with-pad 224, success = done.
+    Openpi,
+    /// lerobot's LIBERO env: render 360, spatial max steps 280, success = done or
+    /// check_success().
+    Lerobot,
+}
+
+impl Protocol {
+    fn name(self) -> &'static str {
+        match self {
+            Protocol::Openpi => "openpi",
+            Protocol::Lerobot => "lerobot",
+        }
+    }
+}
 
 #[derive(Subcommand)]
 pub enum EvalCommand {
@@ -44,8 +98,8 @@ pub enum EvalCommand {
     /// serves it with `strata serve`, runs the Python LIBERO client against it and prints the
     /// suite table.
     ///
-    /// Needs the LIBERO venv: `tools/libero/make_venv.sh target/libero-venv` (and
-    /// `apt-get install -y libosmesa6`).
+    /// Needs the LIBERO venv: `strata eval libero-venv DIR` (or, in a checkout,
+    /// `tools/libero/make_venv.sh target/libero-venv`) and `apt-get install -y libosmesa6`.
     Libero(LiberoArgs),
     /// Replay frames recorded by `strata eval libero --record DIR` through the geometry cache
     /// and print hits / writes / router skips / peak entries per episode and overall.
@@ -54,6 +108,16 @@ pub enum EvalCommand {
     /// dHash cache, VGGT on misses), so skips and hits are the policy's own; without it only the
     /// dHash keys and the LRU cache run and every step counts as geometry-active.
     CacheStats(CacheStatsArgs),
+    /// Make the Python venv `strata eval libero` needs (LIBERO, MuJoCo 2.3.7, openpi-client;
+    /// PyPI, ~2 GB) with the pinned tools/libero/make_venv.sh compiled into this binary, then
+    /// pass `--python DIR/bin/python` or set STRATA_LIBERO_PYTHON.
+    LiberoVenv(VenvArgs),
+}
+
+#[derive(Args)]
+pub struct VenvArgs {
+    /// Folder of the new venv (re-running on a finished one does nothing).
+    dir: PathBuf,
 }
 
 #[derive(Args)]
@@ -64,9 +128,9 @@ pub struct LiberoArgs {
     /// VGGT checkpoint (folder or file); default CHECKPOINT/vggt.
     #[arg(long)]
     vggt: Option<PathBuf>,
-    /// LIBERO suite: libero_spatial, libero_object, libero_goal, libero_10 (or libero_90).
-    #[arg(long, default_value = "libero_spatial")]
-    suite: String,
+    /// LIBERO suite.
+    #[arg(long, value_enum, default_value_t = Suite::LiberoSpatial)]
+    suite: Suite,
     /// Task ids, comma-separated (default: every task of the suite).
     #[arg(long)]
     tasks: Option<String>,
@@ -80,13 +144,13 @@ pub struct LiberoArgs {
     /// Camera resolution (default: the protocol's, 256 for openpi, 360 for lerobot).
     #[arg(long)]
     render_size: Option<usize>,
-    /// `openpi` (render 256, resize-with-pad 224, success = done) or `lerobot` (render 360,
-    /// spatial max steps 280, success = done or check_success()).
-    #[arg(long, default_value = "openpi")]
-    protocol: String,
+    /// Evaluation protocol (camera size, preprocessing, step budget, success test).
+    #[arg(long, value_enum, default_value_t = Protocol::Openpi)]
+    protocol: Protocol,
     /// Actions executed per policy query (default 5).
     #[arg(long)]
     replan_steps: Option<usize>,
+    /// Seed of the simulator (the client's default without it).
     #[arg(long)]
     seed: Option<u64>,
     /// Save every observation sent to the policy here (PNG frames, states and prompt per
@@ -96,8 +160,9 @@ pub struct LiberoArgs {
     /// Write one mp4 per episode here (renders every step: slower).
     #[arg(long)]
     video_dir: Option<PathBuf>,
-    /// Python of the LIBERO venv. Default: $STRATA_LIBERO_PYTHON, else the venv that
-    /// `tools/libero/make_venv.sh target/libero-venv` makes in this repository.
+    /// Python of the LIBERO venv. Default: $STRATA_LIBERO_PYTHON, else target/libero-venv of
+    /// the strata checkout around the current folder (make one anywhere with `strata eval
+    /// libero-venv DIR`).
     #[arg(long)]
     python: Option<PathBuf>,
     /// Where to write the results JSON (episodes, tasks, suite); default: not kept.
@@ -106,6 +171,9 @@ pub struct LiberoArgs {
     /// How long to wait for the server to load the checkpoint and answer /healthz.
     #[arg(long, default_value_t = 300)]
     server_timeout_s: u64,
+    /// Where the server runs the policy (passed on to `strata serve`).
+    #[command(flatten)]
+    device: crate::device::DeviceArgs,
 }
 
 #[derive(Args)]
@@ -129,13 +197,41 @@ pub struct CacheStatsArgs {
     /// Also write the table as JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Where the checkpoint's StrataVLA step runs (with --checkpoint).
+    #[command(flatten)]
+    device: crate::device::DeviceArgs,
 }
 
 pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
     match cmd {
         EvalCommand::Libero(a) => libero(a),
         EvalCommand::CacheStats(a) => cache_stats(a),
+        EvalCommand::LiberoVenv(a) => libero_venv(a),
     }
+}
+
+/// Writes the compiled-in make_venv.sh + requirements.txt to a temporary folder and runs it.
+fn libero_venv(a: VenvArgs) -> anyhow::Result<()> {
+    let work = tempfile::tempdir()?;
+    for (name, text) in VENV_FILES {
+        std::fs::write(work.path().join(name), text)?;
+    }
+    let status = Command::new("bash")
+        .arg(work.path().join("make_venv.sh"))
+        .arg(&a.dir)
+        .status()
+        .context("running bash (needed to make the LIBERO venv)")?;
+    if !status.success() {
+        bail!(
+            "making the LIBERO venv in {} failed ({status}; its output is above)",
+            a.dir.display()
+        );
+    }
+    println!(
+        "LIBERO venv ready: pass --python {} (rendering also needs `apt-get install -y libosmesa6`)",
+        a.dir.join("bin/python").display()
+    );
+    Ok(())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -215,14 +311,36 @@ fn tail(path: &Path, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n")
 }
 
+/// The strata checkout holding `dir` (the first ancestor with tools/libero/make_venv.sh).
+fn enclosing_checkout(dir: &Path) -> Option<PathBuf> {
+    dir.ancestors()
+        .find(|d| d.join("tools/libero/make_venv.sh").is_file())
+        .map(Path::to_path_buf)
+}
+
+/// `--python`, else $STRATA_LIBERO_PYTHON, else the venv of the checkout around the current
+/// folder: looked up at run time, so an installed binary works from any folder.
 fn python_for(arg: Option<PathBuf>) -> anyhow::Result<PathBuf> {
-    let py = arg
-        .or_else(|| std::env::var_os("STRATA_LIBERO_PYTHON").map(PathBuf::from))
-        .unwrap_or_else(|| PathBuf::from(REPO_VENV_PYTHON));
+    let py = match arg.or_else(|| std::env::var_os("STRATA_LIBERO_PYTHON").map(PathBuf::from)) {
+        Some(p) => p,
+        None => {
+            let cwd = std::env::current_dir().context("reading the current folder")?;
+            match enclosing_checkout(&cwd) {
+                Some(repo) => repo.join(REPO_VENV).join("bin/python"),
+                None => bail!(
+                    "no LIBERO Python: pass --python PY or set STRATA_LIBERO_PYTHON ({} is not \
+                     inside a strata checkout, whose {REPO_VENV} is the default); make a venv \
+                     with `strata eval libero-venv DIR` (and `apt-get install -y libosmesa6`)",
+                    cwd.display()
+                ),
+            }
+        }
+    };
     if !py.exists() {
         bail!(
-            "no LIBERO Python at {}: make the venv with `tools/libero/make_venv.sh target/libero-venv` \
-             (and `apt-get install -y libosmesa6 ffmpeg`), or pass --python / set STRATA_LIBERO_PYTHON",
+            "no LIBERO Python at {}: make the venv with `strata eval libero-venv DIR` (or \
+             `tools/libero/make_venv.sh {REPO_VENV}` in the checkout) and `apt-get install -y \
+             libosmesa6 ffmpeg`, or pass --python / set STRATA_LIBERO_PYTHON",
             py.display()
         );
     }
@@ -230,9 +348,6 @@ fn python_for(arg: Option<PathBuf>) -> anyhow::Result<PathBuf> {
 }
 
 fn libero(a: LiberoArgs) -> anyhow::Result<()> {
-    if !["openpi", "lerobot"].contains(&a.protocol.as_str()) {
-        bail!("--protocol {}: use openpi or lerobot", a.protocol);
-    }
     let python = python_for(a.python.clone())?;
     let interrupted = interrupt_flag()?;
     let work = tempfile::tempdir()?;
@@ -253,6 +368,7 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
     if let Some(v) = &a.vggt {
         serve.arg("--vggt").arg(v);
     }
+    serve.args(a.device.to_args());
     let mut server = ChildGuard {
         child: serve
             .stdin(Stdio::null())
@@ -284,9 +400,11 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    eprintln!(
-        "strata serve: {} on 127.0.0.1:{port}",
-        a.checkpoint.display()
+    tracing::info!(
+        "strata serve: {} on 127.0.0.1:{port} ({}, {})",
+        a.checkpoint.display(),
+        a.device.device,
+        a.device.dtype_name()
     );
 
     // The client.
@@ -298,7 +416,7 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
     client
         .arg(work.path().join("eval_libero.py"))
         .args(["--port", &port.to_string()])
-        .args(["--suite", &a.suite, "--protocol", &a.protocol])
+        .args(["--suite", a.suite.name(), "--protocol", a.protocol.name()])
         .arg("--out")
         .arg(&out);
     let opt = |c: &mut Command, flag: &str, v: Option<String>| {
@@ -552,10 +670,12 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
         );
     }
     let mut runner = match &a.checkpoint {
-        Some(dir) => Some(Runner::from_checkpoint(
+        Some(dir) => Some(Runner::from_checkpoint_on(
             dir,
             a.vggt.as_deref(),
             RobotProfile::libero(),
+            a.device.dtype,
+            &a.device.open()?,
         )?),
         None => None,
     };

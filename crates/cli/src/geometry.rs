@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use candle_core::{DType, Device, Tensor};
+use candle_core::Tensor;
 use clap::Args;
 use strata_models::checkpoint::Checkpoint;
 use strata_models::image::rgb_u8;
@@ -27,10 +27,14 @@ pub struct GeometryArgs {
     /// The views of one observation (PNG or JPEG), in camera order.
     #[arg(required = true)]
     images: Vec<PathBuf>,
+    /// Where VGGT runs and in which precision (the memory is saved in that dtype).
+    #[command(flatten)]
+    device: crate::device::DeviceArgs,
 }
 
 pub fn run(args: GeometryArgs) -> anyhow::Result<()> {
-    let dev = Device::Cpu;
+    let dev = args.device.open()?;
+    let dtype = args.device.dtype;
     let t0 = Instant::now();
     let aggregator = match &args.aggregator_config {
         Some(path) => {
@@ -39,9 +43,9 @@ pub fn run(args: GeometryArgs) -> anyhow::Result<()> {
             let cfg: AggregatorConfig = serde_json::from_str(&text)
                 .with_context(|| format!("parsing {}", path.display()))?;
             let ckpt = Checkpoint::open(&args.vggt)?;
-            Aggregator::from_checkpoint(&cfg, &ckpt, DType::F32, &dev)?
+            Aggregator::from_checkpoint(&cfg, &ckpt, dtype, &dev)?
         }
-        None => Aggregator::from_pretrained(&args.vggt, DType::F32, &dev)?,
+        None => Aggregator::from_pretrained(&args.vggt, dtype, &dev)?,
     };
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let encoder = GeometryEncoder::new(aggregator);

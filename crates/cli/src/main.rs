@@ -12,7 +12,7 @@ mod train;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{ArgAction, Parser, Subcommand};
 
 #[derive(Parser)]
 #[command(
@@ -21,6 +21,14 @@ use clap::{Parser, Subcommand};
     about = "StrataVLA: hierarchical 3D geometric grounding for VLA policies"
 )]
 struct Cli {
+    /// More log output on stderr: -v debug, -vv trace (default: info).
+    #[arg(short, long, action = ArgAction::Count, global = true)]
+    verbose: u8,
+    /// Less log output: -q warnings and errors only, -qq errors only. RUST_LOG directives
+    /// (tracing-subscriber EnvFilter syntax, e.g. `strata_serve=debug`) apply on top; a bare
+    /// level in RUST_LOG replaces this one.
+    #[arg(short, long, action = ArgAction::Count, global = true, conflicts_with = "verbose")]
+    quiet: u8,
     #[command(subcommand)]
     command: Command,
 }
@@ -66,8 +74,50 @@ enum Command {
     Eval(eval::EvalCommand),
 }
 
+/// The level `-v` / `-q` choose.
+fn log_level(verbose: u8, quiet: u8) -> &'static str {
+    match (verbose, quiet) {
+        (0, 0) => "info",
+        (1, _) => "debug",
+        (_, 0) => "trace",
+        (_, 1) => "warn",
+        _ => "error",
+    }
+}
+
+/// The filter of every command: the flags' level for everything, then RUST_LOG's directives
+/// (a target-less level in RUST_LOG replaces the flags' one, as with env_logger).
+fn log_filter(level: &str, rust_log: &str) -> tracing_subscriber::EnvFilter {
+    use tracing_subscriber::filter::LevelFilter;
+    let bare_level = rust_log.split(',').map(str::trim).any(|d| {
+        // (an empty string parses as a level too)
+        !d.is_empty() && !d.contains('=') && !d.contains('[') && d.parse::<LevelFilter>().is_ok()
+    });
+    let directives = if bare_level {
+        rust_log.to_string()
+    } else {
+        format!("{level},{rust_log}")
+    };
+    tracing_subscriber::EnvFilter::builder().parse_lossy(directives)
+}
+
+/// One tracing setup for every command: to stderr, ANSI colours only on a terminal. The `log`
+/// records of library crates (e.g. strata-models' truncated-prompt warning) reach it through
+/// tracing-subscriber's `tracing-log` bridge.
+fn init_logging(verbose: u8, quiet: u8) {
+    use std::io::IsTerminal;
+    let rust_log = std::env::var("RUST_LOG").unwrap_or_default();
+    tracing_subscriber::fmt()
+        .with_env_filter(log_filter(log_level(verbose, quiet), &rust_log))
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_target(verbose > 0)
+        .init();
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    init_logging(cli.verbose, cli.quiet);
     let result = match cli.command {
         Command::Demo(args) => demo::run(args).map(|()| ExitCode::SUCCESS),
         Command::Golden {
@@ -102,12 +152,21 @@ fn golden(
         dtype: device.dtype,
         tolerance,
     };
+    let env_dirs = strata_golden::env_fixture_dirs();
     let mut dirs = if dirs.is_empty() {
-        vec![strata_golden::repo_fixture_dir()]
+        match strata_golden::repo_fixture_dir() {
+            Ok(repo) => vec![repo],
+            // Outside a checkout, $STRATA_GOLDEN_DIR alone names what to run.
+            Err(e) if !env_dirs.is_empty() => {
+                tracing::info!("{e:#}; running $STRATA_GOLDEN_DIR only");
+                Vec::new()
+            }
+            Err(e) => return Err(e),
+        }
     } else {
         dirs
     };
-    dirs.extend(strata_golden::env_fixture_dirs());
+    dirs.extend(env_dirs);
     if opts.device.is_cuda() || opts.dtype != candle_core::DType::F32 || tolerance.is_some() {
         println!(
             "# device {}, dtype {}, float tolerance {}",
@@ -149,4 +208,97 @@ fn golden(
     } else {
         ExitCode::SUCCESS
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// Every argument of every (sub)command, with the path of commands leading to it.
+    fn all_args(cmd: &clap::Command, path: &str, out: &mut Vec<(String, clap::Arg)>) {
+        for a in cmd.get_arguments() {
+            out.push((path.to_string(), a.clone()));
+        }
+        for sub in cmd.get_subcommands() {
+            all_args(sub, &format!("{path} {}", sub.get_name()), out);
+        }
+    }
+
+    #[test]
+    fn every_argument_has_a_help_line() {
+        let mut cmd = Cli::command();
+        cmd.build();
+        let mut args = Vec::new();
+        all_args(&cmd, "strata", &mut args);
+        assert!(args.len() > 100, "walked only {} arguments", args.len());
+        let missing: Vec<String> = args
+            .iter()
+            .filter(|(_, a)| a.get_help().is_none() && a.get_long_help().is_none())
+            .map(|(path, a)| format!("{path} {}", a.get_id()))
+            .collect();
+        assert!(missing.is_empty(), "arguments without help: {missing:#?}");
+        // Every subcommand says what it does, too.
+        fn undocumented(cmd: &clap::Command, path: &str, out: &mut Vec<String>) {
+            for sub in cmd.get_subcommands() {
+                let p = format!("{path} {}", sub.get_name());
+                if sub.get_name() != "help" && sub.get_about().is_none() {
+                    out.push(p.clone());
+                }
+                undocumented(sub, &p, out);
+            }
+        }
+        let mut subs = Vec::new();
+        undocumented(&cmd, "strata", &mut subs);
+        assert!(subs.is_empty(), "subcommands without help: {subs:#?}");
+    }
+
+    #[test]
+    fn the_walk_sees_an_argument_without_help() {
+        let cmd = clap::Command::new("t")
+            .subcommand(clap::Command::new("s").arg(clap::Arg::new("bare").long("bare")));
+        let mut args = Vec::new();
+        all_args(&cmd, "t", &mut args);
+        assert!(args
+            .iter()
+            .any(|(p, a)| p == "t s" && a.get_id() == "bare" && a.get_help().is_none()));
+    }
+
+    #[test]
+    fn verbosity_flags_choose_the_level() {
+        assert_eq!(log_level(0, 0), "info");
+        assert_eq!(log_level(1, 0), "debug");
+        assert_eq!(log_level(2, 0), "trace");
+        assert_eq!(log_level(0, 1), "warn");
+        assert_eq!(log_level(0, 2), "error");
+    }
+
+    /// Whether (info in strata_serve, warn in strata_models, debug in strata_serve) pass.
+    fn passes(filter: tracing_subscriber::EnvFilter) -> (bool, bool, bool) {
+        use tracing::Level;
+        use tracing_subscriber::prelude::*;
+        let sub = tracing_subscriber::registry().with(filter);
+        tracing::subscriber::with_default(sub, || {
+            (
+                tracing::enabled!(target: "strata_serve", Level::INFO),
+                tracing::enabled!(target: "strata_models", Level::WARN),
+                tracing::enabled!(target: "strata_serve", Level::DEBUG),
+            )
+        })
+    }
+
+    #[test]
+    fn rust_log_adds_to_the_flags_level() {
+        assert_eq!(passes(log_filter("info", "")), (true, true, false));
+        assert_eq!(passes(log_filter("warn", "")), (false, true, false));
+        // A targeted directive adds to the flags' level ...
+        assert_eq!(
+            passes(log_filter("warn", "strata_serve=debug")),
+            (true, true, true)
+        );
+        // ... a bare level replaces it.
+        assert_eq!(passes(log_filter("info", "error")), (false, false, false));
+        assert_eq!(passes(log_filter("warn", "debug")), (true, true, true));
+        assert_eq!(passes(log_filter("info", "off")), (false, false, false));
+    }
 }

@@ -14,8 +14,10 @@ pub struct ServeArgs {
     /// VGGT checkpoint (folder or file); default CHECKPOINT/vggt.
     #[arg(long)]
     vggt: Option<PathBuf>,
+    /// Address to listen on (`0.0.0.0` for every interface).
     #[arg(long, default_value = "127.0.0.1")]
     host: String,
+    /// TCP port to listen on (openpi's default is 8000).
     #[arg(long, default_value_t = 8000)]
     port: u16,
     /// Robot profile: `libero`, or a JSON file mapping observation keys to camera slots.
@@ -32,12 +34,6 @@ pub struct ServeArgs {
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
-    use std::io::IsTerminal;
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_target(false)
-        .init();
     let profile = RobotProfile::load(&a.profile)?;
     let dev = a.device.open()?;
     let runner = Runner::from_checkpoint_on(

@@ -5,13 +5,40 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use candle_core::{DType, Device};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use strata_train::config::TrainConfig;
 use strata_train::data::TrainData;
 use strata_train::labels::{GainTable, WeakLabeler};
 use strata_train::params::ParamStore;
 use strata_train::trainer::{train, CheckpointFiles, RunOptions};
 use strata_vla::geometry::GeometryEncoder;
+
+use crate::device::DeviceArgs;
+
+/// `TrainConfig::preset` names (crates/train/src/config.rs has the numbers).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TrainPreset {
+    /// LIBERO: batch 32, 5k Stage I + 30k Stage II updates, N_force 500.
+    Libero,
+    /// SimplerEnv: batch 32, 5k + 50k updates.
+    Simplerenv,
+    /// Real robot: batch 16, 3k + 20k updates, N_force 300.
+    #[value(name = "real_world", alias = "real-world")]
+    RealWorld,
+    /// Smoke runs: batch 2, 6 + 6 updates.
+    Tiny,
+}
+
+impl TrainPreset {
+    pub fn name(self) -> &'static str {
+        match self {
+            TrainPreset::Libero => "libero",
+            TrainPreset::Simplerenv => "simplerenv",
+            TrainPreset::RealWorld => "real_world",
+            TrainPreset::Tiny => "tiny",
+        }
+    }
+}
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -25,9 +52,9 @@ pub struct TrainArgs {
     /// Run folder (metrics.jsonl, loss.svg, checkpoints/, best/, summary.json).
     #[arg(long)]
     out: PathBuf,
-    /// `libero`, `simplerenv`, `real_world` or `tiny`; `--config` overrides it.
-    #[arg(long, default_value = "libero")]
-    preset: String,
+    /// Training preset; `--config` replaces it.
+    #[arg(long, value_enum, default_value_t = TrainPreset::Libero)]
+    preset: TrainPreset,
     /// A full TrainConfig as JSON (see `config.json` in any run folder).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -40,12 +67,16 @@ pub struct TrainArgs {
     /// VGGT checkpoint for the geometry memory (default: INIT/vggt).
     #[arg(long)]
     vggt: Option<PathBuf>,
+    /// Stage I updates (adapters + router), instead of the config's.
     #[arg(long)]
     stage1_steps: Option<u64>,
+    /// Stage II updates (everything except VGGT), instead of the config's.
     #[arg(long)]
     stage2_steps: Option<u64>,
+    /// Samples per update, instead of the config's.
     #[arg(long)]
     batch_size: Option<usize>,
+    /// Seed of sampling, flow noise and times and fresh adapters, instead of the config's.
     #[arg(long)]
     seed: Option<u64>,
     /// Geometry disabled (no adapters, router untrained): the baseline run. Implies no Stage I.
@@ -54,6 +85,9 @@ pub struct TrainArgs {
     /// Step folders kept besides best/.
     #[arg(long, default_value_t = 2)]
     keep_last: usize,
+    /// Where the model, the geometry expert and the updates run (training is f32 only).
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 #[derive(Args)]
@@ -61,6 +95,7 @@ pub struct GainArgs {
     /// The model to measure (StrataVLA checkpoint, or π0: adapters then start at zero).
     #[arg(long)]
     checkpoint: PathBuf,
+    /// LeRobot dataset (v3.0 or v2.1) folder; g_k is measured on its dev episodes.
     #[arg(long)]
     dataset: PathBuf,
     /// Output table (the trainer's `--gains`).
@@ -69,36 +104,47 @@ pub struct GainArgs {
     /// Data settings (sampler and dev split) from a TrainConfig JSON; default: the preset's.
     #[arg(long)]
     config: Option<PathBuf>,
-    #[arg(long, default_value = "libero")]
-    preset: String,
+    /// Training preset whose data settings apply without `--config`.
+    #[arg(long, value_enum, default_value_t = TrainPreset::Libero)]
+    preset: TrainPreset,
+    /// VGGT checkpoint for the geometry memory (default: CHECKPOINT/vggt).
     #[arg(long)]
     vggt: Option<PathBuf>,
+    /// Dev samples per forward pass.
     #[arg(long, default_value_t = 8)]
     batch_size: usize,
+    /// Where the model and the geometry expert run (f32 only).
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
-fn load_config(preset: &str, file: Option<&Path>) -> anyhow::Result<TrainConfig> {
+fn load_config(preset: TrainPreset, file: Option<&Path>) -> anyhow::Result<TrainConfig> {
     Ok(match file {
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?
         }
-        None => TrainConfig::preset(preset)?,
+        None => TrainConfig::preset(preset.name())?,
     })
 }
 
-fn vggt_expert(init: &Path, vggt: Option<&Path>) -> anyhow::Result<(GeometryEncoder, PathBuf)> {
+fn vggt_expert(
+    init: &Path,
+    vggt: Option<&Path>,
+    dev: &Device,
+) -> anyhow::Result<(GeometryEncoder, PathBuf)> {
     let path = vggt
         .map(Path::to_path_buf)
         .unwrap_or_else(|| init.join("vggt"));
-    let agg = strata_models::vggt::Aggregator::from_pretrained(&path, DType::F32, &Device::Cpu)
+    let agg = strata_models::vggt::Aggregator::from_pretrained(&path, DType::F32, dev)
         .with_context(|| format!("loading the VGGT geometry checkpoint {}", path.display()))?;
     Ok((GeometryEncoder::new(agg), path))
 }
 
 pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
-    let mut cfg = load_config(&a.preset, a.config.as_deref())?;
+    let dev = a.device.open_for_training("strata train")?;
+    let mut cfg = load_config(a.preset, a.config.as_deref())?;
     if let Some(n) = a.stage1_steps {
         cfg.stage1.steps = n;
     }
@@ -116,8 +162,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         cfg.stage1.steps = 0;
     }
     cfg.validate()?;
-    let (expert, vggt_path) = vggt_expert(&a.init, a.vggt.as_deref())?;
-    let (store, pi0_config) = ParamStore::from_checkpoint(&a.init, expert.dim(), cfg.seed)?;
+    let (expert, vggt_path) = vggt_expert(&a.init, a.vggt.as_deref(), &dev)?;
+    let (store, pi0_config) =
+        ParamStore::from_checkpoint_on(&a.init, expert.dim(), cfg.seed, &dev)?;
     let gains = a.gains.as_deref().map(GainTable::load).transpose()?;
     let tokenizer = a.init.join("tokenizer.json");
     let data = TrainData::new(
@@ -129,15 +176,16 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         &expert,
         WeakLabeler::new(gains),
     )?;
-    eprintln!(
-        "training on {} ({} episodes, {} frames; {} train / {} dev episodes), {} + {} updates",
+    tracing::info!(
+        "training on {} ({} episodes, {} frames; {} train / {} dev episodes), {} + {} updates on {}",
         a.dataset.display(),
         data.dataset().num_episodes(),
         data.dataset().num_frames(),
         data.sampler().train_episodes().len(),
         data.sampler().dev_episodes().len(),
         cfg.stage1.steps,
-        cfg.stage2.steps
+        cfg.stage2.steps,
+        a.device.device
     );
     let summary = train(
         &cfg,
@@ -170,9 +218,10 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
 }
 
 pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
-    let cfg = load_config(&a.preset, a.config.as_deref())?;
-    let (expert, _) = vggt_expert(&a.checkpoint, a.vggt.as_deref())?;
-    let (store, _) = ParamStore::from_checkpoint(&a.checkpoint, expert.dim(), cfg.seed)?;
+    let dev = a.device.open_for_training("strata gain")?;
+    let cfg = load_config(a.preset, a.config.as_deref())?;
+    let (expert, _) = vggt_expert(&a.checkpoint, a.vggt.as_deref(), &dev)?;
+    let (store, _) = ParamStore::from_checkpoint_on(&a.checkpoint, expert.dim(), cfg.seed, &dev)?;
     let data = TrainData::new(
         &a.dataset,
         &cfg.data,
@@ -182,6 +231,12 @@ pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
         &expert,
         WeakLabeler::new(None),
     )?;
+    tracing::info!(
+        "measuring g_k on {} dev samples of {} on {}",
+        data.dev_items()?.len(),
+        a.dataset.display(),
+        a.device.device
+    );
     let table = strata_train::gain::compute_gains(&store, &data, a.batch_size, cfg.seed)?;
     strata_train::io::write_json_atomic(&a.out, &table)?;
     println!("| task | L_base | L_geo | g_k | samples |\n|---|---:|---:|---:|---:|");
@@ -200,6 +255,7 @@ pub struct TrainBench {
     /// Updates timed per stage at the mid config (after one untimed warm-up update).
     #[arg(long, default_value_t = 3)]
     updates: u64,
+    /// Samples per update at the mid config.
     #[arg(long, default_value_t = 4)]
     batch_size: usize,
     /// Updates per run of the synthetic geometry comparison (0 skips it).
@@ -208,28 +264,33 @@ pub struct TrainBench {
     /// Seeds of the synthetic comparison (each seed: one run with, one without geometry).
     #[arg(long, default_value_t = 2)]
     seeds: u64,
+    /// Where to write the JSON result.
     #[arg(long, default_value = "bench/results/train_cpu.json")]
     out: PathBuf,
+    /// Where the updates run (training is f32 only).
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 /// Seconds per update at the mid config, and the synthetic geometry comparison.
 pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
     use strata_train::synthetic::{write_dataset, SyntheticSpec};
+    let dev = b.device.open_for_training("strata bench train")?;
     let tmp = tempfile::tempdir()?;
     let mut report = serde_json::Map::new();
     report.insert(
         "machine".into(),
-        serde_json::json!({"threads": rayon_threads(), "device": "cpu", "dtype": "f32"}),
+        serde_json::json!({"threads": rayon_threads(), "device": b.device.device.to_string(), "dtype": "f32"}),
     );
 
     // 1. Mid config: π0 mid (SigLIP 384×6 @224, Gemma 512×6, expert 256×6, full vocabulary),
     //    VGGT mid as the geometry expert, three adapters; seconds per update per stage.
     let spec = crate::bench::mid_strata_spec();
     let (tensors, vggt_w) = spec.tensors(true)?;
-    let store = ParamStore::new(tensors, spec.pi0.clone(), spec.strata.clone())?;
+    let store = ParamStore::new_on(tensors, spec.pi0.clone(), spec.strata.clone(), &dev)?;
     let agg = strata_models::vggt::Aggregator::new(
         &spec.vggt,
-        candle_nn::VarBuilder::from_tensors(vggt_w, DType::F32, &Device::Cpu),
+        candle_nn::VarBuilder::from_tensors(vggt_w, DType::F32, &dev),
     )?;
     let expert = GeometryEncoder::new(agg);
     let ds = tmp.path().join("mid_data");
@@ -276,7 +337,7 @@ pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
         (strata_train::params::Stage::Two, "stage_2"),
     ] {
         let secs = time_updates(&store, &data, &cfg, stage, &items, b.updates)?;
-        eprintln!(
+        tracing::info!(
             "mid {name}: {:.2} s per update (batch {})",
             median(&secs),
             b.batch_size
@@ -317,7 +378,7 @@ pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
             let mut row = serde_json::Map::new();
             row.insert("seed".into(), seed.into());
             for geometry in [true, false] {
-                let store = synthetic_store(seed)?;
+                let store = synthetic_store(seed, &dev)?;
                 std::fs::write(
                     root.join("tokenizer.json"),
                     strata_models::processing::word_level_tokenizer_json(
@@ -379,7 +440,7 @@ pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
                     },
                 )?;
                 let final_dev = s.dev_losses.last().map(|d| d.1);
-                eprintln!(
+                tracing::info!(
                     "synthetic seed {seed} {label}: final dev loss {final_dev:?}, best {:?}",
                     s.best.as_ref().map(|b| b.dev_loss)
                 );
@@ -446,7 +507,7 @@ fn synthetic_pi0() -> strata_models::pi0::Pi0Config {
     }
 }
 
-fn synthetic_store(seed: u64) -> anyhow::Result<ParamStore> {
+fn synthetic_store(seed: u64, dev: &Device) -> anyhow::Result<ParamStore> {
     let cfg = synthetic_pi0();
     let mut strata =
         strata_vla::policy::StrataConfig::new(cfg.paligemma.width, cfg.paligemma.depth, 16);
@@ -466,7 +527,7 @@ fn synthetic_store(seed: u64) -> anyhow::Result<ParamStore> {
         seed + 1,
         true,
     )?);
-    Ok(ParamStore::new(t, cfg, strata)?)
+    Ok(ParamStore::new_on(t, cfg, strata, dev)?)
 }
 
 fn time_updates(
@@ -486,12 +547,12 @@ fn time_updates(
     let mut out = Vec::new();
     for i in 0..=updates {
         let t = Instant::now();
-        let batch = data.batch(items)?;
+        let batch = data.batch(items)?.to_device(store.device())?;
         let noise = flow.noise(
             &[items.len(), batch.actions.dim(1)?, data.action_dim()],
-            &Device::Cpu,
+            store.device(),
         )?;
-        let time = flow.time(items.len(), &Device::Cpu)?;
+        let time = flow.time(items.len(), store.device())?;
         let l = loss(
             &model,
             &batch,

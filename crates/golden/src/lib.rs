@@ -84,9 +84,29 @@ pub fn low_precision_tolerance(dtype: DType) -> Option<f64> {
     unit_roundoff(dtype).map(|u| LOW_PRECISION_ROUNDINGS * u)
 }
 
-/// The repository's own fixture folder.
-pub fn repo_fixture_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/golden")
+/// Where a strata checkout keeps its fixtures, relative to its root.
+pub const REPO_FIXTURE_SUBDIR: &str = "tests/fixtures/golden";
+
+/// The fixture folder of the strata checkout holding `dir` (the first ancestor with
+/// `tests/fixtures/golden` and `crates/golden`), if any.
+pub fn find_repo_fixture_dir(dir: &Path) -> Option<PathBuf> {
+    dir.ancestors()
+        .find(|d| d.join(REPO_FIXTURE_SUBDIR).is_dir() && d.join("crates/golden").is_dir())
+        .map(|d| d.join(REPO_FIXTURE_SUBDIR))
+}
+
+/// The fixture folder of the strata checkout around the current folder, found at run time (no
+/// path is compiled in, so an installed `strata` works anywhere given fixture folders).
+pub fn repo_fixture_dir() -> anyhow::Result<PathBuf> {
+    let cwd =
+        std::env::current_dir().map_err(|e| anyhow::anyhow!("reading the current folder: {e}"))?;
+    find_repo_fixture_dir(&cwd).ok_or_else(|| {
+        anyhow::anyhow!(
+            "{} is not inside a strata checkout (no {REPO_FIXTURE_SUBDIR} above it): pass fixture \
+             folders (`strata golden DIR…`) or set STRATA_GOLDEN_DIR",
+            cwd.display()
+        )
+    })
 }
 
 /// Folders listed in `$STRATA_GOLDEN_DIR` (colon-separated; empty entries ignored).

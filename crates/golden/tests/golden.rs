@@ -6,10 +6,11 @@ use strata_golden::{discover, env_fixture_dirs, repo_fixture_dir, run_fixture, S
 
 fn main() {
     let args = Arguments::from_args();
-    let mut dirs = vec![repo_fixture_dir()];
+    let mut dirs = vec![repo_fixture_dir().expect("run inside the checkout")];
     dirs.extend(env_fixture_dirs());
     let found = discover(&dirs).expect("fixture folders must be readable");
     let repo = repo_fixture_dir()
+        .expect("run inside the checkout")
         .canonicalize()
         .expect("repository fixture folder");
     let mut trials: Vec<Trial> = found
@@ -41,7 +42,8 @@ fn main() {
         .collect();
     // The repository's own fixtures must be there: an empty discovery must not pass.
     trials.push(Trial::test("golden::repo_fixtures_present", || {
-        let found = discover(&[repo_fixture_dir()]).map_err(|e| Failed::from(e.to_string()))?;
+        let repo = repo_fixture_dir().map_err(|e| Failed::from(e.to_string()))?;
+        let found = discover(&[repo]).map_err(|e| Failed::from(e.to_string()))?;
         for want in [
             "vggt_tiny",
             "vggt_518",

@@ -8,7 +8,7 @@ use serde_json::Value;
 use strata_golden::{discover, env_fixture_dirs, repo_fixture_dir, run_dirs, Status};
 
 fn copy_tiny(dir: &Path) -> (Value, HashMap<String, Tensor>) {
-    let src = repo_fixture_dir();
+    let src = repo_fixture_dir().unwrap();
     let json: Value =
         serde_json::from_str(&std::fs::read_to_string(src.join("vggt_tiny.json")).unwrap())
             .unwrap();

@@ -236,6 +236,9 @@ impl<'a> TrainData<'a> {
 
     /// The batch of `items` (episode position, anchor frame).
     pub fn batch(&self, items: &[(usize, usize)]) -> Result<Batch> {
+        // Assembled on the host (decoding, resizing, normalization), as a PyTorch DataLoader
+        // does; the loop moves it to the model's device (`Batch::to_device`). The geometry
+        // memory stays where the expert computed it.
         let dev = Device::Cpu;
         let b = items.len();
         if b == 0 {

@@ -6,7 +6,7 @@
 //! α = 1 but the router still learns from its BCE term; afterwards the router's continuous α
 //! gates the adapters end to end (no discrete bypass in training, and no geometry cache).
 
-use candle_core::{DType, Tensor, D};
+use candle_core::{DType, Device, Tensor, D};
 use strata_models::pi0::{Pi0Inputs, PrefixHook};
 use strata_models::{Error, Result};
 use strata_vla::policy::GeometryInjection;
@@ -33,6 +33,37 @@ pub struct Batch {
 impl Batch {
     pub fn size(&self) -> usize {
         self.action_pad.dim(0).unwrap_or(0)
+    }
+
+    /// The batch on `device` ([`crate::data::TrainData`] assembles batches on the host, as a
+    /// PyTorch `DataLoader` does; the loop moves each to the model's device). A no-op copy-free
+    /// clone when it is already there.
+    pub fn to_device(&self, device: &Device) -> Result<Batch> {
+        let mv = |t: &Tensor| t.to_device(device);
+        let i = &self.inputs;
+        Ok(Batch {
+            inputs: Pi0Inputs {
+                images: i
+                    .images
+                    .iter()
+                    .map(mv)
+                    .collect::<candle_core::Result<_>>()?,
+                image_masks: i
+                    .image_masks
+                    .iter()
+                    .map(mv)
+                    .collect::<candle_core::Result<_>>()?,
+                lang_tokens: mv(&i.lang_tokens)?,
+                lang_masks: mv(&i.lang_masks)?,
+                state: mv(&i.state)?,
+            },
+            actions: mv(&self.actions)?,
+            action_pad: mv(&self.action_pad)?,
+            memory: mv(&self.memory)?,
+            quality: mv(&self.quality)?,
+            gate_label: mv(&self.gate_label)?,
+            gate_labelled: mv(&self.gate_labelled)?,
+        })
     }
 }
 

@@ -4,7 +4,6 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::Device;
 use strata_models::pi0::FlowMatchingSampler;
 use strata_models::{Error, Result};
 
@@ -32,10 +31,13 @@ pub fn compute_gains(
     let mut flow = FlowMatchingSampler::new(seed);
     let mut sums: BTreeMap<String, (f64, f64, usize)> = BTreeMap::new();
     for chunk in items.chunks(batch_size.max(1)) {
-        let batch = data.batch(chunk)?;
+        let batch = data.batch(chunk)?.to_device(store.device())?;
         let b = chunk.len();
-        let noise = flow.noise(&[b, batch.actions.dim(1)?, data.action_dim()], &Device::Cpu)?;
-        let time = flow.time(b, &Device::Cpu)?;
+        let noise = flow.noise(
+            &[b, batch.actions.dim(1)?, data.action_dim()],
+            store.device(),
+        )?;
+        let time = flow.time(b, store.device())?;
         let base = per_sample_flow(&model, &batch, Gate::Off, &noise, &time)?;
         let geo = per_sample_flow(&model, &batch, Gate::Forced(1.0), &noise, &time)?;
         for (i, &(ep, t)) in chunk.iter().enumerate() {

@@ -60,6 +60,8 @@ pub fn save_safetensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Resul
     sync_dir(path.parent().unwrap_or(Path::new(".")))
 }
 
+/// Loads onto the host: [`crate::params::ParamStore::assign`] and
+/// [`crate::optim::AdamW::load_state`] move each tensor to its variable's device.
 pub fn load_safetensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     if !path.is_file() {
         return Err(io_err(

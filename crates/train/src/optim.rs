@@ -200,9 +200,11 @@ impl AdamW {
         out
     }
 
-    /// Restores moments saved by [`Self::state_tensors`] and the step count.
+    /// Restores moments saved by [`Self::state_tensors`] (from any device: they move to their
+    /// parameter's) and the step count.
     pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>, step: u64) -> Result<()> {
         for s in &mut self.slots {
+            let device = s.var.device().clone();
             for (kind, slot) in [("m", &mut s.m), ("v", &mut s.v)] {
                 let key = format!("adam.{kind}.{}", s.name);
                 let t = tensors
@@ -215,7 +217,7 @@ impl AdamW {
                         slot.dims()
                     )));
                 }
-                *slot = t.to_dtype(DType::F32)?;
+                *slot = t.to_dtype(DType::F32)?.to_device(&device)?;
             }
         }
         let expected = 2 * self.slots.len();

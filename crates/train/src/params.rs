@@ -138,20 +138,35 @@ pub struct Model {
     pub router: GeometryRouter,
 }
 
-/// Every trainable tensor of a StrataVLA, by checkpoint name.
+/// Every trainable tensor of a StrataVLA, by checkpoint name, on the device training runs on.
+///
+/// Training keeps f32 master weights and computes in f32 (AdamW moments too): candle has no
+/// autocast, and bf16 weights would lose updates below their 8-bit significand.
 pub struct ParamStore {
     vars: BTreeMap<String, Var>,
     pi0_cfg: Pi0Config,
     strata_cfg: StrataConfig,
+    device: Device,
 }
 
 impl ParamStore {
-    /// From tensors under their checkpoint names; the set must be exactly π0's + the adapters'
-    /// + the router's (each missing, unexpected or mis-shaped tensor is named). Converted to f32.
+    /// [`Self::new_on`] the CPU (tests and CPU-only tools).
     pub fn new(
         tensors: HashMap<String, Tensor>,
         pi0_cfg: Pi0Config,
         strata_cfg: StrataConfig,
+    ) -> Result<Self> {
+        Self::new_on(tensors, pi0_cfg, strata_cfg, &Device::Cpu)
+    }
+
+    /// From tensors under their checkpoint names; the set must be exactly π0's + the adapters'
+    /// + the router's (each missing, unexpected or mis-shaped tensor is named). Converted to f32
+    /// and moved to `device`.
+    pub fn new_on(
+        tensors: HashMap<String, Tensor>,
+        pi0_cfg: Pi0Config,
+        strata_cfg: StrataConfig,
+        device: &Device,
     ) -> Result<Self> {
         let mut spec = Pi0::used_params(&pi0_cfg)?;
         spec.extend(strata_cfg.param_spec()?);
@@ -171,7 +186,7 @@ impl ParamStore {
         let vars = tensors
             .into_iter()
             .map(|(k, t)| {
-                let t = t.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+                let t = t.to_dtype(DType::F32)?.to_device(device)?;
                 Ok((k, Var::from_tensor(&t)?))
             })
             .collect::<Result<_>>()?;
@@ -179,6 +194,7 @@ impl ParamStore {
             vars,
             pi0_cfg,
             strata_cfg,
+            device: device.clone(),
         })
     }
 
@@ -186,8 +202,18 @@ impl ParamStore {
     /// layout). A StrataVLA checkpoint (`strata_config.json` beside it) brings its adapters and
     /// router; a π0-only one gets fresh ones as the paper initialises them (W_up = 0, so the
     /// start is exactly the base policy) for a geometry memory of width `geometry_dim`.
-    /// Returns the store and π0's `config.json` text.
+    /// Returns the store and π0's `config.json` text. On the CPU; see [`Self::from_checkpoint_on`].
     pub fn from_checkpoint(dir: &Path, geometry_dim: usize, seed: u64) -> Result<(Self, String)> {
+        Self::from_checkpoint_on(dir, geometry_dim, seed, &Device::Cpu)
+    }
+
+    /// [`Self::from_checkpoint`] with the variables on `device`.
+    pub fn from_checkpoint_on(
+        dir: &Path,
+        geometry_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<(Self, String)> {
         use strata_models::checkpoint::Checkpoint;
         let read = |name: &str| -> Result<String> {
             let p = dir.join(name);
@@ -201,7 +227,7 @@ impl ParamStore {
         let ckpt = Checkpoint::open(dir)?;
         let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
         let names = Pi0::checkpoint_names(&pi0_cfg, &ckpt, &[&ours[0], &ours[1]])?;
-        let vb = ckpt.var_builder_renamed(names, DType::F32, &Device::Cpu);
+        let vb = ckpt.var_builder_renamed(names, DType::F32, device);
         let mut tensors = HashMap::new();
         for (name, shape) in Pi0::used_params(&pi0_cfg)? {
             let t = vb.get(shape.as_slice(), &name)?;
@@ -213,7 +239,7 @@ impl ParamStore {
                 serde_json::from_str(&read(strata_vla::policy::STRATA_CONFIG_FILE)?)
                     .map_err(|e| Error::Config(format!("{}: {e}", strata_path.display())))?;
             cfg.check_checkpoint(&ckpt)?;
-            let vb = ckpt.var_builder(DType::F32, &Device::Cpu);
+            let vb = ckpt.var_builder(DType::F32, device);
             for (name, shape) in cfg.param_spec()? {
                 let t = vb.get(shape.as_slice(), &name)?;
                 tensors.insert(name, t);
@@ -232,7 +258,10 @@ impl ParamStore {
                 strata_cfg.adapter.geometry_dim
             )));
         }
-        Ok((Self::new(tensors, pi0_cfg, strata_cfg)?, cfg_text))
+        Ok((
+            Self::new_on(tensors, pi0_cfg, strata_cfg, device)?,
+            cfg_text,
+        ))
     }
 
     pub fn pi0_config(&self) -> &Pi0Config {
@@ -241,6 +270,11 @@ impl ParamStore {
 
     pub fn strata_config(&self) -> &StrataConfig {
         &self.strata_cfg
+    }
+
+    /// Where the variables live: batches, noise and times of this store's updates go there.
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     pub fn vars(&self) -> &BTreeMap<String, Var> {
@@ -286,7 +320,7 @@ impl ParamStore {
                 (k.clone(), t)
             })
             .collect();
-        let vb = VarBuilder::from_tensors(map, DType::F32, &Device::Cpu);
+        let vb = VarBuilder::from_tensors(map, DType::F32, &self.device);
         let pi0 = Pi0::new(&self.pi0_cfg, vb.clone())?;
         let (adapters, router) = build_modules(&self.strata_cfg, vb)?;
         Ok(Model {
@@ -304,7 +338,8 @@ impl ParamStore {
             .collect()
     }
 
-    /// Overwrites every variable from `tensors` (same names and shapes; used by `--resume`).
+    /// Overwrites every variable from `tensors` (same names and shapes, any device; used by
+    /// `--resume`).
     pub fn assign(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         for (k, v) in &self.vars {
             let Some(t) = tensors.get(k) else {
@@ -317,7 +352,7 @@ impl ParamStore {
                     v.dims()
                 )));
             }
-            v.set(&t.to_dtype(DType::F32)?)?;
+            v.set(&t.to_dtype(DType::F32)?.to_device(&self.device)?)?;
         }
         if let Some(extra) = tensors.keys().find(|k| !self.vars.contains_key(*k)) {
             return Err(Error::Input(format!("unexpected tensor {extra}")));

@@ -13,7 +13,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use strata_data::{DatasetWriter, Image, ImageStorage};
 use strata_models::rng::SplitMix64;
 use strata_models::{Error, Result};
@@ -82,7 +82,7 @@ impl GeometryExpert for OracleGeometry {
         Ok(Tensor::from_vec(
             self.features(d),
             (1, self.tokens, self.dim),
-            &Device::Cpu,
+            view.device(),
         )?)
     }
 

@@ -256,14 +256,14 @@ pub fn train(
             let items: Vec<(usize, usize)> = (0..cfg.batch_size)
                 .map(|_| data.sampler().sample(&mut rng))
                 .collect();
-            let batch = data.batch(&items)?;
+            let batch = data.batch(&items)?.to_device(store.device())?;
             let gate = gate_for(cfg, st.global_step);
             let horizon = batch.actions.dim(1)?;
             let noise = flow.noise(
                 &[cfg.batch_size, horizon, data.action_dim()],
-                &candle_core::Device::Cpu,
+                store.device(),
             )?;
-            let time = flow.time(cfg.batch_size, &candle_core::Device::Cpu)?;
+            let time = flow.time(cfg.batch_size, store.device())?;
             let gate_weight = if cfg.geometry {
                 cfg.gate_loss_weight
             } else {
@@ -421,13 +421,13 @@ pub fn dev_loss(
     let mut flow = FlowMatchingSampler::new(cfg.seed ^ 0xDE7_0000);
     let mut sum = 0.0;
     for chunk in items.chunks(cfg.batch_size.max(1)) {
-        let batch = data.batch(chunk)?;
+        let batch = data.batch(chunk)?.to_device(store.device())?;
         let b = chunk.len();
         let noise = flow.noise(
             &[b, batch.actions.dim(1)?, data.action_dim()],
-            &candle_core::Device::Cpu,
+            store.device(),
         )?;
-        let time = flow.time(b, &candle_core::Device::Cpu)?;
+        let time = flow.time(b, store.device())?;
         sum += per_sample_flow(&model, &batch, gate, &noise, &time)?
             .iter()
             .sum::<f64>();
