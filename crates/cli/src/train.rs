@@ -199,7 +199,8 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         &RunOptions {
             out: a.out.clone(),
             resume: a.resume,
-            progress: true,
+            // The bar is an info-level display: `-q` hides it.
+            progress: tracing::enabled!(tracing::Level::INFO),
             stop_after: None,
             keep_last: a.keep_last,
         },
@@ -434,7 +435,7 @@ pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
                     },
                     &RunOptions {
                         out: root.join(label),
-                        progress: true,
+                        progress: tracing::enabled!(tracing::Level::INFO),
                         keep_last: 1,
                         ..RunOptions::default()
                     },
