@@ -159,9 +159,9 @@ impl ParamStore {
         Self::new_on(tensors, pi0_cfg, strata_cfg, &Device::Cpu)
     }
 
-    /// From tensors under their checkpoint names; the set must be exactly π0's + the adapters'
-    /// + the router's (each missing, unexpected or mis-shaped tensor is named). Converted to f32
-    /// and moved to `device`.
+    /// From tensors under their checkpoint names; the set must be exactly π0's, the adapters'
+    /// and the router's (each missing, unexpected or mis-shaped tensor is named). Converted to
+    /// f32 and moved to `device`.
     pub fn new_on(
         tensors: HashMap<String, Tensor>,
         pi0_cfg: Pi0Config,
