@@ -266,3 +266,81 @@ fn works_outside_the_repository() {
         "{stderr}"
     );
 }
+
+/// `strata geometry --dtype f16` runs VGGT in f16 (on the CPU) and saves the memory in f16,
+/// within half-precision rounding of the f32 memory; bf16 on the CPU is refused.
+#[test]
+fn geometry_takes_the_dtype() {
+    use candle_core::{DType, Device};
+    let dir = tempfile::tempdir().unwrap();
+    let all = candle_core::safetensors::load(
+        Path::new(REPO).join("tests/fixtures/golden/vggt_tiny.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let weights: std::collections::HashMap<_, _> = all
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("aggregator."))
+        .collect();
+    candle_core::safetensors::save(&weights, dir.path().join("model.safetensors")).unwrap();
+    let cfg = strata_models::vggt::AggregatorConfig::reduced(98, 64, 4, 2, 3);
+    let cfg_path = dir.path().join("aggregator.json");
+    std::fs::write(&cfg_path, serde_json::to_string(&cfg).unwrap()).unwrap();
+    let img =
+        image::RgbImage::from_fn(98, 98, |x, y| image::Rgb([(x * 3) as u8, (y * 5) as u8, 7]));
+    let view = dir.path().join("view.png");
+    img.save(&view).unwrap();
+    let memory = |dtype: &str| {
+        let out_path = dir.path().join(format!("memory_{dtype}.safetensors"));
+        let out = strata_in(
+            dir.path(),
+            &[
+                "geometry",
+                "--vggt",
+                dir.path().to_str().unwrap(),
+                "--aggregator-config",
+                cfg_path.to_str().unwrap(),
+                "--out",
+                out_path.to_str().unwrap(),
+                "--dtype",
+                dtype,
+                view.to_str().unwrap(),
+            ],
+        )
+        .output()
+        .unwrap();
+        let (_, stderr) = text(&out);
+        assert!(out.status.success(), "{dtype}: {stderr}");
+        candle_core::safetensors::load(&out_path, &Device::Cpu).unwrap()["geometry_memory"].clone()
+    };
+    let (full, half) = (memory("f32"), memory("f16"));
+    assert_eq!(full.dtype(), DType::F32);
+    assert_eq!(half.dtype(), DType::F16);
+    let max = |t: &candle_core::Tensor| {
+        t.abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let err = max(&(half.to_dtype(DType::F32).unwrap() - &full).unwrap()) / max(&full);
+    // Not bit-equal (it really ran in f16), and within the golden f16 tolerance (16 u).
+    assert!(err > 0.0 && err < 7.8e-3, "relative error {err}");
+
+    let out = strata_in(
+        dir.path(),
+        &[
+            "geometry", "--vggt", "x", "--out", "y", "--dtype", "bf16", "z.png",
+        ],
+    )
+    .output()
+    .unwrap();
+    assert!(
+        text(&out).1.contains("bf16 runs on CUDA only"),
+        "{}",
+        text(&out).1
+    );
+}
