@@ -27,10 +27,10 @@ pub struct ServeArgs {
     /// without it such observations get an error reply.
     #[arg(long)]
     default_prompt: Option<String>,
-    /// Address to listen on.
+    /// Address to listen on (`0.0.0.0` for every interface).
     #[arg(long, default_value = "127.0.0.1")]
     host: String,
-    /// Port to listen on (openpi's default).
+    /// TCP port to listen on (openpi's default is 8000).
     #[arg(long, default_value_t = 8000)]
     port: u16,
     /// Robot profile: `libero` (built in), or a JSON file {name, images, state, prompt,
@@ -48,12 +48,6 @@ pub struct ServeArgs {
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
-    use std::io::IsTerminal;
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_target(false)
-        .init();
     let profile = RobotProfile::load(&a.profile)?;
     let dev = a.device.open()?;
     let runner = Runner::open(

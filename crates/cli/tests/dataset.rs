@@ -41,7 +41,7 @@ fn write_dataset(root: &Path) -> PathBuf {
             codecs: vec!["libsvtav1".into()],
             crf: 30,
             gop: 2,
-            preset: None,
+            ..Default::default()
         });
     for (e, &len) in LENGTHS.iter().enumerate() {
         for t in 0..len {

@@ -64,7 +64,7 @@ fn lerobot_av1() -> VideoOptions {
         codecs: vec!["libsvtav1".into()],
         crf: 30,
         gop: 2,
-        preset: None,
+        ..Default::default()
     }
 }
 
