@@ -347,6 +347,73 @@ fn every_problem_is_reported_in_one_run() {
     );
 }
 
+/// Rewrites a v3.0 dataset with images in parquet into the v2.1 layout: one parquet per episode
+/// (`data/chunk-000/episode_{e:06d}.parquet`), `meta/{tasks,episodes}.jsonl`.
+fn to_v21(root: &Path) {
+    let data = root.join(DATA);
+    let reader = ParquetRecordBatchReaderBuilder::try_new(File::open(&data).unwrap())
+        .unwrap()
+        .with_batch_size(1 << 20)
+        .build()
+        .unwrap();
+    let batch = reader.map(|b| b.unwrap()).next().unwrap();
+    let mut from = 0;
+    let mut episodes = String::new();
+    for (e, &len) in LENGTHS.iter().enumerate() {
+        let path = root.join(format!("data/chunk-000/episode_{e:06}.parquet"));
+        let mut w =
+            ArrowWriter::try_new(File::create(&path).unwrap(), batch.schema(), None).unwrap();
+        w.write(&batch.slice(from, len)).unwrap();
+        w.close().unwrap();
+        from += len;
+        let task = if e == 1 {
+            "open the drawer"
+        } else {
+            "pick up the block"
+        };
+        episodes +=
+            &format!("{{\"episode_index\": {e}, \"tasks\": [\"{task}\"], \"length\": {len}}}\n");
+    }
+    std::fs::remove_file(&data).unwrap();
+    std::fs::remove_dir_all(root.join("meta/episodes")).unwrap();
+    std::fs::remove_file(root.join("meta/tasks.parquet")).unwrap();
+    std::fs::write(root.join("meta/episodes.jsonl"), episodes).unwrap();
+    std::fs::write(
+        root.join("meta/tasks.jsonl"),
+        "{\"task_index\": 0, \"task\": \"pick up the block\"}\n{\"task_index\": 1, \"task\": \"open the drawer\"}\n",
+    )
+    .unwrap();
+    let info_path = root.join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["codebase_version"] = "v2.1".into();
+    info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet".into();
+    std::fs::write(&info_path, serde_json::to_string_pretty(&info).unwrap()).unwrap();
+}
+
+#[test]
+fn v21_layout_validates_and_reports_its_problems() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = write_dataset(&dir.path().join("ds"), ImageStorage::Parquet, &LENGTHS);
+    to_v21(&root);
+    assert_eq!(LeRobotDataset::open(&root).unwrap().num_frames(), 36);
+    let r = validate(&root);
+    assert!(r.is_ok(), "{}", report_text(&r));
+    assert_eq!(r.codebase_version.as_deref(), Some("v2.1"));
+    assert_eq!((r.checked.frames, r.checked.images_decoded), (36, 72));
+
+    // Episode 1's file gone, episode 2's `index` column restarted at 0.
+    let ep1 = root.join("data/chunk-000/episode_000001.parquet");
+    std::fs::remove_file(&ep1).unwrap();
+    let ep2 = root.join("data/chunk-000/episode_000002.parquet");
+    edit_column(&ep2, "index", |r, _| r as f64);
+    let r = validate(&root);
+    find(&r, &ep1, "missing data file (episodes 1)");
+    let p = find(&r, &ep2, "index 0, expected 21");
+    assert_eq!(p.at.as_deref(), Some("row 0 (episode 2, frame 0)"));
+    assert_eq!(r.problems.len(), 2, "{}", report_text(&r));
+}
+
 #[test]
 fn not_a_dataset() {
     let dir = tempfile::tempdir().unwrap();
