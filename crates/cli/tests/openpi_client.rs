@@ -1,55 +1,21 @@
 //! `strata serve` against the real openpi client (PyPI `openpi-client==0.1.2`), driven by
-//! `tests/openpi_client/check_server.py`. The Python comes from `$STRATA_OPENPI_PYTHON` (`.ci/run`
-//! makes that venv) or, when unset, from a venv this test creates under `target/`.
+//! `tests/openpi_client/check_server.py`. The Python comes from `tests/support/openpi_python.rs`
+//! (`$STRATA_OPENPI_PYTHON`, which `tools/test.sh` sets, else `target/openpi-venv`).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
+
+#[path = "../../../tests/support/openpi_python.rs"]
+mod openpi_python;
 
 #[path = "support/server.rs"]
 mod server;
 
 const REPO: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
 
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("STRATA_OPENPI_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = Path::new(REPO).join("target/openpi-venv");
-    let py = venv.join("bin/python");
-    let ok = py.exists()
-        && Command::new(&py)
-            .args(["-c", "import openpi_client"])
-            .status()
-            .is_ok_and(|s| s.success());
-    if !ok {
-        let st = Command::new("python3")
-            .args(["-m", "venv"])
-            .arg(&venv)
-            .status()
-            .expect("python3 is needed for this test");
-        assert!(st.success(), "could not create {}", venv.display());
-        let st = Command::new(&py)
-            .args([
-                "-m",
-                "pip",
-                "install",
-                "-q",
-                "openpi-client==0.1.2",
-                "typing_extensions",
-            ])
-            .status()
-            .unwrap();
-        assert!(
-            st.success(),
-            "pip could not install openpi-client==0.1.2 (PyPI needed)"
-        );
-    }
-    py
-}
-
 #[test]
 fn real_openpi_client_round_trip() {
-    let py = python();
+    let py = openpi_python::openpi_python(Path::new(REPO));
     let server = server::start(&[]);
     let out = Command::new(&py)
         .arg(Path::new(REPO).join("tests/openpi_client/check_server.py"))
