@@ -411,7 +411,13 @@ fn broken_files_name_the_file() {
         b"this is not a video, only some text that is long enough",
     );
     let e = video::decode_all(&text).unwrap_err().to_string();
-    assert!(e.contains("notes.mp4") && e.contains("not an mp4"), "{e}");
+    // With the `ffmpeg` feature such a file goes to libavformat, which words it its own way.
+    let why = if cfg!(feature = "ffmpeg") {
+        "cannot open"
+    } else {
+        "not an mp4"
+    };
+    assert!(e.contains("notes.mp4") && e.contains(why), "{e}");
 }
 
 /// The committed LeRobot v3.0 dataset with AV1 cameras (`tests/fixtures/lerobot_av1_v3`, written
