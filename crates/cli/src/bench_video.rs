@@ -24,8 +24,8 @@ pub struct VideoBench {
     /// Frames of the generated clip.
     #[arg(long, default_value_t = 300)]
     frames: usize,
-    /// Timed full decodes per decoder (the fastest is reported).
-    #[arg(long, default_value_t = 3)]
+    /// Timed full decodes per decoder (the fastest and the median are reported).
+    #[arg(long, default_value_t = 7)]
     runs: usize,
     /// Where to write the JSON result; default `bench/results/video_<decoder>.json`.
     #[arg(long)]
@@ -149,13 +149,15 @@ pub fn run(b: VideoBench) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     let mut outputs = Vec::new();
     for &dec in Decoder::available() {
-        let mut best = f64::INFINITY;
+        let mut secs = Vec::new();
         let mut frames = Vec::new();
         for _ in 0..b.runs.max(1) {
             let t = Instant::now();
             frames = video::decode_all_with(&path, dec)?;
-            best = best.min(t.elapsed().as_secs_f64());
+            secs.push(t.elapsed().as_secs_f64());
         }
+        secs.sort_by(f64::total_cmp);
+        let (best, median) = (secs[0], secs[secs.len() / 2]);
         // A cold single-frame access, as a data loader makes it: open, seek, decode, RGB.
         let n = frames.len();
         let picks: Vec<f64> = (0..20).map(|i| frames[(i * 37 + 11) % n].0).collect();
@@ -166,17 +168,20 @@ pub fn run(b: VideoBench) -> anyhow::Result<()> {
         let cold_ms = t.elapsed().as_secs_f64() * 1e3 / picks.len() as f64;
         let (max_cli, mean_cli) = diff(&frames_of(&frames), &reference)?;
         println!(
-            "{}: {:.1} frames/s (full decode, best of {}), cold single frame {cold_ms:.2} ms, \
-             vs ffmpeg CLI rgb24: max |diff| {max_cli}, mean {mean_cli:.4}",
+            "{}: {:.1} frames/s (full decode + RGB, best of {}; median {:.1}), cold single frame \
+             {cold_ms:.2} ms, vs ffmpeg CLI rgb24: max |diff| {max_cli}, mean {mean_cli:.4}",
             dec.name(),
             n as f64 / best,
-            b.runs.max(1)
+            secs.len(),
+            n as f64 / median,
         );
         rows.push(json!({
             "decoder": dec.name(),
             "frames": n,
-            "seconds": best,
+            "runs": secs.len(),
+            "seconds_best": best,
             "frames_per_s": n as f64 / best,
+            "frames_per_s_median": n as f64 / median,
             "cold_single_frame_ms": cold_ms,
             "vs_ffmpeg_cli_rgb24": {"max_abs_diff": max_cli, "mean_abs_diff": mean_cli},
         }));
