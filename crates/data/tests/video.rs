@@ -511,3 +511,63 @@ fn write_av1_fixture() {
     }
     w.finish().unwrap();
 }
+
+/// Without the `ffmpeg` feature videos are written through the ffmpeg executable; when it is
+/// missing the error names the file, the program and the feature alternative.
+#[cfg(not(feature = "ffmpeg"))]
+#[test]
+fn missing_ffmpeg_program_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("cam.mp4");
+    let opts = video::VideoOptions {
+        ffmpeg: "/nonexistent/bin/ffmpeg".into(),
+        ..Default::default()
+    };
+    let e = video::VideoEncoder::create(&out, 64, 64, 10.0, &opts)
+        .err()
+        .expect("no encoder without an ffmpeg program")
+        .to_string();
+    assert!(
+        e.contains("cam.mp4")
+            && e.contains("/nonexistent/bin/ffmpeg")
+            && e.contains("`ffmpeg` feature"),
+        "{e}"
+    );
+}
+
+/// The ffmpeg CLI route writes what the decoder reads back: AV1 by default (SVT-AV1 at 64 px,
+/// libaom below, which SVT-AV1 1.4 refuses), frame `i` at `i / fps`, flat colours within a few
+/// levels.
+#[cfg(not(feature = "ffmpeg"))]
+#[test]
+fn cli_encoder_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    for (size, want_codec) in [(64usize, "libsvtav1"), (32, "libaom-av1")] {
+        let out = dir.path().join(format!("cam{size}.mp4"));
+        let Ok(mut enc) = video::VideoEncoder::create(&out, size, size, 10.0, &Default::default())
+        else {
+            println!("skipped: no ffmpeg CLI with AV1 encoders");
+            return;
+        };
+        assert_eq!(enc.codec(), want_codec);
+        for t in 0..5u8 {
+            enc.push(&Image::filled(size, size, [40 * t, 100, 200 - 30 * t]))
+                .unwrap();
+        }
+        assert_eq!(enc.finish().unwrap(), 5);
+        let info = video::probe(&out).unwrap();
+        assert_eq!(
+            (info.codec.as_str(), info.frames, info.fps),
+            ("av1", 5, 10.0)
+        );
+        for (t, (time, img)) in video::decode_all(&out).unwrap().iter().enumerate() {
+            assert!((time - t as f64 / 10.0).abs() < 1e-6);
+            let m = img.mean_rgb();
+            let want = [40.0 * t as f64, 100.0, 200.0 - 30.0 * t as f64];
+            assert!(
+                (0..3).all(|c| (m[c] - want[c]).abs() <= 4.0),
+                "frame {t}: {m:?} vs {want:?}"
+            );
+        }
+    }
+}
