@@ -11,7 +11,8 @@ use strata_data::{DatasetWriter, Image, ImageStorage};
 mod run;
 use run::strata;
 
-/// Six LIBERO-like episodes (state 8, action 7, two 64×64 cameras as H.264 mp4), two tasks.
+/// Six LIBERO-like episodes (state 8, action 7, two 64×64 cameras as AV1 mp4, the writer's
+/// lerobot default), two tasks.
 fn write_dataset(root: &Path) {
     let mut w = DatasetWriter::create(
         root,
