@@ -614,3 +614,115 @@ fn sigterm_shuts_down_gracefully() {
         std::thread::sleep(Duration::from_millis(50));
     }
 }
+
+/// `strata serve` on `ckpt` must refuse to start: its error names `what`.
+fn refused_at_load(ckpt: &Path, what: &str) {
+    let port = server::free_port().to_string();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["serve", "--checkpoint"])
+        .arg(ckpt)
+        .args(["--port", &port])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("strata serve accepted {} (still running)", ckpt.display());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert!(!status.success(), "served {}", ckpt.display());
+    assert!(err.contains(what), "error does not name {what}:\n{err}");
+}
+
+fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+/// Sets `norm_stats.actions.STAT` to `v` in every dim.
+fn set_action_stat(ckpt: &Path, stat: &str, v: f64) {
+    let path = ckpt.join("norm_stats.json");
+    let mut j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    for x in j["norm_stats"]["actions"][stat].as_array_mut().unwrap() {
+        *x = serde_json::json!(v);
+    }
+    write_json(&path, &j);
+}
+
+/// Issue 13 (robot safety): NaN weights and statistics that are not finite in f32 are refused at
+/// load, naming the tensor or statistic; actions that still come out non-finite (finite but
+/// absurd statistics) never leave the server: the reply is an error frame, counted in /metrics.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn non_finite_weights_stats_and_actions_never_reach_the_robot() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = init_checkpoint(dir.path(), &["--pi0-only"]);
+
+    let nan = dir.path().join("nan");
+    copy_dir(&ckpt, &nan);
+    let weights = nan.join("model.safetensors");
+    let mut tensors = candle_core::safetensors::load(&weights, &candle_core::Device::Cpu).unwrap();
+    let name = tensors
+        .keys()
+        .filter(|k| k.ends_with("weight"))
+        .min()
+        .unwrap()
+        .clone();
+    let t = &tensors[&name];
+    let poisoned = (t.ones_like().unwrap() * f64::NAN).unwrap();
+    tensors.insert(name.clone(), poisoned);
+    candle_core::safetensors::save(&tensors, &weights).unwrap();
+    refused_at_load(&nan, &format!("tensor `{name}`"));
+
+    let huge = dir.path().join("huge_std");
+    copy_dir(&ckpt, &huge);
+    set_action_stat(&huge, "std", 1e39);
+    refused_at_load(&huge, "`actions.std[0]` = 1e39");
+
+    // Finite in f32, but x * std + mean overflows for any positive x.
+    let absurd = dir.path().join("absurd");
+    copy_dir(&ckpt, &absurd);
+    set_action_stat(&absurd, "std", 3.4e38);
+    set_action_stat(&absurd, "mean", 3.4e38);
+    let server = serve_checkpoint(&absurd, &["--profile", "libero"], &[]);
+    let (mut ws, _) = connect(server.port, None).await.unwrap();
+    let err = error_of(&mut ws, Message::Binary(encode(&obs(90, 0.0)).into())).await;
+    assert!(
+        err.starts_with(strata_serve::server::NON_FINITE_ACTIONS),
+        "{err}"
+    );
+    // The connection stays usable and the refusal is counted.
+    assert!(
+        error_of(&mut ws, Message::Binary(encode(&obs(91, 0.0)).into()))
+            .await
+            .starts_with(strata_serve::server::NON_FINITE_ACTIONS)
+    );
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", server.port)).unwrap();
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    let body: serde_json::Value =
+        serde_json::from_str(out.split_once("\r\n\r\n").unwrap().1).unwrap();
+    assert_eq!(body["non_finite_actions"], 2, "{body}");
+}

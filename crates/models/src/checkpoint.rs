@@ -367,6 +367,43 @@ impl Checkpoint {
         &self.infos
     }
 
+    /// Refuses a checkpoint holding NaN or ±inf in any float tensor, naming the first such tensor
+    /// and how many of its values are bad: a policy with non-finite weights would send NaN
+    /// actions to the arm on every request (issue 13). Scans the stored bytes in place (the
+    /// exponent bits of f32 / f64 / bf16 / f16), so it costs one read of the mapped files.
+    pub fn check_finite(&self) -> Result<()> {
+        for (name, info) in &self.infos {
+            let view = self.tensors.get(name)?;
+            let data = view.data();
+            let bad = match view.dtype() {
+                safetensors::Dtype::F32 => count_bad(data, 4, |b| {
+                    u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & 0x7f80_0000 == 0x7f80_0000
+                }),
+                safetensors::Dtype::F64 => count_bad(data, 8, |b| {
+                    let v = u64::from_le_bytes(b.try_into().expect("8 bytes"));
+                    v & 0x7ff0_0000_0000_0000 == 0x7ff0_0000_0000_0000
+                }),
+                safetensors::Dtype::BF16 => count_bad(data, 2, |b| {
+                    u16::from_le_bytes([b[0], b[1]]) & 0x7f80 == 0x7f80
+                }),
+                safetensors::Dtype::F16 => count_bad(data, 2, |b| {
+                    u16::from_le_bytes([b[0], b[1]]) & 0x7c00 == 0x7c00
+                }),
+                _ => 0,
+            };
+            if bad > 0 {
+                return Err(Error::Config(format!(
+                    "{}: tensor `{name}` ({:?} {:?}) holds {bad} non-finite value(s) (NaN or ±inf); \
+                     refusing a checkpoint whose actions would be NaN",
+                    self.path.display(),
+                    info.dtype,
+                    info.shape
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// Checks that the tensors under `prefix` are exactly `expected` (see [`check_tensors`]).
     pub fn validate(
         &self,
@@ -628,4 +665,9 @@ fn normal_par<T: candle_core::WithDType>(n: usize, std: f32, seed: u64) -> Vec<T
         }
     });
     data
+}
+
+/// How many `width`-byte elements of `data` `is_bad` flags.
+fn count_bad(data: &[u8], width: usize, is_bad: impl Fn(&[u8]) -> bool) -> usize {
+    data.chunks_exact(width).filter(|b| is_bad(b)).count()
 }

@@ -670,6 +670,21 @@ impl NormStatsFile {
                 hi.len()
             );
         }
+        // Stats that are not finite as f32 (NaN, or |v| > 3.4e38 such as a std of 1e39) would turn
+        // every action into NaN / ±inf: refuse them here, at load (issue 13).
+        for (stat, values) in [(a, &lo[..]), (b, hi)] {
+            if let Some((i, v)) = values
+                .iter()
+                .enumerate()
+                .find(|(_, v)| v.is_nan() || v.abs() > f32::MAX as f64)
+            {
+                bail_config!(
+                    "{}: `{key}.{stat}[{i}]` = {v:e} is not a finite f32; refusing statistics that \
+                     would make the actions non-finite",
+                    self.source
+                );
+            }
+        }
         let (den, inv_den): (Vec<f64>, Vec<f64>) = lo
             .iter()
             .zip(hi)

@@ -186,6 +186,7 @@ impl Runner {
 
         let vggt = options.vggt.clone().unwrap_or_else(|| dir.join("vggt"));
         let (dtype, device) = (options.dtype, &options.device);
+        check_finite_weights(dir, &vggt)?;
         let policy = if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() {
             Model::Strata(Box::new(StrataPolicy::from_pretrained(
                 dir, &vggt, dtype, device,
@@ -392,6 +393,19 @@ impl Runner {
             .flatten_all()
             .and_then(|t| t.to_vec1())
             .map_err(|e| e.to_string())?;
+        if let Some(i) = flat.iter().position(|v| !v.is_finite()) {
+            // Never send a non-finite action to the arm (issue 13): the client raises on the
+            // error frame instead.
+            let bad = flat.iter().filter(|v| !v.is_finite()).count();
+            return Err(format!(
+                "{NON_FINITE_ACTIONS}: {bad} of {} values, first {} at [step {}, dim {}]; no \
+                 actions sent (check the checkpoint's weights and action statistics)",
+                flat.len(),
+                flat[i],
+                i / dim.max(1),
+                i % dim.max(1)
+            ));
+        }
         let actions = NdArray::from_f32(&[chunk, dim], &flat).map_err(|e| e.to_string())?;
         let mut reply = vec![
             ("actions".to_string(), Value::NdArray(actions)),
@@ -465,6 +479,19 @@ impl Default for ServeOptions {
     }
 }
 
+/// Refuses NaN / ±inf weights at load, in the policy's checkpoint and (for StrataVLA) VGGT's,
+/// naming the tensor: served, they would put NaN actions on the arm (issue 13).
+fn check_finite_weights(dir: &Path, vggt: &Path) -> anyhow::Result<()> {
+    strata_models::checkpoint::Checkpoint::open(dir)?.check_finite()?;
+    if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() && vggt.exists() {
+        strata_models::checkpoint::Checkpoint::open(vggt)?.check_finite()?;
+    }
+    Ok(())
+}
+
+/// How an error reply for non-finite actions begins (counted apart in `/metrics`).
+pub const NON_FINITE_ACTIONS: &str = "the policy produced non-finite actions";
+
 /// Request counters and recent latencies for `/metrics` and the periodic log line.
 #[derive(Default)]
 struct Metrics {
@@ -472,6 +499,8 @@ struct Metrics {
     open_connections: u64,
     requests: u64,
     errors: u64,
+    /// Requests refused because the actions were NaN / ±inf (also counted in `errors`).
+    non_finite_actions: u64,
     routes: [u64; 3],
     latencies_ms: VecDeque<f64>,
     /// Over all requests (the quantiles cover the last [`Self::WINDOW`]).
@@ -511,6 +540,7 @@ impl Metrics {
             "connections": self.connections,
             "requests": self.requests,
             "errors": self.errors,
+            "non_finite_actions": self.non_finite_actions,
             "latency_ms": {"p50": self.percentile(0.5), "p90": self.percentile(0.9), "p99": self.percentile(0.99)},
             "routes": {"bypass": self.routes[0], "hit": self.routes[1], "miss": self.routes[2]},
             "hit_rate": self.routes[1] as f64 / served,
@@ -553,6 +583,12 @@ impl Metrics {
             "counter",
             "Requests answered with an error message.",
             &one(self.errors as f64),
+        );
+        family(
+            "strata_non_finite_actions_total",
+            "counter",
+            "Requests refused because the policy's actions were NaN or infinite.",
+            &one(self.non_finite_actions as f64),
         );
         let routes = ["bypass", "hit", "miss"]
             .iter()
@@ -822,7 +858,13 @@ async fn serve_connection(mut socket: WebSocket, state: &Arc<AppState>) {
                     .await;
             }
             Err(msg) => {
-                state.metrics.lock().unwrap().errors += 1;
+                {
+                    let mut m = state.metrics.lock().unwrap();
+                    m.errors += 1;
+                    if msg.starts_with(NON_FINITE_ACTIONS) {
+                        m.non_finite_actions += 1;
+                    }
+                }
                 tracing::warn!(event = "bad request", error = %msg);
                 if socket.send(Message::Text(msg.into())).await.is_err() {
                     break;
