@@ -40,9 +40,9 @@ pub struct ServeArgs {
     /// Require `Authorization: Api-Key <KEY>` on every connection.
     #[arg(long, env = "STRATA_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
-    /// Largest request frame, in MiB (larger ones get an error reply).
-    #[arg(long, default_value_t = 16)]
-    max_frame_mb: usize,
+    /// Largest request frame, in MiB, 1 to 4096 (larger requests get an error reply).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=4096))]
+    max_frame_mb: u64,
     #[command(flatten)]
     device: crate::device::DeviceArgs,
 }
@@ -65,7 +65,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         host: a.host.clone(),
         port: a.port,
         api_key: a.api_key,
-        max_frame_bytes: a.max_frame_mb << 20,
+        max_frame_bytes: (a.max_frame_mb as usize) << 20,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -726,3 +726,42 @@ async fn non_finite_weights_stats_and_actions_never_reach_the_robot() {
         serde_json::from_str(out.split_once("\r\n\r\n").unwrap().1).unwrap();
     assert_eq!(body["non_finite_actions"], 2, "{body}");
 }
+
+/// Issue 13: `--max-frame-mb` outside 1..=4096 is refused (0 used to become a 0-byte limit), and
+/// binding a non-loopback address without an API key warns.
+#[test]
+fn frame_limit_is_validated_and_open_binds_warn() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = init_checkpoint(dir.path(), &["--pi0-only"]);
+    for bad in ["0", "5000"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_strata"))
+            .args(["serve", "--checkpoint"])
+            .arg(&ckpt)
+            .args(["--max-frame-mb", bad])
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "--max-frame-mb {bad}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--max-frame-mb"), "{err}");
+    }
+    let port = server::free_port();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["serve", "--host", "0.0.0.0", "--checkpoint"])
+        .arg(&ckpt)
+        .args(["--port", &port.to_string()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(child.try_wait().unwrap().is_none(), "server exited");
+        assert!(Instant::now() < deadline, "server did not start");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert!(err.contains("without an API key"), "{err}");
+}

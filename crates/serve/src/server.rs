@@ -706,8 +706,8 @@ async fn ws_handler(
     State(state): State<Arc<AppState>>,
 ) -> Response {
     if let Some(key) = &state.options.api_key {
-        let given = headers.get("authorization").and_then(|v| v.to_str().ok());
-        if given != Some(format!("Api-Key {key}").as_str()) {
+        let given = headers.get("authorization").map(|v| v.as_bytes());
+        if !same_key(given, key) {
             tracing::warn!(event = "refused", reason = "missing or wrong api key");
             return (
                 StatusCode::UNAUTHORIZED,
@@ -881,11 +881,30 @@ pub async fn serve(
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    tracing::info!(event = "listening", addr = %listener.local_addr()?);
+    let addr = listener.local_addr()?;
+    tracing::info!(event = "listening", %addr);
+    if !addr.ip().is_loopback() && options.api_key.is_none() {
+        tracing::warn!(
+            "listening on {addr} without an API key: anyone who can reach this address can drive \
+             the robot (set --api-key or STRATA_API_KEY)"
+        );
+    }
     axum::serve(listener, app(runner, options))
         .with_graceful_shutdown(shutdown)
         .await?;
     Ok(())
+}
+
+/// Whether an `Authorization` header is `Api-Key KEY`, compared in constant time for a given
+/// length, so response timing does not reveal how much of a guess was right (issue 13).
+fn same_key(given: Option<&[u8]>, key: &str) -> bool {
+    let want = format!("Api-Key {key}");
+    let (want, given) = (want.as_bytes(), given.unwrap_or_default());
+    let mut diff = u8::from(want.len() != given.len());
+    for (i, &w) in want.iter().enumerate() {
+        diff |= w ^ given.get(i).copied().unwrap_or(!w);
+    }
+    diff == 0
 }
 
 /// Resolves on SIGINT or SIGTERM.
@@ -904,4 +923,24 @@ pub async fn shutdown_signal() {
     let term = std::future::pending::<()>();
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
     tracing::info!(event = "shutting down");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::same_key;
+
+    #[test]
+    fn api_keys_match_exactly() {
+        assert!(same_key(Some(b"Api-Key s3cret"), "s3cret"));
+        for wrong in [
+            &b"Api-Key s3cres"[..],
+            b"Api-Key s3cre",
+            b"Api-Key s3cret!",
+            b"",
+            b"s3cret",
+        ] {
+            assert!(!same_key(Some(wrong), "s3cret"), "{wrong:?}");
+        }
+        assert!(!same_key(None, "s3cret"));
+    }
 }
