@@ -145,7 +145,7 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::FAILURE
         }
     }
@@ -217,6 +217,21 @@ fn golden(
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// `{e:#}` without repeats: many errors already quote their source in their own message
+/// (`path: io error`), which anyhow's chain would print a second time.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.is_empty() {
+            out = text;
+        } else if !out.ends_with(&text) {
+            out = format!("{out}: {text}");
+        }
+    }
+    out
 }
 
 #[cfg(test)]

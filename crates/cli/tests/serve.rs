@@ -765,3 +765,21 @@ fn frame_limit_is_validated_and_open_binds_warn() {
     std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
     assert!(err.contains("without an API key"), "{err}");
 }
+
+/// Issue 13: a load error names its cause once (anyhow's chain used to repeat the source that
+/// the message already quotes).
+#[test]
+fn load_errors_are_printed_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = init_checkpoint(dir.path(), &["--pi0-only"]);
+    std::fs::remove_file(ckpt.join("model.safetensors")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["serve", "--checkpoint"])
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let line = err.lines().find(|l| l.starts_with("error: ")).unwrap();
+    assert_eq!(line.matches("directory holds neither").count(), 1, "{line}");
+}

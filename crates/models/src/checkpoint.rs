@@ -245,13 +245,7 @@ impl Checkpoint {
             } else if single.is_file() {
                 single
             } else {
-                return Err(Error::Io {
-                    path: path.display().to_string(),
-                    source: std::io::Error::new(
-                        std::io::ErrorKind::NotFound,
-                        format!("directory holds neither {INDEX_NAME} nor {SINGLE_NAME}"),
-                    ),
-                });
+                return Err(not_a_weights_dir(path, &index, &single));
             }
         } else {
             path.to_path_buf()
@@ -670,4 +664,51 @@ fn normal_par<T: candle_core::WithDType>(n: usize, std: f32, seed: u64) -> Vec<T
 /// How many `width`-byte elements of `data` `is_bad` flags.
 fn count_bad(data: &[u8], width: usize, is_bad: impl Fn(&[u8]) -> bool) -> usize {
     data.chunks_exact(width).filter(|b| is_bad(b)).count()
+}
+
+/// Why a checkpoint directory has no usable weights file: missing, or present as something
+/// that is not a regular file (a directory, a FIFO or device, a symlink loop or a dangling
+/// link), named as such rather than as "missing" (issue 13).
+fn not_a_weights_dir(dir: &Path, index: &Path, single: &Path) -> Error {
+    let describe = |p: &Path| -> Option<String> {
+        let link = std::fs::symlink_metadata(p).ok()?;
+        Some(match std::fs::metadata(p) {
+            Err(e) => format!("{} is a symlink that cannot be followed: {e}", p.display()),
+            Ok(m) if m.is_dir() => format!("{} is a directory, not a file", p.display()),
+            Ok(m) => match special_kind(&m) {
+                Some(kind) => format!("{} is a {kind}, not a file", p.display()),
+                None if link.file_type().is_symlink() => {
+                    format!("{} is an unusable symlink", p.display())
+                }
+                None => format!("{} is not a regular file", p.display()),
+            },
+        })
+    };
+    let why = describe(index)
+        .or_else(|| describe(single))
+        .unwrap_or_else(|| format!("directory holds neither {INDEX_NAME} nor {SINGLE_NAME}"));
+    Error::Io {
+        path: dir.display().to_string(),
+        source: std::io::Error::new(std::io::ErrorKind::InvalidInput, why),
+    }
+}
+
+#[cfg(unix)]
+fn special_kind(m: &std::fs::Metadata) -> Option<&'static str> {
+    use std::os::unix::fs::FileTypeExt;
+    let t = m.file_type();
+    if t.is_fifo() {
+        Some("FIFO")
+    } else if t.is_block_device() || t.is_char_device() {
+        Some("device")
+    } else if t.is_socket() {
+        Some("socket")
+    } else {
+        None
+    }
+}
+
+#[cfg(not(unix))]
+fn special_kind(_: &std::fs::Metadata) -> Option<&'static str> {
+    None
 }
