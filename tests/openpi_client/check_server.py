@@ -1,9 +1,13 @@
 """Drives `strata serve` with the real openpi client (openpi-client 0.1.2 from PyPI), the way
 openpi's LIBERO example does: uint8 224x224x3 images, float64 state, a prompt.
 
-Usage: python check_server.py PORT
+Usage: python check_server.py PORT [PAUSE_S]
+
+With PAUSE_S the client also sits idle that long (a robot between episodes) and must still be
+served: the server's idle timeout must count the client's automatic pong replies as life.
 """
 import sys
+import time
 
 import numpy as np
 from openpi_client import websocket_client_policy
@@ -51,4 +55,7 @@ assert client.infer(obs)["actions"].shape == (10, 7)
 other = dict(obs, **{"observation/image": 255 - frame})
 assert client.infer(other)["strata"]["route"] == "miss"
 assert client.infer(obs)["strata"]["route"] == "hit"
+if len(sys.argv) > 2:
+    time.sleep(float(sys.argv[2]))
+    assert client.infer(obs)["actions"].shape == (10, 7)
 print("openpi-client check passed:", routes)

@@ -134,7 +134,7 @@ fn main() -> ExitCode {
         } => golden(dirs, device, tolerance),
         Command::Geometry(args) => geometry::run(args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(cmd).map(|()| ExitCode::SUCCESS),
-        Command::Serve(args) => serve::run(args).map(|()| ExitCode::SUCCESS),
+        Command::Serve(args) => serve::run(args),
         Command::Checkpoint(cmd) => checkpoint_init::run(cmd).map(|()| ExitCode::SUCCESS),
         Command::Eval(cmd) => eval::run(cmd).map(|()| ExitCode::SUCCESS),
         Command::Train(args) => train::run_train(args).map(|()| ExitCode::SUCCESS),

@@ -13,13 +13,14 @@ mod server;
 
 const REPO: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
 
-#[test]
-fn real_openpi_client_round_trip() {
+/// Runs `check_server.py PORT ARGS...` against a tiny server started with `serve_args`.
+fn client_check(serve_args: &[&str], args: &[&str]) {
     let py = openpi_python::openpi_python(Path::new(REPO));
-    let server = server::start(&[]);
+    let server = server::start(serve_args);
     let out = Command::new(&py)
         .arg(Path::new(REPO).join("tests/openpi_client/check_server.py"))
         .arg(server.port.to_string())
+        .args(args)
         .output()
         .unwrap();
     drop(server);
@@ -30,4 +31,17 @@ fn real_openpi_client_round_trip() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("openpi-client check passed"));
+}
+
+#[test]
+fn real_openpi_client_round_trip() {
+    client_check(&[], &[]);
+}
+
+/// A real client idle for three times the server's idle timeout is still served: the server's
+/// pings are answered by the `websockets` library on its own (issue 13's idle timeout must not
+/// drop a robot that pauses between episodes).
+#[test]
+fn real_openpi_client_survives_a_pause_beyond_the_idle_timeout() {
+    client_check(&["--idle-timeout-s", "1"], &["3"]);
 }

@@ -16,21 +16,7 @@ use tokio_tungstenite::tungstenite::Message;
 #[path = "support/server.rs"]
 mod server;
 
-use server::{init_checkpoint, serve_checkpoint, start, start_with};
-
-fn obs(gray: u8, state: f64) -> Value {
-    let img =
-        |v: u8| Value::NdArray(NdArray::from_u8(&[224, 224, 3], &vec![v; 224 * 224 * 3]).unwrap());
-    Value::map([
-        ("observation/image", img(gray)),
-        ("observation/wrist_image", img(gray / 2 + 40)),
-        (
-            "observation/state",
-            Value::NdArray(NdArray::from_slice(&[8], &[state; 8]).unwrap()),
-        ),
-        ("prompt", Value::String("pick up the black bowl".into())),
-    ])
-}
+use server::{init_checkpoint, obs, serve_checkpoint, start, start_with};
 
 type Ws =
     tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;

@@ -8,5 +8,10 @@
 //! strata, openpi or lerobot checkpoint folder holds besides the weights.
 
 pub mod checkpoint;
+pub mod inference;
+pub mod limits;
+mod metrics;
 pub mod msgpack;
 pub mod server;
+mod session;
+pub mod transport;

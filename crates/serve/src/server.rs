@@ -11,21 +11,15 @@
 //!
 //! Unlike openpi, a bad request does not end the connection: the client gets a text frame that
 //! says what is wrong (openpi-client raises it as `RuntimeError`) and can send the next request.
-//! Model calls are serialised (one model, one lock); each connection keeps its own geometry
-//! cache, reset when the connection opens, on an explicit `{"reset": true}` message and when
-//! the observation's `episode_id` changes.
+//! Model calls run one at a time on a dedicated thread ([`crate::inference`]); each connection
+//! keeps its own geometry cache, reset when the connection opens, on an explicit
+//! `{"reset": true}` message and when the observation's `episode_id` changes. Limits on
+//! connections, buffered bytes, queued requests and time are [`ServeOptions`]; how they are
+//! enforced is [`crate::transport`], [`crate::limits`] and [`crate::session`].
 
-use std::collections::VecDeque;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::State;
-use axum::http::{HeaderMap, StatusCode, Uri};
-use axum::response::{IntoResponse, Response};
-use axum::routing::get;
-use axum::Router;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 use strata_models::pi0::{FlowMatchingSampler, Pi0};
@@ -37,7 +31,8 @@ use strata_vla::{GeometryCache, GeometryEncoder, Route, StrataPolicy};
 
 pub use crate::checkpoint::CheckpointOptions;
 use crate::checkpoint::{find_tokenizer, load_stats, prompt_limit, resolve_delta};
-use crate::msgpack::{decode, encode, DType as NpType, Limits, NdArray, Value};
+use crate::msgpack::{DType as NpType, NdArray, Value};
+pub use crate::transport::{serve, shutdown_signals, Shutdown};
 
 /// How a robot's observation keys map onto π0's camera slots, state and prompt.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -221,9 +216,14 @@ impl Runner {
     }
 
     pub fn new_cache(&self) -> GeometryCache {
+        GeometryCache::new(self.cache_capacity())
+    }
+
+    /// Entries of a connection's geometry cache (the config's; 1 for plain π0, which has none).
+    pub fn cache_capacity(&self) -> usize {
         match &self.policy {
-            Model::Strata(p) => p.new_cache(),
-            Model::Pi0(_) => GeometryCache::new(1),
+            Model::Strata(p) => p.config().cache_capacity,
+            Model::Pi0(_) => 1,
         }
     }
 
@@ -457,7 +457,8 @@ fn strata_telemetry(tel: &strata_vla::policy::StepTelemetry, st: &strata_vla::Ca
     ])
 }
 
-/// Server settings.
+/// Server settings, with the limits that keep one process up beside misbehaving clients
+/// (issue 13). Defaults suit a robot with a few clients on a LAN.
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
     pub host: String,
@@ -466,6 +467,25 @@ pub struct ServeOptions {
     pub api_key: Option<String>,
     /// Largest request accepted; larger frames get a text error (the connection stays open).
     pub max_frame_bytes: usize,
+    /// TCP connections open at once (HTTP and websocket); more are answered HTTP 503.
+    pub max_connections: usize,
+    /// Request bytes read and not yet answered, over all connections; reads wait beyond it.
+    pub max_buffered_bytes: usize,
+    /// Requests waiting for the model behind the one running; more get a "server busy" reply.
+    pub max_queued_requests: usize,
+    /// HTTP request headers (so the websocket handshake) must arrive within this.
+    pub header_timeout: Duration,
+    /// A websocket request must arrive completely within this once it has begun; replies must
+    /// be written within it too.
+    pub request_timeout: Duration,
+    /// A websocket peer that sends nothing at all (no request, no pong to the server's pings,
+    /// sent every third of this) for this long is closed.
+    pub idle_timeout: Duration,
+    /// How long a shutdown waits for the requests being answered.
+    pub shutdown_grace: Duration,
+    /// `Origin`s a websocket handshake may carry (browsers send one; robot clients do not);
+    /// `*` allows any.
+    pub allowed_origins: Vec<String>,
 }
 
 impl Default for ServeOptions {
@@ -475,7 +495,70 @@ impl Default for ServeOptions {
             port: 8000,
             api_key: None,
             max_frame_bytes: 16 << 20,
+            max_connections: 64,
+            max_buffered_bytes: 256 << 20,
+            max_queued_requests: 8,
+            header_timeout: Duration::from_secs(10),
+            request_timeout: Duration::from_secs(30),
+            idle_timeout: Duration::from_secs(60),
+            shutdown_grace: Duration::from_secs(30),
+            allowed_origins: Vec::new(),
         }
+    }
+}
+
+impl ServeOptions {
+    /// The websocket message limit: above the request limit, so an oversized request gets a
+    /// clear error instead of a dropped connection.
+    pub fn transport_limit(&self) -> usize {
+        self.max_frame_bytes.saturating_mul(2).max(1 << 20)
+    }
+
+    /// How often a session checks its timeouts.
+    pub(crate) fn check_period(&self) -> Duration {
+        (self.request_timeout.min(self.idle_timeout) / 8)
+            .clamp(Duration::from_millis(10), Duration::from_secs(1))
+    }
+
+    /// Settings that cannot work together, named.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if self.max_connections == 0 {
+            anyhow::bail!("--max-connections must be at least 1");
+        }
+        if self.max_buffered_bytes < self.transport_limit() {
+            anyhow::bail!(
+                "--max-buffered-mb ({} MiB) must be at least twice --max-frame-mb ({} MiB): one \
+                 request up to the websocket limit must fit in the budget",
+                self.max_buffered_bytes >> 20,
+                self.max_frame_bytes >> 20
+            );
+        }
+        for (flag, d) in [
+            ("--header-timeout-s", self.header_timeout),
+            ("--request-timeout-s", self.request_timeout),
+            ("--idle-timeout-s", self.idle_timeout),
+        ] {
+            if d.is_zero() {
+                anyhow::bail!("{flag} must be above 0");
+            }
+        }
+        Ok(())
+    }
+
+    /// One line for the log.
+    pub fn summary(&self) -> String {
+        format!(
+            "max_connections={} max_buffered_mb={} max_queued_requests={} max_frame_mb={} \
+             header_timeout_s={} request_timeout_s={} idle_timeout_s={} shutdown_grace_s={}",
+            self.max_connections,
+            self.max_buffered_bytes >> 20,
+            self.max_queued_requests,
+            self.max_frame_bytes >> 20,
+            self.header_timeout.as_secs_f64(),
+            self.request_timeout.as_secs_f64(),
+            self.idle_timeout.as_secs_f64(),
+            self.shutdown_grace.as_secs_f64(),
+        )
     }
 }
 
@@ -491,456 +574,3 @@ fn check_finite_weights(dir: &Path, vggt: &Path) -> anyhow::Result<()> {
 
 /// How an error reply for non-finite actions begins (counted apart in `/metrics`).
 pub const NON_FINITE_ACTIONS: &str = "the policy produced non-finite actions";
-
-/// Request counters and recent latencies for `/metrics` and the periodic log line.
-#[derive(Default)]
-struct Metrics {
-    connections: u64,
-    open_connections: u64,
-    requests: u64,
-    errors: u64,
-    /// Requests refused because the actions were NaN / ±inf (also counted in `errors`).
-    non_finite_actions: u64,
-    routes: [u64; 3],
-    latencies_ms: VecDeque<f64>,
-    /// Over all requests (the quantiles cover the last [`Self::WINDOW`]).
-    latency_sum_ms: f64,
-}
-
-impl Metrics {
-    const WINDOW: usize = 1000;
-
-    fn record(&mut self, ms: f64, route: Option<&str>) {
-        self.requests += 1;
-        self.latency_sum_ms += ms;
-        if self.latencies_ms.len() == Self::WINDOW {
-            self.latencies_ms.pop_front();
-        }
-        self.latencies_ms.push_back(ms);
-        match route {
-            Some("bypass") => self.routes[0] += 1,
-            Some("hit") => self.routes[1] += 1,
-            Some("miss") => self.routes[2] += 1,
-            _ => {}
-        }
-    }
-
-    fn percentile(&self, p: f64) -> Option<f64> {
-        let mut v: Vec<f64> = self.latencies_ms.iter().copied().collect();
-        if v.is_empty() {
-            return None;
-        }
-        v.sort_by(f64::total_cmp);
-        Some(v[((v.len() - 1) as f64 * p).round() as usize])
-    }
-
-    fn json(&self) -> serde_json::Value {
-        let served = self.routes.iter().sum::<u64>().max(1) as f64;
-        serde_json::json!({
-            "connections": self.connections,
-            "requests": self.requests,
-            "errors": self.errors,
-            "non_finite_actions": self.non_finite_actions,
-            "latency_ms": {"p50": self.percentile(0.5), "p90": self.percentile(0.9), "p99": self.percentile(0.99)},
-            "routes": {"bypass": self.routes[0], "hit": self.routes[1], "miss": self.routes[2]},
-            "hit_rate": self.routes[1] as f64 / served,
-            "skip_rate": (self.routes[0] + self.routes[1]) as f64 / served,
-        })
-    }
-
-    /// The same numbers in Prometheus' text exposition format (version 0.0.4): counters end in
-    /// `_total`, latency is a summary in seconds over the recent window.
-    fn prometheus(&self) -> String {
-        use std::fmt::Write;
-        let mut out = String::new();
-        let mut family = |name: &str, kind: &str, help: &str, samples: &[(String, f64)]| {
-            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
-            for (labels, v) in samples {
-                let _ = writeln!(out, "{name}{labels} {v}");
-            }
-        };
-        let one = |v: f64| [(String::new(), v)];
-        family(
-            "strata_connections_total",
-            "counter",
-            "Websocket connections accepted.",
-            &one(self.connections as f64),
-        );
-        family(
-            "strata_connections_open",
-            "gauge",
-            "Websocket connections open now.",
-            &one(self.open_connections as f64),
-        );
-        family(
-            "strata_requests_total",
-            "counter",
-            "Inference requests answered with actions.",
-            &one(self.requests as f64),
-        );
-        family(
-            "strata_request_errors_total",
-            "counter",
-            "Requests answered with an error message.",
-            &one(self.errors as f64),
-        );
-        family(
-            "strata_non_finite_actions_total",
-            "counter",
-            "Requests refused because the policy's actions were NaN or infinite.",
-            &one(self.non_finite_actions as f64),
-        );
-        let routes = ["bypass", "hit", "miss"]
-            .iter()
-            .zip(self.routes)
-            .map(|(r, n)| (format!("{{route=\"{r}\"}}"), n as f64))
-            .collect::<Vec<_>>();
-        family(
-            "strata_geometry_routes_total",
-            "counter",
-            "StrataVLA requests by geometry route (bypass, cache hit, miss).",
-            &routes,
-        );
-        let mut latency: Vec<(String, f64)> = [0.5, 0.9, 0.99]
-            .iter()
-            .filter_map(|&q| {
-                self.percentile(q)
-                    .map(|ms| (format!("{{quantile=\"{q}\"}}"), ms / 1e3))
-            })
-            .collect();
-        latency.push(("_sum".into(), self.latency_sum_ms / 1e3));
-        latency.push(("_count".into(), self.requests as f64));
-        // `_sum` / `_count` are suffixes of the metric name, not labels.
-        let _ = writeln!(
-            out,
-            "# HELP strata_request_duration_seconds Request time from receipt to reply sent (quantiles over the last {} requests).\n# TYPE strata_request_duration_seconds summary",
-            Self::WINDOW
-        );
-        for (suffix, v) in latency {
-            let (name, labels) = match suffix.strip_prefix('_') {
-                Some(s) => (
-                    format!("strata_request_duration_seconds_{s}"),
-                    String::new(),
-                ),
-                None => ("strata_request_duration_seconds".to_string(), suffix),
-            };
-            let _ = writeln!(out, "{name}{labels} {v}");
-        }
-        out
-    }
-}
-
-/// Which `/metrics` format a request asks for: `?format=json|prometheus`, else Prometheus when
-/// `Accept` names `text/plain` or OpenMetrics (what Prometheus' scraper sends) and not JSON,
-/// else JSON.
-fn wants_prometheus(uri: &Uri, headers: &HeaderMap) -> Result<bool, String> {
-    let format = uri
-        .query()
-        .unwrap_or("")
-        .split('&')
-        .find_map(|kv| kv.strip_prefix("format="));
-    match format {
-        Some("prometheus") => return Ok(true),
-        Some("json") => return Ok(false),
-        Some(other) => return Err(format!("unknown format {other:?} (json, prometheus)")),
-        None => {}
-    }
-    let accept = headers
-        .get(axum::http::header::ACCEPT)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    Ok(!accept.contains("application/json")
-        && (accept.contains("text/plain") || accept.contains("application/openmetrics-text")))
-}
-
-struct AppState {
-    runner: Mutex<Runner>,
-    metadata: Vec<u8>,
-    options: ServeOptions,
-    metrics: Mutex<Metrics>,
-}
-
-impl AppState {
-    /// The model, also after a request panicked while holding it: the runner keeps no state
-    /// between requests that a panic could leave half-updated (caches belong to connections),
-    /// so the server keeps serving instead of failing every later request.
-    fn runner(&self) -> std::sync::MutexGuard<'_, Runner> {
-        self.runner.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
-
-/// Builds the router (`/` websocket, `/healthz`, `/metrics`).
-fn app(runner: Runner, options: ServeOptions) -> Router {
-    let metadata = encode(&runner.metadata());
-    let state = Arc::new(AppState {
-        runner: Mutex::new(runner),
-        metadata,
-        options,
-        metrics: Mutex::default(),
-    });
-    Router::new()
-        .route("/", get(ws_handler))
-        .route("/healthz", get(|| async { "OK\n" }))
-        .route("/metrics", get(metrics))
-        .with_state(state)
-}
-
-async fn metrics(State(state): State<Arc<AppState>>, uri: Uri, headers: HeaderMap) -> Response {
-    match wants_prometheus(&uri, &headers) {
-        Ok(true) => (
-            [(
-                axum::http::header::CONTENT_TYPE,
-                "text/plain; version=0.0.4; charset=utf-8",
-            )],
-            state.metrics.lock().unwrap().prometheus(),
-        )
-            .into_response(),
-        Ok(false) => axum::Json(state.metrics.lock().unwrap().json()).into_response(),
-        Err(msg) => (StatusCode::BAD_REQUEST, format!("{msg}\n")).into_response(),
-    }
-}
-
-async fn ws_handler(
-    ws: WebSocketUpgrade,
-    headers: HeaderMap,
-    State(state): State<Arc<AppState>>,
-) -> Response {
-    if let Some(key) = &state.options.api_key {
-        let given = headers.get("authorization").map(|v| v.as_bytes());
-        if !same_key(given, key) {
-            tracing::warn!(event = "refused", reason = "missing or wrong api key");
-            return (
-                StatusCode::UNAUTHORIZED,
-                "missing or wrong Authorization: Api-Key\n",
-            )
-                .into_response();
-        }
-    }
-    // The transport limit sits above the request limit, so oversized requests get a clear
-    // error instead of a dropped connection.
-    let hard = state.options.max_frame_bytes.saturating_mul(2).max(1 << 20);
-    ws.max_message_size(hard)
-        .max_frame_size(hard)
-        .on_upgrade(move |socket| connection(socket, state))
-}
-
-async fn connection(socket: WebSocket, state: Arc<AppState>) {
-    {
-        let mut m = state.metrics.lock().unwrap();
-        m.connections += 1;
-        m.open_connections += 1;
-    }
-    serve_connection(socket, &state).await;
-    state.metrics.lock().unwrap().open_connections -= 1;
-    tracing::info!(event = "disconnected");
-}
-
-async fn serve_connection(mut socket: WebSocket, state: &Arc<AppState>) {
-    tracing::info!(event = "connected");
-    if socket
-        .send(Message::Binary(state.metadata.clone().into()))
-        .await
-        .is_err()
-    {
-        return;
-    }
-    let mut cache = Some(state.runner().new_cache());
-    let mut episode: Option<Value> = None;
-    let mut prev_total_ms: Option<f64> = None;
-    let limits = Limits {
-        max_bytes: state.options.max_frame_bytes,
-        ..Limits::default()
-    };
-    while let Some(Ok(msg)) = socket.recv().await {
-        let start = Instant::now();
-        let bytes = match msg {
-            Message::Binary(b) => b,
-            Message::Text(_) => {
-                let _ = socket
-                    .send(Message::Text(
-                        "requests must be binary msgpack frames, got a text frame".into(),
-                    ))
-                    .await;
-                state.metrics.lock().unwrap().errors += 1;
-                continue;
-            }
-            Message::Close(_) => break,
-            _ => continue,
-        };
-        if bytes.len() > state.options.max_frame_bytes {
-            state.metrics.lock().unwrap().errors += 1;
-            let msg = format!(
-                "request frame is {} bytes, larger than the server's limit of {} bytes (--max-frame-mb)",
-                bytes.len(),
-                state.options.max_frame_bytes
-            );
-            let _ = socket.send(Message::Text(msg.into())).await;
-            continue;
-        }
-        let obs = match decode(&bytes, &limits) {
-            Ok(v) => v,
-            Err(e) => {
-                state.metrics.lock().unwrap().errors += 1;
-                let _ = socket
-                    .send(Message::Text(format!("malformed request: {e}").into()))
-                    .await;
-                continue;
-            }
-        };
-        // Episode boundaries: an explicit reset, or a new episode_id.
-        if obs.get("reset").and_then(Value::as_bool) == Some(true) {
-            cache = Some(state.runner().new_cache());
-            episode = None;
-            let reply = Value::map([("reset", Value::Bool(true))]);
-            let _ = socket.send(Message::Binary(encode(&reply).into())).await;
-            continue;
-        }
-        if let Some(id) = obs.get("episode_id") {
-            if episode.as_ref() != Some(id) {
-                cache = Some(state.runner().new_cache());
-                episode = Some(id.clone());
-            }
-        }
-        let st = state.clone();
-        let mut c = cache.take().expect("cache present between requests");
-        let infer_start = Instant::now();
-        let joined = tokio::task::spawn_blocking(move || {
-            let out = st.runner().infer(&mut c, &obs);
-            (out, c)
-        })
-        .await;
-        let (result, c) = match joined {
-            Ok(x) => x,
-            Err(e) => {
-                tracing::error!(event = "inference task failed", error = %e);
-                let _ = socket
-                    .send(Message::Text(format!("internal error: {e}").into()))
-                    .await;
-                cache = Some(state.runner().new_cache());
-                continue;
-            }
-        };
-        cache = Some(c);
-        let infer_ms = infer_start.elapsed().as_secs_f64() * 1e3;
-        match result {
-            Ok(Value::Map(mut entries)) => {
-                let mut timing = vec![("infer_ms".to_string(), Value::Float(infer_ms))];
-                if let Some(p) = prev_total_ms {
-                    timing.push(("prev_total_ms".to_string(), Value::Float(p)));
-                }
-                entries.push(("server_timing".into(), Value::Map(timing)));
-                let reply = Value::Map(entries);
-                let route = reply
-                    .get("strata")
-                    .and_then(|s| s.get("route"))
-                    .and_then(Value::as_str)
-                    .map(str::to_string);
-                if socket
-                    .send(Message::Binary(encode(&reply).into()))
-                    .await
-                    .is_err()
-                {
-                    break;
-                }
-                let total = start.elapsed().as_secs_f64() * 1e3;
-                prev_total_ms = Some(total);
-                let mut m = state.metrics.lock().unwrap();
-                m.record(total, route.as_deref());
-                if m.requests.is_multiple_of(100) {
-                    tracing::info!(event = "metrics", metrics = %m.json());
-                }
-            }
-            Ok(other) => {
-                let _ = socket
-                    .send(Message::Text(
-                        format!("internal error: reply is {}", other.type_name()).into(),
-                    ))
-                    .await;
-            }
-            Err(msg) => {
-                {
-                    let mut m = state.metrics.lock().unwrap();
-                    m.errors += 1;
-                    if msg.starts_with(NON_FINITE_ACTIONS) {
-                        m.non_finite_actions += 1;
-                    }
-                }
-                tracing::warn!(event = "bad request", error = %msg);
-                if socket.send(Message::Text(msg.into())).await.is_err() {
-                    break;
-                }
-            }
-        }
-    }
-}
-
-/// Serves until `shutdown` resolves (then finishes in-flight requests and returns).
-pub async fn serve(
-    runner: Runner,
-    options: ServeOptions,
-    listener: tokio::net::TcpListener,
-    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-) -> anyhow::Result<()> {
-    let addr = listener.local_addr()?;
-    tracing::info!(event = "listening", %addr);
-    if !addr.ip().is_loopback() && options.api_key.is_none() {
-        tracing::warn!(
-            "listening on {addr} without an API key: anyone who can reach this address can drive \
-             the robot (set --api-key or STRATA_API_KEY)"
-        );
-    }
-    axum::serve(listener, app(runner, options))
-        .with_graceful_shutdown(shutdown)
-        .await?;
-    Ok(())
-}
-
-/// Whether an `Authorization` header is `Api-Key KEY`, compared in constant time for a given
-/// length, so response timing does not reveal how much of a guess was right (issue 13).
-fn same_key(given: Option<&[u8]>, key: &str) -> bool {
-    let want = format!("Api-Key {key}");
-    let (want, given) = (want.as_bytes(), given.unwrap_or_default());
-    let mut diff = u8::from(want.len() != given.len());
-    for (i, &w) in want.iter().enumerate() {
-        diff |= w ^ given.get(i).copied().unwrap_or(!w);
-    }
-    diff == 0
-}
-
-/// Resolves on SIGINT or SIGTERM.
-pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        {
-            s.recv().await;
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
-    tracing::info!(event = "shutting down");
-}
-
-#[cfg(test)]
-mod tests {
-    use super::same_key;
-
-    #[test]
-    fn api_keys_match_exactly() {
-        assert!(same_key(Some(b"Api-Key s3cret"), "s3cret"));
-        for wrong in [
-            &b"Api-Key s3cres"[..],
-            b"Api-Key s3cre",
-            b"Api-Key s3cret!",
-            b"",
-            b"s3cret",
-        ] {
-            assert!(!same_key(Some(wrong), "s3cret"), "{wrong:?}");
-        }
-        assert!(!same_key(None, "s3cret"));
-    }
-}

@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use strata_serve::msgpack::{NdArray, Value};
+
 pub struct Server {
     pub child: Child,
     pub port: u16,
@@ -83,4 +85,19 @@ pub fn serve_checkpoint(ckpt: &Path, extra: &[&str], env: &[(&str, &str)]) -> Se
         port,
         _dir: None,
     }
+}
+
+/// A LIBERO observation as openpi's example sends it: two uniform 224² frames, an 8-dim state.
+pub fn obs(gray: u8, state: f64) -> Value {
+    let img =
+        |v: u8| Value::NdArray(NdArray::from_u8(&[224, 224, 3], &vec![v; 224 * 224 * 3]).unwrap());
+    Value::map([
+        ("observation/image", img(gray)),
+        ("observation/wrist_image", img(gray / 2 + 40)),
+        (
+            "observation/state",
+            Value::NdArray(NdArray::from_slice(&[8], &[state; 8]).unwrap()),
+        ),
+        ("prompt", Value::String("pick up the black bowl".into())),
+    ])
 }

@@ -1,0 +1,124 @@
+//! The model runs on one dedicated thread, never on the async workers (issue 13: a model lock
+//! taken on a worker made `/healthz` wait ~570 ms behind a long request).
+//!
+//! Connections hand their decoded request and geometry cache to [`InferenceThread::submit`]
+//! and await the reply; at most `max_queued` requests wait behind the one running, and a
+//! request beyond that is refused at once ([`Busy`]) instead of growing a queue without bound.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
+use std::sync::Arc;
+
+use strata_vla::GeometryCache;
+use tokio::sync::oneshot;
+
+use crate::msgpack::Value;
+use crate::server::Runner;
+
+/// What one request gives back: the reply (or an error message for the client) and the
+/// connection's cache (a fresh one when inference panicked).
+pub type Outcome = (Result<Value, String>, GeometryCache);
+
+struct Job {
+    obs: Value,
+    cache: GeometryCache,
+    reply: oneshot::Sender<Outcome>,
+}
+
+/// The queue is full: `max_queued` requests already wait for the model.
+#[derive(Debug)]
+pub struct Busy {
+    pub max_queued: usize,
+}
+
+/// Handle to the inference thread (cheap to share; the thread ends when the last handle drops).
+pub struct InferenceThread {
+    jobs: SyncSender<Job>,
+    waiting: Arc<AtomicUsize>,
+    max_queued: usize,
+    new_cache: Box<dyn Fn() -> GeometryCache + Send + Sync>,
+}
+
+impl InferenceThread {
+    /// Moves `runner` onto its own thread; `max_queued` requests may wait behind the running
+    /// one.
+    pub fn spawn(runner: Runner, max_queued: usize) -> std::io::Result<Self> {
+        let capacity = runner.cache_capacity();
+        let (jobs, rx) = sync_channel::<Job>(max_queued);
+        let waiting = Arc::new(AtomicUsize::new(0));
+        let w = waiting.clone();
+        std::thread::Builder::new()
+            .name("strata-inference".into())
+            .spawn(move || {
+                let mut runner = runner;
+                while let Ok(Job {
+                    obs,
+                    mut cache,
+                    reply,
+                }) = rx.recv()
+                {
+                    w.fetch_sub(1, Ordering::AcqRel);
+                    // The runner keeps no per-request state a panic could leave half-updated
+                    // (caches belong to connections), so the thread keeps serving.
+                    let out = catch_unwind(AssertUnwindSafe(|| runner.infer(&mut cache, &obs)));
+                    let outcome = match out {
+                        Ok(r) => (r, cache),
+                        Err(panic) => {
+                            let what = panic
+                                .downcast_ref::<String>()
+                                .map(String::as_str)
+                                .or_else(|| panic.downcast_ref::<&str>().copied())
+                                .unwrap_or("a panic");
+                            tracing::error!(event = "inference panicked", error = %what);
+                            (
+                                Err(format!("internal error: inference failed: {what}")),
+                                GeometryCache::new(capacity),
+                            )
+                        }
+                    };
+                    // A client gone meanwhile is not an error.
+                    let _ = reply.send(outcome);
+                }
+            })?;
+        Ok(Self {
+            jobs,
+            waiting,
+            max_queued,
+            new_cache: Box::new(move || GeometryCache::new(capacity)),
+        })
+    }
+
+    /// A fresh geometry cache for a connection or an episode (no model access).
+    pub fn new_cache(&self) -> GeometryCache {
+        (self.new_cache)()
+    }
+
+    /// Requests waiting for the model now (not counting the one running).
+    pub fn waiting(&self) -> usize {
+        self.waiting.load(Ordering::Relaxed)
+    }
+
+    /// Queues one request; the receiver yields its outcome. Refused when the queue is full
+    /// (the cache comes back with the error).
+    pub fn submit(
+        &self,
+        obs: Value,
+        cache: GeometryCache,
+    ) -> Result<oneshot::Receiver<Outcome>, (Busy, GeometryCache)> {
+        let (reply, rx) = oneshot::channel();
+        self.waiting.fetch_add(1, Ordering::AcqRel);
+        match self.jobs.try_send(Job { obs, cache, reply }) {
+            Ok(()) => Ok(rx),
+            Err(TrySendError::Full(job) | TrySendError::Disconnected(job)) => {
+                self.waiting.fetch_sub(1, Ordering::AcqRel);
+                Err((
+                    Busy {
+                        max_queued: self.max_queued,
+                    },
+                    job.cache,
+                ))
+            }
+        }
+    }
+}
