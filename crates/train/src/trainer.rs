@@ -173,7 +173,7 @@ pub fn train(
         truncate_metrics(&metrics_path, st.global_step)?;
         st
     } else {
-        if out.join("latest.json").exists() {
+        if out.join("latest.json").exists() || newest_step_dir(out)?.is_some() {
             return Err(Error::Config(format!(
                 "{} already holds a run (pass --resume to continue it, or choose another folder)",
                 out.display()
@@ -445,34 +445,127 @@ fn latest_dir(out: &Path) -> Result<PathBuf> {
     Ok(out.join(l.path))
 }
 
+/// The highest complete `checkpoints/step_N` folder. Folders appear by one rename, so one that
+/// exists is complete; what a crash can leave is a `.step_N.tmp` being written (removed here)
+/// or a `.step_N.old` renamed aside just before its replacement was renamed in (put back).
+fn newest_step_dir(out: &Path) -> Result<Option<PathBuf>> {
+    let dir = out.join("checkpoints");
+    if !dir.is_dir() {
+        return Ok(None);
+    }
+    let mut steps = Vec::new();
+    for entry in std::fs::read_dir(&dir).map_err(|e| io_err(&dir, e))? {
+        let path = entry.map_err(|e| io_err(&dir, e))?.path();
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+        match name.as_deref() {
+            Some(n) if n.starts_with("step_") => steps.push(path),
+            Some(n) if n.starts_with(".step_") && n.ends_with(".old") => {
+                let back = dir.join(&n[1..n.len() - 4]);
+                if !back.exists() {
+                    std::fs::rename(&path, &back).map_err(|e| io_err(&path, e))?;
+                    steps.push(back);
+                }
+            }
+            _ => {}
+        }
+    }
+    steps.sort();
+    Ok(steps
+        .into_iter()
+        .rev()
+        .find(|p| p.join("trainer_state.json").is_file()))
+}
+
+/// The checkpoint a resumed run restarts from: the newest complete step folder (a crash
+/// between a checkpoint's rename and `latest.json`'s leaves latest.json one behind, or absent
+/// after the very first save), else latest.json's. latest.json is rewritten to point at it and
+/// temporary files a crash left behind are removed.
+fn recover_latest(out: &Path) -> Result<PathBuf> {
+    let dir = match newest_step_dir(out)? {
+        Some(d) => d,
+        None if out.join("latest.json").is_file() => latest_dir(out)?,
+        None => {
+            return Err(Error::Config(format!(
+                "--resume: {} has no checkpoint (no latest.json, no checkpoints/step_N)",
+                out.display()
+            )))
+        }
+    };
+    let pointed = out
+        .join("latest.json")
+        .is_file()
+        .then(|| latest_dir(out).ok())
+        .flatten();
+    if pointed.as_deref() != Some(dir.as_path()) {
+        tracing::warn!(
+            checkpoint = %dir.display(),
+            "--resume: latest.json was missing or behind (a crash during a save); resuming from the newest complete checkpoint"
+        );
+        let step: u64 = read_json::<TrainerState>(&dir.join("trainer_state.json"))?.global_step;
+        write_json_atomic(
+            &out.join("latest.json"),
+            &serde_json::json!({"step": step, "path": dir.strip_prefix(out).unwrap_or(&dir)}),
+        )?;
+    }
+    for entry in std::fs::read_dir(out).map_err(|e| io_err(out, e))? {
+        let path = entry.map_err(|e| io_err(out, e))?.path();
+        let stale = path.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+            n.starts_with(".latest.json.tmp-") || n.starts_with(".metrics.jsonl.tmp-")
+        });
+        if stale {
+            std::fs::remove_file(&path).map_err(|e| io_err(&path, e))?;
+        }
+    }
+    Ok(dir)
+}
+
 /// Restores weights and returns the trainer state of the run's newest checkpoint.
 fn resume_state(out: &Path, store: &ParamStore) -> Result<TrainerState> {
-    if !out.join("latest.json").is_file() {
-        return Err(Error::Config(format!(
-            "--resume: {} has no checkpoint (latest.json missing)",
-            out.display()
-        )));
-    }
-    let dir = latest_dir(out)?;
+    let dir = recover_latest(out)?;
     store.assign(&load_safetensors(&dir.join("model.safetensors"))?)?;
     read_json(&dir.join("trainer_state.json"))
 }
 
-fn read_metrics(path: &Path) -> Result<Vec<Record>> {
+/// Every record of `metrics.jsonl`. With `torn_tail`, an unparsable last line is dropped (a
+/// power cut mid-append leaves one: lines are appended unsynced, checkpoints are the durable
+/// state); anywhere else it is an error.
+fn read_metrics_with(path: &Path, torn_tail: bool) -> Result<Vec<Record>> {
     let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
+    let lines: Vec<(usize, &str)> = text
+        .lines()
         .enumerate()
-        .map(|(i, l)| {
-            serde_json::from_str(l)
-                .map_err(|e| Error::Input(format!("{} line {}: {e}", path.display(), i + 1)))
-        })
-        .collect()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .collect();
+    let mut out = Vec::with_capacity(lines.len());
+    for (k, &(i, l)) in lines.iter().enumerate() {
+        match serde_json::from_str(l) {
+            Ok(r) => out.push(r),
+            Err(_) if torn_tail && k + 1 == lines.len() => {
+                tracing::warn!(
+                    file = %path.display(),
+                    line = i + 1,
+                    "dropping a torn last line (the run stopped mid-write)"
+                );
+            }
+            Err(e) => {
+                return Err(Error::Input(format!(
+                    "{} line {}: {e}",
+                    path.display(),
+                    i + 1
+                )))
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn read_metrics(path: &Path) -> Result<Vec<Record>> {
+    read_metrics_with(path, false)
 }
 
 /// Drops metric lines logged after the checkpoint a resumed run restarts from.
 fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
-    let kept: Vec<String> = read_metrics(path)?
+    let kept: Vec<String> = read_metrics_with(path, true)?
         .into_iter()
         .filter(|r| r.step() <= step)
         .map(|r| serde_json::to_string(&r).expect("records serialise"))

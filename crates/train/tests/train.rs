@@ -6,7 +6,7 @@
 mod support;
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use strata_data::sampler::{SamplerConfig, UniformConfig};
 use strata_train::config::TrainConfig;
@@ -74,6 +74,25 @@ impl Fixture {
         }
     }
 
+    fn try_run(
+        &self,
+        cfg: &TrainConfig,
+        out: PathBuf,
+        resume: bool,
+        stop_after: Option<u64>,
+        s: &ParamStore,
+    ) -> strata_models::Result<()> {
+        let data = self.data(cfg, s);
+        let opts = RunOptions {
+            out,
+            resume,
+            progress: false,
+            stop_after,
+            keep_last: 2,
+        };
+        train(cfg, s, &data, &self.files(s), &opts).map(drop)
+    }
+
     fn run(
         &self,
         cfg: &TrainConfig,
@@ -82,21 +101,15 @@ impl Fixture {
         stop_after: Option<u64>,
         s: &ParamStore,
     ) {
-        let data = self.data(cfg, s);
-        train(
-            cfg,
-            s,
-            &data,
-            &self.files(s),
-            &RunOptions {
-                out: self.dir.path().join(name),
-                resume,
-                progress: false,
-                stop_after,
-                keep_last: 2,
-            },
-        )
-        .unwrap();
+        self.try_run(cfg, self.dir.path().join(name), resume, stop_after, s)
+            .unwrap();
+    }
+
+    /// The error of a run expected to fail.
+    fn run_err(&self, cfg: &TrainConfig, out: PathBuf, resume: bool, s: &ParamStore) -> String {
+        self.try_run(cfg, out, resume, None, s)
+            .expect_err("the run should fail")
+            .to_string()
     }
 }
 
@@ -164,21 +177,62 @@ fn resume_after_a_stop_reproduces_the_uninterrupted_losses_bit_for_bit() {
         }
     }
     // Resuming a finished run, or starting over an existing one, are clear errors / no-ops.
-    let data = fx.data(&cfg, &store(1));
-    let err = train(
-        &cfg,
-        &store(1),
-        &data,
-        &fx.files(&store(1)),
-        &RunOptions {
-            out: fx.dir.path().join("full"),
-            ..RunOptions::default()
-        },
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let err = fx.run_err(&cfg, fx.dir.path().join("full"), false, &store(1));
     assert!(err.contains("already holds a run"), "{err}");
+}
+
+/// What a kill or power cut can leave (issue 13): a first `latest.json` never renamed into place
+/// (its temp file behind), a checkpoint renamed aside mid-replacement, and a torn last line in
+/// metrics.jsonl. `--resume` recovers from each, to the uninterrupted run's losses.
+#[test]
+fn resume_recovers_from_a_crash_during_a_save_and_a_torn_metrics_line() {
+    let fx = Fixture::new();
+    let cfg = config();
+    fx.run(&cfg, "full", false, None, &store(1));
+    let full = losses(&train_records(&fx.dir.path().join("full")));
+
+    // Killed during the very first latest.json write: the step_1 folder is complete.
+    let run = fx.dir.path().join("first_save");
+    fx.run(&cfg, "first_save", false, Some(1), &store(1));
+    std::fs::remove_file(run.join("latest.json")).unwrap();
+    let tmp = run.join(".latest.json.tmp-4242");
+    std::fs::write(&tmp, b"{\"step\": 1, \"pa").unwrap();
+    // Starting over would lose the checkpoint: refused.
+    let err = fx.run_err(&cfg, run.clone(), false, &store(1));
+    assert!(err.contains("already holds a run"), "{err}");
+    fx.run(&cfg, "first_save", true, None, &store(999));
+    assert_eq!(
+        losses(&train_records(&run)),
+        full,
+        "after a first-save crash"
+    );
+    assert!(!tmp.exists(), "the temp file stays behind");
+
+    // Power cut mid-append (a torn line), and mid-replacement of a checkpoint folder.
+    let run = fx.dir.path().join("torn");
+    fx.run(&cfg, "torn", false, Some(3), &store(1));
+    let mut f = std::fs::OpenOptions::new()
+        .append(true)
+        .open(run.join("metrics.jsonl"))
+        .unwrap();
+    std::io::Write::write_all(&mut f, b"{\"kind\":\"train\",\"st").unwrap();
+    drop(f);
+    let step3 = run.join("checkpoints/step_000003");
+    std::fs::rename(&step3, run.join("checkpoints/.step_000003.old")).unwrap();
+    fx.run(&cfg, "torn", true, None, &store(999));
+    assert_eq!(
+        losses(&train_records(&run)),
+        full,
+        "after a torn metrics line"
+    );
+
+    // A torn line anywhere but last is real damage: named.
+    let run = fx.dir.path().join("damaged");
+    fx.run(&cfg, "damaged", false, Some(3), &store(1));
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    std::fs::write(run.join("metrics.jsonl"), format!("{{oops\n{text}")).unwrap();
+    let err = fx.run_err(&cfg, run, true, &store(999));
+    assert!(err.contains("metrics.jsonl line 1"), "{err}");
 }
 
 #[test]
