@@ -18,11 +18,11 @@ use crate::device::DeviceArgs;
 /// `TrainConfig::preset` names (crates/train/src/config.rs has the numbers).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum TrainPreset {
-    /// LIBERO: batch 32, 5k Stage I + 30k Stage II updates, N_force 500.
+    /// The paper's LIBERO / π0 row: batch 128, 8K Stage I + 72K Stage II updates, suite mixture.
     Libero,
-    /// SimplerEnv: batch 32, 5k + 50k updates.
+    /// SimplerEnv / π0: batch 128, 7K + 63K updates, instruction-temperature sampling.
     Simplerenv,
-    /// Real robot: batch 16, 3k + 20k updates, N_force 300.
+    /// Real world / π0: batch 64, 3K + 27K updates, N_force 300, category–scene sampling.
     #[value(name = "real_world", alias = "real-world")]
     RealWorld,
     /// Smoke runs: batch 2, 6 + 6 updates.
@@ -44,14 +44,18 @@ impl TrainPreset {
 pub struct TrainArgs {
     /// Checkpoint to start from: π0 (adapters and router are added, zero-initialised) or a
     /// StrataVLA checkpoint. Needs `config.json`, the weights and `tokenizer.json`.
-    #[arg(long)]
-    init: PathBuf,
+    #[arg(long, required_unless_present = "print_config")]
+    init: Option<PathBuf>,
     /// LeRobot dataset (v3.0 or v2.1) folder.
-    #[arg(long)]
-    dataset: PathBuf,
+    #[arg(long, required_unless_present = "print_config")]
+    dataset: Option<PathBuf>,
     /// Run folder (metrics.jsonl, loss.svg, checkpoints/, best/, summary.json).
+    #[arg(long, required_unless_present = "print_config")]
+    out: Option<PathBuf>,
+    /// Print the resolved config as JSON (the form `--config` reads: the preset or `--config`
+    /// with this command's overrides) and exit.
     #[arg(long)]
-    out: PathBuf,
+    print_config: bool,
     /// Training preset; `--config` replaces it.
     #[arg(long, value_enum, default_value_t = TrainPreset::Libero)]
     preset: TrainPreset,
@@ -147,7 +151,6 @@ fn vggt_expert(
 }
 
 pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
-    let dev = a.device.open_for_training("strata train")?;
     let mut cfg = load_config(a.preset, a.config.as_deref())?;
     if let Some(n) = a.stage1_steps {
         cfg.stage1.steps = n;
@@ -169,23 +172,30 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         cfg.data.delta_action_dims = strata_serve::server::RobotProfile::load(p)?.delta_action_dims;
     }
     cfg.validate()?;
-    let (expert, vggt_path) = vggt_expert(&a.init, a.vggt.as_deref(), &dev)?;
-    let (store, pi0_config) =
-        ParamStore::from_checkpoint_on(&a.init, expert.dim(), cfg.seed, &dev)?;
+    if a.print_config {
+        println!("{}", serde_json::to_string_pretty(&cfg)?);
+        return Ok(());
+    }
+    let (Some(init), Some(dataset), Some(out)) = (&a.init, &a.dataset, &a.out) else {
+        bail!("--init, --dataset and --out are required (without --print-config)");
+    };
+    let dev = a.device.open_for_training("strata train")?;
+    let (expert, vggt_path) = vggt_expert(init, a.vggt.as_deref(), &dev)?;
+    let (store, pi0_config) = ParamStore::from_checkpoint_on(init, expert.dim(), cfg.seed, &dev)?;
     let gains = a.gains.as_deref().map(GainTable::load).transpose()?;
-    let tokenizer = a.init.join("tokenizer.json");
+    let tokenizer = init.join("tokenizer.json");
     let data = TrainData::new(
-        &a.dataset,
+        dataset,
         &cfg.data,
         store.pi0_config(),
         store.strata_config(),
         &tokenizer,
         &expert,
-        WeakLabeler::new(gains),
+        WeakLabeler::new(gains).with_lexicon(cfg.prior_lexicon.clone()),
     )?;
     tracing::info!(
         "training on {} ({} episodes, {} frames; {} train / {} dev episodes), {} + {} updates on {}",
-        a.dataset.display(),
+        dataset.display(),
         data.dataset().num_episodes(),
         data.dataset().num_frames(),
         data.sampler().train_episodes().len(),
@@ -204,7 +214,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
             vggt: Some(vggt_path),
         },
         &RunOptions {
-            out: a.out.clone(),
+            out: out.clone(),
             resume: a.resume,
             // The bar is an info-level display: `-q` hides it.
             progress: tracing::enabled!(tracing::Level::INFO),
@@ -215,7 +225,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string_pretty(&summary)?);
     println!(
         "run folder {}: metrics.jsonl, loss.svg, latest checkpoint in latest.json{}",
-        a.out.display(),
+        out.display(),
         if summary.best.is_some() {
             ", best dev checkpoint in best/"
         } else {
@@ -568,6 +578,10 @@ fn time_updates(
             &noise,
             &time,
             cfg.gate_loss_weight,
+            Some(strata_vla::router::HeadDropout {
+                p: cfg.router_dropout,
+                seed: i,
+            }),
         )?;
         let grads = l.total.backward()?;
         opt.step(&grads, &lrs)?;

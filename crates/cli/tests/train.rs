@@ -14,6 +14,18 @@ use run::strata;
 /// Six LIBERO-like episodes (state 8, action 7, two 64×64 cameras as AV1 mp4, the writer's
 /// lerobot default), two tasks.
 fn write_dataset(root: &Path) {
+    write_dataset_of(
+        root,
+        &[
+            "pick up the black bowl between the plate and the ramekin",
+            "pick up the bowl",
+        ],
+        6,
+    );
+}
+
+/// `episodes` episodes of that form, cycling through `tasks`.
+fn write_dataset_of(root: &Path, tasks: &[&str], episodes: usize) {
     let mut w = DatasetWriter::create(
         root,
         10.0,
@@ -27,14 +39,10 @@ fn write_dataset(root: &Path) {
         "panda",
     )
     .unwrap();
-    for ep in 0..6 {
-        let task = if ep % 2 == 0 {
-            "pick up the black bowl between the plate and the ramekin"
-        } else {
-            "pick up the bowl"
-        };
+    for ep in 0..episodes {
+        let task = tasks[ep % tasks.len()];
         for t in 0..6 {
-            let mut img = Image::filled(64, 64, [40 * ep as u8, 30 * t as u8, 120]);
+            let mut img = Image::filled(64, 64, [(40 * ep % 256) as u8, 30 * t as u8, 120]);
             for (i, px) in img.data.chunks_mut(3).enumerate() {
                 px[2] = ((i * 7 + ep * 13) % 256) as u8;
             }
@@ -48,11 +56,9 @@ fn write_dataset(root: &Path) {
     w.finish().unwrap();
 }
 
-#[test]
-fn gain_then_two_stage_training_then_the_checkpoint_serves() {
-    let dir = tempfile::tempdir().unwrap();
-    let ckpt = dir.path().join("ckpt");
-    let data = dir.path().join("data");
+/// `strata checkpoint init --preset tiny DIR/ckpt`.
+fn tiny_checkpoint(dir: &Path) -> std::path::PathBuf {
+    let ckpt = dir.join("ckpt");
     strata(&[
         "checkpoint",
         "init",
@@ -60,6 +66,13 @@ fn gain_then_two_stage_training_then_the_checkpoint_serves() {
         "tiny",
         ckpt.to_str().unwrap(),
     ]);
+    ckpt
+}
+
+#[test]
+fn gain_then_two_stage_training_then_the_checkpoint_serves() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ckpt, data) = (tiny_checkpoint(dir.path()), dir.path().join("data"));
     write_dataset(&data);
 
     // A config with a 2-episode dev split so that gains have dev samples.
@@ -186,4 +199,107 @@ fn gain_then_two_stage_training_then_the_checkpoint_serves() {
     assert!(!bad.status.success());
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("/nonexistent/ds"), "{err}");
+}
+
+/// `strata train --print-config --preset P` prints exactly the preset (the form `--config` reads),
+/// and `--config` of that output with overrides prints the same plus the overrides.
+#[test]
+fn print_config_shows_each_preset_in_the_config_form() {
+    let dir = tempfile::tempdir().unwrap();
+    for name in strata_train::config::TrainConfig::PRESETS {
+        let out = strata(&["train", "--print-config", "--preset", name]);
+        let printed: strata_train::config::TrainConfig =
+            serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(
+            printed,
+            strata_train::config::TrainConfig::preset(name).unwrap()
+        );
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.contains("\"router_dropout\": 0.1"), "{text}");
+        let file = dir.path().join(format!("{name}.json"));
+        std::fs::write(&file, &out.stdout).unwrap();
+        let out = strata(&[
+            "train",
+            "--print-config",
+            "--stage1-steps",
+            "600",
+            "--config",
+            file.to_str().unwrap(),
+        ]);
+        let mut want = printed.clone();
+        want.stage1.steps = 600;
+        let again: strata_train::config::TrainConfig = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(again, want);
+    }
+}
+
+/// The LIBERO preset's structure end to end, its step counts scaled down in the config it
+/// prints: the suite mixture over a dataset that names only instructions (suites come from the
+/// official task table), an episode-disjoint dev split, Stage I, g_k measured on the dev split
+/// and recorded, Stage II, and the best dev checkpoint.
+#[test]
+fn the_libero_recipe_runs_stage_one_gains_and_stage_two() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ckpt, data) = (tiny_checkpoint(dir.path()), dir.path().join("data"));
+    write_dataset_of(
+        &data,
+        &[
+            "pick up the black bowl on the stove and place it on the plate",
+            "pick up the milk and place it in the basket",
+            "put the bowl on the plate",
+            "put both moka pots on the stove",
+        ],
+        8,
+    );
+    let out = strata(&["train", "--print-config", "--preset", "libero"]);
+    let mut cfg: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(cfg["data"]["sampler"]["kind"], "suite_mixture");
+    for (stage, steps) in [("stage1", 4), ("stage2", 4)] {
+        cfg[stage]["steps"] = steps.into();
+        cfg[stage]["warmup"] = 2.into();
+    }
+    for (k, v) in [
+        ("batch_size", 2),
+        ("n_force", 2),
+        ("best_window", 8),
+        ("eval_every", 2),
+        ("save_every", 2),
+        ("log_every", 1),
+    ] {
+        cfg[k] = v.into();
+    }
+    // Eight episodes: a dev episode per task (the preset's 2 % of 2,000 demonstrations).
+    cfg["data"]["sampler"]["dev_fraction"] = 0.5.into();
+    let cfg_path = dir.path().join("libero_small.json");
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let run = dir.path().join("run");
+    strata(&[
+        "train",
+        "--init",
+        ckpt.to_str().unwrap(),
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--config",
+        cfg_path.to_str().unwrap(),
+    ]);
+    assert!(run.join("best/model.safetensors").is_file(), "no best/");
+    let gains: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("gains.json")).unwrap()).unwrap();
+    assert_eq!(gains["tasks"].as_object().unwrap().len(), 4, "{gains}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let g: Vec<_> = lines.iter().filter(|r| r["kind"] == "gains").collect();
+    assert_eq!(g.len(), 1);
+    assert_eq!(
+        (g[0]["step"].as_u64(), g[0]["source"].as_str()),
+        (Some(4), Some("stage_one"))
+    );
+    // The first Stage II update comes after it.
+    let pos = |f: &dyn Fn(&serde_json::Value) -> bool| lines.iter().position(f).unwrap();
+    assert!(pos(&|r| r["kind"] == "gains") < pos(&|r| r["kind"] == "train" && r["stage"] == "II"));
 }

@@ -3,6 +3,7 @@
 pub mod error;
 pub mod inspect;
 pub mod lerobot;
+pub mod libero_tasks;
 pub mod norm_stats;
 pub mod sampler;
 pub mod stats;

@@ -351,7 +351,11 @@ impl Sampler {
             let Some(suite) = &e.suite else {
                 return Err(input(
                     KIND,
-                    format!("episode {} (task `{}`) has no suite", e.index, e.task),
+                    format!(
+                        "episode {} (task `{}`) has no suite: its instruction is none of the 40 \
+                         standard LIBERO ones, so name its suite in data.episode_meta",
+                        e.index, e.task
+                    ),
                 ));
             };
             let Some(s) = names.iter().position(|n| n == suite) else {

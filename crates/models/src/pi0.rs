@@ -1167,6 +1167,15 @@ impl FlowMatchingSampler {
         Ok(Tensor::from_vec(t, b, device)?)
     }
 
+    /// `[b]` times uniform in [0.001, 1]: the StrataVLA paper's τ ~ U(0, 1) (§Method), kept
+    /// off 0 as π0's draw is.
+    pub fn uniform_time(&mut self, b: usize, device: &Device) -> Result<Tensor> {
+        let t: Vec<f32> = (0..b)
+            .map(|_| (self.rng.uniform() * Self::SCALE + Self::OFFSET) as f32)
+            .collect();
+        Ok(Tensor::from_vec(t, b, device)?)
+    }
+
     /// Standard normal noise of `shape` (e.g. `[B, chunk, max_action_dim]`).
     pub fn noise(&mut self, shape: &[usize], device: &Device) -> Result<Tensor> {
         let n: usize = shape.iter().product();

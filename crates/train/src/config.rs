@@ -1,17 +1,33 @@
 //! Training configuration and presets.
 //!
-//! The structure follows the paper's optimisation details (per-group peak learning rates for
-//! backbone / action expert + projections / adapters / router, warm-up then cosine to 10 %,
-//! AdamW β = (0.9, 0.95), ε = 1e-8, decay 0.01, clipping 1.0, N_force = 500, or 300 for the
-//! real-world preset, λ = 0.05, best dev checkpoint within the last 5K updates). The paper's
-//! table of per-row step counts and learning rates was not available when these presets were
-//! written: the preset numbers marked "strata default" are ours (openpi's π0 fine-tuning peak
-//! of 2.5e-5 for the base policy, 10× that for the new modules), not the paper's.
+//! Every preset number is the paper's (`../shared/paper/000_a77e592d14013103.txt`, Appendix
+//! "Additional Training and Data Details"): the rows of Table `tab:optimization_details`
+//! (lines 588–687: steps, batch, backbone / action / GA / router peak LR, warm-up per stage; a
+//! dash = frozen = 0 here), the samplers of §"Dataset Construction and Sampling" (lines
+//! 689–774), AdamW β = (0.9, 0.95), ε = 1e-8, decay 0.01, clipping 1.0, linear warm-up then
+//! cosine to 10 %, optimizer and schedule reset between stages (lines 779–785), the best dev
+//! checkpoint within the final 5K updates (lines 802–805), N_force = 500 / 300 (lines 852–860),
+//! λ = 0.05 (line 905) and router dropout 0.1 (line 922).
+//!
+//! Where the paper is silent:
+//! - **LIBERO dev split.** The recipe selects checkpoints and estimates g_k on a development
+//!   split but sizes one only for SimplerEnv (2 %, episode-disjoint, line 738) and the real
+//!   world (4 of 40 per category–scene pair, line 768). `libero` takes SimplerEnv's 2 %,
+//!   stratified per (suite, task): 1 of each task's 50 demonstrations.
+//! - **Dev cadence.** How often the dev loss is evaluated inside the final 5K updates is not
+//!   given; every 1,000 updates (5 evaluations in the window) here, as are checkpoints.
+//! - **Flow time.** §Method (line 231) says τ ~ U(0, 1) while π0's code draws Beta(1.5, 1)·0.999 + 0.001;
+//!   the default is π0's (the base policy was pre-trained with it), [`FlowTime::Uniform`] is
+//!   the text's.
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 use strata_models::{Error, Result};
+
+use strata_data::sampler::{
+    CategorySceneConfig, SamplerConfig, SuiteMixtureConfig, TemperatureConfig,
+};
 
 use crate::data::DataConfig;
 use crate::optim::AdamWConfig;
@@ -55,6 +71,17 @@ pub struct StageConfig {
     pub lr: GroupLrs,
 }
 
+/// How flow-matching times τ are drawn in training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FlowTime {
+    /// π0's code (openpi `pi0.py`, lerobot `PI0Pytorch.sample_time`): Beta(1.5, 1)·0.999 + 0.001.
+    #[default]
+    Beta,
+    /// The paper's text: τ ~ U(0, 1) (clamped to [0.001, 1] as π0 keeps τ off 0).
+    Uniform,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
@@ -66,6 +93,16 @@ pub struct TrainConfig {
     /// Updates (counted from the start of Stage I) with α forced to 1.
     pub n_force: u64,
     pub gate_loss_weight: f64,
+    /// Dropout inside both routing heads (text and visual), training only (paper line 922).
+    #[serde(default = "default_router_dropout")]
+    pub router_dropout: f64,
+    /// How flow times are drawn (see the module doc).
+    #[serde(default)]
+    pub flow_time: FlowTime,
+    /// The instruction-prior phrases and the relation each names; `None` is the built-in
+    /// lexicon (`crate::labels::PRIOR_LEXICON`; the paper names the relations, not the words).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_lexicon: Option<Vec<crate::labels::PriorPhrase>>,
     pub adamw: AdamWConfig,
     pub min_lr_ratio: f64,
     /// The best dev-loss checkpoint is kept among evaluations in the last `best_window` updates.
@@ -81,34 +118,22 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// `libero`, `simplerenv`, `real_world` (paper rows; numbers: see the module doc) or `tiny`
+    /// The preset names.
+    pub const PRESETS: [&'static str; 4] = ["libero", "simplerenv", "real_world", "tiny"];
+
+    /// `libero`, `simplerenv`, `real_world` (the paper's rows, see the module doc) or `tiny`
     /// (a few updates, for tests and trying the pipeline on CPU).
     pub fn preset(name: &str) -> Result<Self> {
-        let base = |n_force, s1: u64, s2: u64| TrainConfig {
+        let row = |batch_size, n_force, s1: StageConfig, s2: StageConfig, sampler| TrainConfig {
             preset: name.to_string(),
-            batch_size: 32,
-            stage1: StageConfig {
-                steps: s1,
-                warmup: 500,
-                lr: GroupLrs {
-                    backbone: 0.0,
-                    action_expert: 0.0,
-                    adapter: 2.5e-4,
-                    router: 2.5e-4,
-                },
-            },
-            stage2: StageConfig {
-                steps: s2,
-                warmup: 1_000,
-                lr: GroupLrs {
-                    backbone: 2.5e-5,
-                    action_expert: 5e-5,
-                    adapter: 1e-4,
-                    router: 1e-4,
-                },
-            },
+            batch_size,
+            stage1: s1,
+            stage2: s2,
             n_force,
             gate_loss_weight: crate::forward::GATE_LOSS_WEIGHT,
+            router_dropout: default_router_dropout(),
+            flow_time: FlowTime::Beta,
+            prior_lexicon: None,
             adamw: AdamWConfig::default(),
             min_lr_ratio: 0.1,
             best_window: 5_000,
@@ -117,30 +142,68 @@ impl TrainConfig {
             log_every: 10,
             seed: 0,
             geometry: true,
-            data: DataConfig::default(),
+            data: DataConfig {
+                sampler,
+                ..DataConfig::default()
+            },
+        };
+        // Stage I trains only the GAs and the router: the table's dashes.
+        let stage1 = |steps, adapter, router, warmup| StageConfig {
+            steps,
+            warmup,
+            lr: GroupLrs {
+                backbone: 0.0,
+                action_expert: 0.0,
+                adapter,
+                router,
+            },
+        };
+        let stage2 = |steps, backbone, action_expert, adapter, router, warmup| StageConfig {
+            steps,
+            warmup,
+            lr: GroupLrs {
+                backbone,
+                action_expert,
+                adapter,
+                router,
+            },
         };
         Ok(match name {
-            // strata defaults (see the module doc), paper N_force.
-            "libero" => base(500, 5_000, 30_000),
-            "simplerenv" => base(500, 5_000, 50_000),
-            "real_world" => {
-                let mut c = base(300, 3_000, 20_000);
-                c.batch_size = 16;
-                c
-            }
+            // Table rows "LIBERO / π0" (lines 610–628), sampler lines 692–719.
+            "libero" => row(
+                128,
+                500,
+                stage1(8_000, 1.0e-4, 3.0e-4, 500),
+                stage2(72_000, 2.0e-5, 5.0e-5, 8.0e-5, 1.0e-4, 1_000),
+                SamplerConfig::SuiteMixture(SuiteMixtureConfig {
+                    dev_fraction: 0.02,
+                    ..SuiteMixtureConfig::default()
+                }),
+            ),
+            // "SimplerEnv / π0" (lines 629–647), sampler lines 721–740.
+            "simplerenv" => row(
+                128,
+                500,
+                stage1(7_000, 1.0e-4, 3.0e-4, 500),
+                stage2(63_000, 2.0e-5, 5.0e-5, 8.0e-5, 1.0e-4, 1_000),
+                SamplerConfig::InstructionTemperature(TemperatureConfig::default()),
+            ),
+            // "Real world / π0" (lines 648–666), sampler lines 749–774.
+            "real_world" => row(
+                64,
+                300,
+                stage1(3_000, 1.0e-4, 2.0e-4, 300),
+                stage2(27_000, 1.0e-5, 3.0e-5, 5.0e-5, 1.0e-4, 500),
+                SamplerConfig::CategoryScene(CategorySceneConfig::default()),
+            ),
             "tiny" => {
-                let mut c = base(4, 6, 6);
-                c.batch_size = 2;
-                c.stage1.warmup = 2;
-                c.stage2.warmup = 2;
-                c.stage1.lr.adapter = 1e-3;
-                c.stage1.lr.router = 1e-3;
-                c.stage2.lr = GroupLrs {
-                    backbone: 1e-4,
-                    action_expert: 1e-3,
-                    adapter: 1e-3,
-                    router: 1e-3,
-                };
+                let mut c = row(
+                    2,
+                    4,
+                    stage1(6, 1e-3, 1e-3, 2),
+                    stage2(6, 1e-4, 1e-3, 1e-3, 1e-3, 2),
+                    SamplerConfig::InstructionTemperature(TemperatureConfig::default()),
+                );
                 c.best_window = 6;
                 c.eval_every = 3;
                 c.save_every = 3;
@@ -149,7 +212,8 @@ impl TrainConfig {
             }
             other => {
                 return Err(Error::Config(format!(
-                    "unknown training preset {other:?} (libero, simplerenv, real_world, tiny)"
+                    "unknown training preset {other:?} ({})",
+                    Self::PRESETS.join(", ")
                 )))
             }
         })
@@ -180,6 +244,12 @@ impl TrainConfig {
                 }
             }
         }
+        if !(0.0..1.0).contains(&self.router_dropout) {
+            return Err(Error::Config(format!(
+                "router_dropout {} must lie in [0, 1)",
+                self.router_dropout
+            )));
+        }
         if self.eval_every == 0 || self.save_every == 0 || self.log_every == 0 {
             return Err(Error::Config(
                 "eval_every, save_every and log_every must be ≥ 1".into(),
@@ -187,4 +257,9 @@ impl TrainConfig {
         }
         Ok(())
     }
+}
+
+/// Paper line 922: "a dropout rate of 0.1 inside both routing heads".
+fn default_router_dropout() -> f64 {
+    0.1
 }

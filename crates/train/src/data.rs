@@ -32,7 +32,9 @@ pub struct DataConfig {
     /// default: the dataset's cameras in `info.json` order.
     pub cameras: Option<Vec<String>>,
     /// Optional JSON `{episode_index: {"suite", "category", "scene"}}` for the suite and
-    /// category samplers (LeRobot episodes carry no suite or scene).
+    /// category samplers (LeRobot episodes carry no suite or scene). An episode whose
+    /// instruction is one of the 40 standard LIBERO ones gets its suite without it
+    /// (`strata_data::libero_tasks`).
     pub episode_meta: Option<PathBuf>,
     /// Dev anchors every `dev_stride` frames of each dev episode, at most `max_dev_samples`.
     pub dev_stride: usize,
@@ -85,7 +87,8 @@ pub struct TrainData<'a> {
     slots: [Option<usize>; 3],
     geometry_slots: Vec<usize>,
     expert: &'a dyn GeometryExpert,
-    labeler: WeakLabeler,
+    /// Replaced at the start of Stage II when g_k is measured after Stage I.
+    labeler: RefCell<WeakLabeler>,
     /// (geometry memory, image quality q) per frame: both depend only on the frame.
     memories: RefCell<HashMap<(usize, usize), (Tensor, Tensor)>>,
     max_memories: usize,
@@ -197,6 +200,10 @@ impl<'a> TrainData<'a> {
                     d.category = x.category.clone();
                     d.scene = x.scene.clone();
                 }
+                // LeRobot LIBERO datasets name the instruction, not the suite.
+                if d.suite.is_none() {
+                    d.suite = strata_data::libero_tasks::suite_of(&d.task).map(str::to_string);
+                }
                 d
             })
             .collect();
@@ -232,7 +239,7 @@ impl<'a> TrainData<'a> {
             slots,
             geometry_slots,
             expert,
-            labeler,
+            labeler: RefCell::new(labeler),
             memories: RefCell::new(HashMap::new()),
             max_memories: cfg.memory_cache_entries,
             resolution: pi0.vision.image_size,
@@ -253,6 +260,17 @@ impl<'a> TrainData<'a> {
 
     pub fn dataset(&self) -> &LeRobotDataset {
         &self.ds
+    }
+
+    /// The weak labeler batches take y_gate from.
+    pub fn labeler(&self) -> WeakLabeler {
+        self.labeler.borrow().clone()
+    }
+
+    /// Labels from now on come from `gains` (and the instruction prior).
+    pub fn set_gains(&self, gains: crate::labels::GainTable) {
+        let mut l = self.labeler.borrow_mut();
+        *l = l.clone().with_gains(gains);
     }
 
     pub fn sampler(&self) -> &Sampler {
@@ -362,7 +380,7 @@ impl<'a> TrainData<'a> {
             let (memory, quality) = self.memory((ep, t), &views)?;
             memories.push(memory);
             qualities.push(quality);
-            let y = self.labeler.label(&task);
+            let y = self.labeler.borrow().label(&task);
             labels.push(y.unwrap_or(0.0));
             labelled.push(y.is_some() as u8 as f32);
         }

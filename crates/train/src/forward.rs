@@ -10,6 +10,7 @@ use candle_core::{DType, Device, Tensor, D};
 use strata_models::pi0::{Pi0Inputs, PrefixHook};
 use strata_models::{Error, Result};
 use strata_vla::policy::GeometryInjection;
+use strata_vla::router::HeadDropout;
 
 use crate::params::Model;
 
@@ -101,7 +102,14 @@ struct Pass {
     alpha: Tensor,
 }
 
-fn pass(model: &Model, batch: &Batch, gate: Gate, noise: &Tensor, time: &Tensor) -> Result<Pass> {
+fn pass(
+    model: &Model,
+    batch: &Batch,
+    gate: Gate,
+    noise: &Tensor,
+    time: &Tensor,
+    dropout: Option<HeadDropout>,
+) -> Result<Pass> {
     let pi0 = &model.pi0;
     let inputs = &batch.inputs;
     let b = batch.size();
@@ -112,12 +120,13 @@ fn pass(model: &Model, batch: &Batch, gate: Gate, noise: &Tensor, time: &Tensor)
     let dev = prefix.embs.device().clone();
     let n_img = inputs.images.len() * pi0.config().vision.num_patches();
     let lp = prefix.embs.dim(1)?;
-    let routed = model.router.forward(
+    let routed = model.router.forward_t(
         &prefix.embs.narrow(1, n_img, lp - n_img)?,
         &inputs.lang_masks,
         &prefix.embs.narrow(1, 0, n_img)?,
         &prefix.pad_masks.narrow(1, 0, n_img)?.ne(0f32)?,
         &batch.quality,
+        dropout,
     )?;
     let alpha = match gate {
         Gate::Forced(a) => Tensor::full(a, b, &dev)?,
@@ -147,7 +156,8 @@ fn pass(model: &Model, batch: &Batch, gate: Gate, noise: &Tensor, time: &Tensor)
     })
 }
 
-/// Forward + loss for `batch` with flow-matching `noise` `[B, H, action_dim]` and `time` `[B]`.
+/// Forward + loss for `batch` with flow-matching `noise` `[B, H, action_dim]` and `time` `[B]`;
+/// `dropout` is the routing heads' (training; `None` for evaluation).
 pub fn loss(
     model: &Model,
     batch: &Batch,
@@ -155,8 +165,9 @@ pub fn loss(
     noise: &Tensor,
     time: &Tensor,
     gate_weight: f64,
+    dropout: Option<HeadDropout>,
 ) -> Result<LossOut> {
-    let p = pass(model, batch, gate, noise, time)?;
+    let p = pass(model, batch, gate, noise, time, dropout)?;
     let action_dim = batch.actions.dim(2)?;
     // Squared error on the robot's action dims of the real chunk steps (lerobot PI0: losses
     // cut to the original action dim, `action_is_pad` steps dropped).
@@ -196,7 +207,7 @@ pub fn per_sample_flow(
     noise: &Tensor,
     time: &Tensor,
 ) -> Result<Vec<f64>> {
-    let p = pass(model, batch, gate, noise, time)?;
+    let p = pass(model, batch, gate, noise, time, None)?;
     let keep = (1.0 - &batch.action_pad)?;
     let per = p
         .sq_err

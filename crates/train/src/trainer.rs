@@ -28,14 +28,17 @@ use serde::{Deserialize, Serialize};
 use strata_models::pi0::FlowMatchingSampler;
 use strata_models::rng::SplitMix64;
 use strata_models::{Error, Result};
+use strata_vla::router::HeadDropout;
 
-use crate::config::{StageConfig, TrainConfig};
+use crate::config::{FlowTime, StageConfig, TrainConfig};
 use crate::data::TrainData;
 use crate::forward::{loss, per_sample_flow, Gate};
+use crate::gain::compute_gains;
 use crate::io::{
     io_err, load_safetensors, read_json, save_safetensors, sync_dir, write_atomic,
     write_json_atomic,
 };
+use crate::labels::GainTable;
 use crate::optim::{AdamW, Schedule};
 use crate::params::{Group, ParamStore, Stage};
 
@@ -119,14 +122,72 @@ pub enum Record {
         in_best_window: bool,
         best: bool,
     },
+    /// The gain table Stage II's labels use (RUN/gains.json), logged when Stage II starts.
+    Gains {
+        step: u64,
+        source: GainsSource,
+        tasks: usize,
+    },
+}
+
+/// Where Stage II's g_k come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GainsSource {
+    /// Measured on the dev split after Stage I (the paper's order).
+    StageOne,
+    /// A table the user gave (`--gains`), which overrides the measurement.
+    User,
 }
 
 impl Record {
     fn step(&self) -> u64 {
         match self {
-            Record::Train { step, .. } | Record::Dev { step, .. } => *step,
+            Record::Train { step, .. } | Record::Dev { step, .. } | Record::Gains { step, .. } => {
+                *step
+            }
         }
     }
+}
+
+/// The table of g_k that labels Stage II (paper Appendix "Router Warm-up and Weak Supervision",
+/// lines 869–895: "After Stage I, we additionally estimate the benefit of geometry for each
+/// task", then y_gate from the prior and g_k): a user table wins; otherwise the one this run
+/// measured after its Stage I (RUN/gains.json, so a resumed Stage II reuses it), or — when
+/// Stage II starts now — measured on the dev split with the Stage I weights and written there.
+/// No Stage I or no dev split: labels stay prior-only, with a warning.
+fn stage_two_gains(
+    cfg: &TrainConfig,
+    store: &ParamStore,
+    data: &TrainData,
+    out: &Path,
+) -> Result<Option<(GainsSource, usize)>> {
+    let path = out.join("gains.json");
+    if let Some(user) = data.labeler().gains() {
+        write_json_atomic(&path, user)?;
+        return Ok(Some((GainsSource::User, user.tasks.len())));
+    }
+    if path.is_file() {
+        let table = GainTable::load(&path)?;
+        let n = table.tasks.len();
+        data.set_gains(table);
+        return Ok(Some((GainsSource::StageOne, n)));
+    }
+    if cfg.stage1.steps == 0 {
+        tracing::warn!("no Stage I: Stage II labels come from the instruction prior alone");
+        return Ok(None);
+    }
+    if data.dev_items()?.is_empty() {
+        tracing::warn!(
+            "the dev split is empty: g_k cannot be measured after Stage I; Stage II labels come from the instruction prior alone"
+        );
+        return Ok(None);
+    }
+    let table = compute_gains(store, data, cfg.batch_size, cfg.seed)?;
+    write_json_atomic(&path, &table)?;
+    let n = table.tasks.len();
+    data.set_gains(table);
+    Ok(Some((GainsSource::StageOne, n)))
 }
 
 fn mean(t: &Tensor) -> Result<f64> {
@@ -229,6 +290,21 @@ pub fn train(
             continue;
         }
         bar.set_prefix(stage.label());
+        if stage == Stage::Two && cfg.geometry {
+            if let Some((source, tasks)) = stage_two_gains(cfg, store, data, out)? {
+                // Logged once per run: a resumed Stage II has the line already.
+                let logged = read_metrics(&metrics_path)?
+                    .iter()
+                    .any(|r| matches!(r, Record::Gains { .. }));
+                if !logged {
+                    log(&Record::Gains {
+                        step: st.global_step,
+                        source,
+                        tasks,
+                    })?;
+                }
+            }
+        }
         let model = store.build(stage)?;
         let trainable: Vec<_> = store
             .trainable(stage)
@@ -264,13 +340,30 @@ pub fn train(
                 &[cfg.batch_size, horizon, data.action_dim()],
                 store.device(),
             )?;
-            let time = flow.time(cfg.batch_size, store.device())?;
+            let time = match cfg.flow_time {
+                FlowTime::Beta => flow.time(cfg.batch_size, store.device())?,
+                FlowTime::Uniform => flow.uniform_time(cfg.batch_size, store.device())?,
+            };
             let gate_weight = if cfg.geometry {
                 cfg.gate_loss_weight
             } else {
                 0.0
             };
-            let out_l = loss(&model, &batch, gate, &noise, &time, gate_weight)?;
+            // Fresh masks every update, a function of the run seed and the update so a resumed
+            // run draws the same ones.
+            let dropout = HeadDropout {
+                p: cfg.router_dropout,
+                seed: cfg.seed ^ st.global_step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD809,
+            };
+            let out_l = loss(
+                &model,
+                &batch,
+                gate,
+                &noise,
+                &time,
+                gate_weight,
+                Some(dropout),
+            )?;
             let grads = out_l.total.backward()?;
             let factor = schedule.factor(st.stage_step);
             let lrs = sc.lr.scaled(factor);

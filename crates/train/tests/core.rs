@@ -86,7 +86,7 @@ fn every_trainable_tensor_gets_a_gradient_in_each_stage() {
             let s = store(zero_up, 3);
             let model = s.build(stage).unwrap();
             for gate in [Gate::Forced(1.0), Gate::Router] {
-                let out = loss(&model, &b, gate, &noise, &time, GATE_LOSS_WEIGHT).unwrap();
+                let out = loss(&model, &b, gate, &noise, &time, GATE_LOSS_WEIGHT, None).unwrap();
                 let grads = out.total.backward().unwrap();
                 let trainable = s.trainable(stage);
                 assert!(!trainable.is_empty());
@@ -183,13 +183,13 @@ fn finite_differences_match_backward_with_adapter_and_router() {
     let b = batch(2);
     let (noise, time) = noise_time(6);
     let eval = || -> f64 {
-        loss(&model, &b, Gate::Router, &noise, &time, LAMBDA)
+        loss(&model, &b, Gate::Router, &noise, &time, LAMBDA, None)
             .unwrap()
             .total
             .to_scalar::<f32>()
             .unwrap() as f64
     };
-    let out = loss(&model, &b, Gate::Router, &noise, &time, LAMBDA).unwrap();
+    let out = loss(&model, &b, Gate::Router, &noise, &time, LAMBDA, None).unwrap();
     assert!(out.gate.is_some(), "the batch has labelled samples");
     let grads = out.total.backward().unwrap();
     let mut rng = SplitMix64::new(99);
@@ -292,6 +292,7 @@ fn stage_one_leaves_every_base_tensor_bit_identical() {
             &noise,
             &time,
             GATE_LOSS_WEIGHT,
+            None,
         )
         .unwrap();
         let grads = out.total.backward().unwrap();
@@ -335,6 +336,7 @@ fn excluded_groups_get_no_weight_decay() {
             &noise,
             &time,
             GATE_LOSS_WEIGHT,
+            None,
         )
         .unwrap();
         let grads = out.total.backward().unwrap();
@@ -430,6 +432,7 @@ fn clipping_bounds_the_update_norm() {
         &noise,
         &time,
         GATE_LOSS_WEIGHT,
+        None,
     )
     .unwrap();
     // Scale the loss so that the raw gradient norm is far above 1.

@@ -235,6 +235,73 @@ fn resume_recovers_from_a_crash_during_a_save_and_a_torn_metrics_line() {
     assert!(err.contains("metrics.jsonl line 1"), "{err}");
 }
 
+/// The paper's order (Appendix "Router Warm-up and Weak Supervision"): Stage I, then g_k on the
+/// dev split with the Stage I weights, then Stage II labelled by prior + g_k. The run records
+/// the table (RUN/gains.json, a `gains` line in metrics.jsonl); a user table overrides it.
+#[test]
+fn stage_two_labels_come_from_gains_measured_after_stage_one() {
+    let fx = Fixture::new();
+    let cfg = config();
+    let s = store(4);
+    let data = fx.data(&cfg, &s);
+    assert!(data.labeler().gains().is_none());
+    let out = fx.dir.path().join("gk");
+    let opts = RunOptions {
+        out: out.clone(),
+        keep_last: 100,
+        ..RunOptions::default()
+    };
+    train(&cfg, &s, &data, &fx.files(&s), &opts).unwrap();
+    let table = strata_train::labels::GainTable::load(&out.join("gains.json")).unwrap();
+    assert_eq!(table.tasks.len(), 1, "{table:?}");
+    // Measured with the weights Stage I ended with, on the dev split.
+    let after_one = store(999);
+    after_one
+        .assign(
+            &strata_train::io::load_safetensors(&out.join(format!(
+                "checkpoints/step_{:06}/model.safetensors",
+                cfg.stage1.steps
+            )))
+            .unwrap(),
+        )
+        .unwrap();
+    let again =
+        strata_train::gain::compute_gains(&after_one, &data, cfg.batch_size, cfg.seed).unwrap();
+    assert_eq!(again, table, "gains.json is not the Stage I model's g_k");
+    // Stage II's batches are labelled from it.
+    assert_eq!(data.labeler().gains(), Some(&table));
+    let gains_lines: Vec<Record> = train_records(&out)
+        .into_iter()
+        .filter(|r| matches!(r, Record::Gains { .. }))
+        .collect();
+    assert!(
+        matches!(
+            gains_lines.as_slice(),
+            [Record::Gains { step, source: strata_train::trainer::GainsSource::StageOne, tasks: 1 }]
+                if *step == cfg.stage1.steps
+        ),
+        "{gains_lines:?}"
+    );
+
+    // A user table wins, and is what the run records.
+    let mut user = table.clone();
+    for t in user.tasks.values_mut() {
+        t.gain = 0.5;
+    }
+    let data = fx.data(&cfg, &s);
+    data.set_gains(user.clone());
+    let out = fx.dir.path().join("user_gk");
+    let opts = RunOptions {
+        out: out.clone(),
+        ..RunOptions::default()
+    };
+    train(&cfg, &store(4), &data, &fx.files(&s), &opts).unwrap();
+    assert_eq!(
+        strata_train::labels::GainTable::load(&out.join("gains.json")).unwrap(),
+        user
+    );
+}
+
 #[test]
 fn stage_one_keeps_the_base_policy_and_checkpoints_hold_what_serving_needs() {
     let fx = Fixture::new();

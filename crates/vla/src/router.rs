@@ -53,6 +53,33 @@ pub struct RouterOutput {
     pub alpha_inference: Tensor,
 }
 
+/// Training-time dropout inside both routing heads (paper line 922: "a dropout rate of 0.1
+/// inside both routing heads"): on each head's hidden activation, between its GELU and its output
+/// layer — the one place a two-layer head has for it (the paper does not say where). The masks
+/// come from `seed` (the trainer derives it from the run seed and the update), so a resumed
+/// run draws the same ones; kept units are scaled by 1 / (1 − p), so inference (no dropout)
+/// needs no rescaling.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeadDropout {
+    pub p: f64,
+    pub seed: u64,
+}
+
+impl HeadDropout {
+    /// Two `[b, h]` masks (text head, visual head) of 0 and 1 / (1 − p).
+    fn masks(&self, b: usize, h: usize, device: &candle_core::Device) -> Result<[Tensor; 2]> {
+        let mut rng = strata_models::rng::SplitMix64::new(self.seed);
+        let keep = (1.0 / (1.0 - self.p)) as f32;
+        let mut draw = || -> Result<Tensor> {
+            let m: Vec<f32> = (0..b * h)
+                .map(|_| if rng.uniform() < self.p { 0.0 } else { keep })
+                .collect();
+            Ok(Tensor::from_vec(m, (b, h), device)?)
+        };
+        Ok([draw()?, draw()?])
+    }
+}
+
 /// `geometry_router.*`.
 #[derive(Debug, Clone)]
 pub struct GeometryRouter {
@@ -104,7 +131,7 @@ impl GeometryRouter {
 
     /// Routes a batch. `lang` `[B, L, D]` with `lang_mask` `[B, L]`; `visual` `[B, Nv, D]` with
     /// `visual_mask` `[B, Nv]` (image tokens of valid cameras); `quality` `[B]` from
-    /// [`quality_score`] on the views geometry would use.
+    /// [`quality_score`] on the views geometry would use. Inference: no dropout.
     pub fn forward(
         &self,
         lang: &Tensor,
@@ -112,6 +139,19 @@ impl GeometryRouter {
         visual: &Tensor,
         visual_mask: &Tensor,
         quality: &Tensor,
+    ) -> Result<RouterOutput> {
+        self.forward_t(lang, lang_mask, visual, visual_mask, quality, None)
+    }
+
+    /// [`Self::forward`] with the heads' training dropout when `dropout` is given.
+    pub fn forward_t(
+        &self,
+        lang: &Tensor,
+        lang_mask: &Tensor,
+        visual: &Tensor,
+        visual_mask: &Tensor,
+        quality: &Tensor,
+        dropout: Option<HeadDropout>,
     ) -> Result<RouterOutput> {
         let b = lang.dim(0)?;
         if quality.dims() != [b] {
@@ -123,11 +163,15 @@ impl GeometryRouter {
         let sig =
             |t: Tensor| -> Result<Tensor> { Ok(candle_nn::ops::sigmoid(&t.squeeze(D::Minus1)?)?) };
         let t = masked_mean(lang, lang_mask)?;
-        let s_text = sig(self
-            .text_out
-            .forward(&self.text_proj.forward(&t)?.gelu_erf()?)?)?;
+        let mut ht = self.text_proj.forward(&t)?.gelu_erf()?;
         let v = masked_mean(visual, visual_mask)?;
-        let hv = self.vis_proj.forward(&v)?.gelu_erf()?;
+        let mut hv = self.vis_proj.forward(&v)?.gelu_erf()?;
+        if let Some(d) = dropout.filter(|d| d.p > 0.0) {
+            let [mt, mv] = d.masks(b, self.cfg.router_hidden, ht.device())?;
+            ht = ht.mul(&mt.to_dtype(ht.dtype())?)?;
+            hv = hv.mul(&mv.to_dtype(hv.dtype())?)?;
+        }
+        let s_text = sig(self.text_out.forward(&ht)?)?;
         let p_occ = sig(self.occ_out.forward(&hv)?)?;
         let p_crowd = sig(self.crowd_out.forward(&hv)?)?;
         let s_vis = p_occ.maximum(&p_crowd)?;
