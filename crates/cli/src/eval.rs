@@ -171,6 +171,11 @@ pub struct LiberoArgs {
     /// How long to wait for the server to load the checkpoint and answer /healthz.
     #[arg(long, default_value_t = 300)]
     server_timeout_s: u64,
+    /// Serve without the geometry cache (`strata serve --no-cache`: VGGT on every
+    /// geometry-active step), the paper's SR−C column; the results JSON records
+    /// `settings.geometry_cache`.
+    #[arg(long)]
+    no_cache: bool,
     /// Where the server runs the policy (passed on to `strata serve`).
     #[command(flatten)]
     device: crate::device::DeviceArgs,
@@ -368,6 +373,9 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
     if let Some(v) = &a.vggt {
         serve.arg("--vggt").arg(v);
     }
+    if a.no_cache {
+        serve.arg("--no-cache");
+    }
     serve.args(a.device.to_args());
     let mut server = ChildGuard {
         child: serve
@@ -488,8 +496,12 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
     }
     let text = std::fs::read_to_string(&out)
         .with_context(|| format!("reading the client's results {}", out.display()))?;
-    let results: Json = serde_json::from_str(&text)
+    let mut results: Json = serde_json::from_str(&text)
         .with_context(|| format!("parsing the client's results {}", out.display()))?;
+    // What the server did with geometry memories, beside the client's own settings.
+    results["settings"]["geometry_cache"] = Json::Bool(!a.no_cache);
+    std::fs::write(&out, serde_json::to_string_pretty(&results)?)
+        .with_context(|| format!("writing {}", out.display()))?;
     print!("{}", results_table(&results)?);
     if a.out.is_some() {
         println!("results: {}", out.display());

@@ -75,6 +75,9 @@ pub struct ServeArgs {
     /// cannot drive the robot.
     #[arg(long = "allow-origin")]
     allow_origin: Vec<String>,
+    /// No geometry cache: VGGT runs on every geometry-active step (the paper's SR−C setting).
+    #[arg(long)]
+    no_cache: bool,
     #[command(flatten)]
     device: crate::device::DeviceArgs,
 }
@@ -132,6 +135,11 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
             device: dev,
         },
     )?;
+    let runner = if a.no_cache {
+        runner.without_geometry_cache()
+    } else {
+        runner
+    };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;

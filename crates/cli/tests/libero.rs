@@ -58,28 +58,31 @@ fn eval_libero_smoke_and_cache_stats() {
     );
     let s = |p: &Path| p.to_str().unwrap().to_string();
     strata(&["checkpoint", "init", "--preset", "tiny", &s(&ckpt)]);
-    let out = strata(&[
-        "eval",
-        "libero",
-        "--checkpoint",
-        &s(&ckpt),
-        "--suite",
-        "libero_spatial",
-        "--tasks",
-        "0",
-        "--trials",
-        "1",
-        "--max-steps",
-        "20",
-        "--render-size",
-        "128",
-        "--python",
-        &s(&py),
-        "--record",
-        &s(&rec),
-        "--out",
-        &s(&res),
-    ]);
+    // One trial of task 0 at 128 px, with `extra` flags.
+    let eval = |max_steps: &str, extra: &[&str]| {
+        let (ckpt, py) = (s(&ckpt), s(&py));
+        let mut args = vec![
+            "eval",
+            "libero",
+            "--checkpoint",
+            &ckpt,
+            "--suite",
+            "libero_spatial",
+            "--tasks",
+            "0",
+            "--trials",
+            "1",
+            "--max-steps",
+            max_steps,
+            "--render-size",
+            "128",
+            "--python",
+            &py,
+        ];
+        args.extend_from_slice(extra);
+        strata(&args)
+    };
+    let out = eval("20", &["--record", &s(&rec), "--out", &s(&res)]);
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(
         table.contains("| suite | tasks | trials | success rate % | mean steps | policy ms/step | sim ms/step |"),
@@ -92,6 +95,7 @@ fn eval_libero_smoke_and_cache_stats() {
     assert_eq!(r["settings"]["render_size"], 128);
     assert_eq!(r["settings"]["resize"], 224);
     assert_eq!(r["settings"]["max_steps"], 20);
+    assert_eq!(r["settings"]["geometry_cache"], true);
     let eps = r["episodes"].as_array().unwrap();
     assert_eq!(eps.len(), 1);
     let ep = &eps[0];
@@ -176,6 +180,16 @@ fn eval_libero_smoke_and_cache_stats() {
     // Without a checkpoint: dHash keys and the LRU only.
     let out = strata(&["eval", "cache-stats", "--frames", &s(&rec)]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("dHash keys + LRU cache only"));
+
+    // `--no-cache` (the paper's SR−C): geometry on every active step, recorded as such.
+    let no_cache = dir.path().join("no_cache.json");
+    eval("10", &["--no-cache", "--out", &s(&no_cache)]);
+    let r = read_json(&no_cache);
+    assert_eq!(r["settings"]["geometry_cache"], false, "{r}");
+    let ep = &r["episodes"][0];
+    assert_eq!(ep["cache"]["hits"], 0, "{ep}");
+    assert_eq!(ep["cache"]["writes"], 0, "{ep}");
+    assert!(ep["routes"].get("hit").is_none_or(|h| h == 0), "{ep}");
 }
 
 #[test]

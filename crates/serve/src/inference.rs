@@ -73,7 +73,7 @@ impl InferenceThread {
                             tracing::error!(event = "inference panicked", error = %what);
                             (
                                 Err(format!("internal error: inference failed: {what}")),
-                                GeometryCache::new(capacity),
+                                crate::server::new_cache(capacity),
                             )
                         }
                     };
@@ -85,7 +85,7 @@ impl InferenceThread {
             jobs,
             waiting,
             max_queued,
-            new_cache: Box::new(move || GeometryCache::new(capacity)),
+            new_cache: Box::new(move || crate::server::new_cache(capacity)),
         })
     }
 

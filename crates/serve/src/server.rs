@@ -123,6 +123,8 @@ pub struct Runner {
     sampler: FlowMatchingSampler,
     profile: RobotProfile,
     default_prompt: Option<String>,
+    /// `false`: `--no-cache`, geometry computed on every geometry-active step.
+    geometry_cache: bool,
 }
 
 fn bad(msg: impl Into<String>) -> String {
@@ -207,7 +209,14 @@ impl Runner {
             sampler: FlowMatchingSampler::new(0),
             profile,
             default_prompt: options.default_prompt.clone(),
+            geometry_cache: true,
         })
+    }
+
+    /// Serves without the geometry cache (`--no-cache`).
+    pub fn without_geometry_cache(mut self) -> Self {
+        self.geometry_cache = false;
+        self
     }
 
     /// The prompt token limit the checkpoint was trained with.
@@ -216,15 +225,16 @@ impl Runner {
     }
 
     pub fn new_cache(&self) -> GeometryCache {
-        GeometryCache::new(self.cache_capacity())
+        new_cache(self.cache_capacity())
     }
 
-    /// Entries of a connection's geometry cache (the config's; 1 for plain π0, which has none).
-    pub fn cache_capacity(&self) -> usize {
-        match &self.policy {
+    /// Entries of a connection's geometry cache (the config's; 1 for plain π0, which has none;
+    /// `None` without the cache).
+    pub fn cache_capacity(&self) -> Option<usize> {
+        self.geometry_cache.then(|| match &self.policy {
             Model::Strata(p) => p.config().cache_capacity,
             Model::Pi0(_) => 1,
-        }
+        })
     }
 
     /// The metadata frame sent on connect.
@@ -254,6 +264,7 @@ impl Runner {
                 Value::Array(layers.iter().map(|&l| Value::Int(l as i64)).collect()),
             ),
             ("max_token_len", Value::Int(self.tokenizer.max_len() as i64)),
+            ("geometry_cache", Value::Bool(self.geometry_cache)),
             (
                 // Action dims the server adds the observation's state to (openpi AbsoluteActions).
                 "delta_action_indices",
@@ -419,6 +430,11 @@ impl Runner {
         }
         Ok(Value::Map(reply))
     }
+}
+
+/// A cache of `capacity` entries, or none.
+pub(crate) fn new_cache(capacity: Option<usize>) -> GeometryCache {
+    capacity.map_or_else(GeometryCache::disabled, GeometryCache::new)
 }
 
 /// StrataVLA's per-request extras (α, route, per-stage latency, cache counters).

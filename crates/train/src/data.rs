@@ -92,6 +92,10 @@ pub struct TrainData<'a> {
     /// (geometry memory, image quality q) per frame: both depend only on the frame.
     memories: RefCell<HashMap<(usize, usize), (Tensor, Tensor)>>,
     max_memories: usize,
+    /// τ_q: frames below it get no geometry (and VGGT does not run on them).
+    tau_q: f64,
+    /// Zeros shaped (and placed) like the memories computed so far: gated frames' memory.
+    zero_memory: RefCell<Option<Tensor>>,
     resolution: usize,
     max_state_dim: usize,
     horizon: usize,
@@ -242,6 +246,8 @@ impl<'a> TrainData<'a> {
             labeler: RefCell::new(labeler),
             memories: RefCell::new(HashMap::new()),
             max_memories: cfg.memory_cache_entries,
+            tau_q: strata.router.tau_q,
+            zero_memory: RefCell::new(None),
             resolution: pi0.vision.image_size,
             max_state_dim: pi0.max_state_dim,
             horizon: pi0.chunk_size,
@@ -302,10 +308,27 @@ impl<'a> TrainData<'a> {
         if let Some(m) = self.memories.borrow().get(&key) {
             return Ok(m.clone());
         }
-        let m = (
-            self.expert.encode_views(views)?.detach(),
-            views_quality(views)?,
-        );
+        // Paper lines 922–923: "VGGT is evaluated for all frames that pass the image-quality
+        // constraint"; a frame below τ_q has its geometry branch disabled (α = 0, also while α is
+        // forced to 1, see `forward`), so its memory is zeros and VGGT does not run — except once,
+        // when no memory has been computed yet, to learn the memory's shape.
+        let quality = views_quality(views)?;
+        let passes = quality.to_vec1::<f32>()?.first().copied().unwrap_or(0.0) as f64 >= self.tau_q;
+        let known = self.zero_memory.borrow().clone();
+        let memory = match known {
+            Some(zeros) if !passes => zeros,
+            _ => {
+                let m = self.expert.encode_views(views)?.detach();
+                let zeros = m.zeros_like()?;
+                *self.zero_memory.borrow_mut() = Some(zeros.clone());
+                if passes {
+                    m
+                } else {
+                    zeros
+                }
+            }
+        };
+        let m = (memory, quality);
         let mut cache = self.memories.borrow_mut();
         if cache.len() < self.max_memories {
             cache.insert(key, m.clone());

@@ -129,7 +129,17 @@ fn pass(
         dropout,
     )?;
     let alpha = match gate {
-        Gate::Forced(a) => Tensor::full(a, b, &dev)?,
+        // The quality gate holds while α is forced too (paper lines 894–897: a frame with
+        // q < τ_q has its geometry branch "deterministically disabled").
+        Gate::Forced(a) => {
+            let tau_q = model.router.config().tau_q;
+            let passes = batch
+                .quality
+                .to_device(&dev)?
+                .ge(tau_q)?
+                .to_dtype(DType::F32)?;
+            (Tensor::full(a, b, &dev)? * passes)?
+        }
         Gate::Router => routed.alpha.clone(),
         Gate::Off => Tensor::zeros(b, DType::F32, &dev)?,
     };

@@ -9,26 +9,13 @@ use strata_data::stats::ClipNorm;
 use strata_models::processing::ProcessingRecord;
 use strata_train::data::{DataConfig, TrainData};
 use strata_train::labels::WeakLabeler;
-use strata_train::synthetic::{write_dataset, SyntheticSpec, INSTRUCTION};
 
 const GEO_DIM: usize = 16;
 
 #[test]
 fn delta_targets_stats_and_record() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = SyntheticSpec {
-        episodes: 4,
-        length: 6,
-        size: 32,
-        seed: 5,
-    };
-    let oracle = write_dataset(&dir.path().join("data"), &spec, GEO_DIM).unwrap();
-    let tok = dir.path().join("tokenizer.json");
-    std::fs::write(
-        &tok,
-        strata_models::processing::word_level_tokenizer_json(INSTRUCTION, 300).unwrap(),
-    )
-    .unwrap();
+    let (oracle, tok) = support::synthetic_dataset(dir.path(), 4, 6, 5, GEO_DIM);
     let pi0 = support::pi0_cfg(4);
     let strata = support::strata_cfg(GEO_DIM);
     let data = |delta: usize| {

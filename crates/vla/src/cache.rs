@@ -143,6 +143,21 @@ impl GeometryCache {
         }
     }
 
+    /// No cache: every geometry-active step computes its memory (the paper's "SR−C" column of
+    /// the efficiency table; `--no-cache` in `strata serve` / `strata eval libero`).
+    pub fn disabled() -> Self {
+        Self {
+            capacity: 0,
+            entries: Vec::new(),
+            stats: CacheStats::default(),
+        }
+    }
+
+    /// Whether memories are kept at all.
+    pub fn is_enabled(&self) -> bool {
+        self.capacity > 0
+    }
+
     pub fn len(&self) -> usize {
         self.entries.len()
     }
@@ -189,6 +204,11 @@ impl GeometryCache {
             return Ok((memory, CacheEvent::Hit));
         }
         let memory = compute()?.detach();
+        if self.capacity == 0 {
+            self.stats.steps += 1;
+            self.stats.active_steps += 1;
+            return Ok((memory, CacheEvent::Miss));
+        }
         if self.entries.len() == self.capacity {
             self.entries.remove(0);
         }

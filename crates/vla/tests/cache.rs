@@ -132,3 +132,32 @@ fn failed_computation_stores_nothing() {
     assert!(cache.is_empty());
     assert_eq!(cache.stats().writes, 0);
 }
+
+/// `--no-cache`: every geometry-active step computes, nothing is kept.
+#[test]
+fn a_disabled_cache_computes_every_step() {
+    let mut c = GeometryCache::disabled();
+    assert!(!c.is_enabled());
+    let mut computed = 0;
+    for _ in 0..3 {
+        let (m, ev) = c
+            .get_or_compute(vec![7], || {
+                computed += 1;
+                Ok(memory(1.0))
+            })
+            .unwrap();
+        assert_eq!(ev, CacheEvent::Miss);
+        assert_eq!(m.dims(), memory(1.0).dims());
+    }
+    assert_eq!(computed, 3);
+    assert!(c.is_empty());
+    let st = c.stats();
+    assert_eq!(
+        (st.steps, st.active_steps, st.hits, st.writes),
+        (3, 3, 0, 0)
+    );
+    assert!(
+        GeometryCache::new(0).is_enabled(),
+        "new(0) stays a one-entry cache"
+    );
+}

@@ -56,3 +56,29 @@ pub fn bits(t: &Tensor) -> Vec<u32> {
         .map(f32::to_bits)
         .collect()
 }
+
+/// The synthetic task's dataset (`DIR/data`, `episodes` × `length` frames, seed `seed`) and its
+/// word-level `DIR/tokenizer.json`: the oracle geometry of width `geo_dim` and the tokenizer path.
+pub fn synthetic_dataset(
+    dir: &std::path::Path,
+    episodes: usize,
+    length: usize,
+    seed: u64,
+    geo_dim: usize,
+) -> (strata_train::synthetic::OracleGeometry, std::path::PathBuf) {
+    use strata_train::synthetic::{write_dataset, SyntheticSpec, INSTRUCTION};
+    let spec = SyntheticSpec {
+        episodes,
+        length,
+        size: 32,
+        seed,
+    };
+    let oracle = write_dataset(&dir.join("data"), &spec, geo_dim).unwrap();
+    let tok = dir.join("tokenizer.json");
+    std::fs::write(
+        &tok,
+        strata_models::processing::word_level_tokenizer_json(INSTRUCTION, 300).unwrap(),
+    )
+    .unwrap();
+    (oracle, tok)
+}
