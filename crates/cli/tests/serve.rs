@@ -558,6 +558,23 @@ async fn strata_trained_checkpoints_record_their_pipeline() {
     assert_eq!(ints(&meta, "delta_action_indices"), Vec::<i64>::new());
     assert_eq!(actions_of(&out).len(), 70);
     drop(server);
+    // Training clipped the state to its q01 / q99 (±1 in these stats): serving clips too, so a
+    // state beyond q99 acts as q99 itself. (A fresh server per request: the same flow noise.)
+    let first_actions = |state: f64| {
+        let ckpt = ckpt.clone();
+        async move {
+            let server = serve_checkpoint(&ckpt, &[], &[]);
+            actions_of(&first_reply(&server, &obs(90, state)).await.1)
+        }
+    };
+    let (at_q99, beyond) = (first_actions(1.0).await, first_actions(5.0).await);
+    assert_eq!(at_q99, beyond, "the state was not clipped at serving");
+    // A record that says training did not clip: neither does serving.
+    write_json(
+        &ckpt.join("strata_processing.json"),
+        &serde_json::json!({"delta_action_dims": 0, "max_token_len": 40, "state_clip": false}),
+    );
+    assert_ne!(first_actions(1.0).await, first_actions(5.0).await);
     // Without the record, config.json's limit is used; without either, pi0's 48.
     std::fs::remove_file(ckpt.join("strata_processing.json")).unwrap();
     let server = serve_checkpoint(&ckpt, &[], &[]);

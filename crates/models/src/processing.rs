@@ -844,6 +844,8 @@ pub struct StateActionProcessor {
     action_dim: usize,
     /// Actions the model predicts relative to the state (see [`DeltaActions`]).
     delta: Option<DeltaActions>,
+    /// Per-dim (low, high) the raw state is clipped to before normalizing (what training did).
+    state_clip: Option<(Vec<f32>, Vec<f32>)>,
 }
 
 impl StateActionProcessor {
@@ -866,7 +868,22 @@ impl StateActionProcessor {
             max_state_dim,
             action_dim,
             delta: None,
+            state_clip: None,
         })
+    }
+
+    /// Clips the raw state to `[low, high]` per dim before normalizing (a checkpoint whose
+    /// [`ProcessingRecord::state_clip`] says training did).
+    pub fn with_state_clip(mut self, low: Vec<f32>, high: Vec<f32>) -> Result<Self> {
+        if low.len() != high.len() || low.iter().zip(&high).any(|(l, h)| !(l <= h)) {
+            bail_config!(
+                "state clip bounds: {} lows and {} highs, each low ≤ its high required",
+                low.len(),
+                high.len()
+            );
+        }
+        self.state_clip = Some((low, high));
+        Ok(self)
     }
 
     /// The model predicts `delta` actions: [`Self::robot_actions`] adds the state back
@@ -928,6 +945,25 @@ impl StateActionProcessor {
                 self.max_state_dim
             );
         }
+        let clipped;
+        let state = match &self.state_clip {
+            Some((lo, hi)) => {
+                if state.len() > lo.len() {
+                    bail_input!(
+                        "state has {} dims but the clip bounds cover {}",
+                        state.len(),
+                        lo.len()
+                    );
+                }
+                clipped = state
+                    .iter()
+                    .zip(lo.iter().zip(hi))
+                    .map(|(&v, (&l, &h))| v.clamp(l, h))
+                    .collect::<Vec<f32>>();
+                &clipped[..]
+            }
+            None => state,
+        };
         pad_to_dim(&self.state.normalize(state)?, self.max_state_dim)
     }
 
@@ -1081,6 +1117,16 @@ pub struct ProcessingRecord {
     pub delta_action_dims: usize,
     /// Prompts were tokenized to this many tokens.
     pub max_token_len: usize,
+    /// The state was clipped to the training split's q01 / q99 before the z-score (strata's
+    /// data pipeline, the paper's "clipped at its training-set 1st and 99th percentiles"), so
+    /// serving clips it the same way. Records written before the field existed come from
+    /// `strata train`, which always clipped: the default is true.
+    #[serde(default = "clipped")]
+    pub state_clip: bool,
+}
+
+fn clipped() -> bool {
+    true
 }
 
 /// The file a [`ProcessingRecord`] lives in.

@@ -49,6 +49,24 @@ pub(crate) enum Stats {
     LeRobot(Box<LeRobotProcessors>),
 }
 
+impl Stats {
+    /// The state's q01 / q99, the bounds strata's training clipped it to (see
+    /// `ProcessingRecord::state_clip`).
+    pub(crate) fn state_clip_bounds(&self) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
+        match self {
+            Stats::OpenPi(file) => {
+                let key = strata_models::processing::OPENPI_STATE_KEY;
+                let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+                Ok((f32s(file.stat(key, "q01")?), f32s(file.stat(key, "q99")?)))
+            }
+            Stats::LeRobot(_) => anyhow::bail!(
+                "strata_processing.json asks for the state clipped to the training q01/q99, \
+                 which lerobot processor files do not carry"
+            ),
+        }
+    }
+}
+
 /// openpi's `norm_stats.json`: beside the weights, or where openpi keeps it in a checkpoint,
 /// `assets/<asset_id>/norm_stats.json` (`policy_config.create_trained_policy`; the PyTorch
 /// conversion copies `assets/`). The asset id may hold a `/` (`physical-intelligence/libero`).

@@ -191,10 +191,15 @@ impl Runner {
         } else {
             Model::Pi0(Box::new(Pi0::from_pretrained(dir, dtype, device)?))
         };
-        let processor = stats
+        let mut processor = stats
             .processor(dir, policy.pi0().config().max_state_dim, &profile)?
             .with_delta_actions(Some(delta))
             .map_err(|e| anyhow::anyhow!("robot profile {}: {e}", profile.name))?;
+        // The state is clipped as training clipped it (issue 15: a train/serve difference).
+        if record.as_ref().is_some_and(|r| r.state_clip) {
+            let (lo, hi) = stats.state_clip_bounds()?;
+            processor = processor.with_state_clip(lo, hi)?;
+        }
         tracing::info!(
             event = "checkpoint",
             dir = %dir.display(),

@@ -261,6 +261,8 @@ impl<'a> TrainData<'a> {
         ProcessingRecord {
             delta_action_dims: self.cfg.delta_action_dims,
             max_token_len: self.tokenizer.max_len(),
+            // `ClipNorm::apply` clips every state to the training q01 / q99.
+            state_clip: true,
         }
     }
 

@@ -44,7 +44,8 @@ fn delta_targets_stats_and_record() {
         rel.processing_record(),
         ProcessingRecord {
             delta_action_dims: 2,
-            max_token_len: 48
+            max_token_len: 48,
+            state_clip: true,
         }
     );
 
