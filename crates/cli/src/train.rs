@@ -7,11 +7,12 @@ use anyhow::{bail, Context};
 use candle_core::{DType, Device};
 use clap::{Args, ValueEnum};
 use strata_train::config::TrainConfig;
-use strata_train::data::TrainData;
+use strata_train::data::{NoGeometry, TrainData};
 use strata_train::labels::{GainTable, WeakLabeler};
 use strata_train::params::ParamStore;
 use strata_train::trainer::{train, CheckpointFiles, RunOptions};
 use strata_vla::geometry::GeometryEncoder;
+use strata_vla::GeometryExpert;
 
 use crate::device::DeviceArgs;
 
@@ -137,6 +138,19 @@ fn load_config(preset: TrainPreset, file: Option<&Path>) -> anyhow::Result<Train
     })
 }
 
+/// The adapters' memory width: a StrataVLA checkpoint's, else VGGT-1B's 2,048 (fresh adapters).
+fn adapter_geometry_dim(init: &Path) -> anyhow::Result<usize> {
+    let path = init.join(strata_vla::policy::STRATA_CONFIG_FILE);
+    if !path.is_file() {
+        return Ok(2048);
+    }
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let cfg: strata_vla::StrataConfig =
+        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+    Ok(cfg.adapter.geometry_dim)
+}
+
 fn vggt_expert(
     init: &Path,
     vggt: Option<&Path>,
@@ -180,7 +194,19 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         bail!("--init, --dataset and --out are required (without --print-config)");
     };
     let dev = a.device.open_for_training("strata train")?;
-    let (expert, vggt_path) = vggt_expert(init, a.vggt.as_deref(), &dev)?;
+    // The baseline needs no VGGT (a `--pi0-only` checkpoint has none) and writes plain π0
+    // checkpoints.
+    let (vggt, no_geometry);
+    let (expert, vggt_path): (&dyn GeometryExpert, Option<PathBuf>) = if cfg.geometry {
+        let (e, path) = vggt_expert(init, a.vggt.as_deref(), &dev)?;
+        vggt = e;
+        (&vggt, Some(path))
+    } else {
+        no_geometry = NoGeometry {
+            dim: adapter_geometry_dim(init)?,
+        };
+        (&no_geometry, None)
+    };
     let (store, pi0_config) = ParamStore::from_checkpoint_on(init, expert.dim(), cfg.seed, &dev)?;
     let gains = a.gains.as_deref().map(GainTable::load).transpose()?;
     let tokenizer = init.join("tokenizer.json");
@@ -190,7 +216,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         store.pi0_config(),
         store.strata_config(),
         &tokenizer,
-        &expert,
+        expert,
         WeakLabeler::new(gains).with_lexicon(cfg.prior_lexicon.clone()),
     )?;
     tracing::info!(
@@ -211,7 +237,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         &CheckpointFiles {
             pi0_config,
             tokenizer,
-            vggt: Some(vggt_path),
+            vggt: vggt_path,
         },
         &RunOptions {
             out: out.clone(),

@@ -38,10 +38,12 @@ fn real_openpi_client_round_trip() {
     client_check(&[], &[]);
 }
 
-/// A real client idle for three times the server's idle timeout is still served: the server's
+/// A real client idle for 2.5 times the server's idle timeout is still served: the server's
 /// pings are answered by the `websockets` library on its own (issue 13's idle timeout must not
 /// drop a robot that pauses between episodes).
 #[test]
 fn real_openpi_client_survives_a_pause_beyond_the_idle_timeout() {
-    client_check(&["--idle-timeout-s", "1"], &["3"]);
+    // 2 s leaves the client's background thread 1.3 s to answer each ping even on a loaded
+    // 2-core machine (at 1 s a concurrent build starved it once).
+    client_check(&["--idle-timeout-s", "2"], &["5"]);
 }

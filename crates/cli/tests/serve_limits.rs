@@ -309,7 +309,7 @@ async fn slow_and_silent_connections_are_closed_after_their_timeouts() {
         "--header-timeout-s",
         "1",
         "--idle-timeout-s",
-        "1.5",
+        "2",
         "--request-timeout-s",
         "1",
     ]);
@@ -335,13 +335,21 @@ async fn slow_and_silent_connections_are_closed_after_their_timeouts() {
         (loris, false)
     });
     let mut live = connect(port).await;
-    // The live client reads (so answers pings) and sends nothing for 4 s.
-    let pause = tokio::time::timeout(Duration::from_secs(4), live.next()).await;
+    // The live client reads (so answers pings) and sends nothing for 5 s: it sees only the
+    // server's pings.
+    let until = tokio::time::Instant::now() + Duration::from_secs(5);
+    let mut pings = 0;
+    loop {
+        match tokio::time::timeout_at(until, live.next()).await {
+            Err(_) => break,
+            Ok(Some(Ok(Message::Ping(_)))) => pings += 1,
+            other => panic!("a live client was closed or sent something: {other:?}"),
+        }
+    }
     assert!(
-        !matches!(pause, Ok(None | Some(Err(_)) | Some(Ok(Message::Close(_))))),
-        "a live client was closed: {pause:?}"
+        pings >= 3,
+        "{pings} pings in 5 s of silence (idle timeout 2 s)"
     );
-    // It only saw pings (answered); keep reading past them, then infer.
     assert!(infer(&mut live, &obs(90, 0.1)).await.is_ok());
 
     assert!(

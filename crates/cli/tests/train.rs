@@ -56,6 +56,25 @@ fn write_dataset_of(root: &Path, tasks: &[&str], episodes: usize) {
     w.finish().unwrap();
 }
 
+/// `strata train --init CKPT --dataset DATA --out RUN --config CFG EXTRA...`.
+fn train_run(ckpt: &Path, data: &Path, run: &Path, cfg: &Path, extra: &[&str]) {
+    let p = |p: &Path| p.to_str().unwrap().to_string();
+    let (ckpt, data, run, cfg) = (p(ckpt), p(data), p(run), p(cfg));
+    let mut args = vec![
+        "train",
+        "--init",
+        &ckpt,
+        "--dataset",
+        &data,
+        "--out",
+        &run,
+        "--config",
+        &cfg,
+    ];
+    args.extend_from_slice(extra);
+    strata(&args);
+}
+
 /// `strata checkpoint init --preset tiny DIR/ckpt`.
 fn tiny_checkpoint(dir: &Path) -> std::path::PathBuf {
     let ckpt = dir.join("ckpt");
@@ -273,17 +292,7 @@ fn the_libero_recipe_runs_stage_one_gains_and_stage_two() {
     let cfg_path = dir.path().join("libero_small.json");
     std::fs::write(&cfg_path, cfg.to_string()).unwrap();
     let run = dir.path().join("run");
-    strata(&[
-        "train",
-        "--init",
-        ckpt.to_str().unwrap(),
-        "--dataset",
-        data.to_str().unwrap(),
-        "--out",
-        run.to_str().unwrap(),
-        "--config",
-        cfg_path.to_str().unwrap(),
-    ]);
+    train_run(&ckpt, &data, &run, &cfg_path, &[]);
     assert!(run.join("best/model.safetensors").is_file(), "no best/");
     let gains: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("gains.json")).unwrap()).unwrap();
@@ -302,4 +311,76 @@ fn the_libero_recipe_runs_stage_one_gains_and_stage_two() {
     // The first Stage II update comes after it.
     let pos = |f: &dyn Fn(&serde_json::Value) -> bool| lines.iter().position(f).unwrap();
     assert!(pos(&|r| r["kind"] == "gains") < pos(&|r| r["kind"] == "train" && r["stage"] == "II"));
+}
+
+/// `strata train --no-geometry` on a `--pi0-only` checkpoint needs no VGGT, and what it writes
+/// is served as plain π0.
+#[test]
+fn the_baseline_trains_from_a_pi0_only_checkpoint_and_serves_as_pi0() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("pi0");
+    let data = dir.path().join("data");
+    strata(&[
+        "checkpoint",
+        "init",
+        "--preset",
+        "tiny",
+        "--pi0-only",
+        ckpt.to_str().unwrap(),
+    ]);
+    assert!(!ckpt.join("vggt").exists());
+    write_dataset(&data);
+    let run = dir.path().join("run");
+    let cfg_path = dir.path().join("tiny.json");
+    let cfg = strata(&["train", "--print-config", "--preset", "tiny"]).stdout;
+    std::fs::write(&cfg_path, cfg).unwrap();
+    train_run(&ckpt, &data, &run, &cfg_path, &["--no-geometry"]);
+    let latest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("latest.json")).unwrap()).unwrap();
+    let trained = run.join(latest["path"].as_str().unwrap());
+    assert!(!trained.join("strata_config.json").exists());
+    // Served: plain π0 (the policy loads and the metadata says so).
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["serve", "--port", &port.to_string(), "--checkpoint"])
+        .arg(&trained)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let mut ws = loop {
+        if let Ok(s) = std::net::TcpStream::connect(("127.0.0.1", port)) {
+            break s;
+        }
+        assert!(child.try_wait().unwrap().is_none(), "strata serve exited");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "strata serve did not start"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    use std::io::{Read, Write};
+    write!(
+        ws,
+        "GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut reply = String::new();
+    ws.read_to_string(&mut reply).unwrap();
+    assert!(reply.starts_with("HTTP/1.1 200"), "{reply}");
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let mut err = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    assert!(!err.contains("vggt"), "{err}");
 }

@@ -875,7 +875,12 @@ impl StateActionProcessor {
     /// Clips the raw state to `[low, high]` per dim before normalizing (a checkpoint whose
     /// [`ProcessingRecord::state_clip`] says training did).
     pub fn with_state_clip(mut self, low: Vec<f32>, high: Vec<f32>) -> Result<Self> {
-        if low.len() != high.len() || low.iter().zip(&high).any(|(l, h)| l.partial_cmp(h).is_none_or(|o| o.is_gt())) {
+        if low.len() != high.len()
+            || low
+                .iter()
+                .zip(&high)
+                .any(|(l, h)| l.partial_cmp(h).is_none_or(|o| o.is_gt()))
+        {
             bail_config!(
                 "state clip bounds: {} lows and {} highs, each low ≤ its high required",
                 low.len(),

@@ -129,6 +129,24 @@ fn delta_action_rows(
     Ok(out)
 }
 
+/// The geometry expert of a run with geometry disabled (`strata train --no-geometry`, the
+/// baseline): nothing reads its memory (the adapters are not called), so it needs no VGGT and
+/// gives a one-token zero memory of width `dim` (the adapters' width, for the shapes).
+#[derive(Debug, Clone, Copy)]
+pub struct NoGeometry {
+    pub dim: usize,
+}
+
+impl GeometryExpert for NoGeometry {
+    fn encode_views(&self, _views: &[Tensor]) -> strata_models::Result<Tensor> {
+        Ok(Tensor::zeros((1, 1, self.dim), DType::F32, &Device::Cpu)?)
+    }
+
+    fn dim(&self) -> usize {
+        self.dim
+    }
+}
+
 impl<'a> TrainData<'a> {
     pub fn new(
         dataset: &Path,

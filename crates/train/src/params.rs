@@ -341,7 +341,21 @@ impl ParamStore {
     /// Overwrites every variable from `tensors` (same names and shapes, any device; used by
     /// `--resume`).
     pub fn assign(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        for (k, v) in &self.vars {
+        self.assign_where(tensors, |_| true)
+    }
+
+    /// Only π0's tensors (a plain π0 checkpoint, from a run with geometry disabled); the
+    /// adapters and the router keep their values.
+    pub fn assign_pi0(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        self.assign_where(tensors, is_pi0_tensor)
+    }
+
+    fn assign_where(
+        &self,
+        tensors: &HashMap<String, Tensor>,
+        wanted: impl Fn(&str) -> bool,
+    ) -> Result<()> {
+        for (k, v) in self.vars.iter().filter(|(k, _)| wanted(k)) {
             let Some(t) = tensors.get(k) else {
                 return Err(Error::Input(format!("missing tensor {k}")));
             };
@@ -354,14 +368,29 @@ impl ParamStore {
             }
             v.set(&t.to_dtype(DType::F32)?.to_device(&self.device)?)?;
         }
-        if let Some(extra) = tensors.keys().find(|k| !self.vars.contains_key(*k)) {
+        if let Some(extra) = tensors
+            .keys()
+            .find(|k| !(wanted(k) && self.vars.contains_key(*k)))
+        {
             return Err(Error::Input(format!("unexpected tensor {extra}")));
         }
         Ok(())
+    }
+
+    /// Saves π0's tensors only: a plain π0 checkpoint (what a run with geometry disabled is).
+    pub fn save_pi0(&self, path: &Path) -> Result<()> {
+        let mut t = self.tensors();
+        t.retain(|k, _| is_pi0_tensor(k));
+        crate::io::save_safetensors(path, &t)
     }
 
     /// Saves every tensor (safetensors, checkpoint names) to `path`.
     pub fn save(&self, path: &Path) -> Result<()> {
         crate::io::save_safetensors(path, &self.tensors())
     }
+}
+
+/// Whether `name` is one of π0's tensors (not an adapter's or the router's).
+fn is_pi0_tensor(name: &str) -> bool {
+    !matches!(Group::of(name), Group::Adapter | Group::Router)
 }

@@ -230,7 +230,7 @@ pub fn train(
     std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| io_err(out, e))?;
     let metrics_path = out.join("metrics.jsonl");
     let mut st = if opts.resume {
-        let st = resume_state(out, store)?;
+        let st = resume_state(out, store, cfg.geometry)?;
         truncate_metrics(&metrics_path, st.global_step)?;
         st
     } else {
@@ -430,7 +430,15 @@ pub fn train(
                     })?;
                 }
                 if is_best {
-                    save_checkpoint(&out.join("best"), store, None, &st, files, data)?;
+                    save_checkpoint(
+                        &out.join("best"),
+                        store,
+                        None,
+                        &st,
+                        files,
+                        data,
+                        cfg.geometry,
+                    )?;
                 }
             }
             if stage_done {
@@ -447,7 +455,7 @@ pub fn train(
                 let dir = out
                     .join("checkpoints")
                     .join(format!("step_{:06}", st.global_step));
-                save_checkpoint(&dir, store, opt_state, &st, files, data)?;
+                save_checkpoint(&dir, store, opt_state, &st, files, data, cfg.geometry)?;
                 write_json_atomic(
                     &out.join("latest.json"),
                     &serde_json::json!({"step": st.global_step, "path": dir.strip_prefix(out).unwrap_or(&dir)}),
@@ -612,10 +620,16 @@ fn recover_latest(out: &Path) -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// Restores weights and returns the trainer state of the run's newest checkpoint.
-fn resume_state(out: &Path, store: &ParamStore) -> Result<TrainerState> {
+/// Restores weights and returns the trainer state of the run's newest checkpoint (a plain π0
+/// one when geometry is disabled).
+fn resume_state(out: &Path, store: &ParamStore, geometry: bool) -> Result<TrainerState> {
     let dir = recover_latest(out)?;
-    store.assign(&load_safetensors(&dir.join("model.safetensors"))?)?;
+    let weights = load_safetensors(&dir.join("model.safetensors"))?;
+    if geometry {
+        store.assign(&weights)?;
+    } else {
+        store.assign_pi0(&weights)?;
+    }
     read_json(&dir.join("trainer_state.json"))
 }
 
@@ -671,7 +685,9 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
 }
 
 /// Writes one checkpoint folder atomically: everything into a temporary sibling, fsync, then
-/// one rename (an existing folder of that name is replaced).
+/// one rename (an existing folder of that name is replaced). With geometry disabled it is a
+/// plain π0 checkpoint (no adapters, router, `strata_config.json` or `vggt`): what the run
+/// trained, served as the base policy.
 fn save_checkpoint(
     dir: &Path,
     store: &ParamStore,
@@ -679,6 +695,7 @@ fn save_checkpoint(
     st: &TrainerState,
     files: &CheckpointFiles,
     data: &TrainData,
+    geometry: bool,
 ) -> Result<()> {
     let parent = dir.parent().unwrap_or(Path::new("."));
     let name = dir
@@ -690,16 +707,22 @@ fn save_checkpoint(
         std::fs::remove_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
     }
     std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
-    store.save(&tmp.join("model.safetensors"))?;
+    if geometry {
+        store.save(&tmp.join("model.safetensors"))?;
+    } else {
+        store.save_pi0(&tmp.join("model.safetensors"))?;
+    }
     if let Some(opt) = opt {
         save_safetensors(&tmp.join("optimizer.safetensors"), &opt.state_tensors())?;
     }
     write_json_atomic(&tmp.join("trainer_state.json"), st)?;
     write_atomic(&tmp.join("config.json"), files.pi0_config.as_bytes())?;
-    write_json_atomic(
-        &tmp.join(strata_vla::policy::STRATA_CONFIG_FILE),
-        store.strata_config(),
-    )?;
+    if geometry {
+        write_json_atomic(
+            &tmp.join(strata_vla::policy::STRATA_CONFIG_FILE),
+            store.strata_config(),
+        )?;
+    }
     strata_data::stats::write_openpi_norm_stats(
         tmp.join("norm_stats.json"),
         &data.state_norm,
@@ -710,7 +733,7 @@ fn save_checkpoint(
     data.processing_record().write(&tmp)?;
     let tok = tmp.join("tokenizer.json");
     std::fs::copy(&files.tokenizer, &tok).map_err(|e| io_err(&files.tokenizer, e))?;
-    if let Some(vggt) = &files.vggt {
+    if let Some(vggt) = files.vggt.as_ref().filter(|_| geometry) {
         let target = std::fs::canonicalize(vggt).map_err(|e| io_err(vggt, e))?;
         #[cfg(unix)]
         std::os::unix::fs::symlink(&target, tmp.join("vggt")).map_err(|e| io_err(&target, e))?;

@@ -302,6 +302,38 @@ fn stage_two_labels_come_from_gains_measured_after_stage_one() {
     );
 }
 
+/// The baseline (geometry disabled) writes plain π0 checkpoints — no adapter, router,
+/// strata_config.json or vggt — and resumes from them exactly.
+#[test]
+fn geometry_disabled_runs_write_plain_pi0_checkpoints_and_resume() {
+    let fx = Fixture::new();
+    let mut cfg = config();
+    cfg.geometry = false;
+    cfg.stage1.steps = 0;
+    fx.run(&cfg, "base_full", false, None, &store(1));
+    let full = losses(&train_records(&fx.dir.path().join("base_full")));
+    fx.run(&cfg, "base_stop", false, Some(4), &store(1));
+    fx.run(&cfg, "base_stop", true, None, &store(999));
+    assert_eq!(
+        losses(&train_records(&fx.dir.path().join("base_stop"))),
+        full
+    );
+    let ckpt = fx.dir.path().join("base_full/best");
+    assert!(!ckpt.join(strata_vla::policy::STRATA_CONFIG_FILE).exists());
+    assert!(!ckpt.join("vggt").exists());
+    let names = strata_train::io::load_safetensors(&ckpt.join("model.safetensors")).unwrap();
+    assert!(
+        names
+            .keys()
+            .all(|k| !matches!(Group::of(k), Group::Adapter | Group::Router)),
+        "{:?}",
+        names
+            .keys()
+            .filter(|k| k.contains("geometry"))
+            .collect::<Vec<_>>()
+    );
+}
+
 #[test]
 fn stage_one_keeps_the_base_policy_and_checkpoints_hold_what_serving_needs() {
     let fx = Fixture::new();
