@@ -442,7 +442,7 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
     opt(
         &mut client,
         "--render-size",
-        a.render_size.map(|v| v.to_string()),
+        render_size(&a)?.map(|v| v.to_string()),
     );
     opt(
         &mut client,
@@ -507,6 +507,33 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
         println!("results: {}", out.display());
     }
     Ok(())
+}
+
+/// The camera resolution to render at: `--render-size`, else the one a strata-trained
+/// checkpoint records for its training data (`camera_resolution` in strata_processing.json),
+/// else the protocol's default. A `--render-size` unlike the training frames gets a warning:
+/// the policy then sees objects at a scale it never saw (issue 15).
+fn render_size(a: &LiberoArgs) -> anyhow::Result<Option<usize>> {
+    let trained = strata_models::processing::ProcessingRecord::read(&a.checkpoint)?
+        .and_then(|r| r.camera_resolution);
+    Ok(match (a.render_size, trained) {
+        (None, Some([h, w])) if h == w => {
+            tracing::info!(
+                "rendering at {h} px, the resolution the checkpoint was trained on \
+                 (strata_processing.json; --render-size overrides)"
+            );
+            Some(h)
+        }
+        (given, Some([h, w])) if given.is_none_or(|r| (r, r) != (h, w)) => {
+            tracing::warn!(
+                "the checkpoint was trained on {h}×{w} frames but LIBERO renders at {}: the \
+                 policy sees the scene at a scale it was not trained on",
+                given.map_or("the protocol's default".to_string(), |r| format!("{r}×{r}"))
+            );
+            given
+        }
+        (given, _) => given,
+    })
 }
 
 fn num(v: &Json, key: &str) -> f64 {

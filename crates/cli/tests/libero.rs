@@ -74,15 +74,23 @@ fn eval_libero_smoke_and_cache_stats() {
             "1",
             "--max-steps",
             max_steps,
-            "--render-size",
-            "128",
             "--python",
             &py,
         ];
         args.extend_from_slice(extra);
         strata(&args)
     };
-    let out = eval("20", &["--record", &s(&rec), "--out", &s(&res)]);
+    let out = eval(
+        "20",
+        &[
+            "--render-size",
+            "128",
+            "--record",
+            &s(&rec),
+            "--out",
+            &s(&res),
+        ],
+    );
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(
         table.contains("| suite | tasks | trials | success rate % | mean steps | policy ms/step | sim ms/step |"),
@@ -181,11 +189,19 @@ fn eval_libero_smoke_and_cache_stats() {
     let out = strata(&["eval", "cache-stats", "--frames", &s(&rec)]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("dHash keys + LRU cache only"));
 
-    // `--no-cache` (the paper's SR−C): geometry on every active step, recorded as such.
+    // `--no-cache` (the paper's SR−C): geometry on every active step, recorded as such. The
+    // checkpoint now records the 96 px frames it was (say) trained on, so without
+    // `--render-size` the simulator renders at 96.
+    std::fs::write(
+        ckpt.join("strata_processing.json"),
+        r#"{"delta_action_dims": 0, "max_token_len": 48, "camera_resolution": [96, 96]}"#,
+    )
+    .unwrap();
     let no_cache = dir.path().join("no_cache.json");
     eval("10", &["--no-cache", "--out", &s(&no_cache)]);
     let r = read_json(&no_cache);
     assert_eq!(r["settings"]["geometry_cache"], false, "{r}");
+    assert_eq!(r["settings"]["render_size"], 96, "{r}");
     let ep = &r["episodes"][0];
     assert_eq!(ep["cache"]["hits"], 0, "{ep}");
     assert_eq!(ep["cache"]["writes"], 0, "{ep}");

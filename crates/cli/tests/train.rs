@@ -339,6 +339,12 @@ fn the_baseline_trains_from_a_pi0_only_checkpoint_and_serves_as_pi0() {
         serde_json::from_str(&std::fs::read_to_string(run.join("latest.json")).unwrap()).unwrap();
     let trained = run.join(latest["path"].as_str().unwrap());
     assert!(!trained.join("strata_config.json").exists());
+    // The record `strata serve` and `strata eval libero` read: the 64×64 training frames.
+    let record = strata_models::processing::ProcessingRecord::read(&trained)
+        .unwrap()
+        .unwrap();
+    assert_eq!(record.camera_resolution, Some([64, 64]));
+    assert!(record.state_clip);
     // Served: plain π0 (the policy loads and the metadata says so).
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()

@@ -1128,6 +1128,12 @@ pub struct ProcessingRecord {
     /// `strata train`, which always clipped: the default is true.
     #[serde(default = "clipped")]
     pub state_clip: bool,
+    /// (height, width) of the training data's camera frames, when all of π0's cameras share
+    /// it: a policy sees objects at this scale, so `strata eval libero` renders at it unless
+    /// told otherwise, and warns when told otherwise (issue 15: a 128 px dataset evaluated at the
+    /// 256 px default is silently out of distribution).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_resolution: Option<[usize; 2]>,
 }
 
 fn clipped() -> bool {

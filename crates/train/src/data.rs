@@ -281,7 +281,32 @@ impl<'a> TrainData<'a> {
             max_token_len: self.tokenizer.max_len(),
             // `ClipNorm::apply` clips every state to the training q01 / q99.
             state_clip: true,
+            camera_resolution: self.camera_resolution(),
         }
+    }
+
+    /// (height, width) shared by the cameras π0's slots read (from `meta/info.json`'s feature
+    /// shapes, `[height, width, channels]` or ordered by their `names`), None when they differ.
+    fn camera_resolution(&self) -> Option<[usize; 2]> {
+        let info = self.ds.info();
+        let mut sizes = self.slots.iter().flatten().map(|&i| {
+            let f = &info["features"][&self.ds.camera_keys()[i]];
+            let dims: Vec<usize> = f["shape"]
+                .as_array()?
+                .iter()
+                .map(|d| d.as_u64().map(|d| d as usize))
+                .collect::<Option<_>>()?;
+            let names: Vec<&str> = f["names"]
+                .as_array()
+                .map(|n| n.iter().filter_map(|n| n.as_str()).collect())
+                .unwrap_or_default();
+            let at = |name: &str, default: usize| {
+                names.iter().position(|n| *n == name).unwrap_or(default)
+            };
+            Some([*dims.get(at("height", 0))?, *dims.get(at("width", 1))?])
+        });
+        let first = sizes.next()??;
+        sizes.all(|s| s == Some(first)).then_some(first)
     }
 
     pub fn dataset(&self) -> &LeRobotDataset {

@@ -46,6 +46,7 @@ fn delta_targets_stats_and_record() {
             delta_action_dims: 2,
             max_token_len: 48,
             state_clip: true,
+            camera_resolution: Some([32, 32]),
         }
     );
 
