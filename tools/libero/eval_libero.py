@@ -309,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
             for trial in range(trials):
                 ep = run_episode(env, client, args, protocol, args.suite, task_id, task.language, trial,
                                  init_states[trial % len(init_states)], max_steps)
+                # openpi's protocol: trial i starts from init state i (demonstrations recorded by
+                # lerobot_dataset.py take them from the last one backwards).
+                ep["init_state"] = trial % len(init_states)
                 task_episodes.append(ep)
                 log(f"{args.suite} task {task_id} trial {trial}: {'success' if ep['success'] else 'failure'} "
                     f"after {ep['steps']} steps ({ep['queries']} queries, policy {ep['policy_ms_per_step']:.0f} ms/query, "

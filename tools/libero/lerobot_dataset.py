@@ -1,8 +1,12 @@
 """Scripted LIBERO demonstrations written as a LeRobot v3.0 dataset.
 
 For each task of the suite (LIBERO-Spatial: pick the named black bowl, place it on the plate) the
-waypoint oracle (`oracle.py`) runs from the task's init states, in order, until --episodes-per-task
-episodes passed `env.check_success()` (at most --max-attempts tries per task). Only successful
+waypoint oracle (`oracle.py`) runs from the task's init states until --episodes-per-task
+episodes passed `env.check_success()` (at most --max-attempts tries per task). The init states are
+taken from the last one backwards by default (--init-states from_end): evaluation uses them from
+the first one on (openpi's protocol, `strata eval libero`), so with at most 25 demonstrations and
+25 trials per task of LIBERO's 50 states no evaluation scene is a training scene. Each episode's
+init-state index is in the --report. Only successful
 episodes are written. Frame t holds the observation before action t: both cameras upright
 (rotated 180 degrees, as LIBERO policies see them) at --render-size, the 8-dim state (eef
 position, axis-angle of the eef orientation, gripper qpos) and the 7-dim action the oracle sent.
@@ -76,6 +80,11 @@ class Demo:
     states: np.ndarray  # [T, 8] float32
     actions: np.ndarray  # [T, 7] float32
     frames: dict[str, np.ndarray]  # camera key -> [T, H, W, 3] uint8
+
+
+def init_state_index(attempt: int, count: int, order: str) -> int:
+    """Which of a task's `count` init states attempt `attempt` starts from."""
+    return count - 1 - attempt % count if order == "from_end" else attempt % count
 
 
 def record(env, init_state: np.ndarray, actions: list[np.ndarray] | None, max_steps: int,
@@ -350,6 +359,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--replay", action="store_true", help="physics-only attempts, cameras only for the successes")
     ap.add_argument("--report", type=pathlib.Path, default=None, help="write attempts, successes and lengths as JSON")
+    ap.add_argument("--init-states", choices=["from_end", "from_start"], default="from_end",
+                    help="take the task's init states from the last backwards (default: evaluation takes them "
+                         "from the first on, so the two stay apart) or from the first on")
     args = ap.parse_args(argv)
     if shutil.which("ffmpeg") is None:
         raise SystemExit("the dataset writer needs the ffmpeg CLI (apt-get install -y ffmpeg)")
@@ -361,16 +373,19 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     demos: list[Demo] = []
     report_tasks = []
+    init_state_counts: dict[int, int] = {}
     for task_id in task_ids:
         task = suite.get_task(task_id)
         init_states = suite.get_task_init_states(task_id)
+        init_state_counts[task_id] = len(init_states)
         env = sim.make_env(task, args.render_size, args.seed)
         kept, tried = [], []
         try:
             for trial in range(attempts_max):
                 if len(kept) == args.episodes_per_task:
                     break
-                init = init_states[trial % len(init_states)]
+                init_index = init_state_index(trial, len(init_states), args.init_states)
+                init = init_states[init_index]
                 t0 = time.perf_counter()
                 scene_rng = np.random.get_state()
                 env.reset()
@@ -384,7 +399,8 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     demo, ep = record(env, init, None, args.max_steps, task_id, trial, task.language)
                 assert ep is not None
-                tried.append({"trial": trial, "success": demo is not None, "steps": ep.steps, "phases": ep.phases,
+                tried.append({"trial": trial, "init_state": init_index, "success": demo is not None,
+                              "steps": ep.steps, "phases": ep.phases,
                               "wall_s": time.perf_counter() - t0})
                 log(f"task {task_id} trial {trial}: {'kept' if demo else 'failed'} ({ep.steps} steps, "
                     f"{time.perf_counter() - t0:.1f} s)")
@@ -407,7 +423,10 @@ def main(argv: list[str] | None = None) -> int:
         "mode": "replay" if args.replay else "direct",
         "total_episodes": info["total_episodes"],
         "total_frames": info["total_frames"],
-        "episodes": [{"episode_index": i, "task_id": d.task_id, "trial": d.trial, "task": d.task,
+        "init_states": args.init_states,
+        "episodes": [{"episode_index": i, "task_id": d.task_id, "trial": d.trial,
+                      "init_state": init_state_index(d.trial, init_state_counts[d.task_id], args.init_states),
+                      "task": d.task,
                       "length": len(d.states), "first_state": d.states[0].tolist(), "first_action": d.actions[0].tolist(),
                       "last_action": d.actions[-1].tolist()} for i, d in enumerate(demos)],
         "tasks": report_tasks,
