@@ -125,7 +125,10 @@ fn eval_libero_smoke_and_cache_stats() {
         assert!(ep.get(key).is_some(), "episode record without {key}: {ep}");
     }
     assert!(ep["error"].is_null(), "{ep}");
-    assert_eq!(ep["init_state"], 0, "openpi's protocol: trial 0 from init state 0");
+    assert_eq!(
+        ep["init_state"], 0,
+        "openpi's protocol: trial 0 from init state 0"
+    );
     let steps = ep["steps"].as_u64().unwrap();
     let success = ep["success"].as_bool().unwrap();
     assert!(steps <= 20 && (success || steps == 20), "{ep}");
@@ -245,7 +248,9 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
     // Demonstrations take the init states from the last one (of 50) backwards; evaluation
     // from the first on: held apart.
     assert_eq!(rep["init_states"], "from_end");
-    let first = rep["tasks"][0]["attempt_log"][0]["init_state"].as_u64().unwrap();
+    let first = rep["tasks"][0]["attempt_log"][0]["init_state"]
+        .as_u64()
+        .unwrap();
     assert_eq!(first, 49, "{rep}");
     let kept = episode["init_state"].as_u64().unwrap();
     assert!(kept >= 48, "{rep}");

@@ -144,6 +144,9 @@ impl TrainConfig {
             geometry: true,
             data: DataConfig {
                 sampler,
+                // openpi's clients send resize_with_pad(224) frames (its LIBERO, DROID and
+                // ALOHA examples): the served geometry expert sees those, so training does.
+                geometry_resize: Some(224),
                 ..DataConfig::default()
             },
         };
@@ -204,6 +207,8 @@ impl TrainConfig {
                     stage2(6, 1e-4, 1e-3, 1e-3, 1e-3, 2),
                     SamplerConfig::InstructionTemperature(TemperatureConfig::default()),
                 );
+                // The synthetic task's oracle geometry looks frames up by their exact pixels.
+                c.data.geometry_resize = None;
                 c.best_window = 6;
                 c.eval_every = 3;
                 c.save_every = 3;

@@ -14,8 +14,8 @@ use strata_data::stats::ClipNorm;
 use strata_data::LeRobotDataset;
 use strata_models::pi0::{Pi0Config, Pi0Inputs};
 use strata_models::processing::{
-    pad_to_dim, preprocess_cameras, CameraFrames, DeltaActions, ProcessingRecord, PromptTokenizer,
-    DEFAULT_MAX_TOKEN_LEN,
+    pad_to_dim, preprocess_cameras, resize_with_pad, CameraFrames, DeltaActions, ProcessingRecord,
+    PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
 };
 use strata_models::{Error, Result};
 use strata_vla::policy::{views_quality, GeometryExpert, StrataConfig};
@@ -47,6 +47,11 @@ pub struct DataConfig {
     /// normalization, and the action stats fitted on such chunks. `strata train --profile`
     /// sets it from the robot profile; 0 = absolute actions.
     pub delta_action_dims: usize,
+    /// Frames for the geometry expert go through openpi-client's `resize_with_pad` to N×N
+    /// first: at serving the expert sees what the client sends, which openpi's LIBERO client
+    /// resizes so (224); None feeds the recorded frames as they are.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub geometry_resize: Option<usize>,
 }
 
 impl Default for DataConfig {
@@ -60,6 +65,7 @@ impl Default for DataConfig {
             memory_cache_entries: 4096,
             max_token_len: DEFAULT_MAX_TOKEN_LEN,
             delta_action_dims: 0,
+            geometry_resize: None,
         }
     }
 }
@@ -145,6 +151,17 @@ impl GeometryExpert for NoGeometry {
     fn dim(&self) -> usize {
         self.dim
     }
+}
+
+/// A recorded uint8 HWC frame as an openpi client sends it, and so as the served geometry
+/// expert sees it (issue 15): `resize_with_pad` to n×n, back on the uint8 HWC grid.
+fn as_sent(frame: &Tensor, n: usize) -> Result<Tensor> {
+    let chw = resize_with_pad(frame, n, n)?;
+    Ok((chw * 255.0)?
+        .round()?
+        .to_dtype(DType::U8)?
+        .permute((1, 2, 0))?
+        .contiguous()?)
 }
 
 impl<'a> TrainData<'a> {
@@ -420,7 +437,11 @@ impl<'a> TrainData<'a> {
                 .enumerate()
                 .filter(|(s, _)| self.geometry_slots.contains(s))
                 .filter_map(|(_, (_, f))| f.cloned())
-                .collect();
+                .map(|f| match self.cfg.geometry_resize {
+                    Some(n) => as_sent(&f, n),
+                    None => Ok(f),
+                })
+                .collect::<Result<_>>()?;
             let pre = preprocess_cameras(&frames, (self.resolution, self.resolution))?;
             for s in 0..3 {
                 slot_images[s].push(pre.images.narrow(0, s, 1)?);

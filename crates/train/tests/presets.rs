@@ -85,6 +85,11 @@ fn presets_follow_the_appendix_text() {
         assert_eq!(c.gate_loss_weight, 0.05);
         assert_eq!(c.router_dropout, 0.1);
         assert_eq!(c.flow_time, FlowTime::Beta);
+        assert_eq!(
+            c.data.geometry_resize,
+            Some(224),
+            "what openpi clients send"
+        );
         c.validate().unwrap();
     }
     match TrainConfig::preset("libero").unwrap().data.sampler {

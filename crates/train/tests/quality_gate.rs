@@ -7,11 +7,8 @@ mod support;
 use std::cell::Cell;
 
 use candle_core::Tensor;
-use strata_data::sampler::{SamplerConfig, UniformConfig};
 use strata_models::Result;
-use strata_train::data::{DataConfig, TrainData};
 use strata_train::forward::{loss, Gate, GATE_LOSS_WEIGHT};
-use strata_train::labels::WeakLabeler;
 use strata_train::params::Stage;
 use strata_train::synthetic::OracleGeometry;
 use strata_vla::GeometryExpert;
@@ -49,20 +46,7 @@ fn vggt_runs_only_on_frames_that_pass_the_quality_gate() {
             inner: &oracle,
             calls: Cell::new(0),
         };
-        let cfg = DataConfig {
-            sampler: SamplerConfig::Uniform(UniformConfig::default()),
-            ..DataConfig::default()
-        };
-        let data = TrainData::new(
-            &dir.path().join("data"),
-            &cfg,
-            &pi0,
-            &strata,
-            &tok,
-            &expert,
-            WeakLabeler::new(None),
-        )
-        .unwrap();
+        let data = support::uniform_data(dir.path(), &tok, &strata, None, &expert);
         let batch = data.batch(&items).unwrap();
         // Gated: VGGT ran once, only to learn the memory's shape.
         assert_eq!(expert.calls.get(), vggt_calls, "τ_q = {tau_q}");

@@ -82,3 +82,32 @@ pub fn synthetic_dataset(
     .unwrap();
     (oracle, tok)
 }
+
+/// The synthetic dataset in `dir` (see [`synthetic_dataset`]) as training data for the tiny
+/// π0 (max dim 4) with `strata`'s geometry settings, uniform sampling, no dev split, `resize`
+/// as `geometry_resize`, and `expert`.
+pub fn uniform_data<'a>(
+    dir: &std::path::Path,
+    tok: &std::path::Path,
+    strata: &StrataConfig,
+    resize: Option<usize>,
+    expert: &'a dyn strata_vla::GeometryExpert,
+) -> strata_train::data::TrainData<'a> {
+    use strata_data::sampler::{SamplerConfig, UniformConfig};
+    use strata_train::data::DataConfig;
+    let cfg = DataConfig {
+        sampler: SamplerConfig::Uniform(UniformConfig::default()),
+        geometry_resize: resize,
+        ..DataConfig::default()
+    };
+    strata_train::data::TrainData::new(
+        &dir.join("data"),
+        &cfg,
+        &pi0_cfg(4),
+        strata,
+        tok,
+        expert,
+        strata_train::labels::WeakLabeler::new(None),
+    )
+    .unwrap()
+}
