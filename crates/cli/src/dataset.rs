@@ -31,6 +31,12 @@ pub struct NormStatsArgs {
     /// How q01 / q99 are computed.
     #[arg(long, value_enum, default_value_t = Quantiles::Exact)]
     quantiles: Quantiles,
+    /// Stats of delta actions in the first N dims, as openpi's DeltaActions transform gives
+    /// them (pi0_libero: 6, the gripper absolute): each chunk row minus the frame's state. With
+    /// exact quantiles every chunk row is kept (frames × horizon × dims values); use
+    /// --quantiles binned on large datasets.
+    #[arg(long, default_value_t = 0)]
+    delta_action_dims: usize,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -134,6 +140,7 @@ pub fn run_norm_stats(args: NormStatsArgs) -> anyhow::Result<()> {
             Quantiles::Exact => QuantileMethod::Exact,
             Quantiles::Binned => QuantileMethod::Binned,
         },
+        delta_action_dims: args.delta_action_dims,
     };
     let progress = bar("Computing stats");
     progress.set_length(ds.num_frames() as u64);

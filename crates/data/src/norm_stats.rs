@@ -5,9 +5,10 @@
 //! openpi feeds its `RunningStats` one frame at a time, in dataset order, after the config's
 //! transforms: the state row and the frame's action chunk (`action_horizon` rows: actions
 //! `t..t+H`, the episode's last action repeated past its end, as lerobot's `delta_timestamps`
-//! query clamps them). [`NormStatsOptions::action_horizon`] reproduces that chunking; the config
-//! transforms (repacking, delta actions, padding) are not applied: the stats are of the dataset's
-//! own columns.
+//! query clamps them). [`NormStatsOptions::action_horizon`] reproduces that chunking, and
+//! [`NormStatsOptions::delta_action_dims`] openpi's `DeltaActions(make_bool_mask(N, …))`
+//! transform (each chunk row's first N dims minus the frame's state, as `pi0_libero` trains);
+//! the other config transforms (repacking, padding) are not applied.
 //!
 //! Mean and std are exact (two passes in f64, population std). Quantiles are
 //! - [`QuantileMethod::Exact`] (default): `np.quantile(x, q)` with numpy's default linear
@@ -72,6 +73,9 @@ pub struct NormStatsOptions {
     /// every action once.
     pub action_horizon: usize,
     pub quantiles: QuantileMethod,
+    /// Actions relative to the state in their first N dims (openpi `DeltaActions`): every chunk
+    /// row `a[t+k][..N] - s[t][..N]` counts, the frame's own state subtracted. 0: absolute.
+    pub delta_action_dims: usize,
 }
 
 impl Default for NormStatsOptions {
@@ -79,6 +83,7 @@ impl Default for NormStatsOptions {
         NormStatsOptions {
             action_horizon: 1,
             quantiles: QuantileMethod::Exact,
+            delta_action_dims: 0,
         }
     }
 }
@@ -353,6 +358,14 @@ pub fn compute_norm_stats(
     if options.action_horizon == 0 {
         return Err(Error::Input("action horizon must be at least 1".into()));
     }
+    let delta = options.delta_action_dims;
+    if delta > ds.action_dim().min(ds.state_dim()) {
+        return Err(Error::Input(format!(
+            "{root}: delta_action_dims {delta} exceeds the action ({}) or state ({}) dims",
+            ds.action_dim(),
+            ds.state_dim()
+        )));
+    }
     let horizon = options.action_horizon;
     let mut state = FeatureStats::new("state", ds.state_dim(), options.quantiles);
     let mut actions = FeatureStats::new("actions", ds.action_dim(), options.quantiles);
@@ -371,16 +384,32 @@ pub fn compute_norm_stats(
             if let Some(b) = state.binned.as_mut() {
                 b.update(&[s]);
             }
-            if let Some(b) = actions.binned.as_mut() {
+            if delta > 0 {
+                // Each chunk row is its own value once the state is subtracted.
+                let (mut chunk, _) = ds.action_chunk(e, t, horizon)?;
+                for (k, row) in chunk.iter_mut().enumerate() {
+                    check_finite(ds, "action", e, (t + k).min(ep.length - 1), row)?;
+                    for (a, s) in row[..delta].iter_mut().zip(s) {
+                        *a -= s;
+                    }
+                    actions.add_row(row, 1);
+                }
+                if let Some(b) = actions.binned.as_mut() {
+                    let rows: Vec<&[f32]> = chunk.iter().map(Vec::as_slice).collect();
+                    b.update(&rows);
+                }
+            } else if let Some(b) = actions.binned.as_mut() {
                 let (chunk, _) = ds.action_chunk(e, t, horizon)?;
                 let rows: Vec<&[f32]> = chunk.iter().map(Vec::as_slice).collect();
                 b.update(&rows);
             }
         }
-        for (t, &w) in weight.iter().enumerate() {
-            let a = ds.action(e, t)?;
-            check_finite(ds, "action", e, t, a)?;
-            actions.add_row(a, w);
+        if delta == 0 {
+            for (t, &w) in weight.iter().enumerate() {
+                let a = ds.action(e, t)?;
+                check_finite(ds, "action", e, t, a)?;
+                actions.add_row(a, w);
+            }
         }
         done += ep.length;
         progress(done, total);

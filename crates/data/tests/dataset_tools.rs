@@ -657,6 +657,60 @@ fn norm_stats_match_a_plain_computation_and_numpy() {
     assert_ne!(chunked.actions.mean, stats.actions.mean);
 }
 
+/// `--delta-action-dims N`: openpi's DeltaActions on every chunk row (the frame's state
+/// subtracted from the first N dims, the last action repeated past the end) before the stats.
+#[test]
+fn delta_action_stats_subtract_each_frames_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = write_dataset(&dir.path().join("ds"), ImageStorage::Parquet, &LENGTHS);
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let (h, n) = (4, 1);
+    let opts = NormStatsOptions {
+        action_horizon: h,
+        delta_action_dims: n,
+        ..Default::default()
+    };
+    let delta = compute_norm_stats(&ds, opts, &mut |_, _| {}).unwrap();
+    let absolute = compute_norm_stats(
+        &ds,
+        NormStatsOptions {
+            delta_action_dims: 0,
+            ..opts
+        },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    // By hand: every (frame, k) row of dim 0 is action(t+k clamped)[0] - state(t)[0].
+    let mut rows = Vec::new();
+    for (ep, &len) in LENGTHS.iter().enumerate() {
+        for t in 0..len {
+            for k in 0..h {
+                // In f32, as numpy subtracts float32 columns.
+                rows.push((action(ep, (t + k).min(len - 1))[0] - state(ep, t)[0]) as f64);
+            }
+        }
+    }
+    let mean = rows.iter().sum::<f64>() / rows.len() as f64;
+    let std = (rows.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / rows.len() as f64).sqrt();
+    close(delta.actions.mean[0], mean, "delta mean[0]");
+    close(delta.actions.std[0], std, "delta std[0]");
+    // The dims past N and the state are untouched.
+    close(
+        delta.actions.mean[1],
+        absolute.actions.mean[1],
+        "absolute dim 1",
+    );
+    assert_eq!(delta.state, absolute.state);
+    let too_many = NormStatsOptions {
+        delta_action_dims: 9,
+        ..opts
+    };
+    let err = compute_norm_stats(&ds, too_many, &mut |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("delta_action_dims 9"), "{err}");
+}
+
 #[test]
 fn binned_quantiles_follow_openpi_running_stats() {
     let dir = tempfile::tempdir().unwrap();
@@ -665,6 +719,7 @@ fn binned_quantiles_follow_openpi_running_stats() {
     let opts = NormStatsOptions {
         action_horizon: 4,
         quantiles: QuantileMethod::Binned,
+        ..Default::default()
     };
     let binned = compute_norm_stats(&ds, opts, &mut |_, _| {}).unwrap();
     let exact = compute_norm_stats(
