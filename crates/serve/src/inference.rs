@@ -32,12 +32,13 @@ pub struct Busy {
     pub max_queued: usize,
 }
 
-/// Handle to the inference thread (cheap to share; the thread ends when the last handle drops).
+/// Handle to the inference thread (the thread ends when the handle drops).
 pub struct InferenceThread {
     jobs: SyncSender<Job>,
     waiting: Arc<AtomicUsize>,
     max_queued: usize,
-    new_cache: Box<dyn Fn() -> GeometryCache + Send + Sync>,
+    /// Each connection's geometry cache size (`None`: `--no-cache`).
+    cache_capacity: Option<usize>,
 }
 
 impl InferenceThread {
@@ -85,13 +86,13 @@ impl InferenceThread {
             jobs,
             waiting,
             max_queued,
-            new_cache: Box::new(move || crate::server::new_cache(capacity)),
+            cache_capacity: capacity,
         })
     }
 
     /// A fresh geometry cache for a connection or an episode (no model access).
     pub fn new_cache(&self) -> GeometryCache {
-        (self.new_cache)()
+        crate::server::new_cache(self.cache_capacity)
     }
 
     /// Requests waiting for the model now (not counting the one running).

@@ -211,7 +211,6 @@ impl<'a> Session<'a> {
                 m = self.socket.recv() => m,
                 _ = ticker.tick() => {
                     if let Some(ended) = self.check_timeouts().await {
-                        self.state.metrics().timed_out += 1;
                         return ended;
                     }
                     continue;
@@ -244,6 +243,7 @@ impl<'a> Session<'a> {
                 );
                 tracing::warn!(event = "closing", reason = %why);
                 self.close(1008, &why).await;
+                self.state.metrics().timed_out += 1;
                 return Some(Ended::Stalled);
             }
         }
@@ -255,6 +255,7 @@ impl<'a> Session<'a> {
             );
             tracing::info!(event = "closing", reason = %why);
             self.close(1001, &why).await;
+            self.state.metrics().timed_out += 1;
             return Some(Ended::Idle);
         }
         let ping_every = idle_timeout / 3;

@@ -365,11 +365,16 @@ impl<'a> TrainData<'a> {
     }
 
     /// The frame's geometry memory and quality score, computed once per frame while the
-    /// memo has room.
-    fn memory(&self, key: (usize, usize), views: &[Tensor]) -> Result<(Tensor, Tensor)> {
+    /// memo has room (the views are only prepared on a miss).
+    fn memory(
+        &self,
+        key: (usize, usize),
+        views: impl FnOnce() -> Result<Vec<Tensor>>,
+    ) -> Result<(Tensor, Tensor)> {
         if let Some(m) = self.memories.borrow().get(&key) {
             return Ok(m.clone());
         }
+        let views = &views()?;
         // Paper lines 922–923: "VGGT is evaluated for all frames that pass the image-quality
         // constraint"; a frame below τ_q has its geometry branch disabled (α = 0, also while α is
         // forced to 1, see `forward`), so its memory is zeros and VGGT does not run — except once,
@@ -431,17 +436,19 @@ impl<'a> TrainData<'a> {
                 left_wrist_0_rgb: frame(1)?,
                 right_wrist_0_rgb: frame(2)?,
             };
-            let views: Vec<Tensor> = frames
-                .slots()
-                .iter()
-                .enumerate()
-                .filter(|(s, _)| self.geometry_slots.contains(s))
-                .filter_map(|(_, (_, f))| f.cloned())
-                .map(|f| match self.cfg.geometry_resize {
-                    Some(n) => as_sent(&f, n),
-                    None => Ok(f),
-                })
-                .collect::<Result<_>>()?;
+            let views = || -> Result<Vec<Tensor>> {
+                frames
+                    .slots()
+                    .iter()
+                    .enumerate()
+                    .filter(|(s, _)| self.geometry_slots.contains(s))
+                    .filter_map(|(_, (_, f))| f.cloned())
+                    .map(|f| match self.cfg.geometry_resize {
+                        Some(n) => as_sent(&f, n),
+                        None => Ok(f),
+                    })
+                    .collect()
+            };
             let pre = preprocess_cameras(&frames, (self.resolution, self.resolution))?;
             for s in 0..3 {
                 slot_images[s].push(pre.images.narrow(0, s, 1)?);
@@ -466,7 +473,7 @@ impl<'a> TrainData<'a> {
                 actions.extend(self.action_norm.apply(&a).map_err(data_err)?);
             }
             pads.extend(pad.iter().map(|&p| p as u8 as f32));
-            let (memory, quality) = self.memory((ep, t), &views)?;
+            let (memory, quality) = self.memory((ep, t), views)?;
             memories.push(memory);
             qualities.push(quality);
             let y = self.labeler.borrow().label(&task);

@@ -547,8 +547,9 @@ fn latest_dir(out: &Path) -> Result<PathBuf> {
 }
 
 /// The highest complete `checkpoints/step_N` folder. Folders appear by one rename, so one that
-/// exists is complete; what a crash can leave is a `.step_N.tmp` being written (removed here)
-/// or a `.step_N.old` renamed aside just before its replacement was renamed in (put back).
+/// exists is complete; what a crash can leave is a `.step_N.tmp` being written (ignored here;
+/// the next save of that step replaces it) or a `.step_N.old` renamed aside just before its
+/// replacement was renamed in (put back).
 fn newest_step_dir(out: &Path) -> Result<Option<PathBuf>> {
     let dir = out.join("checkpoints");
     if !dir.is_dir() {
