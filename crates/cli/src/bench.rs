@@ -161,7 +161,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
 }
 
 /// A `/proc/self/status` memory field (`VmHWM`: peak resident, `VmRSS`: current), in bytes.
-fn status_bytes(field: &str) -> Option<u64> {
+pub(crate) fn status_bytes(field: &str) -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = status.lines().find(|l| l.starts_with(field))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
@@ -169,12 +169,12 @@ fn status_bytes(field: &str) -> Option<u64> {
 }
 
 /// Peak resident memory of this process, in bytes.
-fn peak_rss_bytes() -> Option<u64> {
+pub(crate) fn peak_rss_bytes() -> Option<u64> {
     status_bytes("VmHWM:")
 }
 
 /// Restarts the peak-RSS counter (Linux `clear_refs` 5), so a phase can be measured alone.
-fn reset_peak_rss() -> bool {
+pub(crate) fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 

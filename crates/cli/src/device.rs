@@ -11,8 +11,8 @@ pub struct DeviceArgs {
     #[arg(long, default_value = "cpu", value_parser = parse_device)]
     pub device: DeviceSpec,
     /// Weights and activations (norms, softmax and RoPE run in f32 whatever is chosen). bf16
-    /// needs CUDA: candle's CPU matmul has no bf16 kernel. Training and `strata gain` run in
-    /// f32 only.
+    /// needs CUDA: candle's CPU matmul has no bf16 kernel. Training and `strata gain` take f32
+    /// only (training's per-module precision is its config's `precision`).
     #[arg(long, default_value = "f32", value_parser = dtype_parser())]
     pub dtype: DType,
 }
@@ -90,15 +90,17 @@ impl DeviceArgs {
         dtype_name(self.dtype)
     }
 
-    /// [`Self::open`] for training and gain measurement, which keep f32 master weights, f32
-    /// AdamW moments and compute in f32: candle has no autocast (no f32 master copy behind a
-    /// bf16 forward), and updating bf16 weights in place would round away updates smaller than
-    /// 2⁻⁸ of a weight. Any other `--dtype` is refused before anything is loaded.
+    /// [`Self::open`] for training and gain measurement, which keep f32 master weights and f32
+    /// AdamW moments (updating bf16 weights in place would round away updates smaller than 2⁻⁸
+    /// of a weight). Their compute precision per module is the training config's `precision`
+    /// (autocast over the f32 weights), not `--dtype`: any other `--dtype` is refused before
+    /// anything is loaded.
     pub fn open_for_training(&self, command: &str) -> anyhow::Result<Device> {
         if self.dtype != DType::F32 {
             anyhow::bail!(
-                "--dtype {}: {command} runs in f32 only (f32 master weights, AdamW moments and \
-                 compute; no mixed precision yet); supported: f32",
+                "--dtype {}: {command} keeps f32 weights; supported: f32 (the training \
+                 config's `precision` sets the compute precision per module of `strata train`: \
+                 policy / adapters / geometry_expert, f32, bf16 or f16)",
                 self.dtype_name()
             );
         }

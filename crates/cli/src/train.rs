@@ -87,6 +87,10 @@ pub struct TrainArgs {
     /// Geometry disabled (no adapters, router untrained): the baseline run. Implies no Stage I.
     #[arg(long)]
     no_geometry: bool,
+    /// Recompute the joint-attention layers in the backward pass (`true`/`false`), instead of
+    /// the config's `gradient_checkpointing`.
+    #[arg(long)]
+    gradient_checkpointing: Option<bool>,
     /// Step folders kept besides best/.
     #[arg(long, default_value_t = 2)]
     keep_last: usize,
@@ -151,15 +155,17 @@ fn adapter_geometry_dim(init: &Path) -> anyhow::Result<usize> {
     Ok(cfg.adapter.geometry_dim)
 }
 
+/// The VGGT geometry expert from `vggt` (default `init/vggt`), in `dtype`.
 fn vggt_expert(
     init: &Path,
     vggt: Option<&Path>,
+    dtype: DType,
     dev: &Device,
 ) -> anyhow::Result<(GeometryEncoder, PathBuf)> {
     let path = vggt
         .map(Path::to_path_buf)
         .unwrap_or_else(|| init.join("vggt"));
-    let agg = strata_models::vggt::Aggregator::from_pretrained(&path, DType::F32, dev)
+    let agg = strata_models::vggt::Aggregator::from_pretrained(&path, dtype, dev)
         .with_context(|| format!("loading the VGGT geometry checkpoint {}", path.display()))?;
     Ok((GeometryEncoder::new(agg), path))
 }
@@ -178,6 +184,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     if let Some(s) = a.seed {
         cfg.seed = s;
     }
+    if let Some(on) = a.gradient_checkpointing {
+        cfg.gradient_checkpointing = on;
+    }
     if a.no_geometry {
         cfg.geometry = false;
         cfg.stage1.steps = 0;
@@ -194,11 +203,22 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         bail!("--init, --dataset and --out are required (without --print-config)");
     };
     let dev = a.device.open_for_training("strata train")?;
+    let (precision, note) = cfg.precision.on_device(&dev);
+    if let Some(note) = note {
+        eprintln!("warning: {note}");
+    }
+    // The run folder's config.json records what runs.
+    cfg.precision = precision;
     // The baseline needs no VGGT (a `--pi0-only` checkpoint has none) and writes plain π0
     // checkpoints.
     let (vggt, no_geometry);
     let (expert, vggt_path): (&dyn GeometryExpert, Option<PathBuf>) = if cfg.geometry {
-        let (e, path) = vggt_expert(init, a.vggt.as_deref(), &dev)?;
+        let (e, path) = vggt_expert(
+            init,
+            a.vggt.as_deref(),
+            cfg.precision.geometry_expert.dtype(),
+            &dev,
+        )?;
         vggt = e;
         (&vggt, Some(path))
     } else {
@@ -264,7 +284,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
 pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
     let dev = a.device.open_for_training("strata gain")?;
     let cfg = load_config(a.preset, a.config.as_deref())?;
-    let (expert, _) = vggt_expert(&a.checkpoint, a.vggt.as_deref(), &dev)?;
+    let (expert, _) = vggt_expert(&a.checkpoint, a.vggt.as_deref(), DType::F32, &dev)?;
     let (store, _) = ParamStore::from_checkpoint_on(&a.checkpoint, expert.dim(), cfg.seed, &dev)?;
     let data = TrainData::new(
         &a.dataset,
@@ -380,15 +400,34 @@ pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
         (strata_train::params::Stage::One, "stage_1"),
         (strata_train::params::Stage::Two, "stage_2"),
     ] {
-        let secs = time_updates(&store, &data, &cfg, stage, &items, b.updates)?;
-        tracing::info!(
-            "mid {name}: {:.2} s per update (batch {})",
-            median(&secs),
-            b.batch_size
-        );
+        // Plain backward, then with the joint layers checkpointed: time and the memory the
+        // updates add on top of what the process held before them (peak RSS − RSS before).
+        let mut modes = serde_json::Map::new();
+        for (checkpointing, mode) in [(false, "plain"), (true, "gradient_checkpointing")] {
+            let before = crate::bench::status_bytes("VmRSS:");
+            let peak_reset = crate::bench::reset_peak_rss();
+            let secs = time_updates(&store, &data, &cfg, stage, &items, b.updates, checkpointing)?;
+            let peak = crate::bench::peak_rss_bytes();
+            let added_mib = match (peak_reset, before, peak) {
+                (true, Some(b0), Some(p)) => Some(p.saturating_sub(b0) as f64 / (1 << 20) as f64),
+                _ => None,
+            };
+            tracing::info!(
+                "mid {name} ({mode}): {:.2} s per update (batch {}), +{:.0} MiB peak",
+                median(&secs),
+                b.batch_size,
+                added_mib.unwrap_or(f64::NAN)
+            );
+            modes.insert(
+                mode.into(),
+                serde_json::json!({"seconds_per_update_median": median(&secs), "runs": secs,
+                    "peak_rss_added_mib": added_mib}),
+            );
+        }
+        let plain = modes["plain"]["seconds_per_update_median"].clone();
         stages.insert(
             name.into(),
-            serde_json::json!({"seconds_per_update_median": median(&secs), "runs": secs,
+            serde_json::json!({"seconds_per_update_median": plain, "modes": modes,
                 "trainable_params": store.trainable(stage).iter().map(|(_, v)| v.elem_count()).sum::<usize>()}),
         );
     }
@@ -581,8 +620,10 @@ fn time_updates(
     stage: strata_train::params::Stage,
     items: &[(usize, usize)],
     updates: u64,
+    checkpointing: bool,
 ) -> anyhow::Result<Vec<f64>> {
-    use strata_train::forward::{loss, Gate};
+    use strata_train::checkpointing::loss_and_grads;
+    use strata_train::forward::Gate;
     use strata_train::optim::AdamW;
     let model = store.build(stage)?;
     let mut opt = AdamW::new(store.trainable(stage), cfg.adamw.clone())?;
@@ -597,7 +638,7 @@ fn time_updates(
             store.device(),
         )?;
         let time = flow.time(items.len(), store.device())?;
-        let l = loss(
+        let (_, grads) = loss_and_grads(
             &model,
             &batch,
             Gate::Router,
@@ -608,8 +649,8 @@ fn time_updates(
                 p: cfg.router_dropout,
                 seed: i,
             }),
+            checkpointing,
         )?;
-        let grads = l.total.backward()?;
         opt.step(&grads, &lrs)?;
         if i > 0 {
             out.push(t.elapsed().as_secs_f64());

@@ -196,7 +196,7 @@ fn training_commands_take_device_and_dtype() {
         let (_, stderr) = text(&out);
         assert_eq!(out.status.code(), Some(1), "{stderr}");
         assert!(
-            stderr.contains("runs in f32 only") && stderr.contains("supported: f32"),
+            stderr.contains("keeps f32 weights") && stderr.contains("supported: f32"),
             "{stderr}"
         );
         #[cfg(not(feature = "cuda"))]

@@ -294,6 +294,15 @@ fn the_libero_recipe_runs_stage_one_gains_and_stage_two() {
     let run = dir.path().join("run");
     train_run(&ckpt, &data, &run, &cfg_path, &[]);
     assert!(run.join("best/model.safetensors").is_file(), "no best/");
+    // The preset's checkpointed joint layers ran; its bf16 / f16 precision is CUDA's, so the
+    // CPU run records the f32 it used.
+    let ran: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(ran["gradient_checkpointing"], true);
+    assert_eq!(cfg["precision"]["policy"], "bf16");
+    for module in ["policy", "adapters", "geometry_expert"] {
+        assert_eq!(ran["precision"][module], "f32", "{ran}");
+    }
     let gains: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("gains.json")).unwrap()).unwrap();
     assert_eq!(gains["tasks"].as_object().unwrap().len(), 4, "{gains}");

@@ -362,6 +362,78 @@ struct Pass<'a> {
     hook: Option<&'a dyn PrefixHook>,
 }
 
+/// What every layer of one pass shares (see [`Pi0::layer_context`]).
+#[derive(Debug, Clone)]
+struct LayerContext {
+    cos: Tensor,
+    sin: Tensor,
+    mask: Tensor,
+}
+
+/// One joint layer's outputs per present stream and its own keys/values.
+struct LayerOutput {
+    prefix: Option<Tensor>,
+    suffix: Option<Tensor>,
+    kv: (Tensor, Tensor),
+}
+
+/// π0's training forward exposed layer by layer: `train_stack` → `layer` 0‥L−1 → `head`. The
+/// trainer's gradient checkpointing (paper appendix, "gradient checkpointing over the 18
+/// joint-attention layers") runs the layers one at a time, keeps only their inputs and
+/// recomputes each in the backward pass; [`Pi0::forward_train_with`] runs them straight.
+pub struct TrainStack<'a> {
+    pi0: &'a Pi0,
+    ctx: LayerContext,
+    u_t: Tensor,
+    chunk: usize,
+    /// The noised actions `[B, chunk, max_action_dim]`.
+    pub x_t: Tensor,
+    /// The embedded suffix (state, noised actions with time): the suffix stream's input.
+    pub suffix: Embedded,
+}
+
+impl TrainStack<'_> {
+    /// The number of joint-attention layers.
+    pub fn num_layers(&self) -> usize {
+        self.pi0.prefix_layers.len()
+    }
+
+    /// Layer `l` over the prefix and suffix streams `[B, L, width]`, the hook applied to the
+    /// prefix output.
+    pub fn layer(
+        &self,
+        l: usize,
+        prefix: &Tensor,
+        suffix: &Tensor,
+        hook: Option<&dyn PrefixHook>,
+    ) -> Result<(Tensor, Tensor)> {
+        if l >= self.num_layers() {
+            bail_input!("layer {l} of a {}-layer π0", self.num_layers());
+        }
+        let out = self
+            .pi0
+            .joint_layer(l, Some(prefix), Some(suffix), &self.ctx, None, hook)?;
+        Ok((
+            out.prefix.expect("prefix stream present"),
+            out.suffix.expect("suffix stream present"),
+        ))
+    }
+
+    /// The expert's final norm and `action_out_proj` on the last layer's suffix output: the
+    /// velocity `v_t` and the per-element squared error `(u_t − v_t)²`, both
+    /// `[B, chunk, max_action_dim]` f32.
+    pub fn head(&self, suffix: &Tensor) -> Result<(Tensor, Tensor)> {
+        let pi0 = self.pi0;
+        let out = pi0.expert_norm.forward(suffix)?;
+        let last = out.narrow(1, out.dim(1)? - self.chunk, self.chunk)?;
+        let v_t = pi0
+            .action_out_proj
+            .forward(&last.to_dtype(pi0.head_dtype())?)?;
+        let loss = (&self.u_t.to_dtype(DType::F32)? - &v_t)?.sqr()?;
+        Ok((v_t, loss))
+    }
+}
+
 /// Per-layer keys (after RoPE) and values of the prefix: `[B, kv_heads, Lp, head_dim]` each.
 #[derive(Debug, Clone)]
 pub struct KvCache {
@@ -853,6 +925,92 @@ impl Pi0 {
         ))
     }
 
+    /// What every layer of one pass shares: the RoPE tables of the query positions and the
+    /// additive mask `[B, 1, Lq, Lk]` in the compute dtype.
+    fn layer_context(&self, positions: &Tensor, mask: &Tensor) -> Result<LayerContext> {
+        let (cos, sin) = self.rope_tables(positions)?;
+        // Added to the scores after they are upcast (see `grouped_attention`).
+        let mask = mask
+            .to_dtype(crate::nn::compute_dtype(self.dtype()))?
+            .unsqueeze(1)?;
+        Ok(LayerContext { cos, sin, mask })
+    }
+
+    /// Joint-attention layer `l` over the present streams (openpi `gemma.py`'s `Block`: each
+    /// stream with its own weights, one attention over the concatenated sequence), then the
+    /// prefix hook. `cache` supplies earlier keys/values the queries also attend to; the layer's
+    /// own keys/values (after RoPE) are returned for recording.
+    fn joint_layer(
+        &self,
+        l: usize,
+        prefix: Option<&Tensor>,
+        suffix: Option<&Tensor>,
+        ctx: &LayerContext,
+        cache: Option<&KvCache>,
+        hook: Option<&dyn PrefixHook>,
+    ) -> Result<LayerOutput> {
+        let g = &self.cfg.paligemma;
+        let (h, kvh, hd) = (g.num_heads, g.num_kv_heads, g.head_dim);
+        let (pl, el) = (&self.prefix_layers[l], &self.expert_layers[l]);
+        let streams: Vec<(&StreamLayer, &Tensor)> = [(pl, prefix), (el, suffix)]
+            .into_iter()
+            .filter_map(|(layer, x)| x.map(|x| (layer, x)))
+            .collect();
+        let mut qs = Vec::new();
+        let mut ks = Vec::new();
+        let mut vs = Vec::new();
+        let mut lens = Vec::new();
+        for (layer, x) in &streams {
+            let (b, n, _) = x.dims3()?;
+            let hx = layer.input_layernorm.forward(x)?;
+            let heads = |t: Tensor, nh: usize| -> candle_core::Result<Tensor> {
+                t.reshape((b, n, nh, hd))?.transpose(1, 2)?.contiguous()
+            };
+            qs.push(heads(layer.q_proj.forward(&hx)?, h)?);
+            ks.push(heads(layer.k_proj.forward(&hx)?, kvh)?);
+            vs.push(heads(layer.v_proj.forward(&hx)?, kvh)?);
+            lens.push(n);
+        }
+        let q = crate::nn::rope(&Tensor::cat(&qs, 2)?, &ctx.cos, &ctx.sin)?;
+        let k_own = crate::nn::rope(&Tensor::cat(&ks, 2)?, &ctx.cos, &ctx.sin)?;
+        let v_own = Tensor::cat(&vs, 2)?;
+        let (k, v) = match cache {
+            Some(c) => {
+                let (ck, cv) = &c.layers[l];
+                (
+                    Tensor::cat(&[ck, &k_own], 2)?,
+                    Tensor::cat(&[cv, &v_own], 2)?,
+                )
+            }
+            None => (k_own.clone(), v_own.clone()),
+        };
+        let att = grouped_attention(&q, &k, &v, &ctx.mask, (hd as f64).powf(-0.5))?;
+        // Split back per stream, then o_proj, residual and MLP with each stream's weights.
+        let mut start = 0;
+        let mut outs = Vec::new();
+        for ((layer, x), n) in streams.iter().zip(&lens) {
+            let a = att.narrow(1, start, *n)?;
+            start += n;
+            let x = (*x + layer.o_proj.forward(&a)?)?;
+            let m = layer.mlp(&layer.post_attention_layernorm.forward(&x)?)?;
+            outs.push((x + m)?);
+        }
+        let mut outs = outs.into_iter();
+        // Outputs come in stream order; an absent stream takes none.
+        let mut prefix = if prefix.is_some() { outs.next() } else { None };
+        if let (Some(h), Some(x)) = (hook, prefix.as_ref()) {
+            if let Some(changed) = h.after_prefix_layer(l, x)? {
+                prefix = Some(changed);
+            }
+        }
+        let suffix = if suffix.is_some() { outs.next() } else { None };
+        Ok(LayerOutput {
+            prefix,
+            suffix,
+            kv: (k_own, v_own),
+        })
+    }
+
     /// Runs the layers over the present streams. `positions` `[B, Lq]` and `mask` `[B, Lq, Lk]`
     /// (additive) cover the queries of this pass; `cache` supplies earlier keys/values (the
     /// prefix) that the queries also attend to; with `record`, this pass's keys/values are
@@ -870,74 +1028,14 @@ impl Pi0 {
             record,
             hook,
         } = pass;
-        let g = &self.cfg.paligemma;
-        let (h, kvh, hd) = (g.num_heads, g.num_kv_heads, g.head_dim);
-        let (cos, sin) = self.rope_tables(positions)?;
-        // Added to the scores after they are upcast (see `grouped_attention`).
-        let mask = mask
-            .to_dtype(crate::nn::compute_dtype(self.dtype()))?
-            .unsqueeze(1)?;
+        let ctx = self.layer_context(positions, mask)?;
         let mut recorded = Vec::new();
-        for (l, (pl, el)) in self
-            .prefix_layers
-            .iter()
-            .zip(&self.expert_layers)
-            .enumerate()
-        {
-            let streams: Vec<(&StreamLayer, &Tensor)> =
-                [(pl, prefix.as_ref()), (el, suffix.as_ref())]
-                    .into_iter()
-                    .filter_map(|(layer, x)| x.map(|x| (layer, x)))
-                    .collect();
-            let mut qs = Vec::new();
-            let mut ks = Vec::new();
-            let mut vs = Vec::new();
-            let mut lens = Vec::new();
-            for (layer, x) in &streams {
-                let (b, n, _) = x.dims3()?;
-                let hx = layer.input_layernorm.forward(x)?;
-                let heads = |t: Tensor, nh: usize| -> candle_core::Result<Tensor> {
-                    t.reshape((b, n, nh, hd))?.transpose(1, 2)?.contiguous()
-                };
-                qs.push(heads(layer.q_proj.forward(&hx)?, h)?);
-                ks.push(heads(layer.k_proj.forward(&hx)?, kvh)?);
-                vs.push(heads(layer.v_proj.forward(&hx)?, kvh)?);
-                lens.push(n);
-            }
-            let q = crate::nn::rope(&Tensor::cat(&qs, 2)?, &cos, &sin)?;
-            let mut k = crate::nn::rope(&Tensor::cat(&ks, 2)?, &cos, &sin)?;
-            let mut v = Tensor::cat(&vs, 2)?;
+        for l in 0..self.prefix_layers.len() {
+            let out = self.joint_layer(l, prefix.as_ref(), suffix.as_ref(), &ctx, cache, hook)?;
             if record {
-                recorded.push((k.clone(), v.clone()));
+                recorded.push(out.kv);
             }
-            if let Some(c) = cache {
-                let (ck, cv) = &c.layers[l];
-                k = Tensor::cat(&[ck, &k], 2)?;
-                v = Tensor::cat(&[cv, &v], 2)?;
-            }
-            let att = grouped_attention(&q, &k, &v, &mask, (hd as f64).powf(-0.5))?;
-            // Split back per stream, then o_proj, residual and MLP with each stream's weights.
-            let mut start = 0;
-            let mut outs = Vec::new();
-            for ((layer, x), n) in streams.iter().zip(&lens) {
-                let a = att.narrow(1, start, *n)?;
-                start += n;
-                let x = (*x + layer.o_proj.forward(&a)?)?;
-                let m = layer.mlp(&layer.post_attention_layernorm.forward(&x)?)?;
-                outs.push((x + m)?);
-            }
-            let mut outs = outs.into_iter();
-            if prefix.is_some() {
-                prefix = outs.next();
-                if let (Some(h), Some(x)) = (hook, prefix.as_ref()) {
-                    if let Some(changed) = h.after_prefix_layer(l, x)? {
-                        prefix = Some(changed);
-                    }
-                }
-            }
-            if suffix.is_some() {
-                suffix = outs.next();
-            }
+            (prefix, suffix) = (out.prefix, out.suffix);
         }
         let prefix = prefix.map(|x| self.prefix_norm.forward(&x)).transpose()?;
         let suffix = suffix.map(|x| self.expert_norm.forward(&x)).transpose()?;
@@ -957,7 +1055,8 @@ impl Pi0 {
         self.forward_train_with(&prefix, &inp.state, actions, noise, time, None)
     }
 
-    /// [`Self::forward_train`] from an embedded prefix, with an optional [`PrefixHook`].
+    /// [`Self::forward_train`] from an embedded prefix, with an optional [`PrefixHook`]: the
+    /// [`TrainStack`] run straight through.
     pub fn forward_train_with(
         &self,
         prefix: &Embedded,
@@ -967,6 +1066,31 @@ impl Pi0 {
         time: &Tensor,
         hook: Option<&dyn PrefixHook>,
     ) -> Result<TrainOutput> {
+        let stack = self.train_stack(prefix, state, actions, noise, time)?;
+        let (mut p, mut s) = (prefix.embs.clone(), stack.suffix.embs.clone());
+        for l in 0..stack.num_layers() {
+            (p, s) = stack.layer(l, &p, &s, hook)?;
+        }
+        let (v_t, loss) = stack.head(&s)?;
+        Ok(TrainOutput {
+            loss,
+            x_t: stack.x_t,
+            v_t,
+            suffix: stack.suffix,
+        })
+    }
+
+    /// The training forward up to the layers: noised actions `x_t = t·ε + (1 − t)·a`, the target
+    /// velocity `u_t = ε − a`, the embedded suffix and the joint mask and positions
+    /// (`PI0Pytorch.forward`).
+    pub fn train_stack(
+        &self,
+        prefix: &Embedded,
+        state: &Tensor,
+        actions: &Tensor,
+        noise: &Tensor,
+        time: &Tensor,
+    ) -> Result<TrainStack<'_>> {
         let actions = self.pad_last(actions, self.cfg.max_action_dim, "actions")?;
         let noise = self.pad_last(noise, self.cfg.max_action_dim, "noise")?;
         if actions.dims() != noise.dims() || actions.rank() != 3 {
@@ -987,28 +1111,12 @@ impl Pi0 {
         let att = Tensor::cat(&[&prefix.att_masks, &suffix.att_masks], 1)?;
         let mask = additive_mask(&att_2d(&pad, &att)?)?;
         let positions = (pad.cumsum(1)? - 1.0)?;
-        let (_, out, _) = self.run_layers(
-            Some(prefix.embs.clone()),
-            Some(suffix.embs.clone()),
-            Pass {
-                positions: &positions,
-                mask: &mask,
-                cache: None,
-                record: false,
-                hook,
-            },
-        )?;
-        let out = out.expect("suffix stream present");
-        let chunk = actions.dim(1)?;
-        let last = out.narrow(1, out.dim(1)? - chunk, chunk)?;
-        let v_t = self
-            .action_out_proj
-            .forward(&last.to_dtype(self.head_dtype())?)?;
-        let loss = (&u_t.to_dtype(DType::F32)? - &v_t)?.sqr()?;
-        Ok(TrainOutput {
-            loss,
+        Ok(TrainStack {
+            pi0: self,
+            ctx: self.layer_context(&positions, &mask)?,
+            u_t,
+            chunk: actions.dim(1)?,
             x_t,
-            v_t,
             suffix,
         })
     }

@@ -7,7 +7,10 @@
 //! 689–774), AdamW β = (0.9, 0.95), ε = 1e-8, decay 0.01, clipping 1.0, linear warm-up then
 //! cosine to 10 %, optimizer and schedule reset between stages (lines 779–785), the best dev
 //! checkpoint within the final 5K updates (lines 802–805), N_force = 500 / 300 (lines 852–860),
-//! λ = 0.05 (line 905) and router dropout 0.1 (line 922).
+//! λ = 0.05 (line 905) and router dropout 0.1 (line 922); the implementation notes of line 249:
+//! "PaliGemma and the Action Expert run in BF16, VGGT in FP16, and GA LayerNorms in FP32;
+//! gradient checkpointing is used for the 18 joint-attention layers" ([`Precision::paper`],
+//! `gradient_checkpointing`).
 //!
 //! Where the paper is silent:
 //! - **LIBERO dev split.** The recipe selects checkpoints and estimates g_k on a development
@@ -19,9 +22,14 @@
 //! - **Flow time.** §Method (line 231) says τ ~ U(0, 1) while π0's code draws Beta(1.5, 1)·0.999 + 0.001;
 //!   the default is π0's (the base policy was pre-trained with it), [`FlowTime::Uniform`] is
 //!   the text's.
+//! - **Adapter and router precision.** Line 249 names FP32 for the GA LayerNorms only; strata
+//!   runs the rest of the adapters and the router in the policy's BF16 (their inputs are the
+//!   backbone's BF16 hidden states), LayerNorms in f32 as everywhere in strata, and the router's
+//!   α and BCE in f32.
 
 use std::collections::BTreeMap;
 
+use candle_core::DType;
 use serde::{Deserialize, Serialize};
 use strata_models::{Error, Result};
 
@@ -71,6 +79,82 @@ pub struct StageConfig {
     pub lr: GroupLrs,
 }
 
+/// A module's compute precision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Dtype {
+    #[default]
+    F32,
+    Bf16,
+    F16,
+}
+
+impl Dtype {
+    pub fn dtype(self) -> DType {
+        match self {
+            Dtype::F32 => DType::F32,
+            Dtype::Bf16 => DType::BF16,
+            Dtype::F16 => DType::F16,
+        }
+    }
+}
+
+/// Compute precision per module in training (autocast: the master weights, their gradients and
+/// AdamW's moments stay f32; each module's forward casts its weights to its dtype, and the casts
+/// carry the gradients back to f32). Norms, softmax, RoPE, the state/action/time projections
+/// and the flow loss run in f32 whatever is chosen, as openpi keeps them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Precision {
+    /// PaliGemma (SigLIP + Gemma) and the action expert. One dtype for both: their streams
+    /// share every attention.
+    pub policy: Dtype,
+    /// The Geometry Adapters (LayerNorms always f32) and the router.
+    pub adapters: Dtype,
+    /// The frozen geometry expert (VGGT) that computes the memory.
+    pub geometry_expert: Dtype,
+}
+
+impl Precision {
+    /// Everything in f32.
+    pub const F32: Precision = Precision {
+        policy: Dtype::F32,
+        adapters: Dtype::F32,
+        geometry_expert: Dtype::F32,
+    };
+
+    /// Paper line 249: policy BF16, VGGT FP16, GA LayerNorms FP32 (see the module doc for the
+    /// rest of the adapters and the router).
+    pub fn paper() -> Self {
+        Precision {
+            policy: Dtype::Bf16,
+            adapters: Dtype::Bf16,
+            geometry_expert: Dtype::F16,
+        }
+    }
+
+    pub fn is_f32(&self) -> bool {
+        *self == Self::F32
+    }
+
+    /// The precision `strata train` uses on `device`: as configured on CUDA; f32 on the CPU,
+    /// where candle has no half-precision GEMM worth using (bf16 is widened to f32 per product),
+    /// with the reason. The trainer itself runs any precision on any device (the CPU tests
+    /// check half precision that way).
+    pub fn on_device(&self, device: &candle_core::Device) -> (Precision, Option<String>) {
+        if device.is_cpu() && !self.is_f32() {
+            let note = format!(
+                "precision {}: the CPU trains in f32 (candle has no fast half-precision CPU \
+                 GEMM); the configured precision applies on CUDA",
+                serde_json::to_string(self).unwrap_or_default()
+            );
+            (Self::F32, Some(note))
+        } else {
+            (*self, None)
+        }
+    }
+}
+
 /// How flow-matching times τ are drawn in training.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -99,6 +183,14 @@ pub struct TrainConfig {
     /// How flow times are drawn (see the module doc).
     #[serde(default)]
     pub flow_time: FlowTime,
+    /// Recompute each joint-attention layer in the backward pass instead of keeping its
+    /// activations ([`crate::checkpointing`]; same gradients, less memory, ~1 more forward of
+    /// the layers per update).
+    #[serde(default)]
+    pub gradient_checkpointing: bool,
+    /// Compute precision per module (f32 when absent).
+    #[serde(default)]
+    pub precision: Precision,
     /// The instruction-prior phrases and the relation each names; `None` is the built-in
     /// lexicon (`crate::labels::PRIOR_LEXICON`; the paper names the relations, not the words).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -133,6 +225,8 @@ impl TrainConfig {
             gate_loss_weight: crate::forward::GATE_LOSS_WEIGHT,
             router_dropout: default_router_dropout(),
             flow_time: FlowTime::Beta,
+            gradient_checkpointing: true,
+            precision: Precision::paper(),
             prior_lexicon: None,
             adamw: AdamWConfig::default(),
             min_lr_ratio: 0.1,
@@ -209,6 +303,8 @@ impl TrainConfig {
                 );
                 // The synthetic task's oracle geometry looks frames up by their exact pixels.
                 c.data.geometry_resize = None;
+                c.gradient_checkpointing = false;
+                c.precision = Precision::F32;
                 c.best_window = 6;
                 c.eval_every = 3;
                 c.save_every = 3;

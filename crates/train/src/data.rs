@@ -385,7 +385,13 @@ impl<'a> TrainData<'a> {
         let memory = match known {
             Some(zeros) if !passes => zeros,
             _ => {
-                let m = self.expert.encode_views(views)?.detach();
+                // Kept in f32 on the host whatever the expert's precision; the adapters cast
+                // it to theirs.
+                let m = self
+                    .expert
+                    .encode_views(views)?
+                    .to_dtype(candle_core::DType::F32)?
+                    .detach();
                 let zeros = m.zeros_like()?;
                 *self.zero_memory.borrow_mut() = Some(zeros.clone());
                 if passes {

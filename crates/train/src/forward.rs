@@ -7,7 +7,7 @@
 //! gates the adapters end to end (no discrete bypass in training, and no geometry cache).
 
 use candle_core::{DType, Device, Tensor, D};
-use strata_models::pi0::{Pi0Inputs, PrefixHook};
+use strata_models::pi0::{Embedded, Pi0Inputs, PrefixHook};
 use strata_models::{Error, Result};
 use strata_vla::policy::GeometryInjection;
 use strata_vla::router::HeadDropout;
@@ -95,21 +95,46 @@ pub struct LossOut {
 pub const GATE_LOSS_WEIGHT: f64 = 0.05;
 
 /// The model's pass over a batch: π0's per-element flow loss, the router's α, the α used.
-struct Pass {
+pub(crate) struct Pass {
     /// `[B, H, action_dim]` squared error.
-    sq_err: Tensor,
-    router_alpha: Tensor,
-    alpha: Tensor,
+    pub sq_err: Tensor,
+    pub router_alpha: Tensor,
+    pub alpha: Tensor,
 }
 
-fn pass(
+/// What the joint layers condition on, computed before them: the embedded prefix, the router's
+/// α, the α the adapters use and the prefix's image-token mask.
+pub(crate) struct Conditioning {
+    pub prefix: Embedded,
+    pub router_alpha: Tensor,
+    pub alpha: Tensor,
+    image_mask: Tensor,
+    memory: Tensor,
+    gate: Gate,
+}
+
+impl Conditioning {
+    /// The adapters' hook with the given α (the conditioning's own, or a copy the checkpointed
+    /// backward differentiates against); `None` without geometry.
+    pub fn hook<'a>(&self, model: &'a Model, alpha: &Tensor) -> Option<GeometryInjection<'a>> {
+        (self.gate != Gate::Off).then(|| {
+            GeometryInjection::new(
+                &model.adapters,
+                self.image_mask.clone(),
+                // The memory is the frozen expert's output: no gradient.
+                self.memory.detach(),
+                alpha.clone(),
+            )
+        })
+    }
+}
+
+pub(crate) fn condition(
     model: &Model,
     batch: &Batch,
     gate: Gate,
-    noise: &Tensor,
-    time: &Tensor,
     dropout: Option<HeadDropout>,
-) -> Result<Pass> {
+) -> Result<Conditioning> {
     let pi0 = &model.pi0;
     let inputs = &batch.inputs;
     let b = batch.size();
@@ -148,21 +173,38 @@ fn pass(
     let image_mask = Tensor::from_vec(m, (1, lp), &dev)?
         .broadcast_as((b, lp))?
         .contiguous()?;
-    let hook = GeometryInjection::new(
-        &model.adapters,
-        image_mask,
-        batch.memory.detach(),
-        alpha.clone(),
-    );
-    let hook: Option<&dyn PrefixHook> = match gate {
-        Gate::Off => None,
-        _ => Some(&hook),
-    };
-    let out = pi0.forward_train_with(&prefix, &inputs.state, &batch.actions, noise, time, hook)?;
-    Ok(Pass {
-        sq_err: out.loss.narrow(2, 0, batch.actions.dim(2)?)?,
+    Ok(Conditioning {
+        prefix,
         router_alpha: routed.alpha,
         alpha,
+        image_mask,
+        memory: batch.memory.clone(),
+        gate,
+    })
+}
+
+fn pass(
+    model: &Model,
+    batch: &Batch,
+    gate: Gate,
+    noise: &Tensor,
+    time: &Tensor,
+    dropout: Option<HeadDropout>,
+) -> Result<Pass> {
+    let c = condition(model, batch, gate, dropout)?;
+    let hook = c.hook(model, &c.alpha);
+    let out = model.pi0.forward_train_with(
+        &c.prefix,
+        &batch.inputs.state,
+        &batch.actions,
+        noise,
+        time,
+        hook.as_ref().map(|h| h as &dyn PrefixHook),
+    )?;
+    Ok(Pass {
+        sq_err: out.loss.narrow(2, 0, batch.actions.dim(2)?)?,
+        router_alpha: c.router_alpha,
+        alpha: c.alpha,
     })
 }
 
@@ -178,6 +220,16 @@ pub fn loss(
     dropout: Option<HeadDropout>,
 ) -> Result<LossOut> {
     let p = pass(model, batch, gate, noise, time, dropout)?;
+    objective(model, batch, p, gate_weight)
+}
+
+/// The loss of a pass: the flow loss over real chunk steps plus λ·BCE of the router's α.
+pub(crate) fn objective(
+    model: &Model,
+    batch: &Batch,
+    p: Pass,
+    gate_weight: f64,
+) -> Result<LossOut> {
     let action_dim = batch.actions.dim(2)?;
     // Squared error on the robot's action dims of the real chunk steps (lerobot PI0: losses
     // cut to the original action dim, `action_is_pad` steps dropped).
@@ -190,7 +242,11 @@ pub fn loss(
     let usable = (batch.quality.ge(tau_q)?.to_dtype(DType::F32)? * &batch.gate_labelled)?;
     let labelled = usable.sum_all()?.to_scalar::<f32>()? as usize;
     let (total, gate_loss) = if labelled > 0 {
-        let a = p.router_alpha.clamp(1e-6f32, 1.0 - 1e-6)?;
+        // In f32 whatever the router's precision (1 − 1e-6 is 1 in bf16).
+        let a = p
+            .router_alpha
+            .to_dtype(DType::F32)?
+            .clamp(1e-6f32, 1.0 - 1e-6)?;
         let y = &batch.gate_label;
         let bce = ((y * a.log()?)? + ((1.0 - y)? * (1.0 - &a)?.log()?)?)?.neg()?;
         let bce = ((bce * &usable)?.sum_all()? / labelled as f64)?;

@@ -4,6 +4,7 @@
 //! ([`gain`]), batches from LeRobot datasets ([`data`]), the loop with checkpoints and exact
 //! resume ([`trainer`]), crash-safe files ([`io`]).
 
+pub mod checkpointing;
 pub mod config;
 pub mod data;
 pub mod forward;

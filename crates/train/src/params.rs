@@ -20,6 +20,8 @@ use strata_vla::adapter::GeometryAdapter;
 use strata_vla::policy::{build_modules, StrataConfig, ADAPTERS_PREFIX, ROUTER_PREFIX};
 use strata_vla::router::GeometryRouter;
 
+use crate::config::Precision;
+
 /// Optimizer groups, each with its own peak learning rate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -299,15 +301,26 @@ impl ParamStore {
     /// The model of `stage`: its trainable tensors are the variables themselves, the others
     /// detached views of them (no gradient, no update).
     pub fn build(&self, stage: Stage) -> Result<Model> {
-        self.assemble(|name| self.is_trained(stage, name))
+        self.build_in(stage, Precision::F32)
+    }
+
+    /// [`Self::build`] in `precision` (autocast): every module casts the f32 variables to its
+    /// dtype as it is built, and the casts carry the gradients back to the f32 variables.
+    pub fn build_in(&self, stage: Stage, precision: Precision) -> Result<Model> {
+        self.assemble(|name| self.is_trained(stage, name), precision)
     }
 
     /// The model with every tensor detached: evaluation without a graph (fused kernels).
     pub fn build_frozen(&self) -> Result<Model> {
-        self.assemble(|_| false)
+        self.build_frozen_in(Precision::F32)
     }
 
-    fn assemble(&self, tracked: impl Fn(&str) -> bool) -> Result<Model> {
+    /// [`Self::build_frozen`] in `precision`.
+    pub fn build_frozen_in(&self, precision: Precision) -> Result<Model> {
+        self.assemble(|_| false, precision)
+    }
+
+    fn assemble(&self, tracked: impl Fn(&str) -> bool, precision: Precision) -> Result<Model> {
         let map: HashMap<String, Tensor> = self
             .vars
             .iter()
@@ -320,9 +333,10 @@ impl ParamStore {
                 (k.clone(), t)
             })
             .collect();
-        let vb = VarBuilder::from_tensors(map, DType::F32, &self.device);
+        let vb = VarBuilder::from_tensors(map, precision.policy.dtype(), &self.device);
         let pi0 = Pi0::new(&self.pi0_cfg, vb.clone())?;
-        let (adapters, router) = build_modules(&self.strata_cfg, vb)?;
+        let (adapters, router) =
+            build_modules(&self.strata_cfg, vb.to_dtype(precision.adapters.dtype()))?;
         Ok(Model {
             pi0,
             adapters,

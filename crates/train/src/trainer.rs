@@ -23,16 +23,17 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 use strata_models::pi0::FlowMatchingSampler;
 use strata_models::rng::SplitMix64;
 use strata_models::{Error, Result};
 use strata_vla::router::HeadDropout;
 
+use crate::checkpointing::loss_and_grads;
 use crate::config::{FlowTime, StageConfig, TrainConfig};
 use crate::data::TrainData;
-use crate::forward::{loss, per_sample_flow, Gate};
+use crate::forward::{per_sample_flow, Gate};
 use crate::gain::compute_gains;
 use crate::io::{
     io_err, load_safetensors, read_json, save_safetensors, sync_dir, write_atomic,
@@ -191,7 +192,7 @@ fn stage_two_gains(
 }
 
 fn mean(t: &Tensor) -> Result<f64> {
-    Ok(t.mean_all()?.to_scalar::<f32>()? as f64)
+    Ok(t.to_dtype(DType::F32)?.mean_all()?.to_scalar::<f32>()? as f64)
 }
 
 fn stage_cfg(cfg: &TrainConfig, stage: Stage) -> &StageConfig {
@@ -305,7 +306,11 @@ pub fn train(
                 }
             }
         }
-        let model = store.build(stage)?;
+        let precision = cfg.precision;
+        // In f32 the model's tensors are the variables themselves, so one build sees every
+        // update; a half-precision build holds cast copies, so it is rebuilt every update
+        // (autocast casts the weights once per forward too).
+        let mut model = store.build_in(stage, precision)?;
         let trainable: Vec<_> = store
             .trainable(stage)
             .into_iter()
@@ -355,7 +360,10 @@ pub fn train(
                 p: cfg.router_dropout,
                 seed: cfg.seed ^ st.global_step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD809,
             };
-            let out_l = loss(
+            if !precision.is_f32() && st.stage_step > 0 {
+                model = store.build_in(stage, precision)?;
+            }
+            let (out_l, grads) = loss_and_grads(
                 &model,
                 &batch,
                 gate,
@@ -363,8 +371,8 @@ pub fn train(
                 &time,
                 gate_weight,
                 Some(dropout),
+                cfg.gradient_checkpointing,
             )?;
-            let grads = out_l.total.backward()?;
             let factor = schedule.factor(st.stage_step);
             let lrs = sc.lr.scaled(factor);
             let upd = opt.step(&grads, &lrs)?;
@@ -518,7 +526,7 @@ pub fn dev_loss(
     if items.is_empty() {
         return Ok(None);
     }
-    let model = store.build_frozen()?;
+    let model = store.build_frozen_in(cfg.precision)?;
     let gate = gate_for(cfg, global_step.saturating_sub(1));
     let mut flow = FlowMatchingSampler::new(cfg.seed ^ 0xDE7_0000);
     let mut sum = 0.0;

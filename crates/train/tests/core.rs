@@ -443,3 +443,65 @@ fn clipping_bounds_the_update_norm() {
     let st = opt.step(&grads, &lrs(1e-3)).unwrap();
     assert!(st.clipped && (st.grad_norm - norm).abs() < 1e-6 * norm);
 }
+
+/// Gradient checkpointing (the joint layers recomputed in the backward pass) gives plain
+/// backward's loss and gradients, tensor by tensor, in both stages and every gate mode, with
+/// adapters after both layers (the last one's output feeds nothing).
+#[test]
+fn checkpointed_gradients_equal_plain_backward() {
+    use strata_train::checkpointing::loss_and_grads;
+    let (noise, time) = noise_time(5);
+    let b = batch(1);
+    let mut strata = support::strata_cfg(16);
+    strata.layers = vec![0, 1];
+    let s = support::store(support::pi0_cfg(6), strata, 0.2, false, 3);
+    let dropout = strata_vla::router::HeadDropout { p: 0.1, seed: 9 };
+    for stage in [Stage::One, Stage::Two] {
+        let model = s.build(stage).unwrap();
+        for gate in [Gate::Forced(1.0), Gate::Router, Gate::Off] {
+            let run = |ckpt| {
+                let weight = GATE_LOSS_WEIGHT;
+                loss_and_grads(&model, &b, gate, &noise, &time, weight, Some(dropout), ckpt)
+                    .unwrap()
+            };
+            let (plain, plain_grads) = run(false);
+            let (ckpt, ckpt_grads) = run(true);
+            let scalar = |t: &Tensor| t.to_scalar::<f32>().unwrap();
+            let (lp, lc) = (scalar(&plain.total), scalar(&ckpt.total));
+            assert!(
+                (lp - lc).abs() <= 1e-6 * lp.abs(),
+                "{stage:?} {gate:?} loss {lp} vs {lc}"
+            );
+            let mut compared = 0;
+            // Gradients that are zero in exact arithmetic (a key bias under softmax) come out as
+            // float noise, so the tolerance also has a floor relative to the largest gradient.
+            let global = s
+                .trainable(stage)
+                .iter()
+                .filter_map(|(_, v)| plain_grads.get(v))
+                .map(|g| scalar(&g.abs().unwrap().max_all().unwrap()))
+                .fold(0f32, f32::max);
+            for (name, var) in s.trainable(stage) {
+                let (p, c) = (plain_grads.get(&var), ckpt_grads.get(&var));
+                assert_eq!(
+                    p.is_some(),
+                    c.is_some(),
+                    "{stage:?} {gate:?}: {name} has a gradient in one mode only"
+                );
+                let (Some(p), Some(c)) = (p, c) else { continue };
+                let scale = p.abs().unwrap().max_all().unwrap();
+                let diff = (p - c).unwrap().abs().unwrap().max_all().unwrap();
+                let (scale, diff) = (scalar(&scale), scalar(&diff));
+                assert!(
+                    diff <= 1e-4 * (scale + 1e-2 * global),
+                    "{stage:?} {gate:?}: {name} differs by {diff:e} (scale {scale:e})"
+                );
+                compared += 1;
+            }
+            assert!(
+                compared > 10,
+                "{stage:?} {gate:?}: only {compared} gradients"
+            );
+        }
+    }
+}

@@ -4,7 +4,7 @@
 //! here by hand from the paper, not from the presets.
 
 use strata_data::sampler::SamplerConfig;
-use strata_train::config::{FlowTime, TrainConfig};
+use strata_train::config::{Dtype, FlowTime, TrainConfig};
 
 /// (preset, stage, steps, batch, backbone LR, action LR, GA LR, router LR, warm-up); a dash is
 /// a frozen module, 0 here.
@@ -85,6 +85,12 @@ fn presets_follow_the_appendix_text() {
         assert_eq!(c.gate_loss_weight, 0.05);
         assert_eq!(c.router_dropout, 0.1);
         assert_eq!(c.flow_time, FlowTime::Beta);
+        // Line 249: PaliGemma and the expert in BF16, VGGT in FP16, checkpointed joint layers.
+        assert!(c.gradient_checkpointing);
+        assert_eq!(
+            (c.precision.policy, c.precision.geometry_expert),
+            (Dtype::Bf16, Dtype::F16)
+        );
         assert_eq!(
             c.data.geometry_resize,
             Some(224),

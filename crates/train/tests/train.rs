@@ -8,8 +8,9 @@ mod support;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+use candle_core::DType;
 use strata_data::sampler::{SamplerConfig, UniformConfig};
-use strata_train::config::TrainConfig;
+use strata_train::config::{Precision, TrainConfig};
 use strata_train::data::{DataConfig, TrainData};
 use strata_train::labels::WeakLabeler;
 use strata_train::params::{Group, ParamStore};
@@ -125,6 +126,20 @@ fn config() -> TrainConfig {
     };
     c.save_every = 1;
     c
+}
+
+/// 150 Stage II updates at batch 4: long enough for the loss to fall.
+fn learning_config() -> TrainConfig {
+    let mut cfg = config();
+    cfg.stage1.steps = 0;
+    cfg.stage2.steps = 150;
+    cfg.stage2.warmup = 5;
+    cfg.batch_size = 4;
+    cfg.best_window = 150;
+    cfg.eval_every = 150;
+    cfg.save_every = 150;
+    cfg.n_force = 0;
+    cfg
 }
 
 fn train_records(run: &Path) -> Vec<Record> {
@@ -394,15 +409,8 @@ fn stage_one_keeps_the_base_policy_and_checkpoints_hold_what_serving_needs() {
 #[test]
 fn loss_falls_on_the_synthetic_task() {
     let fx = Fixture::new();
-    let mut cfg = config();
-    cfg.stage1.steps = 0;
-    cfg.stage2.steps = 150;
-    cfg.stage2.warmup = 5;
-    cfg.batch_size = 4;
-    cfg.best_window = 150;
+    let mut cfg = learning_config();
     cfg.eval_every = 50;
-    cfg.save_every = 150;
-    cfg.n_force = 0;
     let s = store(4);
     let data = fx.data(&cfg, &s);
     let summary = train(
@@ -431,5 +439,83 @@ fn loss_falls_on_the_synthetic_task() {
     assert!(
         dev.last().unwrap() < dev.first().unwrap(),
         "dev loss {dev:?}"
+    );
+}
+
+/// The trainer with gradient checkpointing reproduces the plain run's losses through both
+/// stages (same gradients up to float summation order, so the runs agree to float noise).
+#[test]
+fn gradient_checkpointing_reproduces_the_plain_run() {
+    let fx = Fixture::new();
+    let mut cfg = config();
+    cfg.save_every = 6;
+    let mut runs = Vec::new();
+    for on in [false, true] {
+        cfg.gradient_checkpointing = on;
+        let s = store(4);
+        fx.run(&cfg, &format!("ckpt_{on}"), false, None, &s);
+        let recs = train_records(&fx.dir.path().join(format!("ckpt_{on}")));
+        runs.push(
+            recs.iter()
+                .filter_map(|r| match r {
+                    Record::Train { loss, .. } => Some(*loss),
+                    _ => None,
+                })
+                .collect::<Vec<f64>>(),
+        );
+    }
+    assert_eq!(runs[0].len(), 12);
+    for (step, (a, b)) in runs[0].iter().zip(&runs[1]).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-4 * a.abs(),
+            "update {step}: plain {a} vs checkpointed {b}"
+        );
+    }
+}
+
+/// The paper's precision (policy and adapters in bf16, LayerNorms, heads and the loss in f32)
+/// over f32 master weights, with checkpointing, learns the synthetic task as f32 does; the
+/// weights and the optimizer stay f32. bf16 runs on the CPU here by widening each product to
+/// f32 (candle), which rounds like bf16 compute with f32 accumulation.
+#[test]
+fn bf16_autocast_learns_the_synthetic_task() {
+    let fx = Fixture::new();
+    let mut cfg = learning_config();
+    let mut flow = Vec::new();
+    for precision in [Precision::F32, Precision::paper()] {
+        cfg.precision = precision;
+        cfg.gradient_checkpointing = !precision.is_f32();
+        let s = store(4);
+        let data = fx.data(&cfg, &s);
+        let out = fx.dir.path().join(format!("{:?}", precision.policy));
+        let opts = RunOptions {
+            out,
+            keep_last: 1,
+            ..RunOptions::default()
+        };
+        let summary = train(&cfg, &s, &data, &fx.files(&s), &opts).unwrap();
+        assert!(s.vars().values().all(|v| v.dtype() == DType::F32));
+        let avg = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        flow.push((
+            avg(&summary.first_flow_losses),
+            avg(&summary.last_flow_losses),
+        ));
+    }
+    println!(
+        "flow loss (first 10, last 10): f32 {:?}, bf16 {:?}",
+        flow[0], flow[1]
+    );
+    let ((f32_first, f32_last), (bf_first, bf_last)) = (flow[0], flow[1]);
+    assert!(
+        bf_last < 0.8 * bf_first,
+        "bf16 loss did not fall: {bf_first} → {bf_last}"
+    );
+    assert!(
+        (bf_first - f32_first).abs() < 0.05 * f32_first,
+        "bf16 starts at {bf_first}, f32 at {f32_first}"
+    );
+    assert!(
+        bf_last < 1.25 * f32_last,
+        "bf16 ends at {bf_last}, f32 at {f32_last}"
     );
 }
