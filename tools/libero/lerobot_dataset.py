@@ -88,9 +88,16 @@ def init_state_index(attempt: int, count: int, order: str) -> int:
 
 
 def record(env, init_state: np.ndarray, actions: list[np.ndarray] | None, max_steps: int,
-           task_id: int, trial: int, task: str) -> tuple[Demo | None, oracle.Episode | None]:
+           task_id: int, trial: int, task: str, action_noise: float = 0.0,
+           noise_rng: np.random.Generator | None = None) -> tuple[Demo | None, oracle.Episode | None]:
     """One episode with the cameras on: the oracle acting live (actions None) or a replay of
-    `actions`. Returns the demo if it ended in success (else None) and, live, the episode."""
+    `actions`. Returns the demo if it ended in success (else None) and, live, the episode.
+
+    With `action_noise` > 0 (live only) the arm executes the oracle's action plus N(0, noise^2)
+    on the six motion dims (clipped to [-1, 1]) while the episode records the oracle's own
+    action: the oracle is a feedback controller, so the demonstration shows how to return to the
+    path from states slightly off it (DART, Laskey et al. 2017), which plain behaviour cloning
+    of one clean trajectory never sees."""
     env.set_init_state(init_state)
     cams = sim.CameraSwitch(env)
     cams.set(False)
@@ -107,7 +114,11 @@ def record(env, init_state: np.ndarray, actions: list[np.ndarray] | None, max_st
             frames[key].append(sim.upright(obs[cam]))
         action = agent.act(env, obs) if agent is not None else actions[t]
         sent.append(np.asarray(action, dtype=np.float32))
-        obs, _, done, _ = env.step(np.asarray(action, dtype=np.float64).tolist())
+        executed = np.asarray(action, dtype=np.float64).copy()
+        if agent is not None and action_noise > 0:
+            assert noise_rng is not None
+            executed[:6] = np.clip(executed[:6] + noise_rng.normal(0.0, action_noise, 6), -1.0, 1.0)
+        obs, _, done, _ = env.step(executed.tolist())
         finished = agent.released if agent is not None else t == budget - 1
         if finished and (done or env.check_success()):
             success = True
@@ -362,9 +373,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init-states", choices=["from_end", "from_start"], default="from_end",
                     help="take the task's init states from the last backwards (default: evaluation takes them "
                          "from the first on, so the two stay apart) or from the first on")
+    ap.add_argument("--init-state", type=int, default=None,
+                    help="start every attempt from this one init state (the overfit check) instead of --init-states")
+    ap.add_argument("--action-noise", type=float, default=0.0,
+                    help="std of the noise added to the executed motion actions of every attempt but each task's "
+                         "first (the recorded action stays the oracle's: recoveries, DART)")
     args = ap.parse_args(argv)
+    if args.action_noise < 0:
+        raise SystemExit(f"--action-noise {args.action_noise}: must be >= 0")
+    if args.action_noise > 0 and args.replay:
+        raise SystemExit("--action-noise records live attempts; it cannot be combined with --replay")
     if shutil.which("ffmpeg") is None:
         raise SystemExit("the dataset writer needs the ffmpeg CLI (apt-get install -y ffmpeg)")
+
+    def init_for(trial: int, count: int) -> int:
+        return args.init_state if args.init_state is not None else init_state_index(trial, count, args.init_states)
 
     suite = sim.load_suite(args.suite)
     task_ids = [int(t) for t in args.tasks.split(",")] if args.tasks else list(range(suite.n_tasks))
@@ -384,7 +407,9 @@ def main(argv: list[str] | None = None) -> int:
             for trial in range(attempts_max):
                 if len(kept) == args.episodes_per_task:
                     break
-                init_index = init_state_index(trial, len(init_states), args.init_states)
+                if args.init_state is not None and not 0 <= args.init_state < len(init_states):
+                    raise SystemExit(f"--init-state {args.init_state}: task {task_id} has {len(init_states)} init states")
+                init_index = init_for(trial, len(init_states))
                 init = init_states[init_index]
                 t0 = time.perf_counter()
                 scene_rng = np.random.get_state()
@@ -397,9 +422,12 @@ def main(argv: list[str] | None = None) -> int:
                         env.reset()
                         demo, _ = record(env, init, ep.actions, args.max_steps, task_id, trial, task.language)
                 else:
-                    demo, ep = record(env, init, None, args.max_steps, task_id, trial, task.language)
+                    noise = args.action_noise if trial > 0 else 0.0
+                    rng = np.random.default_rng([args.seed, task_id, trial])
+                    demo, ep = record(env, init, None, args.max_steps, task_id, trial, task.language, noise, rng)
                 assert ep is not None
                 tried.append({"trial": trial, "init_state": init_index, "success": demo is not None,
+                              "action_noise": args.action_noise if trial > 0 else 0.0,
                               "steps": ep.steps, "phases": ep.phases,
                               "wall_s": time.perf_counter() - t0})
                 log(f"task {task_id} trial {trial}: {'kept' if demo else 'failed'} ({ep.steps} steps, "
@@ -423,9 +451,10 @@ def main(argv: list[str] | None = None) -> int:
         "mode": "replay" if args.replay else "direct",
         "total_episodes": info["total_episodes"],
         "total_frames": info["total_frames"],
-        "init_states": args.init_states,
+        "init_states": args.init_states if args.init_state is None else f"fixed {args.init_state}",
+        "action_noise": args.action_noise,
         "episodes": [{"episode_index": i, "task_id": d.task_id, "trial": d.trial,
-                      "init_state": init_state_index(d.trial, init_state_counts[d.task_id], args.init_states),
+                      "init_state": init_for(d.trial, init_state_counts[d.task_id]),
                       "task": d.task,
                       "length": len(d.states), "first_state": d.states[0].tolist(), "first_action": d.actions[0].tolist(),
                       "last_action": d.actions[-1].tolist()} for i, d in enumerate(demos)],
