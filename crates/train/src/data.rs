@@ -23,6 +23,22 @@ use strata_vla::policy::{views_quality, GeometryExpert, StrataConfig};
 use crate::forward::Batch;
 use crate::labels::WeakLabeler;
 
+/// Sizes the dataset's decoded-segment LRU to `budget_mib` of frames (one frame decoded to
+/// learn their size), never below the dataset's own default of 4 segments per camera.
+fn size_frame_cache(ds: &LeRobotDataset, train: &[usize], budget_mib: usize) -> Result<()> {
+    let cameras = ds.camera_keys().len();
+    let (Some(&first), true) = (train.first(), cameras > 0) else {
+        return Ok(());
+    };
+    let frame = ds.image(first, &ds.camera_keys()[0], 0).map_err(data_err)?;
+    let lens: Vec<usize> = train.iter().map(|&e| ds.episodes()[e].length).collect();
+    let mean_len = lens.iter().sum::<usize>() as f64 / lens.len() as f64;
+    let segment_bytes = (mean_len * frame.data.len() as f64).max(1.0);
+    let fits = (budget_mib as f64 * (1 << 20) as f64 / segment_bytes) as usize;
+    ds.set_cache_segments(fits.min(ds.num_episodes() * cameras).max(4 * cameras));
+    Ok(())
+}
+
 /// What to read and how to draw from it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -41,6 +57,10 @@ pub struct DataConfig {
     pub max_dev_samples: usize,
     /// Geometry memories kept in memory (frames repeat across epochs; VGGT is frozen).
     pub memory_cache_entries: usize,
+    /// Decoded camera frames kept in memory, MiB: the dataset's LRU of (episode, camera)
+    /// segments is sized to hold this much, so random anchors over a dataset that fits are
+    /// decoded once instead of once per visit.
+    pub frame_cache_mib: usize,
     pub max_token_len: usize,
     /// Train on delta actions in the first N dims (openpi `DeltaActions`, see
     /// `strata_models::processing::DeltaActions`): targets `a[..N] - state[..N]` before
@@ -63,6 +83,7 @@ impl Default for DataConfig {
             dev_stride: 5,
             max_dev_samples: 256,
             memory_cache_entries: 4096,
+            frame_cache_mib: 2048,
             max_token_len: DEFAULT_MAX_TOKEN_LEN,
             delta_action_dims: 0,
             geometry_resize: None,
@@ -269,6 +290,7 @@ impl<'a> TrainData<'a> {
         }
         .map_err(data_err)?;
         let tokenizer = PromptTokenizer::from_file(tokenizer, cfg.max_token_len)?;
+        size_frame_cache(&ds, &train, cfg.frame_cache_mib)?;
         Ok(Self {
             ds,
             sampler,
