@@ -122,8 +122,26 @@ fn init_logging(verbose: u8, quiet: u8) {
         .init();
 }
 
+/// Rust ignores SIGPIPE, so `println!` into a closed pipe (`strata train --print-config | head`)
+/// panics. Commands that only print get the default back and end quietly, as Unix tools do;
+/// `serve`, `eval` and `bench` keep ignoring it: they own sockets, child processes and cleanup,
+/// and handle a closed peer as an error.
+fn default_sigpipe_unless_serving(command: &Command) {
+    #[cfg(unix)]
+    if !matches!(
+        command,
+        Command::Serve(_) | Command::Eval(_) | Command::Bench(_)
+    ) {
+        // SAFETY: before any thread is started; SIG_DFL is a valid disposition.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    default_sigpipe_unless_serving(&cli.command);
     init_logging(cli.verbose, cli.quiet);
     let result = match cli.command {
         Command::Demo(args) => demo::run(args).map(|()| ExitCode::SUCCESS),

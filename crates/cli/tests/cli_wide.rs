@@ -344,3 +344,31 @@ fn geometry_takes_the_dtype() {
         text(&out).1
     );
 }
+
+/// Output into a pipe whose reader is gone (`strata train --print-config | head -0`) ends the
+/// command by SIGPIPE, as with any Unix tool, not by a "failed printing to stdout" panic.
+#[cfg(unix)]
+#[test]
+fn printing_into_a_closed_pipe_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::process::Stdio;
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = strata_in(
+        dir.path(),
+        &["train", "--print-config", "--preset", "libero"],
+    )
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
+    drop(child.stdout.take()); // the reader leaves before the first write
+    let out = child.wait_with_output().unwrap();
+    let (_, stderr) = text(&out);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(
+        out.status.signal(),
+        Some(13),
+        "status {:?}: {stderr}",
+        out.status
+    );
+}
