@@ -199,6 +199,15 @@ pub struct CacheStatsArgs {
     /// (default: all of them, in order, as StrataVLA keys its cache by default).
     #[arg(long, value_delimiter = ',')]
     views: Vec<String>,
+    /// Without --checkpoint: a hit also when every key view's dHash is within this many bits
+    /// of a stored one (0: exact). With a checkpoint its `strata_config.json` `cache_key` rules.
+    #[arg(long, default_value_t = 0)]
+    hamming_radius: u32,
+    /// Without --checkpoint: a VGGT checkpoint (folder or file) that computes the cached
+    /// memories from every recorded camera; each hit also computes a fresh one, and the
+    /// relative error of the reused memory (‖reused − fresh‖ / ‖fresh‖) is reported.
+    #[arg(long, conflicts_with = "checkpoint")]
+    expert: Option<PathBuf>,
     /// Also write the table as JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -688,6 +697,28 @@ struct EpisodeStats {
     policy_ms: f64,
     /// Per recorded camera: Hamming distances between the dHashes of consecutive steps.
     distances: Vec<Vec<u32>>,
+    /// With `--expert`: ‖reused − fresh‖ / ‖fresh‖ of every hit.
+    reuse_errors: Vec<f64>,
+}
+
+/// `‖reused − fresh‖ / ‖fresh‖` (Frobenius).
+fn relative_error(reused: &Tensor, fresh: &Tensor) -> anyhow::Result<f64> {
+    let f = fresh.to_dtype(candle_core::DType::F32)?;
+    let d = (reused.to_dtype(candle_core::DType::F32)? - &f)?;
+    let norm = |t: &Tensor| -> anyhow::Result<f64> {
+        Ok((t.sqr()?.sum_all()?.to_scalar::<f32>()? as f64).sqrt())
+    };
+    Ok(norm(&d)? / norm(&f)?.max(f64::MIN_POSITIVE))
+}
+
+/// (mean, max) of the reuse errors, `None` without any.
+fn error_summary(e: &[f64]) -> Option<(f64, f64)> {
+    (!e.is_empty()).then(|| {
+        (
+            e.iter().sum::<f64>() / e.len() as f64,
+            e.iter().copied().fold(0.0, f64::max),
+        )
+    })
 }
 
 /// (mean, min, share of zeros) of consecutive-step Hamming distances.
@@ -718,17 +749,36 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
         )?),
         None => None,
     };
-    let mode = if runner.is_some() {
-        "StrataVLA step (router + dHash cache + VGGT on misses)"
-    } else {
-        "dHash keys + LRU cache only (no router: every step geometry-active)"
+    if runner.is_some() && (a.hamming_radius > 0 || !a.views.is_empty()) {
+        bail!(
+            "--hamming-radius and --views apply without --checkpoint; a checkpoint's cache key is \
+             its strata_config.json `cache_key`"
+        );
+    }
+    let expert = match &a.expert {
+        Some(path) => {
+            let dev = a.device.open()?;
+            let agg = strata_models::vggt::Aggregator::from_pretrained(path, a.device.dtype, &dev)
+                .with_context(|| {
+                    format!("loading the --expert VGGT checkpoint {}", path.display())
+                })?;
+            Some(strata_vla::GeometryEncoder::new(agg))
+        }
+        None => None,
+    };
+    let mode = match (&runner, &expert) {
+        (Some(_), _) => "StrataVLA step (router + dHash cache + VGGT on misses)",
+        (None, Some(_)) => {
+            "dHash keys + LRU cache with VGGT memories (no router: every step geometry-active)"
+        }
+        (None, None) => "dHash keys + LRU cache only (no router: every step geometry-active)",
     };
     let keys = ["observation/image", "observation/wrist_image"];
     let mut rows = Vec::new();
     for ep in &episodes {
         let mut cache = match &runner {
             Some(r) => r.new_cache(),
-            None => GeometryCache::new(a.capacity),
+            None => GeometryCache::new(a.capacity).with_hamming_radius(a.hamming_radius),
         };
         let mut out = EpisodeStats {
             distances: vec![Vec::new(); ep.cameras.len()],
@@ -795,10 +845,22 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                     }
                 }
                 None => {
+                    use strata_vla::GeometryExpert;
                     let key: Vec<u64> = chosen.iter().map(|&c| hashes[c]).collect();
-                    cache.get_or_compute(key, || {
-                        Ok(Tensor::zeros(1, candle_core::DType::U8, &Device::Cpu)?)
+                    let views = frames
+                        .iter()
+                        .map(|(data, h, w)| {
+                            Tensor::from_slice(data.as_slice(), (*h, *w, 3), &Device::Cpu)
+                        })
+                        .collect::<candle_core::Result<Vec<_>>>()?;
+                    let (memory, event) = cache.get_or_compute(key, || match &expert {
+                        Some(e) => e.encode_views(&views),
+                        None => Ok(Tensor::zeros(1, candle_core::DType::U8, &Device::Cpu)?),
                     })?;
+                    if let (Some(e), strata_vla::CacheEvent::Hit) = (&expert, event) {
+                        out.reuse_errors
+                            .push(relative_error(&memory, &e.encode_views(&views)?)?);
+                    }
                 }
             }
         }
@@ -851,9 +913,21 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
             "routes": {"bypass": out.routes[0], "hit": out.routes[1], "miss": out.routes[2]},
             "policy_ms_per_step": if s.steps > 0 { out.policy_ms / s.steps as f64 } else { 0.0 },
             "hamming_to_previous": out.distances,
+            "reuse_relative_error": error_summary(&out.reuse_errors)
+                .map(|(mean, max)| json!({"hits": out.reuse_errors.len(), "mean": mean, "max": max})),
         }));
     }
     table.push_str(&line("**all**", &total));
+    let all_errors: Vec<f64> = rows
+        .iter()
+        .flat_map(|(_, o)| o.reuse_errors.clone())
+        .collect();
+    if let Some((mean, max)) = error_summary(&all_errors) {
+        table.push_str(&format!(
+            "reused memory vs a fresh one over {} hits: relative error mean {mean:.4}, max {max:.4}\n",
+            all_errors.len()
+        ));
+    }
     table.push_str("(skips: steps that did not run the geometry expert, hits + router bypasses; peak entries: the largest of the episodes)\n");
     // How far consecutive observations are from hitting: dHash Hamming distance per camera.
     table.push_str(
@@ -909,7 +983,11 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                 "routes": {"bypass": routes[0], "hit": routes[1], "miss": routes[2]},
                 "policy_ms_per_step": if total.steps > 0 { policy_ms / total.steps as f64 } else { 0.0 },
                 "hamming_to_previous": distance_json,
+                "reuse_relative_error": error_summary(&all_errors)
+                    .map(|(mean, max)| json!({"hits": all_errors.len(), "mean": mean, "max": max})),
             },
+            "hamming_radius": if a.checkpoint.is_some() { Json::Null } else { json!(a.hamming_radius) },
+            "expert": a.expert.as_ref().map(|p| p.display().to_string()),
             "views": if a.checkpoint.is_some() { Json::Null } else { json!(if a.views.is_empty() { cameras.clone() } else { a.views.clone() }) },
             "table": table,
         });

@@ -192,6 +192,34 @@ fn eval_libero_smoke_and_cache_stats() {
     // Without a checkpoint: dHash keys and the LRU only.
     let out = strata(&["eval", "cache-stats", "--frames", &s(&rec)]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("dHash keys + LRU cache only"));
+    // Key options: the fixed camera alone, a radius of all 64 bits (every later step is a
+    // hit), VGGT memories and each hit's reuse error against a fresh memory.
+    let near = dir.path().join("near.json");
+    strata(&[
+        "eval",
+        "cache-stats",
+        "--frames",
+        &s(&rec),
+        "--views",
+        "image",
+        "--hamming-radius",
+        "64",
+        "--expert",
+        &s(&ckpt.join("vggt")),
+        "--out",
+        &s(&near),
+    ]);
+    let cs = read_json(&near);
+    let all = &cs["overall"];
+    assert_eq!(all["stats"]["hits"].as_u64().unwrap(), queries - 1, "{cs}");
+    assert_eq!(all["stats"]["writes"], 1, "{cs}");
+    assert_eq!(
+        all["reuse_relative_error"]["hits"].as_u64().unwrap(),
+        queries - 1
+    );
+    let err = all["reuse_relative_error"]["mean"].as_f64().unwrap();
+    assert!(err.is_finite() && err > 0.0, "{cs}");
+    assert_eq!(cs["hamming_radius"], 64);
 
     // `--no-cache` (the paper's SR−C): geometry on every active step, recorded as such. The
     // checkpoint now records the 96 px frames it was (say) trained on, so without

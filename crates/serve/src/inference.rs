@@ -37,15 +37,15 @@ pub struct InferenceThread {
     jobs: SyncSender<Job>,
     waiting: Arc<AtomicUsize>,
     max_queued: usize,
-    /// Each connection's geometry cache size (`None`: `--no-cache`).
-    cache_capacity: Option<usize>,
+    /// Each connection's geometry cache (`None`: `--no-cache`).
+    cache: Option<crate::server::CacheSpec>,
 }
 
 impl InferenceThread {
     /// Moves `runner` onto its own thread; `max_queued` requests may wait behind the running
     /// one.
     pub fn spawn(runner: Runner, max_queued: usize) -> std::io::Result<Self> {
-        let capacity = runner.cache_capacity();
+        let spec = runner.cache_spec();
         let (jobs, rx) = sync_channel::<Job>(max_queued);
         let waiting = Arc::new(AtomicUsize::new(0));
         let w = waiting.clone();
@@ -74,7 +74,7 @@ impl InferenceThread {
                             tracing::error!(event = "inference panicked", error = %what);
                             (
                                 Err(format!("internal error: inference failed: {what}")),
-                                crate::server::new_cache(capacity),
+                                crate::server::new_cache(spec),
                             )
                         }
                     };
@@ -86,13 +86,13 @@ impl InferenceThread {
             jobs,
             waiting,
             max_queued,
-            cache_capacity: capacity,
+            cache: spec,
         })
     }
 
     /// A fresh geometry cache for a connection or an episode (no model access).
     pub fn new_cache(&self) -> GeometryCache {
-        crate::server::new_cache(self.cache_capacity)
+        crate::server::new_cache(self.cache)
     }
 
     /// Requests waiting for the model now (not counting the one running).

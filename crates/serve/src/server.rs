@@ -230,15 +230,21 @@ impl Runner {
     }
 
     pub fn new_cache(&self) -> GeometryCache {
-        new_cache(self.cache_capacity())
+        new_cache(self.cache_spec())
     }
 
-    /// Entries of a connection's geometry cache (the config's; 1 for plain π0, which has none;
-    /// `None` without the cache).
-    pub fn cache_capacity(&self) -> Option<usize> {
+    /// A connection's geometry cache (the config's capacity and key radius; 1 entry for plain
+    /// π0, which has none; `None` without the cache).
+    pub fn cache_spec(&self) -> Option<CacheSpec> {
         self.geometry_cache.then(|| match &self.policy {
-            Model::Strata(p) => p.config().cache_capacity,
-            Model::Pi0(_) => 1,
+            Model::Strata(p) => CacheSpec {
+                capacity: p.config().cache_capacity,
+                hamming_radius: p.config().cache_key.hamming_radius,
+            },
+            Model::Pi0(_) => CacheSpec {
+                capacity: 1,
+                hamming_radius: 0,
+            },
         })
     }
 
@@ -437,9 +443,18 @@ impl Runner {
     }
 }
 
-/// A cache of `capacity` entries, or none.
-pub(crate) fn new_cache(capacity: Option<usize>) -> GeometryCache {
-    capacity.map_or_else(GeometryCache::disabled, GeometryCache::new)
+/// What a connection's geometry cache is made with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CacheSpec {
+    pub capacity: usize,
+    pub hamming_radius: u32,
+}
+
+/// A cache as `spec` says, or none.
+pub(crate) fn new_cache(spec: Option<CacheSpec>) -> GeometryCache {
+    spec.map_or_else(GeometryCache::disabled, |s| {
+        GeometryCache::new(s.capacity).with_hamming_radius(s.hamming_radius)
+    })
 }
 
 /// StrataVLA's per-request extras (α, route, per-stage latency, cache counters).

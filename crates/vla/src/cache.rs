@@ -4,8 +4,15 @@
 //! Key: per geometry view a 64-bit difference hash (dHash) of the luma (0.299R + 0.587G + 0.114B
 //! on [0, 1]) averaged over a 9×8 grid of boxes (box rows `[r·H/8, (r+1)·H/8)`, cols
 //! `[c·W/9, (c+1)·W/9)`, integer division); bit `r·8 + c` is `box[r][c+1] > box[r][c]`. The joint
-//! key is the views' hashes in view order. Entries are kept least-recently-used first out, up to
-//! a capacity (8), and cleared at every episode reset.
+//! key is the hashes of the key views ([`CacheKeyConfig::views`], default all geometry views) in
+//! view order; with a Hamming radius r a stored key matches when every view's hash differs from
+//! the query's in at most r bits (the closest such entry wins, the most recent among equals).
+//! Entries are kept least-recently-used first out, up to a capacity (8), and cleared at every
+//! episode reset.
+//!
+//! The paper (efficiency table) reports 68 % hits on LIBERO-Spatial for "fixed-camera" scenes but
+//! defines neither the key nor a tolerance; a wrist camera moves every step, so an exact key that
+//! includes it almost never repeats. Both choices are configurable for that reason.
 //!
 //! Memories stay on the device the expert computed them on (GPU memory in a CUDA run): a hit
 //! hands back the stored tensor itself (a reference-counted handle), never a host copy; only the
@@ -76,6 +83,51 @@ pub fn dhash(views: &Tensor) -> Result<Vec<u64>> {
     Ok(out)
 }
 
+/// What forms a geometry-cache key and when two keys match (part of `StrataConfig`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CacheKeyConfig {
+    /// Positions within the geometry views whose hashes form the key; `None`: all of them. A
+    /// key over the fixed camera only reuses the memory while the wrist view changes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub views: Option<Vec<usize>>,
+    /// Bits by which each view's hash may differ from a stored one for a hit (0: exact).
+    pub hamming_radius: u32,
+}
+
+impl CacheKeyConfig {
+    /// The key views among `n` geometry views, or an error naming a position that does not exist.
+    pub fn key_views(&self, n: usize) -> Result<Vec<usize>> {
+        match &self.views {
+            None => Ok((0..n).collect()),
+            Some(list) => {
+                if let Some(&bad) = list.iter().find(|&&i| i >= n) {
+                    return Err(Error::Config(format!(
+                        "cache_key.views: position {bad} does not exist ({n} geometry views)"
+                    )));
+                }
+                if list.is_empty() {
+                    return Err(Error::Config("cache_key.views is empty".into()));
+                }
+                Ok(list.clone())
+            }
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.hamming_radius > 64 {
+            return Err(Error::Config(format!(
+                "cache_key.hamming_radius {} exceeds the 64 bits of a dHash",
+                self.hamming_radius
+            )));
+        }
+        if self.views.as_ref().is_some_and(Vec::is_empty) {
+            return Err(Error::Config("cache_key.views is empty".into()));
+        }
+        Ok(())
+    }
+}
+
 /// Counters of the cache, over an episode (or since the statistics were last taken).
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct CacheStats {
@@ -127,6 +179,7 @@ pub enum CacheEvent {
 #[derive(Debug, Clone)]
 pub struct GeometryCache {
     capacity: usize,
+    hamming_radius: u32,
     /// Most recently used last.
     entries: Vec<(Vec<u64>, Tensor)>,
     stats: CacheStats,
@@ -138,9 +191,45 @@ impl GeometryCache {
     pub fn new(capacity: usize) -> Self {
         Self {
             capacity: capacity.max(1),
+            hamming_radius: 0,
             entries: Vec::new(),
             stats: CacheStats::default(),
         }
+    }
+
+    /// Hits also within `radius` differing bits per view (see the module doc).
+    pub fn with_hamming_radius(mut self, radius: u32) -> Self {
+        self.hamming_radius = radius;
+        self
+    }
+
+    pub fn hamming_radius(&self) -> u32 {
+        self.hamming_radius
+    }
+
+    /// The entry `key` hits: an equal key, or with a radius the closest within it per view
+    /// (most recent among equally close ones). A hit keeps the stored key, the one its memory
+    /// was computed from, so reuse never drifts more than the radius from those frames.
+    fn matching(&self, key: &[u64]) -> Option<usize> {
+        if self.hamming_radius == 0 {
+            return self.entries.iter().position(|(k, _)| k == key);
+        }
+        let mut best: Option<(u32, usize)> = None;
+        for (i, (k, _)) in self.entries.iter().enumerate() {
+            if k.len() != key.len() {
+                continue;
+            }
+            let per_view = k.iter().zip(key).map(|(a, b)| (a ^ b).count_ones());
+            if per_view.clone().any(|d| d > self.hamming_radius) {
+                continue;
+            }
+            let total = per_view.sum::<u32>();
+            // Later entries are more recent: `<=` lets them win ties.
+            if best.is_none_or(|(d, _)| total <= d) {
+                best = Some((total, i));
+            }
+        }
+        best.map(|(_, i)| i)
     }
 
     /// No cache: every geometry-active step computes its memory (the paper's "SR−C" column of
@@ -148,6 +237,7 @@ impl GeometryCache {
     pub fn disabled() -> Self {
         Self {
             capacity: 0,
+            hamming_radius: 0,
             entries: Vec::new(),
             stats: CacheStats::default(),
         }
@@ -194,7 +284,7 @@ impl GeometryCache {
         key: Vec<u64>,
         compute: impl FnOnce() -> Result<Tensor>,
     ) -> Result<(Tensor, CacheEvent)> {
-        if let Some(i) = self.entries.iter().position(|(k, _)| *k == key) {
+        if let Some(i) = self.matching(&key) {
             let entry = self.entries.remove(i);
             let memory = entry.1.clone();
             self.entries.push(entry);

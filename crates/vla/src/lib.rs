@@ -12,7 +12,7 @@ pub mod policy;
 pub mod router;
 
 pub use adapter::{GeometryAdapter, GeometryAdapterConfig};
-pub use cache::{dhash, CacheEvent, CacheStats, GeometryCache};
+pub use cache::{dhash, CacheEvent, CacheKeyConfig, CacheStats, GeometryCache};
 pub use geometry::{geometry_memory, GeometryEncoder};
 pub use policy::{GeometryExpert, Route, StrataConfig, StrataPolicy};
 pub use router::{GeometryRouter, RouterConfig, RouterOutput};

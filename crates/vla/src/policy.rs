@@ -21,7 +21,7 @@ use strata_models::pi0::{Pi0, Pi0Inputs, PrefixHook};
 use strata_models::{Error, Result};
 
 use crate::adapter::{injection_ratio, GeometryAdapter, GeometryAdapterConfig};
-use crate::cache::{dhash, CacheEvent, CacheStats, GeometryCache};
+use crate::cache::{dhash, CacheEvent, CacheKeyConfig, CacheStats, GeometryCache};
 use crate::geometry::GeometryEncoder;
 use crate::router::{quality_score, GeometryRouter, RouterConfig};
 
@@ -60,6 +60,14 @@ pub struct StrataConfig {
     /// Cameras (indices into the observation) whose views feed the geometry expert; `None` =
     /// every valid camera.
     pub geometry_cameras: Option<Vec<usize>>,
+    /// Which geometry views key the cache and how close a hit must be (default: all views,
+    /// exact; see `crate::cache`).
+    #[serde(default, skip_serializing_if = "is_default_key")]
+    pub cache_key: CacheKeyConfig,
+}
+
+fn is_default_key(k: &CacheKeyConfig) -> bool {
+    *k == CacheKeyConfig::default()
 }
 
 impl StrataConfig {
@@ -73,6 +81,7 @@ impl StrataConfig {
             router: RouterConfig::new(hidden),
             cache_capacity: GeometryCache::DEFAULT_CAPACITY,
             geometry_cameras: None,
+            cache_key: CacheKeyConfig::default(),
         }
     }
 
@@ -263,8 +272,10 @@ impl<E: GeometryExpert> StrataPolicy<E> {
                 expert.dim()
             )));
         }
+        cfg.cache_key.validate()?;
         Ok(Self {
-            cache: GeometryCache::new(cfg.cache_capacity),
+            cache: GeometryCache::new(cfg.cache_capacity)
+                .with_hamming_radius(cfg.cache_key.hamming_radius),
             pi0,
             adapters,
             router,
@@ -291,9 +302,10 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         self.cache.stats()
     }
 
-    /// A fresh geometry cache with this policy's capacity.
+    /// A fresh geometry cache with this policy's capacity and Hamming radius.
     pub fn new_cache(&self) -> GeometryCache {
         GeometryCache::new(self.cfg.cache_capacity)
+            .with_hamming_radius(self.cfg.cache_key.hamming_radius)
     }
 
     /// Memories held by the geometry cache now.
@@ -386,8 +398,8 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             // The key is hashed from the host frames; the memory itself stays on the expert's
             // device (a hit hands back the cached tensor, never a host copy).
             let mut key = Vec::with_capacity(geo_views.len());
-            for v in &geo_views {
-                key.extend(dhash(&v.unsqueeze(0)?)?);
+            for i in self.cfg.cache_key.key_views(geo_views.len())? {
+                key.extend(dhash(&geo_views[i].unsqueeze(0)?)?);
             }
             let (expert, calls) = (&self.expert, &self.expert_calls);
             let (memory, event) = cache.get_or_compute(key, || {

@@ -1,7 +1,7 @@
 //! Geometry cache: hits on repeated frames, misses on changes, LRU order and capacity, reset.
 
 use candle_core::{DType, Device, Tensor};
-use strata_vla::{dhash, CacheEvent, GeometryCache};
+use strata_vla::{dhash, CacheEvent, CacheKeyConfig, GeometryCache};
 
 fn frame(seed: u64) -> Tensor {
     // Smooth, seed-dependent gradients so different seeds hash differently.
@@ -160,4 +160,67 @@ fn a_disabled_cache_computes_every_step() {
         GeometryCache::new(0).is_enabled(),
         "new(0) stays a one-entry cache"
     );
+}
+
+/// With a Hamming radius r a key hits when every view is within r bits of a stored one; the
+/// closest entry wins; a hit keeps the stored key, so a slow drift misses once it is more than r
+/// bits from the frames the memory came from.
+#[test]
+fn near_keys_hit_within_the_hamming_radius_without_drifting() {
+    let mut cache = GeometryCache::new(4).with_hamming_radius(2);
+    let mut look = |key: Vec<u64>, tag: f32| {
+        let (m, ev) = cache.get_or_compute(key, || Ok(memory(tag))).unwrap();
+        (m.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0], ev)
+    };
+    let a = 0b1010_1010u64;
+    let b = 0xFFFF_0000u64; // 24 bits from a
+    assert_eq!(look(vec![a, b], 1.0), (1.0, CacheEvent::Miss));
+    assert_eq!(look(vec![b, a], 2.0), (2.0, CacheEvent::Miss));
+    // Two bits off in one view, one in the other: within radius 2 per view.
+    assert_eq!(look(vec![a ^ 0b11, b ^ 0b1], 9.0), (1.0, CacheEvent::Hit));
+    // Three bits off in one view: a miss, even though the other view is exact.
+    assert_eq!(look(vec![a ^ 0b111, b], 3.0), (3.0, CacheEvent::Miss));
+    // Closest wins: one bit from entry 3 (a^0b111), two from entry 1 (a).
+    assert_eq!(look(vec![a ^ 0b110, b], 9.0), (3.0, CacheEvent::Hit));
+    // No drift: the first entry's key is still `a`, so 3 bits away from it misses although
+    // the previous hit query was 1 bit from it.
+    let mut exact = GeometryCache::new(4).with_hamming_radius(1);
+    let mut step = |key: u64, tag: f32| {
+        exact
+            .get_or_compute(vec![key], || Ok(memory(tag)))
+            .unwrap()
+            .1
+    };
+    assert_eq!(step(0, 1.0), CacheEvent::Miss);
+    assert_eq!(step(0b1, 1.0), CacheEvent::Hit);
+    assert_eq!(step(0b11, 1.0), CacheEvent::Miss);
+}
+
+#[test]
+fn cache_key_configs_are_checked() {
+    let ok = CacheKeyConfig {
+        views: Some(vec![1]),
+        hamming_radius: 4,
+    };
+    ok.validate().unwrap();
+    assert_eq!(ok.key_views(2).unwrap(), [1]);
+    assert_eq!(CacheKeyConfig::default().key_views(3).unwrap(), [0, 1, 2]);
+    let err = ok.key_views(1).unwrap_err().to_string();
+    assert!(
+        err.contains("position 1 does not exist (1 geometry views)"),
+        "{err}"
+    );
+    let wide = CacheKeyConfig {
+        views: None,
+        hamming_radius: 65,
+    };
+    assert!(wide.validate().unwrap_err().to_string().contains("64 bits"));
+    let empty = CacheKeyConfig {
+        views: Some(vec![]),
+        hamming_radius: 0,
+    };
+    assert!(empty.validate().unwrap_err().to_string().contains("empty"));
+    // Old strata_config.json files have no cache_key: the default (all views, exact).
+    let parsed: CacheKeyConfig = serde_json::from_str("{}").unwrap();
+    assert_eq!(parsed, CacheKeyConfig::default());
 }

@@ -84,7 +84,10 @@ fn strata_config() -> StrataConfig {
 /// Random adapters and router at the paper's init: W_up = b_up = 0 unless `trained`, γ = 1,
 /// w_text = w_vis = 1.5, b = 1.
 fn policy(s: &Setup, trained: bool) -> StrataPolicy<GeometryEncoder> {
-    let cfg = strata_config();
+    policy_with(s, trained, strata_config())
+}
+
+fn policy_with(s: &Setup, trained: bool, cfg: StrataConfig) -> StrataPolicy<GeometryEncoder> {
     let spec = cfg.param_spec().unwrap();
     let mut w = random_tensors(&spec, 0.2, 11, DType::F32, &Device::Cpu).unwrap();
     for (name, t) in w.iter_mut() {
@@ -340,4 +343,49 @@ fn device_drawn_random_weights_build_a_working_policy() {
             "{dtype:?}: non-finite actions"
         );
     }
+}
+
+/// `cache_key.views = [0]`: the fixed camera alone keys the cache, so a step whose wrist view
+/// changed reuses the memory; a key position that does not exist is refused when stepping.
+#[test]
+fn a_fixed_camera_key_reuses_the_memory_while_the_wrist_view_moves() {
+    let s = setup();
+    let mut cfg = strata_config();
+    cfg.cache_key.views = Some(vec![0]);
+    let mut p = policy_with(&s, false, cfg);
+    let (a, b) = (frames(1), frames(2));
+    let moved_wrist = vec![a[0].clone(), b[1].clone()];
+    assert_eq!(
+        p.step(&s.inputs, &a, &s.noise).unwrap().telemetry.route,
+        Route::Miss
+    );
+    assert_eq!(
+        p.step(&s.inputs, &moved_wrist, &s.noise)
+            .unwrap()
+            .telemetry
+            .route,
+        Route::Hit
+    );
+    assert_eq!(p.expert_calls(), 1);
+    // The default key (both views) misses on the same step.
+    let mut all = policy(&s, false);
+    all.step(&s.inputs, &a, &s.noise).unwrap();
+    assert_eq!(
+        all.step(&s.inputs, &moved_wrist, &s.noise)
+            .unwrap()
+            .telemetry
+            .route,
+        Route::Miss
+    );
+
+    let mut bad = strata_config();
+    bad.cache_key.views = Some(vec![2]);
+    let err = policy_with(&s, false, bad)
+        .step(&s.inputs, &a, &s.noise)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("cache_key.views: position 2 does not exist"),
+        "{err}"
+    );
 }
