@@ -286,8 +286,16 @@ async fn stalled_frames_share_one_budget_and_connections_are_limited() {
     let silent: Vec<TcpStream> = (0..15)
         .map(|_| TcpStream::connect(("127.0.0.1", port)).unwrap())
         .collect();
-    std::thread::sleep(Duration::from_millis(200));
-    let (code, body, _) = http_get(port, "/healthz");
+    // Until the server has accepted all 16 (under load that takes a moment), a check gets in;
+    // then the 17th is refused. The header timeout (10 s) keeps the silent ones open meanwhile.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let (code, body) = loop {
+        let (code, body, _) = http_get(port, "/healthz");
+        if code == 503 || Instant::now() > deadline {
+            break (code, body);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
     assert_eq!(code, 503, "{body}");
     assert!(body.contains("--max-connections"), "{body}");
     drop(silent);
