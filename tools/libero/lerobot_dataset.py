@@ -38,6 +38,7 @@ Usage: python lerobot_dataset.py --out DIR [--tasks 0,1] [--episodes-per-task 1]
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import pathlib
 import shutil
@@ -53,12 +54,15 @@ import sim  # sets MUJOCO_GL before anything imports mujoco
 
 import numpy as np  # noqa: E402
 import pyarrow as pa  # noqa: E402
+from PIL import Image  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
 import oracle  # noqa: E402
 
 CODEBASE_VERSION = "v3.0"
 CAMERA_KEYS = {"agentview_image": "observation.images.image", "robot0_eye_in_hand_image": "observation.images.wrist_image"}
+# --depth: metric depth of the same cameras, 16-bit PNG millimetres (privileged: a simulator render).
+DEPTH_KEYS = {"agentview": "observation.depth.image", "robot0_eye_in_hand": "observation.depth.wrist_image"}
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y", "eef_axis_angle_z",
                "gripper_qpos_left", "gripper_qpos_right"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "delta_axis_angle_x", "delta_axis_angle_y", "delta_axis_angle_z", "gripper"]
@@ -80,6 +84,8 @@ class Demo:
     states: np.ndarray  # [T, 8] float32
     actions: np.ndarray  # [T, 7] float32
     frames: dict[str, np.ndarray]  # camera key -> [T, H, W, 3] uint8
+    depths: dict[str, np.ndarray] | None = None  # depth key -> [T, H, W] uint16 millimetres
+    intrinsics: dict[str, list[list[float]]] | None = None  # depth key -> 3x3 K at the render size
 
 
 def init_state_index(attempt: int, count: int, order: str) -> int:
@@ -89,7 +95,8 @@ def init_state_index(attempt: int, count: int, order: str) -> int:
 
 def record(env, init_state: np.ndarray, actions: list[np.ndarray] | None, max_steps: int,
            task_id: int, trial: int, task: str, action_noise: float = 0.0,
-           noise_rng: np.random.Generator | None = None) -> tuple[Demo | None, oracle.Episode | None]:
+           noise_rng: np.random.Generator | None = None,
+           depth: bool = False) -> tuple[Demo | None, oracle.Episode | None]:
     """One episode with the cameras on: the oracle acting live (actions None) or a replay of
     `actions`. Returns the demo if it ended in success (else None) and, live, the episode.
 
@@ -106,12 +113,16 @@ def record(env, init_state: np.ndarray, actions: list[np.ndarray] | None, max_st
     obs, _, _, _ = env.step(sim.DUMMY_ACTION)  # the 10th settle step renders frame 0
     agent = oracle.WaypointOracle(oracle.Scene.of(env)) if actions is None else None
     states, sent, frames = [], [], {k: [] for k in CAMERA_KEYS.values()}
+    depths: dict[str, list[np.ndarray]] = {k: [] for k in DEPTH_KEYS.values()} if depth else {}
     success = False
     budget = max_steps if actions is None else len(actions)
     for t in range(budget):
         states.append(sim.state_vector(obs).astype(np.float32))
         for cam, key in CAMERA_KEYS.items():
             frames[key].append(sim.upright(obs[cam]))
+        for cam, key in (DEPTH_KEYS.items() if depth else ()):
+            metres = sim.upright(sim.metric_depth(env, obs[f"{cam}_depth"]))
+            depths[key].append(np.clip(np.round(metres * 1000.0), 0, 65535).astype(np.uint16))
         action = agent.act(env, obs) if agent is not None else actions[t]
         sent.append(np.asarray(action, dtype=np.float32))
         executed = np.asarray(action, dtype=np.float64).copy()
@@ -132,6 +143,10 @@ def record(env, init_state: np.ndarray, actions: list[np.ndarray] | None, max_st
         return None, episode
     demo = Demo(task_id, task, trial, np.stack(states), np.stack(sent),
                 {k: np.stack(v) for k, v in frames.items()})
+    if depth:
+        demo.depths = {k: np.stack(v) for k, v in depths.items()}
+        h, w = demo.depths[DEPTH_KEYS["agentview"]].shape[1:]
+        demo.intrinsics = {key: sim.camera_intrinsics(env, cam, h, w) for cam, key in DEPTH_KEYS.items()}
     return demo, episode
 
 
@@ -206,8 +221,23 @@ def frame_columns(demo: Demo, episode_index: int, first_index: int, task_index: 
     }
 
 
+def depth_sample(depths: np.ndarray, max_frames: int = 100) -> np.ndarray:
+    """A subsample of an episode's depth maps as metres [N, 1, h, w] (as `image_sample`)."""
+    step = max(1, len(depths) // max_frames)
+    return (depths[::step, ::2, ::2].astype(np.float64) / 1000.0)[:, None]
+
+
+def depth_png(depth_mm: np.ndarray) -> bytes:
+    """One depth map as a 16-bit grayscale PNG (millimetres), lossless."""
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(depth_mm, dtype=np.uint16)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
 def episode_stats(columns: dict[str, np.ndarray], demo: Demo) -> dict[str, dict[str, Any]]:
     stats = {key: feature_stats(image_sample(demo.frames[key]), (0, 2, 3), True) for key in CAMERA_KEYS.values()}
+    for key, d in (demo.depths or {}).items():
+        stats[key] = feature_stats(depth_sample(d), (0, 2, 3), True)
     for name, values in columns.items():
         stats[name] = feature_stats(values.astype(np.float64) if values.ndim == 2 else values[:, None], 0, False)
     return stats
@@ -242,6 +272,9 @@ def write_dataset(root: pathlib.Path, demos: list[Demo], fps: int, size: int, vc
     all_columns: list[dict[str, np.ndarray]] = []
     episode_rows: list[dict[str, Any]] = []
     samples: dict[str, list[np.ndarray]] = {key: [] for key in CAMERA_KEYS.values()}
+    with_depth = demos[0].depths is not None
+    depth_bytes: dict[str, list[bytes]] = {key: [] for key in DEPTH_KEYS.values()} if with_depth else {}
+    depth_samples: dict[str, list[np.ndarray]] = {key: [] for key in depth_bytes}
     index = 0
     try:
         for e, demo in enumerate(demos):
@@ -265,6 +298,10 @@ def write_dataset(root: pathlib.Path, demos: list[Demo], fps: int, size: int, vc
                 row[f"videos/{key}/file_index"] = 0
                 row[f"videos/{key}/from_timestamp"] = start
                 row[f"videos/{key}/to_timestamp"] = start + n / fps
+            for key in depth_bytes:
+                assert demo.depths is not None, "every episode records depth or none does"
+                depth_bytes[key].extend(depth_png(d) for d in demo.depths[key])
+                depth_samples[key].append(depth_sample(demo.depths[key]))
             for feature, st in episode_stats(cols, demo).items():
                 for stat, value in st.items():
                     row[f"stats/{feature}/{stat}"] = to_json(value)
@@ -278,7 +315,11 @@ def write_dataset(root: pathlib.Path, demos: list[Demo], fps: int, size: int, vc
 
     # Frames: all episodes in one file.
     merged = {k: np.concatenate([c[k] for c in all_columns]) for k in all_columns[0]}
+    image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])  # lerobot's Image()
+    depth_columns = {key: pa.array([{"bytes": b, "path": None} for b in v], type=image_type)
+                     for key, v in depth_bytes.items()}
     table = pa.table({
+        **depth_columns,
         "observation.state": fixed_list(merged["observation.state"]),
         "action": fixed_list(merged["action"]),
         "timestamp": pa.array(merged["timestamp"], type=pa.float32()),
@@ -314,7 +355,8 @@ def write_dataset(root: pathlib.Path, demos: list[Demo], fps: int, size: int, vc
     pq.write_table(tasks_table, root / "meta" / "tasks.parquet")
 
     # Dataset statistics: exact over all frames (images over the same subsample as the episodes).
-    stats: dict[str, Any] = {key: feature_stats(np.concatenate(s), (0, 2, 3), True) for key, s in samples.items()}
+    stats: dict[str, Any] = {key: feature_stats(np.concatenate(s), (0, 2, 3), True)
+                             for key, s in {**samples, **depth_samples}.items()}
     for name, values in merged.items():
         stats[name] = feature_stats(values.astype(np.float64) if values.ndim == 2 else values[:, None], 0, False)
     (root / "meta" / "stats.json").write_text(json.dumps(to_json(stats), indent=4))
@@ -328,6 +370,15 @@ def write_dataset(root: pathlib.Path, demos: list[Demo], fps: int, size: int, vc
                  "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False},
     }
     scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    # Depth: lerobot "image" features (PNG in the parquet), single channel, 16 bit, millimetres;
+    # the pinhole intrinsics of the camera at this size in the feature's info.
+    depth_features = {
+        key: {"dtype": "image", "shape": [size, size, 1], "names": ["height", "width", "channels"],
+              "info": {"depth.unit": "mm", "depth.encoding": "png uint16", "depth.camera": cam,
+                       "depth.intrinsics": demos[0].intrinsics[key] if demos[0].intrinsics else None,
+                       "depth.privileged": "simulator render (MuJoCo z-buffer to metres), not a sensor"}}
+        for cam, key in DEPTH_KEYS.items() if key in depth_bytes
+    }
     info = {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": "panda",
@@ -343,6 +394,7 @@ def write_dataset(root: pathlib.Path, demos: list[Demo], fps: int, size: int, vc
         "video_path": VIDEO_PATH,
         "features": {
             **{key: video_feature for key in CAMERA_KEYS.values()},
+            **depth_features,
             "observation.state": {"dtype": "float32", "shape": [8], "names": STATE_NAMES},
             "action": {"dtype": "float32", "shape": [7], "names": ACTION_NAMES},
             "timestamp": scalar("float32"),
@@ -373,6 +425,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init-states", choices=["from_end", "from_start"], default="from_end",
                     help="take the task's init states from the last backwards (default: evaluation takes them "
                          "from the first on, so the two stay apart) or from the first on")
+    ap.add_argument("--depth", action="store_true",
+                    help="also record each camera's metric depth (observation.depth.*, 16-bit PNG mm, privileged)")
     ap.add_argument("--init-state", type=int, default=None,
                     help="start every attempt from this one init state (the overfit check) instead of --init-states")
     ap.add_argument("--action-noise", type=float, default=0.0,
@@ -401,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
         task = suite.get_task(task_id)
         init_states = suite.get_task_init_states(task_id)
         init_state_counts[task_id] = len(init_states)
-        env = sim.make_env(task, args.render_size, args.seed)
+        env = sim.make_env(task, args.render_size, args.seed, depth=args.depth)
         kept, tried = [], []
         try:
             for trial in range(attempts_max):
@@ -420,11 +474,13 @@ def main(argv: list[str] | None = None) -> int:
                     if ep.success:
                         np.random.set_state(scene_rng)  # the same scene again
                         env.reset()
-                        demo, _ = record(env, init, ep.actions, args.max_steps, task_id, trial, task.language)
+                        demo, _ = record(env, init, ep.actions, args.max_steps, task_id, trial, task.language,
+                                         depth=args.depth)
                 else:
                     noise = args.action_noise if trial > 0 else 0.0
                     rng = np.random.default_rng([args.seed, task_id, trial])
-                    demo, ep = record(env, init, None, args.max_steps, task_id, trial, task.language, noise, rng)
+                    demo, ep = record(env, init, None, args.max_steps, task_id, trial, task.language, noise, rng,
+                                      depth=args.depth)
                 assert ep is not None
                 tried.append({"trial": trial, "init_state": init_index, "success": demo is not None,
                               "action_noise": args.action_noise if trial > 0 else 0.0,

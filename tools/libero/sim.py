@@ -87,10 +87,11 @@ def load_suite(name: str):
     return suites[name]()
 
 
-def make_env(task, render_size: int, seed: int, render: bool = True):
+def make_env(task, render_size: int, seed: int, render: bool = True, depth: bool = False):
     """An env for one LIBERO task (cameras at `render_size`), seeded like openpi's example.
 
     With render=False the env has no offscreen renderer at all (physics only, faster to build).
+    With depth=True each camera also renders its z-buffer (`<camera>_depth`, see `metric_depth`).
     """
     from libero.libero import get_libero_path
     from libero.libero.envs import OffScreenRenderEnv
@@ -98,12 +99,32 @@ def make_env(task, render_size: int, seed: int, render: bool = True):
 
     bddl = pathlib.Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
     if render:
-        env = OffScreenRenderEnv(bddl_file_name=str(bddl), camera_heights=render_size, camera_widths=render_size)
+        env = OffScreenRenderEnv(bddl_file_name=str(bddl), camera_heights=render_size, camera_widths=render_size,
+                                 camera_depths=depth)
     else:
         env = ControlEnv(bddl_file_name=str(bddl), has_offscreen_renderer=False, use_camera_obs=False)
     # The seed matters even with fixed init states (it moves objects slightly).
     env.seed(seed)
     return env
+
+
+def metric_depth(env, zbuffer: np.ndarray) -> np.ndarray:
+    """Metres along the optical axis from MuJoCo's normalized z-buffer [H, W, 1] (robosuite's
+    `camera_utils.get_real_depth_map`, which imports h5py that the LIBERO pins lack):
+    near / (1 - z (1 - near / far)), near and far being the model's clip planes times its extent."""
+    model = env.sim.model
+    extent = model.stat.extent
+    near, far = model.vis.map.znear * extent, model.vis.map.zfar * extent
+    return (near / (1.0 - zbuffer.astype(np.float64) * (1.0 - near / far)))[..., 0]
+
+
+def camera_intrinsics(env, camera: str, height: int, width: int) -> list[list[float]]:
+    """The pinhole matrix K of a MuJoCo camera rendered at height x width (robosuite's
+    `get_camera_intrinsic_matrix`): f = H / (2 tan(fovy / 2)), principal point at the centre.
+    Rotating the frame 180 degrees (`upright`) keeps it: the centre maps onto itself."""
+    cam_id = env.sim.model.camera_name2id(camera)
+    f = 0.5 * height / math.tan(float(env.sim.model.cam_fovy[cam_id]) * math.pi / 360.0)
+    return [[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]]
 
 
 class CameraSwitch:

@@ -256,6 +256,7 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
             "1",
             "--max-attempts",
             "2",
+            "--depth",
         ])
         .args(["--render-size", "128", "--out"])
         .arg(&ds)
@@ -289,10 +290,29 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
     assert_eq!(data.num_frames(), len);
     assert_eq!(data.state_dim(), 8);
     assert_eq!(data.action_dim(), 7);
+    // The depth maps (16-bit PNG millimetres, privileged) are features but not camera views.
     assert_eq!(
         data.camera_keys(),
         ["observation.images.image", "observation.images.wrist_image"]
     );
+    let info = read_json(&ds.join("meta/info.json"));
+    for key in ["observation.depth.image", "observation.depth.wrist_image"] {
+        let f = &info["features"][key];
+        assert_eq!(f["dtype"], "image", "{f}");
+        assert_eq!(f["shape"], serde_json::json!([128, 128, 1]), "{f}");
+        assert_eq!(f["info"]["depth.unit"], "mm", "{f}");
+        let k = f["info"]["depth.intrinsics"].as_array().unwrap();
+        assert_eq!(k[0][2], 64.0, "{f}");
+    }
+    let fx = info["features"]["observation.depth.image"]["info"]["depth.intrinsics"][0][0]
+        .as_f64()
+        .unwrap();
+    assert!((fx - 154.51).abs() < 0.01, "agentview fx {fx} at 128 px");
+    let stats = read_json(&ds.join("meta/stats.json"));
+    let mean = stats["observation.depth.image"]["mean"][0][0][0]
+        .as_f64()
+        .unwrap();
+    assert!((0.6..3.1).contains(&mean), "mean agentview depth {mean} m");
     let meta = &data.episodes()[0];
     assert_eq!(meta.length, len);
     assert_eq!(meta.tasks, [episode["task"].as_str().unwrap()]);

@@ -616,8 +616,19 @@ impl LeRobotDataset {
         if order.len() != features.len() {
             order = features.keys().cloned().collect();
         }
+        // Depth maps (one channel, or lerobot's `video.is_depth_map`) are not RGB camera views:
+        // they stay out of the cameras (strata does not read them as views).
+        let is_depth = |f: &serde_json::Value| {
+            f["shape"]
+                .as_array()
+                .and_then(|s| s.last())
+                .and_then(|c| c.as_u64())
+                == Some(1)
+                || f["info"]["video.is_depth_map"].as_bool() == Some(true)
+        };
         let cameras: Vec<Camera> = order
             .iter()
+            .filter(|k| !is_depth(&features[k.as_str()]))
             .filter_map(|k| match features[k]["dtype"].as_str() {
                 Some("video") => Some(Camera {
                     key: k.clone(),
@@ -924,7 +935,8 @@ impl LeRobotDataset {
         &self.tasks
     }
 
-    /// Features of dtype `video` or `image`, in info.json order.
+    /// Features of dtype `video` or `image`, in info.json order, depth maps excluded (one
+    /// channel or `video.is_depth_map`).
     pub fn camera_keys(&self) -> &[String] {
         &self.camera_keys
     }
