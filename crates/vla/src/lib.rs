@@ -7,6 +7,7 @@
 
 pub mod adapter;
 pub mod cache;
+pub mod depth;
 pub mod geometry;
 pub mod policy;
 pub mod router;
