@@ -313,6 +313,33 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
         .as_f64()
         .unwrap();
     assert!((0.6..3.1).contains(&mean), "mean agentview depth {mean} m");
+    // strata reads them back as metres, with the intrinsics.
+    assert_eq!(
+        data.depth_keys(),
+        ["observation.depth.image", "observation.depth.wrist_image"]
+    );
+    let k = data
+        .depth_intrinsics("observation.depth.image")
+        .unwrap()
+        .unwrap();
+    assert!((k[0][0] - 154.51).abs() < 0.01 && k[1][2] == 64.0, "{k:?}");
+    let depths = data.episode_depths(0, "observation.depth.image").unwrap();
+    assert_eq!(depths.len(), len);
+    assert_eq!((depths[0].height, depths[0].width), (128, 128));
+    let (lo, hi) = depths[0]
+        .metres
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(lo, hi), &z| (lo.min(z), hi.max(z)));
+    assert!(lo > 0.5 && hi < 3.2, "agentview depth {lo}..{hi} m");
+    let wrist = data
+        .episode_depths(0, "observation.depth.wrist_image")
+        .unwrap();
+    assert!(wrist[0].metres.iter().all(|&z| z > 0.0 && z < 3.2));
+    let err = data
+        .episode_depths(0, "observation.images.image")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("is not a depth feature"), "{err}");
     let meta = &data.episodes()[0];
     assert_eq!(meta.length, len);
     assert_eq!(meta.tasks, [episode["task"].as_str().unwrap()]);

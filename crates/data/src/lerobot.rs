@@ -70,6 +70,25 @@ struct Camera {
     kind: CameraKind,
 }
 
+/// A depth map: metres along the optical axis, row-major; 0 where it holds no depth.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthMap {
+    pub metres: Vec<f32>,
+    pub height: usize,
+    pub width: usize,
+}
+
+/// An image/video feature holding depth: one channel, or lerobot's `video.is_depth_map`.
+fn is_depth_feature(f: &Value) -> bool {
+    matches!(f["dtype"].as_str(), Some("image" | "video"))
+        && (f["shape"]
+            .as_array()
+            .and_then(|s| s.last())
+            .and_then(Value::as_u64)
+            == Some(1)
+            || f["info"]["video.is_depth_map"].as_bool() == Some(true))
+}
+
 /// Decoded frames of one (episode, camera); `bytes` holds the encoded images of parquet cameras.
 struct Segment {
     episode: usize,
@@ -120,6 +139,8 @@ pub struct LeRobotDataset {
     tasks: Vec<String>,
     episodes: Vec<EpisodeMeta>,
     camera_keys: Vec<String>,
+    /// Depth-map features, in info.json order.
+    depth_keys: Vec<String>,
     cameras: Vec<Camera>,
     state_dim: usize,
     action_dim: usize,
@@ -616,19 +637,15 @@ impl LeRobotDataset {
         if order.len() != features.len() {
             order = features.keys().cloned().collect();
         }
-        // Depth maps (one channel, or lerobot's `video.is_depth_map`) are not RGB camera views:
-        // they stay out of the cameras (strata does not read them as views).
-        let is_depth = |f: &serde_json::Value| {
-            f["shape"]
-                .as_array()
-                .and_then(|s| s.last())
-                .and_then(|c| c.as_u64())
-                == Some(1)
-                || f["info"]["video.is_depth_map"].as_bool() == Some(true)
-        };
+        // Depth maps are not RGB camera views (`LeRobotDataset::episode_depths` reads them).
+        let depth_keys: Vec<String> = order
+            .iter()
+            .filter(|k| is_depth_feature(&features[k.as_str()]))
+            .cloned()
+            .collect();
         let cameras: Vec<Camera> = order
             .iter()
-            .filter(|k| !is_depth(&features[k.as_str()]))
+            .filter(|k| !is_depth_feature(&features[k.as_str()]))
             .filter_map(|k| match features[k]["dtype"].as_str() {
                 Some("video") => Some(Camera {
                     key: k.clone(),
@@ -688,6 +705,7 @@ impl LeRobotDataset {
 
         let mut ds = LeRobotDataset {
             camera_keys: cameras.iter().map(|c| c.key.clone()).collect(),
+            depth_keys,
             cache: Mutex::new(SegmentCache {
                 capacity: 4 * cameras.len().max(1),
                 segments: VecDeque::new(),
@@ -837,7 +855,8 @@ impl LeRobotDataset {
             }
             self.task_index.push(t as usize);
         }
-        if self.cameras.iter().any(|c| c.kind == CameraKind::Image) {
+        // Row locations, for parquet image columns (cameras and depth maps).
+        if self.cameras.iter().any(|c| c.kind == CameraKind::Image) || !self.depth_keys.is_empty() {
             self.src_file = perm.iter().map(|&i| sfile[i]).collect();
             self.src_row = perm.iter().map(|&i| srow[i]).collect();
         }
@@ -1224,8 +1243,12 @@ impl LeRobotDataset {
 
     /// The encoded image bytes of every frame of a parquet camera for one episode.
     fn episode_bytes(&self, episode: usize, cam: usize) -> Result<Vec<Vec<u8>>> {
+        self.column_bytes(episode, &self.cameras[cam].key)
+    }
+
+    /// The encoded image bytes of every frame of parquet image column `key` for one episode.
+    fn column_bytes(&self, episode: usize, key: &str) -> Result<Vec<Vec<u8>>> {
         let ep = &self.episodes[episode];
-        let key = self.cameras[cam].key.as_str();
         let mut out: Vec<Option<Vec<u8>>> = vec![None; ep.length];
         // Frames grouped by source file, rows ascending.
         let mut by_file: BTreeMap<u32, Vec<(u32, usize)>> = BTreeMap::new();
@@ -1274,6 +1297,112 @@ impl LeRobotDataset {
             .into_iter()
             .map(|b| b.expect("every frame has a row"))
             .collect())
+    }
+
+    /// Depth-map features (one channel, or lerobot's `video.is_depth_map`), in info.json order.
+    pub fn depth_keys(&self) -> &[String] {
+        &self.depth_keys
+    }
+
+    fn depth_feature(&self, key: &str) -> Result<&Value> {
+        let f = &self.info["features"][key];
+        if !is_depth_feature(f) {
+            return Err(Error::Input(format!(
+                "{}: {key:?} is not a depth feature (it has {:?})",
+                self.root.display(),
+                self.depth_keys()
+            )));
+        }
+        Ok(f)
+    }
+
+    /// The pinhole intrinsics `[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]` a depth feature records
+    /// at its size (`info["depth.intrinsics"]`, as `tools/libero/lerobot_dataset.py --depth`
+    /// writes them); `None` when it records none.
+    pub fn depth_intrinsics(&self, key: &str) -> Result<Option<[[f64; 3]; 3]>> {
+        let k = &self.depth_feature(key)?["info"]["depth.intrinsics"];
+        if k.is_null() {
+            return Ok(None);
+        }
+        let bad = || {
+            Error::Format(format!(
+                "{}: {key:?} depth.intrinsics must be a 3x3 array of numbers, got {k}",
+                self.root.display()
+            ))
+        };
+        let mut out = [[0f64; 3]; 3];
+        let rows = k.as_array().filter(|r| r.len() == 3).ok_or_else(bad)?;
+        for (o, r) in out.iter_mut().zip(rows) {
+            let r = r.as_array().filter(|r| r.len() == 3).ok_or_else(bad)?;
+            for (x, v) in o.iter_mut().zip(r) {
+                *x = v.as_f64().ok_or_else(bad)?;
+            }
+        }
+        Ok(Some(out))
+    }
+
+    /// Every depth map of one episode of depth feature `key`: one-channel PNG images in the
+    /// parquet (8 or 16 bit) in the unit `info["depth.unit"]` names (`mm` or `m`), as metres.
+    /// Depth stored as video is refused (lossy codecs do not keep depth).
+    pub fn episode_depths(&self, episode: usize, key: &str) -> Result<Vec<DepthMap>> {
+        let f = self.depth_feature(key)?;
+        if f["dtype"].as_str() != Some("image") {
+            return Err(Error::Input(format!(
+                "{}: depth feature {key:?} is stored as {}; strata reads depth from lossless \
+                 parquet images only",
+                self.root.display(),
+                f["dtype"]
+            )));
+        }
+        let scale = match f["info"]["depth.unit"].as_str() {
+            Some("mm") => 1e-3,
+            Some("m") => 1.0,
+            other => {
+                return Err(Error::Format(format!(
+                    "{}: depth feature {key:?}: depth.unit {other:?}; strata reads \"mm\" or \"m\"",
+                    self.root.display()
+                )))
+            }
+        };
+        if episode >= self.episodes.len() {
+            return Err(Error::Input(format!(
+                "episode {episode} of {}",
+                self.episodes.len()
+            )));
+        }
+        self.column_bytes(episode, key)?
+            .iter()
+            .enumerate()
+            .map(|(t, bytes)| {
+                let what = || {
+                    format!(
+                        "{}: {key:?} episode {episode} frame {t}",
+                        self.root.display()
+                    )
+                };
+                let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+                    .map_err(|e| Error::Format(format!("{}: {e}", what())))?;
+                if img.color().channel_count() != 1 {
+                    return Err(Error::Format(format!(
+                        "{}: a depth map has one channel, this PNG has {}",
+                        what(),
+                        img.color().channel_count()
+                    )));
+                }
+                let (width, height) = (img.width() as usize, img.height() as usize);
+                let metres = img
+                    .into_luma16()
+                    .into_raw()
+                    .into_iter()
+                    .map(|v| (v as f64 * scale) as f32)
+                    .collect();
+                Ok(DepthMap {
+                    metres,
+                    height,
+                    width,
+                })
+            })
+            .collect()
     }
 
     /// Bytes of one HF `Image` value (struct {bytes, path}; a plain binary column works too).
