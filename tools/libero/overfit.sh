@@ -14,7 +14,8 @@
 #
 # Usage: tools/libero/overfit.sh [WORK_DIR]   (default target/overfit)
 # Every stage is resumable: an existing dataset or checkpoint is kept, a stopped training run
-# continues with --resume, and the evaluation reruns. Settings (environment variables):
+# continues with --resume (a finished one too when UPDATES grew: a warm restart), and the
+# evaluation reruns. Settings (environment variables):
 #   EPISODES (16)  NOISE (0.2)  RENDER (128)  UPDATES (2000)  BATCH (8)  TRIALS (1)
 #   STRATA (target/release/strata)  PY (target/libero-venv/bin/python)  RESULT (name of the result)
 set -euo pipefail

@@ -230,9 +230,15 @@ pub fn train(
     let out = &opts.out;
     std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| io_err(out, e))?;
     let metrics_path = out.join("metrics.jsonl");
+    let mut extended = false;
     let mut st = if opts.resume {
-        let st = resume_state(out, store, cfg.geometry)?;
+        let mut st = resume_state(out, store, cfg.geometry)?;
         truncate_metrics(&metrics_path, st.global_step)?;
+        // A finished run resumed with more updates continues: its stage's cosine schedule is
+        // spread over the new length from where the run stands, and AdamW starts with fresh
+        // moments (the final checkpoint keeps none): a warm restart.
+        extended = st.finished && st.global_step < cfg.total_steps();
+        st.finished &= !extended;
         st
     } else {
         if out.join("latest.json").exists() || newest_step_dir(out)?.is_some() {
@@ -319,7 +325,7 @@ pub fn train(
             })
             .collect();
         let mut opt = AdamW::new(trainable, cfg.adamw.clone())?;
-        if st.stage_step > 0 {
+        if st.stage_step > 0 && !extended {
             let dir = latest_dir(out)?;
             opt.load_state(
                 &load_safetensors(&dir.join("optimizer.safetensors"))?,

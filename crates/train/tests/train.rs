@@ -519,3 +519,26 @@ fn bf16_autocast_learns_the_synthetic_task() {
         "bf16 ends at {bf_last}, f32 at {f32_last}"
     );
 }
+
+/// A finished run resumed with more Stage II updates continues from its last step; resumed with
+/// the same length it stays finished.
+#[test]
+fn a_finished_run_resumed_with_more_updates_continues() {
+    let fx = Fixture::new();
+    let mut cfg = config();
+    cfg.save_every = 3;
+    let s = store(4);
+    fx.run(&cfg, "longer", false, None, &s);
+    let run = fx.dir.path().join("longer");
+    assert_eq!(losses(&train_records(&run)).len(), 12);
+    fx.run(&cfg, "longer", true, None, &s);
+    assert_eq!(
+        losses(&train_records(&run)).len(),
+        12,
+        "same length: nothing to do"
+    );
+    cfg.stage2.steps += 3;
+    fx.run(&cfg, "longer", true, None, &s);
+    let steps: Vec<u64> = losses(&train_records(&run)).iter().map(|l| l.0).collect();
+    assert_eq!(steps, (1..=15).collect::<Vec<_>>());
+}
