@@ -847,19 +847,22 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                 None => {
                     use strata_vla::GeometryExpert;
                     let key: Vec<u64> = chosen.iter().map(|&c| hashes[c]).collect();
-                    let views = frames
-                        .iter()
-                        .map(|(data, h, w)| {
-                            Tensor::from_slice(data.as_slice(), (*h, *w, 3), &Device::Cpu)
-                        })
-                        .collect::<candle_core::Result<Vec<_>>>()?;
+                    // Views as tensors only for the expert (a miss, or a hit's fresh memory).
+                    let views = || {
+                        frames
+                            .iter()
+                            .map(|(data, h, w)| {
+                                Tensor::from_slice(data.as_slice(), (*h, *w, 3), &Device::Cpu)
+                            })
+                            .collect::<candle_core::Result<Vec<_>>>()
+                    };
                     let (memory, event) = cache.get_or_compute(key, || match &expert {
-                        Some(e) => e.encode_views(&views),
+                        Some(e) => e.encode_views(&views()?),
                         None => Ok(Tensor::zeros(1, candle_core::DType::U8, &Device::Cpu)?),
                     })?;
                     if let (Some(e), strata_vla::CacheEvent::Hit) = (&expert, event) {
                         out.reuse_errors
-                            .push(relative_error(&memory, &e.encode_views(&views)?)?);
+                            .push(relative_error(&memory, &e.encode_views(&views()?)?)?);
                     }
                 }
             }

@@ -1134,7 +1134,7 @@ impl LeRobotDataset {
                 video::decode_frames(&path, &times, tol)?
             }
             CameraKind::Image => {
-                let bytes = self.episode_bytes(episode, cam)?;
+                let bytes = self.column_bytes(episode, &self.cameras[cam].key)?;
                 let ep = &self.episodes[episode];
                 bytes
                     .iter()
@@ -1215,7 +1215,7 @@ impl LeRobotDataset {
                 Ok(img)
             }
             CameraKind::Image => {
-                let bytes = self.episode_bytes(episode, cam)?;
+                let bytes = self.column_bytes(episode, &self.cameras[cam].key)?;
                 let b = bytes[t].clone();
                 {
                     let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
@@ -1239,11 +1239,6 @@ impl LeRobotDataset {
             cache.segments[i].frames[t] = Some(img.clone());
         }
         Ok(img)
-    }
-
-    /// The encoded image bytes of every frame of a parquet camera for one episode.
-    fn episode_bytes(&self, episode: usize, cam: usize) -> Result<Vec<Vec<u8>>> {
-        self.column_bytes(episode, &self.cameras[cam].key)
     }
 
     /// The encoded image bytes of every frame of parquet image column `key` for one episode.

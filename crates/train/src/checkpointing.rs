@@ -54,8 +54,8 @@ pub fn loss_and_grads(
     let n = stack.num_layers();
     let mut inputs = Vec::with_capacity(n);
     let (mut p, mut s) = (c.prefix.embs.detach(), stack.suffix.embs.detach());
+    let hook = c.hook(model, &alpha);
     for l in 0..n {
-        let hook = c.hook(model, &alpha);
         let (np, ns) = stack.layer(l, &p, &s, as_hook(&hook))?;
         inputs.push((p, s));
         (p, s) = (np.detach(), ns.detach());

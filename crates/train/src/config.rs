@@ -82,19 +82,19 @@ pub struct StageConfig {
 /// A module's compute precision.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Dtype {
+pub enum ComputeDtype {
     #[default]
     F32,
     Bf16,
     F16,
 }
 
-impl Dtype {
+impl ComputeDtype {
     pub fn dtype(self) -> DType {
         match self {
-            Dtype::F32 => DType::F32,
-            Dtype::Bf16 => DType::BF16,
-            Dtype::F16 => DType::F16,
+            ComputeDtype::F32 => DType::F32,
+            ComputeDtype::Bf16 => DType::BF16,
+            ComputeDtype::F16 => DType::F16,
         }
     }
 }
@@ -108,28 +108,28 @@ impl Dtype {
 pub struct Precision {
     /// PaliGemma (SigLIP + Gemma) and the action expert. One dtype for both: their streams
     /// share every attention.
-    pub policy: Dtype,
+    pub policy: ComputeDtype,
     /// The Geometry Adapters (LayerNorms always f32) and the router.
-    pub adapters: Dtype,
+    pub adapters: ComputeDtype,
     /// The frozen geometry expert (VGGT) that computes the memory.
-    pub geometry_expert: Dtype,
+    pub geometry_expert: ComputeDtype,
 }
 
 impl Precision {
     /// Everything in f32.
     pub const F32: Precision = Precision {
-        policy: Dtype::F32,
-        adapters: Dtype::F32,
-        geometry_expert: Dtype::F32,
+        policy: ComputeDtype::F32,
+        adapters: ComputeDtype::F32,
+        geometry_expert: ComputeDtype::F32,
     };
 
     /// Paper line 249: policy BF16, VGGT FP16, GA LayerNorms FP32 (see the module doc for the
     /// rest of the adapters and the router).
     pub fn paper() -> Self {
         Precision {
-            policy: Dtype::Bf16,
-            adapters: Dtype::Bf16,
-            geometry_expert: Dtype::F16,
+            policy: ComputeDtype::Bf16,
+            adapters: ComputeDtype::Bf16,
+            geometry_expert: ComputeDtype::F16,
         }
     }
 

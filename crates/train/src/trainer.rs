@@ -317,6 +317,7 @@ pub fn train(
         // update; a half-precision build holds cast copies, so it is rebuilt every update
         // (autocast casts the weights once per forward too).
         let mut model = store.build_in(stage, precision)?;
+        let mut model_is_current = true;
         let trainable: Vec<_> = store
             .trainable(stage)
             .into_iter()
@@ -366,9 +367,10 @@ pub fn train(
                 p: cfg.router_dropout,
                 seed: cfg.seed ^ st.global_step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD809,
             };
-            if !precision.is_f32() && st.stage_step > 0 {
+            if !model_is_current {
                 model = store.build_in(stage, precision)?;
             }
+            model_is_current = precision.is_f32();
             let (out_l, grads) = loss_and_grads(
                 &model,
                 &batch,

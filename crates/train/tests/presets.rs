@@ -4,7 +4,7 @@
 //! here by hand from the paper, not from the presets.
 
 use strata_data::sampler::SamplerConfig;
-use strata_train::config::{Dtype, FlowTime, TrainConfig};
+use strata_train::config::{ComputeDtype, FlowTime, TrainConfig};
 
 /// (preset, stage, steps, batch, backbone LR, action LR, GA LR, router LR, warm-up); a dash is
 /// a frozen module, 0 here.
@@ -89,7 +89,7 @@ fn presets_follow_the_appendix_text() {
         assert!(c.gradient_checkpointing);
         assert_eq!(
             (c.precision.policy, c.precision.geometry_expert),
-            (Dtype::Bf16, Dtype::F16)
+            (ComputeDtype::Bf16, ComputeDtype::F16)
         );
         assert_eq!(
             c.data.geometry_resize,

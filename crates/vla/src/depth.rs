@@ -134,51 +134,36 @@ impl DepthGeometry {
         index: usize,
     ) -> Result<Vec<[f64; CELL_FEATURES]>> {
         view.check(index)?;
-        let g = self.cfg.grid;
         let (h, w) = (view.height, view.width);
+        // Every pixel's point once, then its unit normal from the neighbours right and below.
+        let points: Vec<Option<[f64; 3]>> = (0..h * w).map(|i| view.point(i / w, i % w)).collect();
+        let normals: Vec<Option<[f64; 3]>> = (0..h * w)
+            .map(|i| {
+                let (r, c) = (i / w, i % w);
+                let p = points[i]?;
+                let right = points[(c + 1 < w).then_some(i + 1)?]?;
+                let below = points[(r + 1 < h).then_some(i + w)?]?;
+                pixel_normal(p, right, below)
+            })
+            .collect();
+        let g = self.cfg.grid;
+        let span = |i: usize, n: usize| (i * n / g, ((i + 1) * n / g).max(i * n / g + 1).min(n));
+        let centre = |i: usize| 2.0 * (i as f64 + 0.5) / g as f64 - 1.0;
         let mut out = Vec::with_capacity(g * g);
         for gr in 0..g {
             for gc in 0..g {
-                let (r0, r1) = (gr * h / g, ((gr + 1) * h / g).max(gr * h / g + 1).min(h));
-                let (c0, c1) = (gc * w / g, ((gc + 1) * w / g).max(gc * w / g + 1).min(w));
-                let mut sum = [0f64; 3];
-                let (mut zz, mut n, mut total) = (0f64, 0usize, 0usize);
-                let mut normal = [0f64; 3];
-                for r in r0..r1 {
-                    for c in c0..c1 {
-                        total += 1;
-                        let Some(p) = view.point(r, c) else { continue };
-                        for (s, x) in sum.iter_mut().zip(p) {
-                            *s += x;
-                        }
-                        zz += p[2] * p[2];
-                        n += 1;
-                        // Normal from the neighbours right and below (inside the image).
-                        if let (Some(pr), Some(pd)) = (
-                            (c + 1 < w).then(|| view.point(r, c + 1)).flatten(),
-                            (r + 1 < h).then(|| view.point(r + 1, c)).flatten(),
-                        ) {
-                            let a = [pr[0] - p[0], pr[1] - p[1], pr[2] - p[2]];
-                            let b = [pd[0] - p[0], pd[1] - p[1], pd[2] - p[2]];
-                            let cross = [
-                                a[1] * b[2] - a[2] * b[1],
-                                a[2] * b[0] - a[0] * b[2],
-                                a[0] * b[1] - a[1] * b[0],
-                            ];
-                            let len = cross.iter().map(|x| x * x).sum::<f64>().sqrt();
-                            // Oriented towards the camera (the origin): n · p < 0.
-                            let toward =
-                                if cross.iter().zip(p).map(|(n, x)| n * x).sum::<f64>() > 0.0 {
-                                    -1.0
-                                } else {
-                                    1.0
-                                };
-                            if len > 0.0 {
-                                for (m, x) in normal.iter_mut().zip(cross) {
-                                    *m += toward * x / len;
-                                }
-                            }
-                        }
+                let ((r0, r1), (c0, c1)) = (span(gr, h), span(gc, w));
+                let pixels = (r0..r1).flat_map(|r| (c0..c1).map(move |c| r * w + c));
+                let (mut sum, mut normal, mut zz, mut n, mut total) =
+                    ([0f64; 3], [0f64; 3], 0f64, 0usize, 0usize);
+                for i in pixels {
+                    total += 1;
+                    let Some(p) = points[i] else { continue };
+                    add(&mut sum, p);
+                    zz += p[2] * p[2];
+                    n += 1;
+                    if let Some(nm) = normals[i] {
+                        add(&mut normal, nm);
                     }
                 }
                 let mean = if n > 0 {
@@ -191,13 +176,7 @@ impl DepthGeometry {
                 } else {
                     0.0
                 };
-                let len = normal.iter().map(|x| x * x).sum::<f64>().sqrt();
-                let normal = if len > 0.0 {
-                    normal.map(|x| x / len)
-                } else {
-                    [0.0; 3]
-                };
-                let centre = |i: usize| 2.0 * (i as f64 + 0.5) / g as f64 - 1.0;
+                let normal = unit(normal).unwrap_or([0.0; 3]);
                 out.push([
                     mean[0],
                     mean[1],
@@ -240,4 +219,29 @@ impl DepthGeometry {
         let tokens = data.len() / d;
         Ok(Tensor::from_vec(data, (1, tokens, d), device)?)
     }
+}
+
+fn add(acc: &mut [f64; 3], x: [f64; 3]) {
+    for (a, v) in acc.iter_mut().zip(x) {
+        *a += v;
+    }
+}
+
+fn unit(x: [f64; 3]) -> Option<[f64; 3]> {
+    let len = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+    (len > 0.0).then(|| x.map(|v| v / len))
+}
+
+/// The unit normal at `p` of the surface through its right and lower neighbours, turned
+/// towards the camera (the origin: n · p < 0).
+fn pixel_normal(p: [f64; 3], right: [f64; 3], below: [f64; 3]) -> Option<[f64; 3]> {
+    let a = [right[0] - p[0], right[1] - p[1], right[2] - p[2]];
+    let b = [below[0] - p[0], below[1] - p[1], below[2] - p[2]];
+    let n = unit([
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ])?;
+    let facing = n.iter().zip(p).map(|(n, x)| n * x).sum::<f64>() > 0.0;
+    Some(if facing { n.map(|v| -v) } else { n })
 }
