@@ -16,7 +16,7 @@
 # Every stage is resumable: an existing dataset or checkpoint is kept, a stopped training run
 # continues with --resume (a finished one too when UPDATES grew: a warm restart), and the
 # evaluation reruns. Settings (environment variables):
-#   EPISODES (16)  NOISE (0.2)  RENDER (128)  UPDATES (2000)  BATCH (8)  TRIALS (1)
+#   EPISODES (16)  NOISE (0.2)  RENDER (128)  UPDATES (2000)  BATCH (8)  LR (3e-4)  TRIALS (1)
 #   STRATA (target/release/strata)  PY (target/libero-venv/bin/python)  RESULT (name of the result)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -26,6 +26,7 @@ NOISE=${NOISE:-0.2}
 RENDER=${RENDER:-128}
 UPDATES=${UPDATES:-2000}
 BATCH=${BATCH:-8}
+LR=${LR:-3e-4}
 TRIALS=${TRIALS:-1}
 STRATA=${STRATA:-target/release/strata}
 PY=${PY:-target/libero-venv/bin/python}
@@ -49,13 +50,14 @@ fi
 
 step "training config"
 "$STRATA" train --print-config --preset tiny --no-geometry --stage2-steps "$UPDATES" --batch-size "$BATCH" \
-  | "$PY" -c '
-import json, sys
+  | LR="$LR" "$PY" -c '
+import json, os, sys
 c = json.load(sys.stdin)
 s = c["stage2"]
 s["warmup"] = 200
 # From scratch: the backbone learns its features here, so it gets the expert'"'"'s rate.
-s["lr"].update(backbone=3e-4, action_expert=3e-4)
+lr = float(os.environ["LR"])
+s["lr"].update(backbone=lr, action_expert=lr)
 c["data"]["sampler"] = {"kind": "uniform", "dev_fraction": 0.0, "split_seed": 0}
 # The one instruction is 17 words: 24 tokens hold it with room (48 would be padding).
 c["data"]["max_token_len"] = 24
