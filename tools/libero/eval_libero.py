@@ -119,6 +119,24 @@ def frames(obs: dict, resize: int | None) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
+# strata's robot profile `libero` reads these for the privileged depth geometry expert (issue 15 §2).
+DEPTH_KEYS = {"agentview": "observation/depth_image", "robot0_eye_in_hand": "observation/depth_wrist_image"}
+
+
+def depth_observation(env, obs: dict) -> dict[str, np.ndarray]:
+    """Each camera's metric depth (float32 [H, W] metres, upright as the frames) at the render size,
+    and its intrinsics: the same depth `lerobot_dataset.py --depth` records (no resize at either end)."""
+    out = {}
+    for cam, key in DEPTH_KEYS.items():
+        metres = sim.upright(sim.metric_depth(env, obs[f"{cam}_depth"])).astype(np.float32)
+        # Recorded as whole millimetres (16-bit PNG): send the same quantised depth.
+        metres = np.clip(np.round(metres * 1000.0), 0, 65535).astype(np.float32) / 1000.0
+        h, w = metres.shape[:2]
+        out[key] = np.ascontiguousarray(metres.reshape(h, w))
+        out[f"{key}_intrinsics"] = np.asarray(sim.camera_intrinsics(env, cam, h, w), dtype=np.float64)
+    return out
+
+
 def run_episode(env, client, args, protocol: sim.Protocol, suite: str, task_id: int, prompt: str,
                 trial: int, init_state: np.ndarray, max_steps: int) -> dict[str, Any]:
     env.reset()
@@ -160,6 +178,8 @@ def run_episode(env, client, args, protocol: sim.Protocol, suite: str, task_id: 
                     "observation/state": state,
                     "prompt": str(prompt),
                 }
+                if args.depth:
+                    request.update(depth_observation(env, obs))
                 if args.episode_id:
                     request["episode_id"] = episode_id  # strata serve resets its geometry cache on a new one
                 if recorder is not None:
@@ -264,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record", type=pathlib.Path, default=None, help="save every observation sent to the policy here")
     ap.add_argument("--video-dir", type=pathlib.Path, default=None, help="write one mp4 per episode here (renders every step)")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="results JSON (default: stdout)")
+    ap.add_argument("--depth", action="store_true",
+                    help="also send each camera's metric depth and intrinsics (a StrataVLA trained with the depth expert)")
     ap.add_argument("--no-episode-id", dest="episode_id", action="store_false",
                     help="do not add `episode_id` to the observations (for servers that reject unknown keys)")
     args = ap.parse_args(argv)
@@ -302,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         task = suite.get_task(task_id)
         init_states = suite.get_task_init_states(task_id)
         t0 = time.perf_counter()
-        env = sim.make_env(task, args.render_size, seed)
+        env = sim.make_env(task, args.render_size, seed, depth=args.depth)
         env_create_s += time.perf_counter() - t0
         task_episodes = []
         try:

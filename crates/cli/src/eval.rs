@@ -469,6 +469,10 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
         "--video-dir",
         a.video_dir.as_ref().map(|p| p.display().to_string()),
     );
+    if expert_reads_depth(&a.checkpoint)? {
+        // The privileged depth expert: the client renders and sends the cameras' depth.
+        client.arg("--depth");
+    }
     let _ = std::fs::remove_file(&out);
     let mut client = ChildGuard {
         child: client
@@ -516,6 +520,23 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
         println!("results: {}", out.display());
     }
     Ok(())
+}
+
+/// Whether the checkpoint's StrataVLA reads depth (`strata_config.json` names the depth
+/// geometry expert).
+fn expert_reads_depth(checkpoint: &Path) -> anyhow::Result<bool> {
+    let path = checkpoint.join(strata_vla::policy::STRATA_CONFIG_FILE);
+    if !path.is_file() {
+        return Ok(false);
+    }
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let cfg: strata_vla::StrataConfig =
+        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+    Ok(matches!(
+        cfg.geometry_expert,
+        strata_vla::policy::ExpertConfig::Depth(_)
+    ))
 }
 
 /// The camera resolution to render at: `--render-size`, else the one a strata-trained

@@ -11,7 +11,9 @@ use strata_train::data::{NoGeometry, TrainData};
 use strata_train::labels::{GainTable, WeakLabeler};
 use strata_train::params::ParamStore;
 use strata_train::trainer::{train, CheckpointFiles, RunOptions};
+use strata_vla::depth::{DepthGeometry, DepthGeometryConfig};
 use strata_vla::geometry::GeometryEncoder;
+use strata_vla::policy::{Expert, ExpertConfig};
 use strata_vla::GeometryExpert;
 
 use crate::device::DeviceArgs;
@@ -72,6 +74,11 @@ pub struct TrainArgs {
     /// VGGT checkpoint for the geometry memory (default: INIT/vggt).
     #[arg(long)]
     vggt: Option<PathBuf>,
+    /// Where the geometry memory comes from: `vggt`, or `depth`, the privileged depth expert
+    /// of the simulator (the dataset's `observation.depth.*` features; issue 15 §2). Default:
+    /// what INIT's strata_config.json names, else vggt.
+    #[arg(long, value_enum)]
+    geometry_expert: Option<ExpertKind>,
     /// Stage I updates (adapters + router), instead of the config's.
     #[arg(long)]
     stage1_steps: Option<u64>,
@@ -144,15 +151,62 @@ fn load_config(preset: TrainPreset, file: Option<&Path>) -> anyhow::Result<Train
 
 /// The adapters' memory width: a StrataVLA checkpoint's, else VGGT-1B's 2,048 (fresh adapters).
 fn adapter_geometry_dim(init: &Path) -> anyhow::Result<usize> {
+    Ok(init_strata_config(init)?.map_or(2048, |c| c.adapter.geometry_dim))
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ExpertKind {
+    Vggt,
+    Depth,
+}
+
+/// Memory width of the depth expert when INIT has no adapters yet (VGGT-1B's 2048 would make
+/// the adapters' key/value projections the largest matrices of a small π0).
+const DEPTH_DEFAULT_DIM: usize = 256;
+
+/// INIT's `strata_config.json`, if it has one.
+fn init_strata_config(init: &Path) -> anyhow::Result<Option<strata_vla::StrataConfig>> {
     let path = init.join(strata_vla::policy::STRATA_CONFIG_FILE);
     if !path.is_file() {
-        return Ok(2048);
+        return Ok(None);
     }
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let cfg: strata_vla::StrataConfig =
-        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-    Ok(cfg.adapter.geometry_dim)
+    Ok(Some(
+        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?,
+    ))
+}
+
+/// The geometry expert a run from `init` trains with (`kind`, else what INIT names, else
+/// VGGT), what its checkpoints record, and the VGGT folder they link.
+fn geometry_expert(
+    init: &Path,
+    kind: Option<ExpertKind>,
+    vggt: Option<&Path>,
+    dtype: DType,
+    dev: &Device,
+) -> anyhow::Result<(Expert, ExpertConfig, Option<PathBuf>)> {
+    let init_cfg = init_strata_config(init)?;
+    let recorded = init_cfg.as_ref().map(|c| &c.geometry_expert);
+    let kind = kind.unwrap_or(match recorded {
+        Some(ExpertConfig::Depth(_)) => ExpertKind::Depth,
+        _ => ExpertKind::Vggt,
+    });
+    match kind {
+        ExpertKind::Vggt => {
+            let (e, path) = vggt_expert(init, vggt, dtype, dev)?;
+            Ok((Expert::Vggt(Box::new(e)), ExpertConfig::Vggt, Some(path)))
+        }
+        ExpertKind::Depth => {
+            let cfg = match (recorded, &init_cfg) {
+                (Some(ExpertConfig::Depth(d)), _) => d.clone(),
+                (_, Some(c)) => DepthGeometryConfig::new(c.adapter.geometry_dim),
+                (_, None) => DepthGeometryConfig::new(DEPTH_DEFAULT_DIM),
+            };
+            let e = DepthGeometry::new(cfg.clone())?;
+            Ok((Expert::Depth(e), ExpertConfig::Depth(cfg), None))
+        }
+    }
 }
 
 /// The VGGT geometry expert from `vggt` (default `init/vggt`), in `dtype`.
@@ -211,23 +265,26 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     cfg.precision = precision;
     // The baseline needs no VGGT (a `--pi0-only` checkpoint has none) and writes plain π0
     // checkpoints.
-    let (vggt, no_geometry);
-    let (expert, vggt_path): (&dyn GeometryExpert, Option<PathBuf>) = if cfg.geometry {
-        let (e, path) = vggt_expert(
+    let (trained, no_geometry);
+    let (expert, expert_cfg, vggt_path): (&dyn GeometryExpert, _, _) = if cfg.geometry {
+        let (e, ecfg, path) = geometry_expert(
             init,
+            a.geometry_expert,
             a.vggt.as_deref(),
             cfg.precision.geometry_expert.dtype(),
             &dev,
         )?;
-        vggt = e;
-        (&vggt, Some(path))
+        trained = e;
+        (&trained, ecfg, path)
     } else {
         no_geometry = NoGeometry {
             dim: adapter_geometry_dim(init)?,
         };
-        (&no_geometry, None)
+        (&no_geometry, ExpertConfig::Vggt, None)
     };
-    let (store, pi0_config) = ParamStore::from_checkpoint_on(init, expert.dim(), cfg.seed, &dev)?;
+    let (mut store, pi0_config) =
+        ParamStore::from_checkpoint_on(init, expert.dim(), cfg.seed, &dev)?;
+    store.set_geometry_expert(expert_cfg);
     let gains = a.gains.as_deref().map(GainTable::load).transpose()?;
     let tokenizer = init.join("tokenizer.json");
     let data = TrainData::new(
@@ -284,7 +341,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
 pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
     let dev = a.device.open_for_training("strata gain")?;
     let cfg = load_config(a.preset, a.config.as_deref())?;
-    let (expert, _) = vggt_expert(&a.checkpoint, a.vggt.as_deref(), DType::F32, &dev)?;
+    let (expert, _, _) = geometry_expert(&a.checkpoint, None, a.vggt.as_deref(), DType::F32, &dev)?;
     let (store, _) = ParamStore::from_checkpoint_on(&a.checkpoint, expert.dim(), cfg.seed, &dev)?;
     let data = TrainData::new(
         &a.dataset,

@@ -240,13 +240,20 @@ fn eval_libero_smoke_and_cache_stats() {
     assert!(ep["routes"].get("hit").is_none_or(|h| h == 0), "{ep}");
 }
 
-#[test]
-fn oracle_demo_round_trips_through_the_lerobot_reader() {
-    use strata_data::lerobot::LeRobotDataset;
+/// One oracle demonstration of task 0 at 128 px with depth, recorded once for the tests that
+/// read it: (dataset, report).
+fn depth_demo() -> &'static (PathBuf, PathBuf) {
+    static DEMO: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    DEMO.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap().keep();
+        let (ds, report) = (dir.join("ds"), dir.join("report.json"));
+        record_depth_demo(&ds, &report);
+        (ds, report)
+    })
+}
 
+fn record_depth_demo(ds: &Path, report: &Path) {
     let py = python();
-    let dir = tempfile::tempdir().unwrap();
-    let (ds, report) = (dir.path().join("ds"), dir.path().join("report.json"));
     let out = Command::new(&py)
         .arg(Path::new(REPO).join("tools/libero/lerobot_dataset.py"))
         .args([
@@ -259,9 +266,9 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
             "--depth",
         ])
         .args(["--render-size", "128", "--out"])
-        .arg(&ds)
+        .arg(ds)
         .arg("--report")
-        .arg(&report)
+        .arg(report)
         .output()
         .unwrap();
     assert!(
@@ -270,7 +277,14 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    let rep = read_json(&report);
+}
+
+#[test]
+fn oracle_demo_round_trips_through_the_lerobot_reader() {
+    use strata_data::lerobot::LeRobotDataset;
+
+    let (ds, report) = depth_demo();
+    let rep = read_json(report);
     let episode = &rep["episodes"][0];
     let len = episode["length"].as_u64().unwrap() as usize;
     assert!(len > 20, "{rep}");
@@ -284,7 +298,7 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
     let kept = episode["init_state"].as_u64().unwrap();
     assert!(kept >= 48, "{rep}");
 
-    let data = LeRobotDataset::open(&ds).unwrap();
+    let data = LeRobotDataset::open(ds).unwrap();
     assert_eq!(data.version(), "v3.0");
     assert_eq!(data.num_episodes(), 1);
     assert_eq!(data.num_frames(), len);
@@ -378,4 +392,113 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
         // The scene moves: the first and the last frame differ.
         assert_ne!(frames[0].data, frames[len - 1].data, "{key}");
     }
+}
+
+/// The privileged depth expert end to end: trained on the recorded depth
+/// (`--geometry-expert depth`), named in the checkpoint, served, and fed depth by the LIBERO
+/// client rendering it.
+#[test]
+fn a_depth_expert_strata_trains_on_recorded_depth_and_acts_in_libero() {
+    let (ds, _) = depth_demo();
+    let py = python();
+    let dir = tempfile::tempdir().unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let (init, run, cfg) = (
+        dir.path().join("pi0"),
+        dir.path().join("run"),
+        dir.path().join("config.json"),
+    );
+    strata(&[
+        "checkpoint",
+        "init",
+        "--preset",
+        "tiny",
+        "--pi0-only",
+        &s(&init),
+    ]);
+    let out = strata(&[
+        "train",
+        "--print-config",
+        "--preset",
+        "tiny",
+        "--stage1-steps",
+        "2",
+        "--stage2-steps",
+        "2",
+        "--batch-size",
+        "2",
+    ]);
+    let mut c: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for stage in ["stage1", "stage2"] {
+        c[stage]["warmup"] = 1.into();
+    }
+    std::fs::write(&cfg, c.to_string()).unwrap();
+    let args = |extra: &[&str]| {
+        let mut a: Vec<String> = [
+            "train",
+            "--init",
+            &s(&init),
+            "--dataset",
+            &s(ds),
+            "--out",
+            &s(&run),
+            "--config",
+            &s(&cfg),
+        ]
+        .iter()
+        .map(|v| v.to_string())
+        .collect();
+        a.extend(extra.iter().map(|v| v.to_string()));
+        a
+    };
+    // Without a VGGT folder the default expert (VGGT) is refused; the depth expert needs none.
+    let a = args(&[]);
+    let err = run::strata_fails(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(err.contains("vggt"), "{err}");
+    let a = args(&["--geometry-expert", "depth"]);
+    strata(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let latest = read_json(&run.join("latest.json"));
+    let ckpt = run.join(latest["path"].as_str().unwrap());
+    let sc = read_json(&ckpt.join("strata_config.json"));
+    assert_eq!(sc["geometry_expert"]["kind"], "depth", "{sc}");
+    assert_eq!(
+        sc["geometry_expert"]["dim"], sc["adapter"]["geometry_dim"],
+        "{sc}"
+    );
+    assert!(
+        !ckpt.join("vggt").exists(),
+        "a depth-expert checkpoint links no VGGT"
+    );
+    // The router always on, so that every query runs the expert on the client's depth.
+    let mut sc = sc;
+    sc["router"]["tau_route"] = 0.0.into();
+    std::fs::write(ckpt.join("strata_config.json"), sc.to_string()).unwrap();
+    let res = dir.path().join("results.json");
+    strata(&[
+        "eval",
+        "libero",
+        "--checkpoint",
+        &s(&ckpt),
+        "--suite",
+        "libero_spatial",
+        "--tasks",
+        "0",
+        "--trials",
+        "1",
+        "--max-steps",
+        "10",
+        "--render-size",
+        "128",
+        "--python",
+        &s(&py),
+        "--out",
+        &s(&res),
+    ]);
+    let r = read_json(&res);
+    let ep = &r["episodes"][0];
+    assert!(ep["error"].is_null(), "{ep}");
+    let queries = ep["queries"].as_u64().unwrap();
+    assert_eq!(queries, 2, "{ep}");
+    // Exact keys over both cameras: the wrist view moves, so each query is a miss.
+    assert!(ep["routes"]["miss"].as_u64().unwrap() >= 1, "{ep}");
 }

@@ -786,3 +786,68 @@ fn load_errors_are_printed_once() {
     let line = err.lines().find(|l| l.starts_with("error: ")).unwrap();
     assert_eq!(line.matches("directory holds neither").count(), 1, "{line}");
 }
+
+/// A tiny StrataVLA turned into one trained with the privileged depth expert (parameter-free,
+/// so naming it in `strata_config.json` is all it takes), with the router always on and no
+/// VGGT folder at all.
+fn depth_expert_checkpoint(dir: &Path) -> PathBuf {
+    let ckpt = init_checkpoint(dir, &[]);
+    let path = ckpt.join("strata_config.json");
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let dim = cfg["adapter"]["geometry_dim"].clone();
+    cfg["geometry_expert"] = serde_json::json!({
+        "kind": "depth", "grid": 19, "dim": dim, "frequency_std": 1.0, "seed": 7
+    });
+    cfg["router"]["tau_route"] = serde_json::json!(0.0);
+    write_json(&path, &cfg);
+    std::fs::remove_dir_all(ckpt.join("vggt")).unwrap();
+    ckpt
+}
+
+/// `obs` plus each camera's depth (a plane at `z` metres, 32×32) and intrinsics.
+fn obs_with_depth(z: f32) -> Value {
+    let mut o = obs(90, 0.0);
+    let Value::Map(entries) = &mut o else {
+        unreachable!()
+    };
+    for key in ["observation/depth_image", "observation/depth_wrist_image"] {
+        let depth = NdArray::from_f32(&[32, 32], &[z; 32 * 32]).unwrap();
+        let k = [30.0f64, 0.0, 16.0, 0.0, 30.0, 16.0, 0.0, 0.0, 1.0];
+        entries.push((key.into(), Value::NdArray(depth)));
+        entries.push((
+            format!("{key}_intrinsics"),
+            Value::NdArray(NdArray::from_slice(&[3, 3], &k).unwrap()),
+        ));
+    }
+    o
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_depth_expert_reads_the_profiles_depth_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = depth_expert_checkpoint(dir.path());
+    let server = serve_checkpoint(&ckpt, &[], &[]);
+    let (mut ws, _) = connect(server.port, None).await.unwrap();
+    // Without depth: a named error, and the connection stays up.
+    let err = error_of(&mut ws, Message::Binary(encode(&obs(90, 0.0)).into())).await;
+    assert!(err.contains("observation/depth_image"), "{err}");
+    let near = infer(&mut ws, &obs_with_depth(0.5)).await;
+    assert_eq!(route(&near), "miss");
+    // The key is the frames' dHash: the same frames hit the cached memory.
+    assert_eq!(route(&infer(&mut ws, &obs_with_depth(0.5)).await), "hit");
+    // Malformed depth is named too.
+    let mut bad = obs_with_depth(1.0);
+    if let Value::Map(e) = &mut bad {
+        for (k, v) in e.iter_mut() {
+            if k == "observation/depth_wrist_image_intrinsics" {
+                *v = Value::NdArray(NdArray::from_slice(&[2, 3], &[1.0f64; 6]).unwrap());
+            }
+        }
+    }
+    let err = error_of(&mut ws, Message::Binary(encode(&bad).into())).await;
+    assert!(
+        err.contains("observation/depth_wrist_image_intrinsics") && err.contains("[3, 3]"),
+        "{err}"
+    );
+}

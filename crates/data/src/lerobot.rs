@@ -1340,6 +1340,30 @@ impl LeRobotDataset {
     /// parquet (8 or 16 bit) in the unit `info["depth.unit"]` names (`mm` or `m`), as metres.
     /// Depth stored as video is refused (lossy codecs do not keep depth).
     pub fn episode_depths(&self, episode: usize, key: &str) -> Result<Vec<DepthMap>> {
+        let scale = self.depth_scale(key, episode)?;
+        self.column_bytes(episode, key)?
+            .iter()
+            .enumerate()
+            .map(|(t, bytes)| self.decode_depth(bytes, scale, key, episode, t))
+            .collect()
+    }
+
+    /// Frame `t`'s depth map of one episode (see [`Self::episode_depths`]).
+    pub fn depth(&self, episode: usize, key: &str, t: usize) -> Result<DepthMap> {
+        let scale = self.depth_scale(key, episode)?;
+        let column = self.column_bytes(episode, key)?;
+        let bytes = column.get(t).ok_or_else(|| {
+            Error::Input(format!(
+                "{}: {key:?} episode {episode} has {} frames, not frame {t}",
+                self.root.display(),
+                column.len()
+            ))
+        })?;
+        self.decode_depth(bytes, scale, key, episode, t)
+    }
+
+    /// Metres per stored unit of depth feature `key` (checked to be lossless images).
+    fn depth_scale(&self, key: &str, episode: usize) -> Result<f64> {
         let f = self.depth_feature(key)?;
         if f["dtype"].as_str() != Some("image") {
             return Err(Error::Input(format!(
@@ -1365,39 +1389,44 @@ impl LeRobotDataset {
                 self.episodes.len()
             )));
         }
-        self.column_bytes(episode, key)?
-            .iter()
-            .enumerate()
-            .map(|(t, bytes)| {
-                let what = || {
-                    format!(
-                        "{}: {key:?} episode {episode} frame {t}",
-                        self.root.display()
-                    )
-                };
-                let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
-                    .map_err(|e| Error::Format(format!("{}: {e}", what())))?;
-                if img.color().channel_count() != 1 {
-                    return Err(Error::Format(format!(
-                        "{}: a depth map has one channel, this PNG has {}",
-                        what(),
-                        img.color().channel_count()
-                    )));
-                }
-                let (width, height) = (img.width() as usize, img.height() as usize);
-                let metres = img
-                    .into_luma16()
-                    .into_raw()
-                    .into_iter()
-                    .map(|v| (v as f64 * scale) as f32)
-                    .collect();
-                Ok(DepthMap {
-                    metres,
-                    height,
-                    width,
-                })
-            })
-            .collect()
+        Ok(scale)
+    }
+
+    fn decode_depth(
+        &self,
+        bytes: &[u8],
+        scale: f64,
+        key: &str,
+        episode: usize,
+        t: usize,
+    ) -> Result<DepthMap> {
+        let what = || {
+            format!(
+                "{}: {key:?} episode {episode} frame {t}",
+                self.root.display()
+            )
+        };
+        let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+            .map_err(|e| Error::Format(format!("{}: {e}", what())))?;
+        if img.color().channel_count() != 1 {
+            return Err(Error::Format(format!(
+                "{}: a depth map has one channel, this PNG has {}",
+                what(),
+                img.color().channel_count()
+            )));
+        }
+        let (width, height) = (img.width() as usize, img.height() as usize);
+        let metres = img
+            .into_luma16()
+            .into_raw()
+            .into_iter()
+            .map(|v| (v as f64 * scale) as f32)
+            .collect();
+        Ok(DepthMap {
+            metres,
+            height,
+            width,
+        })
     }
 
     /// Bytes of one HF `Image` value (struct {bytes, path}; a plain binary column works too).

@@ -27,7 +27,9 @@ use strata_models::processing::{
     preprocess_cameras, CameraFrames, DeltaActions, ProcessingRecord, PromptTokenizer,
     StateActionProcessor,
 };
-use strata_vla::{GeometryCache, GeometryEncoder, Route, StrataPolicy};
+use strata_vla::depth::DepthView;
+use strata_vla::policy::Expert;
+use strata_vla::{GeometryCache, GeometryExpert, Route, StrataPolicy};
 
 pub use crate::checkpoint::CheckpointOptions;
 use crate::checkpoint::{find_tokenizer, load_stats, prompt_limit, resolve_delta};
@@ -54,6 +56,21 @@ pub struct RobotProfile {
     /// nothing, i.e. openpi's. Default 0 (absolute actions).
     #[serde(default)]
     pub delta_action_dims: usize,
+    /// Metric depth of the cameras, for a StrataVLA trained with the privileged depth geometry
+    /// expert (issue 15 §2); read only when the served model's expert reads depth.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub depth: Vec<DepthKeys>,
+}
+
+/// Where one camera's depth travels in an observation: a float `[H, W]` array in metres (0 or
+/// non-finite where there is no depth) and its pinhole intrinsics `[3, 3]` at that size.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthKeys {
+    /// The camera's image key in [`RobotProfile::images`].
+    pub image: String,
+    pub depth: String,
+    pub intrinsics: String,
 }
 
 impl RobotProfile {
@@ -71,6 +88,20 @@ impl RobotProfile {
             // openpi's `pi0_libero` / `pi0_fast_libero` train with `extra_delta_transform=True`
             // (`src/openpi/training/config.py`): `make_bool_mask(6, -1)`, the gripper absolute.
             delta_action_dims: 6,
+            // strata's own keys (openpi's LIBERO client sends no depth); `strata eval libero`
+            // sends them.
+            depth: vec![
+                DepthKeys {
+                    image: "observation/image".into(),
+                    depth: "observation/depth_image".into(),
+                    intrinsics: "observation/depth_image_intrinsics".into(),
+                },
+                DepthKeys {
+                    image: "observation/wrist_image".into(),
+                    depth: "observation/depth_wrist_image".into(),
+                    intrinsics: "observation/depth_wrist_image_intrinsics".into(),
+                },
+            ],
         }
     }
 
@@ -89,6 +120,16 @@ impl RobotProfile {
                 anyhow::bail!("robot profile {name_or_path}: {key} maps to unknown slot {slot:?}");
             }
         }
+        for d in &p.depth {
+            if !p.images.iter().any(|(key, _)| *key == d.image) {
+                anyhow::bail!(
+                    "robot profile {name_or_path}: depth {:?} belongs to image {:?}, which is not \
+                     one of its images",
+                    d.depth,
+                    d.image
+                );
+            }
+        }
         if p.delta_action_dims > p.action_dim {
             anyhow::bail!(
                 "robot profile {name_or_path}: delta_action_dims {} exceeds action_dim {}",
@@ -102,7 +143,7 @@ impl RobotProfile {
 
 /// What is served: StrataVLA, or plain π0 (a checkpoint without `strata_config.json`).
 enum Model {
-    Strata(Box<StrataPolicy<GeometryEncoder>>),
+    Strata(Box<StrataPolicy<Expert>>),
     Pi0(Box<Pi0>),
 }
 
@@ -185,9 +226,7 @@ impl Runner {
         let (dtype, device) = (options.dtype, &options.device);
         check_finite_weights(dir, &vggt)?;
         let policy = if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() {
-            Model::Strata(Box::new(StrataPolicy::from_pretrained(
-                dir, &vggt, dtype, device,
-            )?))
+            Model::Strata(Box::new(StrataPolicy::open(dir, &vggt, dtype, device)?))
         } else {
             Model::Pi0(Box::new(Pi0::from_pretrained(dir, dtype, device)?))
         };
@@ -318,6 +357,26 @@ impl Runner {
         Tensor::from_vec(a.data().to_vec(), (h, w, 3), &Device::Cpu).map_err(|e| e.to_string())
     }
 
+    /// Each camera slot's metric depth from the profile's depth keys (all of them required).
+    fn depth_views(&self, obs: &Value) -> Result<Vec<Option<DepthView>>, String> {
+        let mut out = vec![None, None, None];
+        for d in &self.profile.depth {
+            let slot = self
+                .profile
+                .images
+                .iter()
+                .find(|(key, _)| *key == d.image)
+                .and_then(|(_, slot)| {
+                    strata_models::processing::IMAGE_KEYS
+                        .iter()
+                        .position(|s| s == slot)
+                })
+                .expect("validated depth image");
+            out[slot] = Some(depth_view(obs, d)?);
+        }
+        Ok(out)
+    }
+
     /// One request: observation map → reply map (without the server timing).
     pub fn infer(&mut self, cache: &mut GeometryCache, obs: &Value) -> Result<Value, String> {
         if obs.as_map().is_none() {
@@ -386,6 +445,10 @@ impl Runner {
         let (ids, mask) = tokens.to_tensors(&Device::Cpu).map_err(|e| e.to_string())?;
         let s = cfg.vision.image_size;
         let pre = preprocess_cameras(&cams, (s, s)).map_err(|e| e.to_string())?;
+        let depth = match &self.policy {
+            Model::Strata(p) if p.expert().reads_depth() => self.depth_views(obs)?,
+            _ => Vec::new(),
+        };
         let run =
             || -> strata_models::Result<(Tensor, Option<strata_vla::policy::StepTelemetry>)> {
                 let inputs = pre.to_inputs(ids.unsqueeze(0)?, mask.unsqueeze(0)?, state)?;
@@ -399,7 +462,7 @@ impl Runner {
                     .noise(&[1, cfg.chunk_size, cfg.max_action_dim], &Device::Cpu)?;
                 let (actions, telemetry) = match &self.policy {
                     Model::Strata(p) => {
-                        let out = p.step_with(cache, &inputs, &views, &noise)?;
+                        let out = p.step_with_depth(cache, &inputs, &views, &depth, &noise)?;
                         (out.actions, Some(out.telemetry))
                     }
                     Model::Pi0(p) => (p.sample_actions(&inputs, &noise, None)?.actions, None),
@@ -441,6 +504,59 @@ impl Runner {
         }
         Ok(Value::Map(reply))
     }
+}
+
+/// One camera's depth view from the observation (see [`DepthKeys`]).
+fn depth_view(obs: &Value, keys: &DepthKeys) -> Result<DepthView, String> {
+    let array = |key: &str, what: &str| {
+        let v = obs.get(key).ok_or_else(|| {
+            bad(format!(
+                "missing key {key:?} (this model's geometry expert reads depth: send {what})"
+            ))
+        })?;
+        let a = v
+            .as_ndarray()
+            .filter(|a| matches!(a.dtype(), NpType::F32 | NpType::F64))
+            .ok_or_else(|| bad(format!("{key}: expected a float array ({what})")))?;
+        Ok::<_, String>(a)
+    };
+    let d = array(&keys.depth, "a float [H, W] depth map in metres")?;
+    if d.ndim() != 2 || d.shape()[0] == 0 || d.shape()[1] == 0 {
+        return Err(bad(format!(
+            "{}: expected a float [H, W] depth map in metres, got shape {:?}",
+            keys.depth,
+            d.shape()
+        )));
+    }
+    let k = array(
+        &keys.intrinsics,
+        "the [3, 3] pinhole intrinsics of the depth map",
+    )?;
+    if k.shape() != [3, 3] {
+        return Err(bad(format!(
+            "{}: expected [3, 3] pinhole intrinsics, got shape {:?}",
+            keys.intrinsics,
+            k.shape()
+        )));
+    }
+    let kv = k.to_f64_vec();
+    let intrinsics = [
+        [kv[0], kv[1], kv[2]],
+        [kv[3], kv[4], kv[5]],
+        [kv[6], kv[7], kv[8]],
+    ];
+    if !(kv.iter().all(|v| v.is_finite()) && kv[0] > 0.0 && kv[4] > 0.0) {
+        return Err(bad(format!(
+            "{}: intrinsics need finite values and positive focal lengths, got {kv:?}",
+            keys.intrinsics
+        )));
+    }
+    Ok(DepthView {
+        depth: d.to_f32_vec(),
+        height: d.shape()[0],
+        width: d.shape()[1],
+        intrinsics,
+    })
 }
 
 /// What a connection's geometry cache is made with.

@@ -18,6 +18,7 @@ use strata_models::processing::{
     PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
 };
 use strata_models::{Error, Result};
+use strata_vla::depth::DepthView;
 use strata_vla::policy::{views_quality, GeometryExpert, StrataConfig};
 
 use crate::forward::Batch;
@@ -113,6 +114,9 @@ pub struct TrainData<'a> {
     /// Dataset camera index per π0 slot.
     slots: [Option<usize>; 3],
     geometry_slots: Vec<usize>,
+    /// Per geometry slot, its camera's depth feature and intrinsics (only for an expert that
+    /// reads depth).
+    depth_features: Vec<(String, [[f64; 3]; 3])>,
     expert: &'a dyn GeometryExpert,
     /// Replaced at the start of Stage II when g_k is measured after Stage I.
     labeler: RefCell<WeakLabeler>,
@@ -172,6 +176,36 @@ impl GeometryExpert for NoGeometry {
     fn dim(&self) -> usize {
         self.dim
     }
+}
+
+/// The depth feature recorded for camera `key` (`observation.images.X` →
+/// `observation.depth.X`, as `tools/libero/lerobot_dataset.py --depth` writes them) and its
+/// intrinsics, for the depth geometry expert.
+fn camera_depth_feature(
+    ds: &LeRobotDataset,
+    key: &str,
+    dataset: &Path,
+) -> Result<(String, [[f64; 3]; 3])> {
+    let name = key.strip_prefix("observation.images.").unwrap_or(key);
+    let depth_key = format!("observation.depth.{name}");
+    if !ds.depth_keys().contains(&depth_key) {
+        return Err(Error::Config(format!(
+            "{}: the depth geometry expert needs the depth of camera {key:?} as {depth_key:?}, \
+             but the dataset has depth features {:?} (record with --depth)",
+            dataset.display(),
+            ds.depth_keys()
+        )));
+    }
+    let k = ds
+        .depth_intrinsics(&depth_key)
+        .map_err(data_err)?
+        .ok_or_else(|| {
+            Error::Config(format!(
+                "{}: depth feature {depth_key:?} has no info.depth.intrinsics",
+                dataset.display()
+            ))
+        })?;
+    Ok((depth_key, k))
 }
 
 /// A recorded uint8 HWC frame as an openpi client sends it, and so as the served geometry
@@ -244,6 +278,14 @@ impl<'a> TrainData<'a> {
                 "geometry camera slot {bad} has no dataset camera (slots: {keys:?})"
             )));
         }
+        let depth_features = if expert.reads_depth() {
+            geometry_slots
+                .iter()
+                .map(|&slot| camera_depth_feature(&ds, &keys[slot], dataset))
+                .collect::<Result<_>>()?
+        } else {
+            Vec::new()
+        };
         let extra: BTreeMap<String, EpisodeExtra> = match &cfg.episode_meta {
             Some(p) => crate::io::read_json(p)?,
             None => BTreeMap::new(),
@@ -299,6 +341,7 @@ impl<'a> TrainData<'a> {
             tokenizer,
             slots,
             geometry_slots,
+            depth_features,
             expert,
             labeler: RefCell::new(labeler),
             memories: RefCell::new(HashMap::new()),
@@ -393,6 +436,7 @@ impl<'a> TrainData<'a> {
         key: (usize, usize),
         views: impl FnOnce() -> Result<Vec<Tensor>>,
     ) -> Result<(Tensor, Tensor)> {
+        let (ep, t) = key;
         if let Some(m) = self.memories.borrow().get(&key) {
             return Ok(m.clone());
         }
@@ -409,11 +453,12 @@ impl<'a> TrainData<'a> {
             _ => {
                 // Kept in f32 on the host whatever the expert's precision; the adapters cast
                 // it to theirs.
-                let m = self
-                    .expert
-                    .encode_views(views)?
-                    .to_dtype(candle_core::DType::F32)?
-                    .detach();
+                let m = if self.expert.reads_depth() {
+                    self.expert.encode_depth(&self.depth_views(ep, t)?)?
+                } else {
+                    self.expert.encode_views(views)?
+                };
+                let m = m.to_dtype(candle_core::DType::F32)?.detach();
                 let zeros = m.zeros_like()?;
                 *self.zero_memory.borrow_mut() = Some(zeros.clone());
                 if passes {
@@ -429,6 +474,23 @@ impl<'a> TrainData<'a> {
             cache.insert(key, m.clone());
         }
         Ok(m)
+    }
+
+    /// Frame `t`'s metric depth of the geometry cameras, as recorded (the evaluation client
+    /// sends the render unchanged too, so both ends see the same depth).
+    fn depth_views(&self, ep: usize, t: usize) -> Result<Vec<DepthView>> {
+        self.depth_features
+            .iter()
+            .map(|(key, intrinsics)| {
+                let d = self.ds.depth(ep, key, t).map_err(data_err)?;
+                Ok(DepthView {
+                    depth: d.metres,
+                    height: d.height,
+                    width: d.width,
+                    intrinsics: *intrinsics,
+                })
+            })
+            .collect()
     }
 
     /// The batch of `items` (episode position, anchor frame).

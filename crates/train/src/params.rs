@@ -274,6 +274,11 @@ impl ParamStore {
         &self.strata_cfg
     }
 
+    /// Records which geometry expert the run trains with, so its checkpoints name it.
+    pub fn set_geometry_expert(&mut self, expert: strata_vla::policy::ExpertConfig) {
+        self.strata_cfg.geometry_expert = expert;
+    }
+
     /// Where the variables live: batches, noise and times of this store's updates go there.
     pub fn device(&self) -> &Device {
         &self.device

@@ -14,8 +14,10 @@
 //! `sqrt(2 / D)·cos(2π·f·B + b)` with `B ~ N(0, σ²)` and `b ~ U(0, 1)` drawn from a seed, which
 //! keep nearby geometry nearby (a Gaussian-kernel embedding) and need no training.
 //!
-//! Not wired in yet: the dataset records depth (`tools/libero/lerobot_dataset.py --depth`), but
-//! neither the trainer, the server nor the evaluation client pass depth to an expert so far.
+//! Wiring: the dataset records depth (`tools/libero/lerobot_dataset.py --depth`,
+//! `observation.depth.*`), `strata train --geometry-expert depth` trains with it, the checkpoint's
+//! `strata_config.json` names it, and `strata serve` routes the robot profile's depth keys to it.
+//! The RGB views still give the router's quality score and the cache key.
 
 use candle_core::{Device, Tensor};
 use strata_models::rng::SplitMix64;
@@ -71,8 +73,10 @@ impl DepthView {
     }
 }
 
-/// The expert's settings.
-#[derive(Debug, Clone, PartialEq)]
+/// The expert's settings (recorded in `strata_config.json` as
+/// `"geometry_expert": {"kind": "depth", ...}`, so serving rebuilds the same map).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DepthGeometryConfig {
     /// Cells per side (19: VGGT's 361 tokens per view).
     pub grid: usize,

@@ -22,16 +22,53 @@ use strata_models::{Error, Result};
 
 use crate::adapter::{injection_ratio, GeometryAdapter, GeometryAdapterConfig};
 use crate::cache::{dhash, CacheEvent, CacheKeyConfig, CacheStats, GeometryCache};
+use crate::depth::{DepthGeometry, DepthGeometryConfig, DepthView};
 use crate::geometry::GeometryEncoder;
 use crate::router::{quality_score, GeometryRouter, RouterConfig};
 
-/// Where geometry comes from. VGGT ([`GeometryEncoder`]) is one implementation.
+/// Where geometry comes from. VGGT ([`GeometryEncoder`]) reads the camera frames; the
+/// privileged depth expert ([`DepthGeometry`], issue 15 §2) reads the simulator's depth render
+/// of the same cameras instead. Either way the frames also give the router's image-quality
+/// score and the cache key.
 pub trait GeometryExpert {
     /// The geometry memory `[1, S·n, dim]` of one observation's views (uint8 HWC `[H, W, 3]`
     /// or float CHW `[3, H, W]` in [0, 1], any sizes).
     fn encode_views(&self, views: &[Tensor]) -> Result<Tensor>;
     /// Memory width.
     fn dim(&self) -> usize;
+    /// Whether the memory comes from the views' metric depth ([`Self::encode_depth`]) rather
+    /// than their pixels.
+    fn reads_depth(&self) -> bool {
+        false
+    }
+    /// The memory from the same views' metric depth; for an expert that [`Self::reads_depth`].
+    fn encode_depth(&self, _depth: &[DepthView]) -> Result<Tensor> {
+        Err(Error::Input(
+            "this geometry expert reads camera frames, not depth".into(),
+        ))
+    }
+}
+
+impl GeometryExpert for DepthGeometry {
+    fn encode_views(&self, _views: &[Tensor]) -> Result<Tensor> {
+        Err(Error::Input(
+            "the depth geometry expert reads the cameras' metric depth: send the depth views \
+             (the robot profile's depth keys)"
+                .into(),
+        ))
+    }
+
+    fn dim(&self) -> usize {
+        DepthGeometry::dim(self)
+    }
+
+    fn reads_depth(&self) -> bool {
+        true
+    }
+
+    fn encode_depth(&self, depth: &[DepthView]) -> Result<Tensor> {
+        self.memory(depth, &Device::Cpu)
+    }
 }
 
 impl GeometryExpert for GeometryEncoder {
@@ -45,6 +82,59 @@ impl GeometryExpert for GeometryEncoder {
 
     fn dim(&self) -> usize {
         GeometryEncoder::dim(self)
+    }
+}
+
+/// The geometry expert a checkpoint loads: VGGT from its own checkpoint, or the privileged
+/// depth expert its `strata_config.json` describes (see [`StrataPolicy::open`]).
+#[derive(Debug, Clone)]
+pub enum Expert {
+    Vggt(Box<GeometryEncoder>),
+    Depth(DepthGeometry),
+}
+
+impl GeometryExpert for Expert {
+    fn encode_views(&self, views: &[Tensor]) -> Result<Tensor> {
+        match self {
+            Expert::Vggt(e) => e.encode_views(views),
+            Expert::Depth(e) => GeometryExpert::encode_views(e, views),
+        }
+    }
+
+    fn dim(&self) -> usize {
+        match self {
+            Expert::Vggt(e) => GeometryExpert::dim(e.as_ref()),
+            Expert::Depth(e) => GeometryExpert::dim(e),
+        }
+    }
+
+    fn reads_depth(&self) -> bool {
+        matches!(self, Expert::Depth(_))
+    }
+
+    fn encode_depth(&self, depth: &[DepthView]) -> Result<Tensor> {
+        match self {
+            Expert::Vggt(e) => e.encode_depth(depth),
+            Expert::Depth(e) => e.encode_depth(depth),
+        }
+    }
+}
+
+/// Which geometry expert a StrataVLA was trained with (`strata_config.json`
+/// `"geometry_expert"`; absent means VGGT, the paper's expert, loaded from the `vggt` folder).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ExpertConfig {
+    #[default]
+    Vggt,
+    /// The privileged depth expert of the simulator ([`DepthGeometry`]): parameter-free, so its
+    /// settings are all it needs.
+    Depth(DepthGeometryConfig),
+}
+
+impl ExpertConfig {
+    fn is_vggt(&self) -> bool {
+        *self == ExpertConfig::Vggt
     }
 }
 
@@ -64,6 +154,9 @@ pub struct StrataConfig {
     /// exact; see `crate::cache`).
     #[serde(default, skip_serializing_if = "is_default_key")]
     pub cache_key: CacheKeyConfig,
+    /// Where the geometry memory comes from (default VGGT).
+    #[serde(default, skip_serializing_if = "ExpertConfig::is_vggt")]
+    pub geometry_expert: ExpertConfig,
 }
 
 fn is_default_key(k: &CacheKeyConfig) -> bool {
@@ -82,6 +175,7 @@ impl StrataConfig {
             cache_capacity: GeometryCache::DEFAULT_CAPACITY,
             geometry_cameras: None,
             cache_key: CacheKeyConfig::default(),
+            geometry_expert: ExpertConfig::Vggt,
         }
     }
 
@@ -347,6 +441,20 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         views: &[Tensor],
         noise: &Tensor,
     ) -> Result<StepOutput> {
+        self.step_with_depth(cache, inputs, views, &[], noise)
+    }
+
+    /// [`Self::step_with`] for an expert that [`GeometryExpert::reads_depth`]: `depth` holds
+    /// each camera's metric depth (if sent) in the order of `views`; an expert that reads
+    /// pixels ignores it.
+    pub fn step_with_depth(
+        &self,
+        cache: &mut GeometryCache,
+        inputs: &Pi0Inputs,
+        views: &[Tensor],
+        depth: &[Option<DepthView>],
+        noise: &Tensor,
+    ) -> Result<StepOutput> {
         if inputs.state.dim(0)? != 1 {
             return Err(Error::Input(
                 "StrataPolicy::step takes one observation (batch 1)".into(),
@@ -374,7 +482,8 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         let visual = prefix.embs.narrow(1, 0, n_img)?;
         let visual_mask = prefix.pad_masks.narrow(1, 0, n_img)?.ne(0f32)?;
         let lang = prefix.embs.narrow(1, n_img, lp - n_img)?;
-        let geo_views = self.geometry_views(inputs, views)?;
+        let geo_cameras = self.geometry_cameras(inputs, views.len())?;
+        let geo_views: Vec<Tensor> = geo_cameras.iter().map(|&i| views[i].clone()).collect();
         let quality = views_quality(&geo_views)?;
         let routed = self.router.forward(
             &lang,
@@ -404,7 +513,11 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             let (expert, calls) = (&self.expert, &self.expert_calls);
             let (memory, event) = cache.get_or_compute(key, || {
                 calls.fetch_add(1, Ordering::Relaxed);
-                expert.encode_views(&geo_views)
+                if expert.reads_depth() {
+                    expert.encode_depth(&camera_depth(depth, &geo_cameras, views.len())?)
+                } else {
+                    expert.encode_views(&geo_views)
+                }
             })?;
             ms.geometry = lap(&dev, t)?;
             let t = Instant::now();
@@ -438,7 +551,9 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         })
     }
 
-    fn geometry_views(&self, inputs: &Pi0Inputs, views: &[Tensor]) -> Result<Vec<Tensor>> {
+    /// The cameras the geometry expert reads: [`StrataConfig::geometry_cameras`], else the valid
+    /// ones.
+    fn geometry_cameras(&self, inputs: &Pi0Inputs, cameras: usize) -> Result<Vec<usize>> {
         let valid: Vec<bool> = inputs
             .image_masks
             .iter()
@@ -446,18 +561,37 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             .collect::<Result<_>>()?;
         let chosen: Vec<usize> = match &self.cfg.geometry_cameras {
             Some(list) => {
-                if let Some(&bad) = list.iter().find(|&&i| i >= views.len()) {
+                if let Some(&bad) = list.iter().find(|&&i| i >= cameras) {
                     return Err(Error::Config(format!(
                         "geometry camera {bad} does not exist ({} cameras)",
-                        views.len()
+                        cameras
                     )));
                 }
                 list.clone()
             }
-            None => (0..views.len()).filter(|&i| valid[i]).collect(),
+            None => (0..cameras).filter(|&i| valid[i]).collect(),
         };
-        Ok(chosen.into_iter().map(|i| views[i].clone()).collect())
+        Ok(chosen)
     }
+}
+
+/// The depth views of the geometry `cameras` (a named error for a camera sent without depth).
+fn camera_depth(
+    depth: &[Option<DepthView>],
+    cameras: &[usize],
+    n: usize,
+) -> Result<Vec<DepthView>> {
+    cameras
+        .iter()
+        .map(|&i| {
+            depth.get(i).cloned().flatten().ok_or_else(|| {
+                Error::Input(format!(
+                    "the depth geometry expert needs the metric depth of camera {i} (of {n}); \
+                     the request has none"
+                ))
+            })
+        })
+        .collect()
 }
 
 /// The router's quality score `[1]` of one observation's geometry views (uint8 HWC or float
@@ -493,27 +627,69 @@ impl StrataPolicy<GeometryEncoder> {
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
-        use strata_models::checkpoint::Checkpoint;
-        use strata_models::pi0::Pi0Config;
-        let read = |name: &str| -> Result<String> {
-            let p = dir.join(name);
-            std::fs::read_to_string(&p).map_err(|source| Error::Io {
-                path: p.display().to_string(),
-                source,
-            })
-        };
-        let pi0_cfg = Pi0Config::from_config_json(&read("config.json")?)?;
-        let cfg: StrataConfig = serde_json::from_str(&read(STRATA_CONFIG_FILE)?).map_err(|e| {
-            Error::Config(format!("{}: {e}", dir.join(STRATA_CONFIG_FILE).display()))
-        })?;
-        let ckpt = Checkpoint::open(dir)?;
-        let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
-        let pi0 =
-            Pi0::from_checkpoint_sharing(&pi0_cfg, &ckpt, dtype, device, &[&ours[0], &ours[1]])?;
-        cfg.check_checkpoint(&ckpt)?;
-        let (adapters, router) = build_modules(&cfg, ckpt.var_builder(dtype, device))?;
+        let (pi0, adapters, router, cfg) = load_parts(dir, dtype, device)?;
+        if !cfg.geometry_expert.is_vggt() {
+            return Err(Error::Config(format!(
+                "{}: this StrataVLA was trained with the {:?} geometry expert, not VGGT \
+                 (load it with StrataPolicy::open)",
+                dir.join(STRATA_CONFIG_FILE).display(),
+                cfg.geometry_expert
+            )));
+        }
         let aggregator = strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?;
         Self::new(pi0, adapters, router, GeometryEncoder::new(aggregator), cfg)
+    }
+}
+
+/// π0, the adapters and the router of a StrataVLA checkpoint folder, and its config.
+fn load_parts(
+    dir: &std::path::Path,
+    dtype: DType,
+    device: &Device,
+) -> Result<(
+    Pi0,
+    BTreeMap<usize, GeometryAdapter>,
+    GeometryRouter,
+    StrataConfig,
+)> {
+    use strata_models::checkpoint::Checkpoint;
+    use strata_models::pi0::Pi0Config;
+    let read = |name: &str| -> Result<String> {
+        let p = dir.join(name);
+        std::fs::read_to_string(&p).map_err(|source| Error::Io {
+            path: p.display().to_string(),
+            source,
+        })
+    };
+    let pi0_cfg = Pi0Config::from_config_json(&read("config.json")?)?;
+    let cfg: StrataConfig = serde_json::from_str(&read(STRATA_CONFIG_FILE)?)
+        .map_err(|e| Error::Config(format!("{}: {e}", dir.join(STRATA_CONFIG_FILE).display())))?;
+    let ckpt = Checkpoint::open(dir)?;
+    let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
+    let pi0 = Pi0::from_checkpoint_sharing(&pi0_cfg, &ckpt, dtype, device, &[&ours[0], &ours[1]])?;
+    cfg.check_checkpoint(&ckpt)?;
+    let (adapters, router) = build_modules(&cfg, ckpt.var_builder(dtype, device))?;
+    Ok((pi0, adapters, router, cfg))
+}
+
+impl StrataPolicy<Expert> {
+    /// A StrataVLA checkpoint folder with the geometry expert its `strata_config.json` names:
+    /// VGGT from `vggt` (folder or file, as [`StrataPolicy::from_pretrained`]) or the depth
+    /// expert from its settings (then `vggt` is not read).
+    pub fn open(
+        dir: &std::path::Path,
+        vggt: &std::path::Path,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        let (pi0, adapters, router, cfg) = load_parts(dir, dtype, device)?;
+        let expert = match &cfg.geometry_expert {
+            ExpertConfig::Vggt => Expert::Vggt(Box::new(GeometryEncoder::new(
+                strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?,
+            ))),
+            ExpertConfig::Depth(d) => Expert::Depth(DepthGeometry::new(d.clone())?),
+        };
+        Self::new(pi0, adapters, router, expert, cfg)
     }
 }
 

@@ -8,8 +8,9 @@ use candle_nn::VarBuilder;
 use strata_models::checkpoint::random_tensors;
 use strata_models::pi0::{Pi0, Pi0Config, Pi0Inputs};
 use strata_models::vggt::{Aggregator, AggregatorConfig};
+use strata_vla::depth::{DepthGeometry, DepthGeometryConfig, DepthView};
 use strata_vla::policy::build_modules;
-use strata_vla::{GeometryEncoder, Route, StrataConfig, StrataPolicy};
+use strata_vla::{GeometryEncoder, GeometryExpert, Route, StrataConfig, StrataPolicy};
 
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
 
@@ -88,6 +89,15 @@ fn policy(s: &Setup, trained: bool) -> StrataPolicy<GeometryEncoder> {
 }
 
 fn policy_with(s: &Setup, trained: bool, cfg: StrataConfig) -> StrataPolicy<GeometryEncoder> {
+    policy_with_expert(s, trained, cfg, vggt())
+}
+
+fn policy_with_expert<E: GeometryExpert>(
+    s: &Setup,
+    trained: bool,
+    cfg: StrataConfig,
+    expert: E,
+) -> StrataPolicy<E> {
     let spec = cfg.param_spec().unwrap();
     let mut w = random_tensors(&spec, 0.2, 11, DType::F32, &Device::Cpu).unwrap();
     for (name, t) in w.iter_mut() {
@@ -104,7 +114,7 @@ fn policy_with(s: &Setup, trained: bool, cfg: StrataConfig) -> StrataPolicy<Geom
     }
     let (adapters, router) =
         build_modules(&cfg, VarBuilder::from_tensors(w, DType::F32, &Device::Cpu)).unwrap();
-    StrataPolicy::new(s.pi0.clone(), adapters, router, vggt(), cfg).unwrap()
+    StrataPolicy::new(s.pi0.clone(), adapters, router, expert, cfg).unwrap()
 }
 
 fn frames(seed: u64) -> Vec<Tensor> {
@@ -388,4 +398,64 @@ fn a_fixed_camera_key_reuses_the_memory_while_the_wrist_view_moves() {
         err.contains("cache_key.views: position 2 does not exist"),
         "{err}"
     );
+}
+
+/// A 16×16 view of a fronto-parallel plane at `z` metres.
+fn plane(z: f32) -> DepthView {
+    DepthView {
+        depth: vec![z; 16 * 16],
+        height: 16,
+        width: 16,
+        intrinsics: [[20.0, 0.0, 8.0], [0.0, 20.0, 8.0], [0.0, 0.0, 1.0]],
+    }
+}
+
+#[test]
+fn the_depth_expert_builds_the_memory_from_depth_and_names_what_is_missing() {
+    let s = setup();
+    let mut dcfg = DepthGeometryConfig::new(128);
+    dcfg.grid = 4;
+    let p = policy_with_expert(&s, true, strata_config(), DepthGeometry::new(dcfg).unwrap());
+    assert!(p.expert().reads_depth());
+    let views = frames(3);
+    let act = |depth: &[Option<DepthView>]| {
+        let mut cache = p.new_cache();
+        p.step_with_depth(&mut cache, &s.inputs, &views, depth, &s.noise)
+    };
+    let near = act(&[Some(plane(0.5)), Some(plane(0.3))]).unwrap();
+    assert_eq!(near.telemetry.route, Route::Miss);
+    assert_eq!(p.expert_calls(), 1);
+    // Same frames, other geometry: the memory and so the (trained) adapters' output differ.
+    let far = act(&[Some(plane(2.0)), Some(plane(0.3))]).unwrap();
+    assert_ne!(bits(&near.actions), bits(&far.actions));
+    // A geometry camera without depth, or a request without any, is a named error.
+    let err = act(&[Some(plane(0.5)), None]).unwrap_err().to_string();
+    assert!(err.contains("metric depth of camera 1"), "{err}");
+    let mut cache = p.new_cache();
+    let err = p
+        .step_with(&mut cache, &s.inputs, &views, &s.noise)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("metric depth of camera 0"), "{err}");
+}
+
+#[test]
+fn the_strata_config_records_the_depth_expert_and_reads_old_files_as_vggt() {
+    let mut cfg = strata_config();
+    let text = serde_json::to_string(&cfg).unwrap();
+    assert!(!text.contains("geometry_expert"), "{text}");
+    let back: StrataConfig = serde_json::from_str(&text).unwrap();
+    assert_eq!(back.geometry_expert, strata_vla::policy::ExpertConfig::Vggt);
+    cfg.geometry_expert = strata_vla::policy::ExpertConfig::Depth(DepthGeometryConfig::new(128));
+    let text = serde_json::to_string(&cfg).unwrap();
+    assert!(
+        text.contains(r#""geometry_expert":{"kind":"depth","grid":19,"dim":128"#),
+        "{text}"
+    );
+    assert_eq!(serde_json::from_str::<StrataConfig>(&text).unwrap(), cfg);
+    let bad = text.replace(r#""grid":19"#, r#""grids":19"#);
+    let err = serde_json::from_str::<StrataConfig>(&bad)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("grids"), "{err}");
 }

@@ -16,3 +16,18 @@ pub fn strata(args: &[&str]) -> std::process::Output {
     );
     out
 }
+
+/// Runs `strata` expecting it to fail; returns its stderr.
+#[allow(dead_code)]
+pub fn strata_fails(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        !out.status.success(),
+        "strata {args:?} succeeded but should have failed:\n{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
