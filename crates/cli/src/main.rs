@@ -139,7 +139,28 @@ fn default_sigpipe_unless_serving(command: &Command) {
     }
 }
 
+/// Keeps freed tensor buffers in the process instead of handing them back to the kernel.
+/// candle allocates a fresh buffer for every op's output; glibc serves buffers above its mmap
+/// threshold (128 KiB to 32 MiB, adaptive) with `mmap` and unmaps them on free, so every op paid
+/// page faults and zeroing for new pages: about a quarter of a tiny π0 training update in
+/// `perf`. With both thresholds at 1 GiB the heap reuses the memory. Measured on the 2-core VM,
+/// 12 updates of the overfit check's π0 (batch 8, one thread, alternating runs): median
+/// 1.97 / 1.99 s per update without, 1.69 / 1.40 s with; peak RSS 787 / 794 MiB.
+/// `GLIBC_TUNABLES` set by the user wins.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("GLIBC_TUNABLES").is_none() {
+        const GIB: libc::c_int = 1 << 30;
+        // SAFETY: mallopt only changes allocator parameters; called before any thread starts.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, GIB);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, GIB);
+        }
+    }
+}
+
 fn main() -> ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     default_sigpipe_unless_serving(&cli.command);
     init_logging(cli.verbose, cli.quiet);
