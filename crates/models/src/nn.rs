@@ -106,16 +106,174 @@ pub fn rms_norm(x: &Tensor, scale: &Tensor, eps: f32) -> Result<Tensor> {
         .broadcast_mul(scale)
 }
 
-/// Softmax over the last dim. The differentiable form subtracts a detached row max (a constant
-/// shift: the gradient is unchanged).
+/// Softmax over the last dim. A tracked f32 CPU tensor goes through one fused op that records
+/// its own backward (`dx = y ⊙ (g − Σ g ⊙ y)`): the composed form costs five ops forward and
+/// their backward, each a fresh score-sized buffer, the largest tensors of a training step. The
+/// composed form (elsewhere) subtracts a detached row max (a constant shift: the gradient is
+/// unchanged).
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if !x.track_op() {
         return candle_nn::ops::softmax_last_dim(x);
+    }
+    if fused_training_op(x) {
+        return x.contiguous()?.apply_op1(SoftmaxLastDim);
     }
     let e = x
         .broadcast_sub(&x.max_keepdim(D::Minus1)?.detach())?
         .exp()?;
     e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
+}
+
+/// Whether `x` can take the fused differentiable CPU ops below (f32 on the CPU; elsewhere the
+/// composed forms run).
+fn fused_training_op(x: &Tensor) -> bool {
+    x.dtype() == DType::F32 && x.device().is_cpu()
+}
+
+/// GELU with the tanh approximation (PyTorch `gelu(approximate="tanh")`, `gelu_pytorch_tanh` of
+/// Gemma and SigLIP), candle's `gelu`. A tracked f32 CPU tensor goes through one fused op with
+/// its own backward; candle's backward of `gelu` composes about a dozen ops.
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    if x.track_op() && fused_training_op(x) {
+        return x.contiguous()?.apply_op1(GeluTanh);
+    }
+    x.gelu()
+}
+
+/// The contiguous f32 slice of a custom op's CPU input.
+fn f32_slice<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    op: &str,
+) -> Result<&'a [f32]> {
+    let candle_core::CpuStorage::F32(data) = s else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    let Some((start, end)) = l.contiguous_offsets() else {
+        candle_core::bail!("{op}: input must be contiguous");
+    };
+    Ok(&data[start..end])
+}
+
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+
+/// Forward of [`gelu_tanh`], the expression candle's `gelu` evaluates for f32.
+struct GeluTanh;
+
+impl candle_core::CustomOp1 for GeluTanh {
+    fn name(&self) -> &'static str {
+        "gelu-tanh"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = f32_slice(s, l, self.name())?;
+        let y = x
+            .iter()
+            .map(|&v| 0.5 * v * (1.0 + (SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v)).tanh()))
+            .collect();
+        Ok((candle_core::CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op2_no_bwd(
+            &grad_res.contiguous()?,
+            &GeluTanhGrad,
+        )?))
+    }
+}
+
+/// `g · gelu'(x)`: with `u = c·(x + 0.044715·x³)`, `t = tanh(u)`,
+/// `gelu'(x) = ½(1 + t) + ½·x·(1 − t²)·c·(1 + 3·0.044715·x²)`.
+struct GeluTanhGrad;
+
+impl candle_core::CustomOp2 for GeluTanhGrad {
+    fn name(&self) -> &'static str {
+        "gelu-tanh-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let g = f32_slice(s2, l2, self.name())?;
+        let dx = x
+            .iter()
+            .zip(g)
+            .map(|(&v, &g)| {
+                let t = (SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v)).tanh();
+                let du = SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
+                g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du)
+            })
+            .collect();
+        Ok((candle_core::CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// Forward of the fused differentiable [`softmax_last_dim`] (the rows of [`softmax_rows`]).
+struct SoftmaxLastDim;
+
+impl candle_core::CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let mut y = f32_slice(s, l, self.name())?.to_vec();
+        softmax_rows(&mut y, *l.dims().last().unwrap_or(&1));
+        Ok((candle_core::CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            res.apply_op2_no_bwd(&grad_res.contiguous()?, &SoftmaxGrad)?,
+        ))
+    }
+}
+
+/// `dx = y ⊙ (g − Σ_row g ⊙ y)` per row of the last dim.
+struct SoftmaxGrad;
+
+impl candle_core::CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let y = f32_slice(s1, l1, self.name())?;
+        let g = f32_slice(s2, l2, self.name())?;
+        let dim = *l1.dims().last().unwrap_or(&1);
+        let mut dx = vec![0f32; y.len()];
+        if dim > 0 {
+            dx.par_chunks_mut(dim)
+                .zip(y.par_chunks(dim).zip(g.par_chunks(dim)))
+                .for_each(|(dx, (y, g))| {
+                    let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
+                    for ((d, &y), &g) in dx.iter_mut().zip(y).zip(g) {
+                        *d = y * (g - dot);
+                    }
+                });
+        }
+        Ok((candle_core::CpuStorage::F32(dx), l1.shape().clone()))
+    }
 }
 
 /// The dtype the precision-sensitive steps (norms, softmax, RoPE, the attention mask) run in for a
@@ -245,30 +403,34 @@ impl candle_core::InplaceOp1 for SoftmaxInplace {
         storage: &mut candle_core::CpuStorage,
         layout: &candle_core::Layout,
     ) -> Result<()> {
-        use rayon::prelude::*;
         let candle_core::CpuStorage::F32(data) = storage else {
             candle_core::bail!("softmax-last-dim-inplace: f32 only");
         };
         let Some((start, end)) = layout.contiguous_offsets() else {
             candle_core::bail!("softmax-last-dim-inplace: input must be contiguous");
         };
-        let dim = *layout.dims().last().unwrap_or(&1);
-        if dim == 0 {
-            return Ok(());
-        }
-        #[cfg(target_arch = "x86_64")]
-        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-        data[start..end].par_chunks_mut(dim).for_each(|row| {
-            #[cfg(target_arch = "x86_64")]
-            if avx512 {
-                // SAFETY: the CPU supports AVX-512F (checked above).
-                unsafe { softmax_row_avx512(row) };
-                return;
-            }
-            softmax_row(row);
-        });
+        softmax_rows(&mut data[start..end], *layout.dims().last().unwrap_or(&1));
         Ok(())
     }
+}
+
+/// Softmax of every `dim`-long row of `data`, in place, rows in parallel.
+fn softmax_rows(data: &mut [f32], dim: usize) {
+    use rayon::prelude::*;
+    if dim == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    let avx512 = std::arch::is_x86_feature_detected!("avx512f");
+    data.par_chunks_mut(dim).for_each(|row| {
+        #[cfg(target_arch = "x86_64")]
+        if avx512 {
+            // SAFETY: the CPU supports AVX-512F (checked above).
+            unsafe { softmax_row_avx512(row) };
+            return;
+        }
+        softmax_row(row);
+    });
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -373,6 +535,7 @@ mod tests {
             ("layer_norm", |x, p| layer_norm(x, p, &(p * 0.5)?, 1e-5)),
             ("rms_norm", |x, p| rms_norm(x, p, 1e-6)),
             ("softmax", |x, p| softmax_last_dim(&x.broadcast_mul(p)?)),
+            ("gelu_tanh", |x, p| gelu_tanh(&x.broadcast_mul(p)?)),
             ("rope", |x, p| {
                 // x [1, 2, 3, 8] against angles [1, 3, 4] scaled by p's first four entries.
                 let ang = p.narrow(0, 0, 4)?.reshape((1, 1, 4))?;
@@ -448,6 +611,46 @@ mod tests {
                         g[i]
                     );
                 }
+            }
+        }
+    }
+
+    /// The fused f32 CPU training ops (softmax, GELU) against the f64 composed forms, whose
+    /// gradients the finite differences above check: forward and both gradients.
+    #[test]
+    fn fused_f32_training_ops_match_the_composed_f64_gradients() {
+        let dev = Device::Cpu;
+        let x64 = Tensor::randn(0f64, 2f64, (5, 3, 17), &dev).unwrap();
+        let p64 = (Tensor::randn(0f64, 0.3f64, 17, &dev).unwrap() + 1.0).unwrap();
+        let r64 = Tensor::randn(0f64, 1f64, (5, 3, 17), &dev).unwrap();
+        let f32_ = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
+        for (name, f) in ops()
+            .into_iter()
+            .filter(|(n, _)| matches!(*n, "softmax" | "gelu_tanh"))
+        {
+            let run = |x: &Tensor, p: &Tensor, r: &Tensor| {
+                let (xv, pv) = (
+                    candle_core::Var::from_tensor(x).unwrap(),
+                    candle_core::Var::from_tensor(p).unwrap(),
+                );
+                let y = f(xv.as_tensor(), pv.as_tensor()).unwrap();
+                let g = (&y * r).unwrap().sum_all().unwrap().backward().unwrap();
+                let get = |v: &candle_core::Var| g.get(v).unwrap().to_dtype(DType::F64).unwrap();
+                (y.to_dtype(DType::F64).unwrap(), get(&xv), get(&pv))
+            };
+            let (y, gx, gp) = run(&f32_(&x64), &f32_(&p64), &f32_(&r64));
+            let (y_ref, gx_ref, gp_ref) = run(&x64, &p64, &r64);
+            for (what, got, want) in [
+                ("y", &y, &y_ref),
+                ("dx", &gx, &gx_ref),
+                ("dp", &gp, &gp_ref),
+            ] {
+                let scale = max_abs(want, &want.zeros_like().unwrap()).max(1e-12);
+                let err = max_abs(got, want) / scale;
+                assert!(
+                    err < 1e-5,
+                    "{name} {what}: fused f32 vs composed f64, {err} of the largest"
+                );
             }
         }
     }

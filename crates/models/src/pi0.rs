@@ -336,7 +336,7 @@ impl StreamLayer {
     }
 
     fn mlp(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let gate = self.gate_proj.forward(x)?.gelu()?;
+        let gate = crate::nn::gelu_tanh(&self.gate_proj.forward(x)?)?;
         self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
     }
 }

@@ -93,9 +93,9 @@ impl EncoderLayer {
             .transpose(1, 2)?
             .reshape((b, n, d))?;
         let x = (x + self.out_proj.forward(&a)?)?;
-        let m = self
-            .fc2
-            .forward(&self.fc1.forward(&self.layer_norm2.forward(&x)?)?.gelu()?)?;
+        let m = self.fc2.forward(&crate::nn::gelu_tanh(
+            &self.fc1.forward(&self.layer_norm2.forward(&x)?)?,
+        )?)?;
         x + m
     }
 }
