@@ -88,6 +88,43 @@ class Demo:
     intrinsics: dict[str, list[list[float]]] | None = None  # depth key -> 3x3 K at the render size
 
 
+def save_part(parts: pathlib.Path, task_id: int, attempt: dict[str, Any], demo: Demo | None) -> None:
+    """Keeps one finished attempt in `parts` (--parts): its demo as an npz (written first, atomically),
+    then its line in attempts.jsonl, which is what a resumed recording reads."""
+    parts.mkdir(parents=True, exist_ok=True)
+    if demo is not None:
+        arrays = {"states": demo.states, "actions": demo.actions}
+        arrays.update({f"frames/{k}": v for k, v in demo.frames.items()})
+        arrays.update({f"depths/{k}": v for k, v in (demo.depths or {}).items()})
+        meta = {"task_id": demo.task_id, "task": demo.task, "trial": demo.trial, "intrinsics": demo.intrinsics}
+        tmp = parts / f".task{task_id:02d}_trial{attempt['trial']:03d}.npz"
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
+        tmp.rename(parts / tmp.name[1:])
+    with open(parts / "attempts.jsonl", "a") as f:
+        f.write(json.dumps({"task_id": task_id, **attempt}) + "\n")
+
+
+def load_parts(parts: pathlib.Path, task_id: int) -> tuple[list[Demo], list[dict[str, Any]]]:
+    """The demos and attempt records of `task_id` kept in `parts` so far."""
+    log_path = parts / "attempts.jsonl"
+    if not log_path.exists():
+        return [], []
+    tried = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    tried = [{k: v for k, v in a.items() if k != "task_id"} for a in tried if a["task_id"] == task_id]
+    kept = []
+    for a in tried:
+        if not a["success"]:
+            continue
+        with np.load(parts / f"task{task_id:02d}_trial{a['trial']:03d}.npz") as z:
+            meta = json.loads(z["meta"].tobytes())
+            frames = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("frames/")}
+            depths = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("depths/")}
+            kept.append(Demo(meta["task_id"], meta["task"], meta["trial"], z["states"], z["actions"], frames,
+                             depths or None, meta["intrinsics"]))
+    return kept, tried
+
+
 def init_state_index(attempt: int, count: int, order: str) -> int:
     """Which of a task's `count` init states attempt `attempt` starts from."""
     return count - 1 - attempt % count if order == "from_end" else attempt % count
@@ -432,7 +469,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--action-noise", type=float, default=0.0,
                     help="std of the noise added to the executed motion actions of every attempt but each task's "
                          "first (the recorded action stays the oracle's: recoveries, DART)")
+    ap.add_argument("--parts", type=pathlib.Path, default=None,
+                    help="keep every finished attempt here (an npz per kept demo, attempts.jsonl) and resume from "
+                         "what is there; the dataset is written from all kept demos at the end")
     args = ap.parse_args(argv)
+    if args.parts and args.replay:
+        raise SystemExit("--parts records live attempts; it cannot be combined with --replay")
     if args.action_noise < 0:
         raise SystemExit(f"--action-noise {args.action_noise}: must be >= 0")
     if args.action_noise > 0 and args.replay:
@@ -455,12 +497,24 @@ def main(argv: list[str] | None = None) -> int:
         task = suite.get_task(task_id)
         init_states = suite.get_task_init_states(task_id)
         init_state_counts[task_id] = len(init_states)
+        kept, tried = load_parts(args.parts, task_id) if args.parts else ([], [])
+        if kept or tried:
+            log(f"task {task_id}: resuming after {len(tried)} attempts ({len(kept)} kept) from {args.parts}")
+        if len(kept) >= args.episodes_per_task or len(tried) >= attempts_max:
+            demos.extend(kept[: args.episodes_per_task])
+            report_tasks.append({"task_id": task_id, "task": task.language, "attempts": len(tried),
+                                 "kept": len(kept[: args.episodes_per_task]),
+                                 "success_rate": len(kept) / len(tried) if tried else 0.0, "attempt_log": tried})
+            continue
         env = sim.make_env(task, args.render_size, args.seed, depth=args.depth)
-        kept, tried = [], []
         try:
-            for trial in range(attempts_max):
+            for trial in range(len(tried), attempts_max):
                 if len(kept) == args.episodes_per_task:
                     break
+                if args.parts:
+                    # Each attempt's scene randomness from its own seed, so a resumed recording
+                    # records what an uninterrupted one would have.
+                    np.random.seed([args.seed, task_id, trial])
                 if args.init_state is not None and not 0 <= args.init_state < len(init_states):
                     raise SystemExit(f"--init-state {args.init_state}: task {task_id} has {len(init_states)} init states")
                 init_index = init_for(trial, len(init_states))
@@ -488,6 +542,8 @@ def main(argv: list[str] | None = None) -> int:
                               "wall_s": time.perf_counter() - t0})
                 log(f"task {task_id} trial {trial}: {'kept' if demo else 'failed'} ({ep.steps} steps, "
                     f"{time.perf_counter() - t0:.1f} s)")
+                if args.parts:
+                    save_part(args.parts, task_id, tried[-1], demo)
                 if demo is not None:
                     kept.append(demo)
         finally:
