@@ -1,0 +1,138 @@
+#!/usr/bin/env bash
+# Issue 15 §3 from nothing: a small π0 trained on LIBERO-Spatial (the base), then from the same
+# base checkpoint (a) more base training and (b) StrataVLA with the privileged depth expert, for
+# the same number of updates and seed; plus a single-task model; all evaluated in the simulator
+# from held-out init states, and reported (bench/results/libero_spatial_*.json).
+#
+#   1. demos: EPISODES oracle demonstrations per task of all 10 tasks, with depth, at RENDER px.
+#      Init states are taken from the last backwards (49, 48, ...); evaluation uses 0 .. TRIALS-1,
+#      so the two stay apart. Every attempt after each task's first runs with DART noise NOISE.
+#      Attempts are kept one by one in WORK/parts, so a stopped recording resumes where it was.
+#      The 10-task dataset and the task-0 dataset are then written from the parts.
+#   2. base: tiny π0 (Gemma 128x4, expert 64x4, SigLIP 64x2 at 112 px, chunk 10) from scratch,
+#      without geometry, BASE_UPDATES updates at batch BATCH.
+#   3. from the base checkpoint, MORE updates each, same seed and data:
+#      (a) base-continued: Stage II without geometry;
+#      (b) strata-depth: StrataVLA with the depth expert, Stage I STAGE1 updates (adapters and
+#          router only), then Stage II for MORE - STAGE1.
+#   4. single-task: tiny π0 from scratch on task 0 only, BASE_UPDATES + MORE updates.
+#   5. evaluation: each model on every task (single-task: task 0) x TRIALS, openpi protocol at
+#      RENDER px. There is one result file per model and task, so a stopped evaluation resumes.
+#      Videos are written for the tasks in VIDEO_TASKS.
+#   6. report: spatial_report.py writes the tables and the JSON.
+#
+# Usage: tools/libero/spatial.sh [WORK_DIR]   (default target/spatial)
+# Settings (environment variables), with their defaults:
+#   EPISODES (20)  NOISE (0.1)  RENDER (128)  BATCH (8)  LR (1e-3)  BASE_UPDATES (20000)
+#   MORE (5000)  STAGE1 (1000)  TRIALS (10)  VIDEO_TASKS (0)  TASKS (0,...,9)  MAX_STEPS (the
+#   protocol's: 220)   A quick check of the whole path: TASKS=0,1 EPISODES=1 BASE_UPDATES=4 MORE=4
+#   STAGE1=2 TRIALS=1 MAX_STEPS=10 REPORT=target/spatial-smoke/report tools/libero/spatial.sh target/spatial-smoke
+#   REPORT (bench/results/libero_spatial: the prefix of the result files)
+#   STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
+# Wall time on the 2-core development VM (one thread per job, ~1.4 s per update at batch 8):
+# recording ~45 s per kept demo (~2.5 h for 200), training ~8 h for the base and ~2 h for each
+# branch, evaluation ~1 min per episode (~5 h for the 300 episodes). It is meant to run in the
+# background across sessions: rerun the same command and every stage continues.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+WORK=${1:-target/spatial}
+EPISODES=${EPISODES:-20}
+NOISE=${NOISE:-0.1}
+RENDER=${RENDER:-128}
+BATCH=${BATCH:-8}
+LR=${LR:-1e-3}
+BASE_UPDATES=${BASE_UPDATES:-20000}
+MORE=${MORE:-5000}
+STAGE1=${STAGE1:-1000}
+TRIALS=${TRIALS:-10}
+VIDEO_TASKS=${VIDEO_TASKS:-0}
+TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}
+MAX_STEPS=${MAX_STEPS:-}
+REPORT=${REPORT:-bench/results/libero_spatial}
+STRATA=${STRATA:-target/release/strata}
+PY=${PY:-target/libero-venv/bin/python}
+[ -x "$STRATA" ] || { echo "no strata binary at $STRATA (cargo build --release -p strata-cli)" >&2; exit 1; }
+[ -x "$PY" ] || { echo "no LIBERO venv at $PY (tools/libero/make_venv.sh target/libero-venv)" >&2; exit 1; }
+[ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
+mkdir -p "$WORK"
+step() { echo "== $(date +%T) $*" >&2; }
+root=$(pwd)
+
+# 1. Demonstrations, kept attempt by attempt; the datasets are written once every task is done.
+record() {  # record OUT TASKS
+  if [ ! -f "$1/meta/info.json" ]; then
+    (cd tools/libero && "$root/$PY" lerobot_dataset.py --out "$root/$1" --tasks "$2" \
+       --episodes-per-task "$EPISODES" --render-size "$RENDER" --action-noise "$NOISE" --depth \
+       --parts "$root/$WORK/parts" --report "$root/$1.report.json")
+  fi
+}
+step "demonstrations: $EPISODES per task, tasks $TASKS, $RENDER px, depth, noise $NOISE"
+record "$WORK/demos" "$TASKS"
+record "$WORK/demos_task0" 0
+
+# Training configs: the tiny preset, from-scratch rates for the backbone and the expert.
+config() {  # config OUT STAGE1_STEPS STAGE2_STEPS
+  "$STRATA" train --print-config --preset tiny --stage1-steps "$2" --stage2-steps "$3" --batch-size "$BATCH" \
+    | LR="$LR" "$PY" -c '
+import json, os, sys
+c = json.load(sys.stdin)
+lr = float(os.environ["LR"])
+for name in ("stage1", "stage2"):
+    s = c[name]
+    s["warmup"] = min(500, s["steps"] // 10)
+c["stage2"]["lr"].update(backbone=lr, action_expert=lr)
+c.update(eval_every=500, save_every=500, log_every=10)
+json.dump(c, sys.stdout, indent=1)' > "$1"
+}
+
+latest() {  # latest RUN -> its newest checkpoint folder
+  echo "$1/$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["path"])' "$1/latest.json")"
+}
+
+train() {  # train NAME INIT DATASET STAGE1 STAGE2 FLAGS...
+  local name=$1 init=$2 data=$3 s1=$4 s2=$5
+  shift 5
+  local run="$WORK/$name"
+  config "$WORK/$name.config.json" "$s1" "$s2"
+  local resume=()
+  [ -f "$run/latest.json" ] && resume=(--resume)
+  step "training $name: $s1 + $s2 updates from $init ${resume[*]:-}"
+  "$STRATA" train --init "$init" --dataset "$data" --out "$run" --config "$WORK/$name.config.json" \
+    "$@" "${resume[@]}"
+}
+
+# 2-4. Models.
+[ -f "$WORK/pi0/model.safetensors" ] || "$STRATA" checkpoint init --preset tiny --pi0-only --seed 0 "$WORK/pi0"
+train base "$WORK/pi0" "$WORK/demos" 0 "$BASE_UPDATES" --no-geometry
+base=$(latest "$WORK/base")
+train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry
+train strata-depth "$base" "$WORK/demos" "$STAGE1" $((MORE - STAGE1)) --geometry-expert depth
+train single-task "$WORK/pi0" "$WORK/demos_task0" 0 $((BASE_UPDATES + MORE)) --no-geometry
+
+# 5. Evaluation, one file per model and task.
+evaluate() {  # evaluate MODEL TASKS...
+  local model=$1
+  shift
+  local ckpt
+  ckpt=$(latest "$WORK/$model")
+  mkdir -p "$WORK/eval/$model"
+  for t in "$@"; do
+    local out="$WORK/eval/$model/task$t.json"
+    [ -f "$out" ] && continue
+    local extra=()
+    [[ ",$VIDEO_TASKS," == *",$t,"* ]] && extra+=(--video-dir "$WORK/videos/$model")
+    [ -n "$MAX_STEPS" ] && extra+=(--max-steps "$MAX_STEPS")
+    step "evaluating $model on task $t ($TRIALS trials)"
+    "$STRATA" eval libero --checkpoint "$ckpt" --suite libero_spatial --tasks "$t" --trials "$TRIALS" \
+      --render-size "$RENDER" "${extra[@]}" --out "$out.tmp"
+    mv "$out.tmp" "$out"
+  done
+}
+for model in base base-continued strata-depth; do
+  evaluate "$model" ${TASKS//,/ }
+done
+evaluate single-task 0
+
+# 6. Report.
+step "report"
+"$PY" tools/libero/spatial_report.py --work "$WORK" --out-prefix "$REPORT"
