@@ -157,7 +157,16 @@ fn f32_slice<'a>(
 
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 
-/// Forward of [`gelu_tanh`], the expression candle's `gelu` evaluates for f32.
+/// `tanh(u) = 1 − 2 / (exp(2u) + 1)` on [`exp_f32`]: branch-free, so the GELU loops vectorise
+/// (libm's `tanhf` was a tenth of a training update). Absolute error ~1e-7, which is what GELU's
+/// `1 + t` and `1 − t²` see; exactly ±1 in the tails.
+#[inline(always)]
+fn tanh_f32(u: f32) -> f32 {
+    1.0 - 2.0 / (exp_f32(2.0 * u) + 1.0)
+}
+
+/// Forward of [`gelu_tanh`]: the expression candle's `gelu` evaluates for f32, with
+/// [`tanh_f32`].
 struct GeluTanh;
 
 impl candle_core::CustomOp1 for GeluTanh {
@@ -173,7 +182,7 @@ impl candle_core::CustomOp1 for GeluTanh {
         let x = f32_slice(s, l, self.name())?;
         let y = x
             .iter()
-            .map(|&v| 0.5 * v * (1.0 + (SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v)).tanh()))
+            .map(|&v| 0.5 * v * (1.0 + tanh_f32(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v))))
             .collect();
         Ok((candle_core::CpuStorage::F32(y), l.shape().clone()))
     }
@@ -208,7 +217,7 @@ impl candle_core::CustomOp2 for GeluTanhGrad {
             .iter()
             .zip(g)
             .map(|(&v, &g)| {
-                let t = (SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v)).tanh();
+                let t = tanh_f32(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v));
                 let du = SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
                 g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du)
             })
@@ -686,6 +695,18 @@ mod tests {
             worst = worst.max(rel);
         }
         assert!(worst < 3e-7, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn tanh_matches_std_in_absolute_error() {
+        let mut worst = 0f32;
+        for i in -2000..=2000 {
+            let u = i as f32 * 0.005;
+            worst = worst.max((tanh_f32(u) - u.tanh()).abs());
+        }
+        assert!(worst < 2e-7, "worst absolute error {worst}");
+        assert_eq!(tanh_f32(100.0), 1.0);
+        assert_eq!(tanh_f32(-100.0), -1.0);
     }
 
     #[test]
