@@ -108,6 +108,10 @@ pub enum EvalCommand {
     /// dHash cache, VGGT on misses), so skips and hits are the policy's own; without it only the
     /// dHash keys and the LRU cache run and every step counts as geometry-active.
     CacheStats(CacheStatsArgs),
+    /// Compare a checkpoint's action chunks with a LeRobot dataset's recorded ones, frame by
+    /// frame, through the serving path (the frames sent as the LIBERO client sends them), and
+    /// print the mean absolute error per action dim.
+    OpenLoop(crate::open_loop::OpenLoopArgs),
     /// Make the Python venv `strata eval libero` needs (LIBERO, MuJoCo 2.3.7, openpi-client;
     /// PyPI, ~2 GB) with the pinned tools/libero/make_venv.sh compiled into this binary, then
     /// pass `--python DIR/bin/python` or set STRATA_LIBERO_PYTHON.
@@ -220,6 +224,7 @@ pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
     match cmd {
         EvalCommand::Libero(a) => libero(a),
         EvalCommand::CacheStats(a) => cache_stats(a),
+        EvalCommand::OpenLoop(a) => crate::open_loop::run(a),
         EvalCommand::LiberoVenv(a) => libero_venv(a),
     }
 }

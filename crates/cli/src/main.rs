@@ -7,6 +7,7 @@ mod demo;
 mod device;
 mod eval;
 mod geometry;
+mod open_loop;
 mod serve;
 mod train;
 

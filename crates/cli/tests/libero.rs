@@ -501,4 +501,41 @@ fn a_depth_expert_strata_trains_on_recorded_depth_and_acts_in_libero() {
     assert_eq!(queries, 2, "{ep}");
     // Exact keys over both cameras: the wrist view moves, so each query is a miss.
     assert!(ep["routes"]["miss"].as_u64().unwrap() >= 1, "{ep}");
+
+    // Open loop against the recorded demonstration, through the same serving path: the
+    // recorded depth goes with every query (the router is always on, so a query without it
+    // would be refused).
+    let ol = dir.path().join("open_loop.json");
+    let out = strata(&[
+        "eval",
+        "open-loop",
+        "--checkpoint",
+        &s(&ckpt),
+        "--dataset",
+        &s(ds),
+        "--stride",
+        "20",
+        "--out",
+        &s(&ol),
+    ]);
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(table.contains("| episode | queries | delta_x |"), "{table}");
+    let r = read_json(&ol);
+    let len = strata_data::lerobot::LeRobotDataset::open(ds)
+        .unwrap()
+        .num_frames();
+    assert_eq!(
+        r["overall"]["queries"].as_u64().unwrap() as usize,
+        len.div_ceil(20),
+        "{r}"
+    );
+    for key in ["chunk_mae", "first_action_mae"] {
+        let v = r["overall"][key].as_array().unwrap();
+        assert_eq!(v.len(), 7, "{r}");
+        assert!(
+            v.iter()
+                .all(|x| x.as_f64().unwrap().is_finite() && x.as_f64().unwrap() >= 0.0),
+            "{r}"
+        );
+    }
 }
