@@ -16,12 +16,12 @@
 # Every stage is resumable: an existing dataset or checkpoint is kept, a stopped training run
 # continues with --resume (a finished one too when UPDATES grew: a warm restart), and the
 # evaluation reruns. Settings (environment variables):
-#   EPISODES (16)  NOISE (0.2)  RENDER (128)  UPDATES (2000)  BATCH (8)  LR (3e-4)  TRIALS (1)
+#   EPISODES (3)  NOISE (0.2)  RENDER (128)  UPDATES (2000)  BATCH (8)  LR (3e-4)  TRIALS (1)
 #   STRATA (target/release/strata)  PY (target/libero-venv/bin/python)  RESULT (name of the result)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/overfit}
-EPISODES=${EPISODES:-16}
+EPISODES=${EPISODES:-3}
 NOISE=${NOISE:-0.2}
 RENDER=${RENDER:-128}
 UPDATES=${UPDATES:-2000}
@@ -30,7 +30,7 @@ LR=${LR:-3e-4}
 TRIALS=${TRIALS:-1}
 STRATA=${STRATA:-target/release/strata}
 PY=${PY:-target/libero-venv/bin/python}
-RESULT=${RESULT:-bench/results/libero_overfit_tiny.json}
+RESULT=${RESULT:-bench/results/libero_overfit_tiny_3ep.json}
 mkdir -p "$WORK"
 [ -x "$STRATA" ] || { echo "no strata binary at $STRATA (cargo build --release -p strata-cli)" >&2; exit 1; }
 [ -x "$PY" ] || { echo "no LIBERO venv at $PY (tools/libero/make_venv.sh target/libero-venv)" >&2; exit 1; }
