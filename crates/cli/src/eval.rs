@@ -530,18 +530,14 @@ fn libero(a: LiberoArgs) -> anyhow::Result<()> {
 /// Whether the checkpoint's StrataVLA reads depth (`strata_config.json` names the depth
 /// geometry expert).
 fn expert_reads_depth(checkpoint: &Path) -> anyhow::Result<bool> {
-    let path = checkpoint.join(strata_vla::policy::STRATA_CONFIG_FILE);
-    if !path.is_file() {
-        return Ok(false);
-    }
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let cfg: strata_vla::StrataConfig =
-        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-    Ok(matches!(
-        cfg.geometry_expert,
-        strata_vla::policy::ExpertConfig::Depth(_)
-    ))
+    Ok(
+        crate::train::strata_config_in(checkpoint)?.is_some_and(|c| {
+            matches!(
+                c.geometry_expert,
+                strata_vla::policy::ExpertConfig::Depth(_)
+            )
+        }),
+    )
 }
 
 /// The camera resolution to render at: `--render-size`, else the one a strata-trained

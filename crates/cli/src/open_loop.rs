@@ -11,11 +11,11 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use clap::Args;
 use serde_json::{json, Value as Json};
-use strata_data::lerobot::LeRobotDataset;
-use strata_models::processing::resize_with_pad;
+use strata_data::lerobot::{depth_key_of, LeRobotDataset};
+use strata_models::processing::resize_with_pad_u8;
 use strata_serve::msgpack::{NdArray, Value};
 use strata_serve::server::{RobotProfile, Runner};
 
@@ -139,11 +139,7 @@ fn observation(
     for (img, (key, _)) in ds.images(ep, t)?.iter().zip(&profile.images) {
         let frame = Tensor::from_slice(&img.data, (img.height, img.width, 3), &Device::Cpu)?;
         let sent = if resize > 0 {
-            (resize_with_pad(&frame, resize, resize)? * 255.0)?
-                .round()?
-                .to_dtype(DType::U8)?
-                .permute((1, 2, 0))?
-                .contiguous()?
+            resize_with_pad_u8(&frame, resize)?
         } else {
             frame
         };
@@ -165,8 +161,7 @@ fn observation(
     ));
     // The recorded depth, for a checkpoint whose geometry expert reads it.
     for (camera, keys) in ds.camera_keys().iter().zip(&profile.images) {
-        let name = camera.strip_prefix("observation.images.").unwrap_or(camera);
-        let depth_key = format!("observation.depth.{name}");
+        let depth_key = depth_key_of(camera);
         let Some(route) = profile.depth.iter().find(|d| d.image == keys.0) else {
             continue;
         };

@@ -151,7 +151,7 @@ fn load_config(preset: TrainPreset, file: Option<&Path>) -> anyhow::Result<Train
 
 /// The adapters' memory width: a StrataVLA checkpoint's, else VGGT-1B's 2,048 (fresh adapters).
 fn adapter_geometry_dim(init: &Path) -> anyhow::Result<usize> {
-    Ok(init_strata_config(init)?.map_or(2048, |c| c.adapter.geometry_dim))
+    Ok(strata_config_in(init)?.map_or(2048, |c| c.adapter.geometry_dim))
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -164,9 +164,9 @@ enum ExpertKind {
 /// the adapters' key/value projections the largest matrices of a small π0).
 const DEPTH_DEFAULT_DIM: usize = 256;
 
-/// INIT's `strata_config.json`, if it has one.
-fn init_strata_config(init: &Path) -> anyhow::Result<Option<strata_vla::StrataConfig>> {
-    let path = init.join(strata_vla::policy::STRATA_CONFIG_FILE);
+/// The `strata_config.json` of checkpoint folder `dir`, if it has one.
+pub(crate) fn strata_config_in(dir: &Path) -> anyhow::Result<Option<strata_vla::StrataConfig>> {
+    let path = dir.join(strata_vla::policy::STRATA_CONFIG_FILE);
     if !path.is_file() {
         return Ok(None);
     }
@@ -186,7 +186,7 @@ fn geometry_expert(
     dtype: DType,
     dev: &Device,
 ) -> anyhow::Result<(Expert, ExpertConfig, Option<PathBuf>)> {
-    let init_cfg = init_strata_config(init)?;
+    let init_cfg = strata_config_in(init)?;
     let recorded = init_cfg.as_ref().map(|c| &c.geometry_expert);
     let kind = kind.unwrap_or(match recorded {
         Some(ExpertConfig::Depth(_)) => ExpertKind::Depth,

@@ -340,6 +340,16 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
     let depths = data.episode_depths(0, "observation.depth.image").unwrap();
     assert_eq!(depths.len(), len);
     assert_eq!((depths[0].height, depths[0].width), (128, 128));
+    // One frame read alone (the trainer's path) is that frame of the episode read whole.
+    for t in [0, len / 2, len - 1] {
+        let one = data.depth(0, "observation.depth.image", t).unwrap();
+        assert_eq!(one.metres, depths[t].metres, "frame {t}");
+    }
+    let err = data
+        .depth(0, "observation.depth.image", len)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&format!("not frame {len}")), "{err}");
     let (lo, hi) = depths[0]
         .metres
         .iter()

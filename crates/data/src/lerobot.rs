@@ -78,6 +78,15 @@ pub struct DepthMap {
     pub width: usize,
 }
 
+/// The depth feature of camera `camera_key`: `observation.images.X` → `observation.depth.X`, as
+/// `tools/libero/lerobot_dataset.py --depth` records them.
+pub fn depth_key_of(camera_key: &str) -> String {
+    let name = camera_key
+        .strip_prefix("observation.images.")
+        .unwrap_or(camera_key);
+    format!("observation.depth.{name}")
+}
+
 /// An image/video feature holding depth: one channel, or lerobot's `video.is_depth_map`.
 fn is_depth_feature(f: &Value) -> bool {
     matches!(f["dtype"].as_str(), Some("image" | "video"))
@@ -1243,16 +1252,28 @@ impl LeRobotDataset {
 
     /// The encoded image bytes of every frame of parquet image column `key` for one episode.
     fn column_bytes(&self, episode: usize, key: &str) -> Result<Vec<Vec<u8>>> {
+        self.column_bytes_of(episode, key, 0..self.episodes[episode].length)
+    }
+
+    /// [`Self::column_bytes`] of the episode's `frames` only (the parquet reads just those
+    /// rows), in frame order.
+    fn column_bytes_of(
+        &self,
+        episode: usize,
+        key: &str,
+        frames: std::ops::Range<usize>,
+    ) -> Result<Vec<Vec<u8>>> {
         let ep = &self.episodes[episode];
-        let mut out: Vec<Option<Vec<u8>>> = vec![None; ep.length];
+        let first = frames.start;
+        let mut out: Vec<Option<Vec<u8>>> = vec![None; frames.len()];
         // Frames grouped by source file, rows ascending.
         let mut by_file: BTreeMap<u32, Vec<(u32, usize)>> = BTreeMap::new();
-        for t in 0..ep.length {
+        for t in frames {
             let r = ep.first_row + t;
             by_file
                 .entry(self.src_file[r])
                 .or_default()
-                .push((self.src_row[r], t));
+                .push((self.src_row[r], t - first));
         }
         for (f, mut rows) in by_file {
             rows.sort_unstable();
@@ -1351,15 +1372,16 @@ impl LeRobotDataset {
     /// Frame `t`'s depth map of one episode (see [`Self::episode_depths`]).
     pub fn depth(&self, episode: usize, key: &str, t: usize) -> Result<DepthMap> {
         let scale = self.depth_scale(key, episode)?;
-        let column = self.column_bytes(episode, key)?;
-        let bytes = column.get(t).ok_or_else(|| {
-            Error::Input(format!(
-                "{}: {key:?} episode {episode} has {} frames, not frame {t}",
-                self.root.display(),
-                column.len()
-            ))
-        })?;
-        self.decode_depth(bytes, scale, key, episode, t)
+        let len = self.episodes[episode].length;
+        if t >= len {
+            return Err(Error::Input(format!(
+                "{}: {key:?} episode {episode} has {len} frames, not frame {t}",
+                self.root.display()
+            )));
+        }
+        // One row read: the trainer asks frame by frame.
+        let bytes = self.column_bytes_of(episode, key, t..t + 1)?;
+        self.decode_depth(&bytes[0], scale, key, episode, t)
     }
 
     /// Metres per stored unit of depth feature `key` (checked to be lossless images).

@@ -283,6 +283,17 @@ pub fn resize_with_pad_geometry(
     })
 }
 
+/// One uint8 HWC frame `[H, W, 3]` as an openpi client sends it: [`resize_with_pad`] to n×n,
+/// back on the uint8 HWC grid (`image_tools.convert_to_uint8(resize_with_pad(...))`).
+pub fn resize_with_pad_u8(frame: &Tensor, n: usize) -> Result<Tensor> {
+    let chw = resize_with_pad(frame, n, n)?;
+    Ok((chw * 255.0)?
+        .round()?
+        .to_dtype(DType::U8)?
+        .permute((1, 2, 0))?
+        .contiguous()?)
+}
+
 /// Fits uint8 HWC frames `[..., H, W, 3]` into `height`x`width` without distortion: bilinear
 /// resize to [`resize_with_pad_geometry`]'s size, then zero (black) padding around it.
 ///

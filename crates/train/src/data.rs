@@ -9,13 +9,14 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
+use strata_data::lerobot::depth_key_of;
 use strata_data::sampler::{EpisodeDesc, Sampler, SamplerConfig, Split, TemperatureConfig};
 use strata_data::stats::ClipNorm;
 use strata_data::LeRobotDataset;
 use strata_models::pi0::{Pi0Config, Pi0Inputs};
 use strata_models::processing::{
-    pad_to_dim, preprocess_cameras, resize_with_pad, CameraFrames, DeltaActions, ProcessingRecord,
-    PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
+    pad_to_dim, preprocess_cameras, resize_with_pad_u8, CameraFrames, DeltaActions,
+    ProcessingRecord, PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
 };
 use strata_models::{Error, Result};
 use strata_vla::depth::DepthView;
@@ -178,16 +179,14 @@ impl GeometryExpert for NoGeometry {
     }
 }
 
-/// The depth feature recorded for camera `key` (`observation.images.X` →
-/// `observation.depth.X`, as `tools/libero/lerobot_dataset.py --depth` writes them) and its
-/// intrinsics, for the depth geometry expert.
+/// The depth feature recorded for camera `key` ([`depth_key_of`]) and its intrinsics, for the
+/// depth geometry expert.
 fn camera_depth_feature(
     ds: &LeRobotDataset,
     key: &str,
     dataset: &Path,
 ) -> Result<(String, [[f64; 3]; 3])> {
-    let name = key.strip_prefix("observation.images.").unwrap_or(key);
-    let depth_key = format!("observation.depth.{name}");
+    let depth_key = depth_key_of(key);
     if !ds.depth_keys().contains(&depth_key) {
         return Err(Error::Config(format!(
             "{}: the depth geometry expert needs the depth of camera {key:?} as {depth_key:?}, \
@@ -206,17 +205,6 @@ fn camera_depth_feature(
             ))
         })?;
     Ok((depth_key, k))
-}
-
-/// A recorded uint8 HWC frame as an openpi client sends it, and so as the served geometry
-/// expert sees it (issue 15): `resize_with_pad` to n×n, back on the uint8 HWC grid.
-fn as_sent(frame: &Tensor, n: usize) -> Result<Tensor> {
-    let chw = resize_with_pad(frame, n, n)?;
-    Ok((chw * 255.0)?
-        .round()?
-        .to_dtype(DType::U8)?
-        .permute((1, 2, 0))?
-        .contiguous()?)
 }
 
 impl<'a> TrainData<'a> {
@@ -534,7 +522,9 @@ impl<'a> TrainData<'a> {
                     .filter(|(s, _)| self.geometry_slots.contains(s))
                     .filter_map(|(_, (_, f))| f.cloned())
                     .map(|f| match self.cfg.geometry_resize {
-                        Some(n) => as_sent(&f, n),
+                        // The frames as an openpi client sends them, so as the served geometry
+                        // expert sees them (issue 15).
+                        Some(n) => resize_with_pad_u8(&f, n),
                         None => Ok(f),
                     })
                     .collect()
