@@ -15,7 +15,9 @@
 #      (a) base-continued: Stage II without geometry;
 #      (b) strata-depth: StrataVLA with the depth expert, Stage I STAGE1 updates (adapters and
 #          router only), then Stage II for MORE - STAGE1.
-#   4. single-task: tiny π0 from scratch on task 0 only, BASE_UPDATES + MORE updates.
+#   4. single-task: tiny π0 from scratch on task 0 only, BASE_UPDATES + MORE updates. It needs
+#      only task 0's demonstrations, so it trains in the background (WORK/single-task.log) from
+#      as soon as they are recorded, beside the recording and the 10-task models.
 #   5. evaluation: each model on every task (single-task: task 0) x TRIALS, openpi protocol at
 #      RENDER px. There is one result file per model and task, so a stopped evaluation resumes.
 #      Videos are written for the tasks in VIDEO_TASKS.
@@ -29,10 +31,11 @@
 #   STAGE1=2 TRIALS=1 MAX_STEPS=10 REPORT=target/spatial-smoke/report tools/libero/spatial.sh target/spatial-smoke
 #   REPORT (bench/results/libero_spatial: the prefix of the result files)
 #   STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
-# Wall time on the 2-core development VM (one thread per job, ~1.4 s per update at batch 8):
-# recording ~45 s per kept demo (~2.5 h for 200), training ~8 h for the base and ~2 h for each
-# branch, evaluation ~1 min per episode (~5 h for the 300 episodes). It is meant to run in the
-# background across sessions: rerun the same command and every stage continues.
+# Wall time on the 2-core development VM (one thread per job, ~1.2 s per update at batch 8):
+# recording ~60 s per kept demo (~3.3 h for 200), training ~7 h for the base and ~1.7 h for each
+# branch, ~8 h for the single-task model (beside the others, on the second core), evaluation
+# ~1 min per episode (~5 h for the 310 episodes). It is meant to run in the background across
+# sessions: rerun the same command and every stage continues.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}
@@ -66,8 +69,7 @@ record() {  # record OUT TASKS
        --parts "$root/$WORK/parts" --report "$root/$1.report.json")
   fi
 }
-step "demonstrations: $EPISODES per task, tasks $TASKS, $RENDER px, depth, noise $NOISE"
-record "$WORK/demos" "$TASKS"
+step "demonstrations of task 0 (the single-task model's data)"
 record "$WORK/demos_task0" 0
 
 # Training configs: the tiny preset, from-scratch rates for the backbone and the expert.
@@ -101,13 +103,19 @@ train() {  # train NAME INIT DATASET STAGE1 STAGE2 FLAGS...
     "$@" "${resume[@]}"
 }
 
-# 2-4. Models.
+# 2-4. Models; the single-task one in the background from here on.
 [ -f "$WORK/pi0/model.safetensors" ] || "$STRATA" checkpoint init --preset tiny --pi0-only --seed 0 "$WORK/pi0"
+step "single-task training in the background (log: $WORK/single-task.log)"
+train single-task "$WORK/pi0" "$WORK/demos_task0" 0 $((BASE_UPDATES + MORE)) --no-geometry \
+  >> "$WORK/single-task.log" 2>&1 &
+single=$!
+step "demonstrations: $EPISODES per task, tasks $TASKS, $RENDER px, depth, noise $NOISE"
+record "$WORK/demos" "$TASKS"
 train base "$WORK/pi0" "$WORK/demos" 0 "$BASE_UPDATES" --no-geometry
 base=$(latest "$WORK/base")
 train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry
 train strata-depth "$base" "$WORK/demos" "$STAGE1" $((MORE - STAGE1)) --geometry-expert depth
-train single-task "$WORK/pi0" "$WORK/demos_task0" 0 $((BASE_UPDATES + MORE)) --no-geometry
+wait "$single" || { echo "single-task training failed: see $WORK/single-task.log" >&2; exit 1; }
 
 # 5. Evaluation, one file per model and task.
 evaluate() {  # evaluate MODEL TASKS...
