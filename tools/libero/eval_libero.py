@@ -97,9 +97,19 @@ class Recorder:
             "cameras": ["image", "wrist_image"], "steps": [], "states": [],
         }
 
-    def add(self, step: int, image: np.ndarray, wrist: np.ndarray, state: np.ndarray) -> None:
+    def add(self, step: int, image: np.ndarray, wrist: np.ndarray, state: np.ndarray,
+            depth: dict[str, np.ndarray] | None = None) -> None:
+        """`depth` (what `depth_observation` sends) is saved as <step>_<camera>_depth.png, whole
+        millimetres in 16 bits as `lerobot_dataset.py --depth` stores it, with each camera's
+        intrinsics in episode.json `depth_intrinsics` (constant over an episode at one render size)."""
         Image.fromarray(image).save(self.dir / f"{step:04d}_image.png")
         Image.fromarray(wrist).save(self.dir / f"{step:04d}_wrist_image.png")
+        if depth is not None:
+            intrinsics = self.meta.setdefault("depth_intrinsics", {})
+            for camera, key in zip(self.meta["cameras"], DEPTH_KEYS.values()):
+                mm = np.clip(np.round(depth[key] * 1000.0), 0, 65535).astype(np.uint16)
+                Image.fromarray(mm).save(self.dir / f"{step:04d}_{camera}_depth.png")
+                intrinsics[camera] = np.asarray(depth[f"{key}_intrinsics"]).tolist()
         self.meta["steps"].append(step)
         self.meta["states"].append([float(v) for v in state])
 
@@ -183,7 +193,7 @@ def run_episode(env, client, args, protocol: sim.Protocol, suite: str, task_id: 
                 if args.episode_id:
                     request["episode_id"] = episode_id  # strata serve resets its geometry cache on a new one
                 if recorder is not None:
-                    recorder.add(t - wait, image, wrist, state)
+                    recorder.add(t - wait, image, wrist, state, request if args.depth else None)
                 with policy_time:
                     reply = client.infer(request)
                 chunk = np.asarray(reply["actions"])

@@ -399,7 +399,7 @@ def rollout(env, init_state: np.ndarray, task_id: int, trial: int, max_steps: in
 
 def survey(suite_name: str, task_ids: list[int], trials: int, max_steps: int, seed: int,
            cfg: OracleConfig | None = None, log=print, record: pathlib.Path | None = None,
-           render_size: int = 256) -> dict[str, Any]:
+           render_size: int = 256, depth: bool = False) -> dict[str, Any]:
     """Oracle success per task, physics only; with `record`, the observations a policy
     replanning every 5 steps would get are saved as `strata eval libero --record` saves them."""
     suite = sim.load_suite(suite_name)
@@ -408,20 +408,21 @@ def survey(suite_name: str, task_ids: list[int], trials: int, max_steps: int, se
     for task_id in task_ids:
         task = suite.get_task(task_id)
         init_states = suite.get_task_init_states(task_id)
-        env = sim.make_env(task, render_size, seed, render=record is not None)
+        env = sim.make_env(task, render_size, seed, render=record is not None, depth=depth)
         episodes = []
         try:
             for trial in range(trials):
                 env.reset()
                 observe, rec = None, None
                 if record is not None:
-                    from eval_libero import Recorder, frames
+                    from eval_libero import Recorder, depth_observation, frames
 
                     rec = Recorder(record, suite_name, task_id, trial, task.language)
 
                     def observe(step: int, obs: dict, rec=rec) -> None:
                         image, wrist = frames(obs, 224)
-                        rec.add(step, image, wrist, sim.state_vector(obs))
+                        rec.add(step, image, wrist, sim.state_vector(obs),
+                                depth_observation(env, obs) if depth else None)
 
                 ep = rollout(env, init_states[trial % len(init_states)], task_id, trial, max_steps, cfg=cfg,
                              observe=observe)
@@ -469,13 +470,15 @@ def main(argv: list[str] | None = None) -> int:
     sv.add_argument("--record", type=pathlib.Path, default=None,
                     help="save the observations of every 5th step (224 px, as `strata eval libero --record`)")
     sv.add_argument("--render-size", type=int, default=256, help="camera resolution when recording")
+    sv.add_argument("--depth", action="store_true",
+                    help="with --record: also save each camera's depth (16-bit mm PNG) and intrinsics")
     args = ap.parse_args(argv)
     suite = sim.load_suite(args.suite)
     ids = [int(t) for t in args.tasks.split(",")] if args.tasks else list(range(suite.n_tasks))
     t0 = time.perf_counter()
     result = survey(args.suite, ids, args.trials, args.max_steps, args.seed,
                     log=lambda m: print(m, file=sys.stderr, flush=True), record=args.record,
-                    render_size=args.render_size)
+                    render_size=args.render_size, depth=args.depth)
     result["wall_s"] = time.perf_counter() - t0
     text = json.dumps(result, indent=1)
     if args.out:

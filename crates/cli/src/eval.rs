@@ -212,6 +212,11 @@ pub struct CacheStatsArgs {
     /// relative error of the reused memory (‖reused − fresh‖ / ‖fresh‖) is reported.
     #[arg(long, conflicts_with = "checkpoint")]
     expert: Option<PathBuf>,
+    /// Without --checkpoint: the privileged depth expert (issue 15 §2, at `strata train
+    /// --geometry-expert depth`'s width) computes the memories from the recorded depth
+    /// (`--record` with `--depth`), with the reuse error as for --expert.
+    #[arg(long, conflicts_with_all = ["checkpoint", "expert"])]
+    depth_expert: bool,
     /// Also write the table as JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -635,6 +640,34 @@ struct Recorded {
     steps: Vec<u64>,
     states: Vec<Vec<f32>>,
     cameras: Vec<String>,
+    /// Per camera, its intrinsics when the depth was recorded (`<step>_<camera>_depth.png`).
+    depth_intrinsics: Option<Vec<[[f64; 3]; 3]>>,
+}
+
+impl Recorded {
+    /// Camera `c`'s depth at `step` (millimetres in a 16-bit PNG), or an error saying the
+    /// episode was recorded without depth.
+    fn depth(&self, step: u64, c: usize) -> anyhow::Result<strata_vla::depth::DepthView> {
+        let Some(k) = &self.depth_intrinsics else {
+            bail!(
+                "{}: recorded without depth (episode.json has no depth_intrinsics; record with \
+                 --depth)",
+                self.name
+            );
+        };
+        let path = self
+            .dir
+            .join(format!("{step:04}_{}_depth.png", self.cameras[c]));
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let map =
+            strata_data::lerobot::DepthMap::decode_png(&bytes, 1e-3, &path.display().to_string())?;
+        Ok(strata_vla::depth::DepthView {
+            depth: map.metres,
+            height: map.height,
+            width: map.width,
+            intrinsics: k[c],
+        })
+    }
 }
 
 fn find_episodes(root: &Path) -> anyhow::Result<Vec<Recorded>> {
@@ -693,6 +726,23 @@ fn find_episodes(root: &Path) -> anyhow::Result<Vec<Recorded>> {
                         .collect()
                 })
                 .unwrap_or_else(|| vec!["image".to_string(), "wrist_image".to_string()]);
+            let depth_intrinsics = match meta.get("depth_intrinsics") {
+                None => None,
+                Some(k) => Some(
+                    cameras
+                        .iter()
+                        .map(|c| {
+                            serde_json::from_value::<[[f64; 3]; 3]>(k[c.as_str()].clone())
+                                .with_context(|| {
+                                    format!(
+                                        "{}: depth_intrinsics.{c} is not a 3×3 matrix",
+                                        path.display()
+                                    )
+                                })
+                        })
+                        .collect::<anyhow::Result<Vec<_>>>()?,
+                ),
+            };
             let name = dir.strip_prefix(root).unwrap_or(&dir).display().to_string();
             Ok(Recorded {
                 name: if name.is_empty() { ".".into() } else { name },
@@ -701,6 +751,7 @@ fn find_episodes(root: &Path) -> anyhow::Result<Vec<Recorded>> {
                 steps,
                 states,
                 cameras,
+                depth_intrinsics,
             })
         })
         .collect()
@@ -721,6 +772,9 @@ struct EpisodeStats {
     distances: Vec<Vec<u32>>,
     /// With `--expert`: ‖reused − fresh‖ / ‖fresh‖ of every hit.
     reuse_errors: Vec<f64>,
+    /// With `--expert`: per recorded camera, the same error over that view's memory tokens
+    /// alone (the memory holds each view's tokens in turn).
+    view_reuse_errors: Vec<Vec<f64>>,
 }
 
 /// `‖reused − fresh‖ / ‖fresh‖` (Frobenius).
@@ -777,25 +831,32 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
              its strata_config.json `cache_key`"
         );
     }
-    let expert = match &a.expert {
-        Some(path) => {
+    let expert: Option<Box<dyn strata_vla::GeometryExpert>> = match (&a.expert, a.depth_expert) {
+        (Some(path), _) => {
             let dev = a.device.open()?;
             let agg = strata_models::vggt::Aggregator::from_pretrained(path, a.device.dtype, &dev)
                 .with_context(|| {
                     format!("loading the --expert VGGT checkpoint {}", path.display())
                 })?;
-            Some(strata_vla::GeometryEncoder::new(agg))
+            Some(Box::new(strata_vla::GeometryEncoder::new(agg)))
         }
-        None => None,
+        (None, true) => Some(Box::new(strata_vla::depth::DepthGeometry::new(
+            strata_vla::depth::DepthGeometryConfig::new(crate::train::DEPTH_DEFAULT_DIM),
+        )?)),
+        (None, false) => None,
     };
     let mode = match (&runner, &expert) {
-        (Some(_), _) => "StrataVLA step (router + dHash cache + VGGT on misses)",
+        (Some(_), _) => "StrataVLA step (router + dHash cache + geometry expert on misses)",
+        (None, Some(e)) if e.reads_depth() => {
+            "dHash keys + LRU cache with depth-expert memories (no router: every step geometry-active)"
+        }
         (None, Some(_)) => {
             "dHash keys + LRU cache with VGGT memories (no router: every step geometry-active)"
         }
         (None, None) => "dHash keys + LRU cache only (no router: every step geometry-active)",
     };
     let keys = ["observation/image", "observation/wrist_image"];
+    let libero = RobotProfile::libero();
     let mut rows = Vec::new();
     for ep in &episodes {
         let mut cache = match &runner {
@@ -804,6 +865,7 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
         };
         let mut out = EpisodeStats {
             distances: vec![Vec::new(); ep.cameras.len()],
+            view_reuse_errors: vec![Vec::new(); ep.cameras.len()],
             ..EpisodeStats::default()
         };
         let chosen: Vec<usize> = if a.views.is_empty() {
@@ -844,6 +906,23 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                             Value::NdArray(NdArray::from_u8(&[*h, *w, 3], data)?),
                         ));
                     }
+                    if ep.depth_intrinsics.is_some() {
+                        // Under the libero profile's depth keys: a depth-expert checkpoint
+                        // reads them, any other ignores them.
+                        for (c, keys) in libero.depth.iter().enumerate().take(ep.cameras.len()) {
+                            let (d, key) = (ep.depth(*step, c)?, &keys.depth);
+                            obs.push((
+                                key.to_string(),
+                                Value::NdArray(NdArray::from_f32(&[d.height, d.width], &d.depth)?),
+                            ));
+                            let k: Vec<f32> =
+                                d.intrinsics.iter().flatten().map(|&x| x as f32).collect();
+                            obs.push((
+                                keys.intrinsics.clone(),
+                                Value::NdArray(NdArray::from_f32(&[3, 3], &k)?),
+                            ));
+                        }
+                    }
                     let state = &ep.states[i];
                     obs.push((
                         "observation/state".into(),
@@ -867,24 +946,37 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                     }
                 }
                 None => {
-                    use strata_vla::GeometryExpert;
                     let key: Vec<u64> = chosen.iter().map(|&c| hashes[c]).collect();
-                    // Views as tensors only for the expert (a miss, or a hit's fresh memory).
-                    let views = || {
-                        frames
+                    // The expert's memory of this step from every camera (only on a miss, or
+                    // for a hit's fresh memory): frames for VGGT, recorded depth for depth.
+                    let fresh = |e: &dyn strata_vla::GeometryExpert| -> anyhow::Result<Tensor> {
+                        if e.reads_depth() {
+                            let depth = (0..ep.cameras.len())
+                                .map(|c| ep.depth(*step, c))
+                                .collect::<anyhow::Result<Vec<_>>>()?;
+                            return Ok(e.encode_depth(&depth)?);
+                        }
+                        let views = frames
                             .iter()
                             .map(|(data, h, w)| {
                                 Tensor::from_slice(data.as_slice(), (*h, *w, 3), &Device::Cpu)
                             })
-                            .collect::<candle_core::Result<Vec<_>>>()
+                            .collect::<candle_core::Result<Vec<_>>>()?;
+                        Ok(e.encode_views(&views)?)
                     };
                     let (memory, event) = cache.get_or_compute(key, || match &expert {
-                        Some(e) => e.encode_views(&views()?),
+                        Some(e) => fresh(e.as_ref())
+                            .map_err(|err| strata_models::Error::Input(format!("{err:#}"))),
                         None => Ok(Tensor::zeros(1, candle_core::DType::U8, &Device::Cpu)?),
                     })?;
                     if let (Some(e), strata_vla::CacheEvent::Hit) = (&expert, event) {
-                        out.reuse_errors
-                            .push(relative_error(&memory, &e.encode_views(&views()?)?)?);
+                        let now = fresh(e.as_ref())?;
+                        out.reuse_errors.push(relative_error(&memory, &now)?);
+                        let per_view = memory.dim(1)? / ep.cameras.len();
+                        for (c, errs) in out.view_reuse_errors.iter_mut().enumerate() {
+                            let part = |m: &Tensor| m.narrow(1, c * per_view, per_view);
+                            errs.push(relative_error(&part(&memory)?, &part(&now)?)?);
+                        }
                     }
                 }
             }
@@ -953,16 +1045,29 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
             all_errors.len()
         ));
     }
+    let cameras = rows
+        .first()
+        .map(|(ep, _)| ep.cameras.clone())
+        .unwrap_or_default();
+    let mut view_error_json = serde_json::Map::new();
+    for (c, camera) in cameras.iter().enumerate() {
+        let errs: Vec<f64> = rows
+            .iter()
+            .flat_map(|(_, o)| o.view_reuse_errors.get(c).into_iter().flatten().copied())
+            .collect();
+        if let Some((mean, max)) = error_summary(&errs) {
+            table.push_str(&format!(
+                "  over the {camera} view's tokens alone: mean {mean:.4}, max {max:.4}\n"
+            ));
+            view_error_json.insert(camera.clone(), json!({"mean": mean, "max": max}));
+        }
+    }
     table.push_str("(skips: steps that did not run the geometry expert, hits + router bypasses; peak entries: the largest of the episodes)\n");
     // How far consecutive observations are from hitting: dHash Hamming distance per camera.
     table.push_str(
         "\n| episode | camera | mean Hamming distance to the previous step | min | identical % |\n",
     );
     table.push_str("|---|---|---:|---:|---:|\n");
-    let cameras = rows
-        .first()
-        .map(|(ep, _)| ep.cameras.clone())
-        .unwrap_or_default();
     let mut all_d: Vec<Vec<u32>> = vec![Vec::new(); cameras.len()];
     for (ep, out) in &rows {
         for (c, d) in out.distances.iter().enumerate() {
@@ -1010,9 +1115,14 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                 "hamming_to_previous": distance_json,
                 "reuse_relative_error": error_summary(&all_errors)
                     .map(|(mean, max)| json!({"hits": all_errors.len(), "mean": mean, "max": max})),
+                "reuse_relative_error_per_view": view_error_json,
             },
             "hamming_radius": if a.checkpoint.is_some() { Json::Null } else { json!(a.hamming_radius) },
-            "expert": a.expert.as_ref().map(|p| p.display().to_string()),
+            "expert": match (&a.expert, a.depth_expert) {
+                (Some(p), _) => json!(p.display().to_string()),
+                (None, true) => json!(format!("depth (DepthGeometryConfig::new({}))", crate::train::DEPTH_DEFAULT_DIM)),
+                (None, false) => Json::Null,
+            },
             "views": if a.checkpoint.is_some() { Json::Null } else { json!(if a.views.is_empty() { cameras.clone() } else { a.views.clone() }) },
             "table": table,
         });

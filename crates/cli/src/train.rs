@@ -162,7 +162,7 @@ enum ExpertKind {
 
 /// Memory width of the depth expert when INIT has no adapters yet (VGGT-1B's 2048 would make
 /// the adapters' key/value projections the largest matrices of a small π0).
-const DEPTH_DEFAULT_DIM: usize = 256;
+pub(crate) const DEPTH_DEFAULT_DIM: usize = 256;
 
 /// The `strata_config.json` of checkpoint folder `dir`, if it has one.
 pub(crate) fn strata_config_in(dir: &Path) -> anyhow::Result<Option<strata_vla::StrataConfig>> {

@@ -46,6 +46,15 @@ fn read_json(path: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
+/// `strata eval cache-stats --frames FRAMES EXTRA... --out OUT`.
+fn cache_stats(frames: &Path, extra: &[&str], out: &Path) -> std::process::Output {
+    let (frames, out) = (frames.to_str().unwrap(), out.to_str().unwrap());
+    let mut args = vec!["eval", "cache-stats", "--frames", frames];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["--out", out]);
+    strata(&args)
+}
+
 #[test]
 fn eval_libero_smoke_and_cache_stats() {
     let py = python();
@@ -163,16 +172,7 @@ fn eval_libero_smoke_and_cache_stats() {
 
     // Replayed through the checkpoint's StrataVLA step, the cache sees the same sequence the
     // server saw during the episode.
-    let out = strata(&[
-        "eval",
-        "cache-stats",
-        "--frames",
-        &s(&rec),
-        "--checkpoint",
-        &s(&ckpt),
-        "--out",
-        &s(&stats),
-    ]);
+    let out = cache_stats(&rec, &["--checkpoint", &s(&ckpt)], &stats);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         text.contains("| episode | steps | hits | writes | skips | peak entries |"),
@@ -195,20 +195,9 @@ fn eval_libero_smoke_and_cache_stats() {
     // Key options: the fixed camera alone, a radius of all 64 bits (every later step is a
     // hit), VGGT memories and each hit's reuse error against a fresh memory.
     let near = dir.path().join("near.json");
-    strata(&[
-        "eval",
-        "cache-stats",
-        "--frames",
-        &s(&rec),
-        "--views",
-        "image",
-        "--hamming-radius",
-        "64",
-        "--expert",
-        &s(&ckpt.join("vggt")),
-        "--out",
-        &s(&near),
-    ]);
+    let vggt = s(&ckpt.join("vggt"));
+    let key = ["--views", "image", "--hamming-radius", "64"];
+    cache_stats(&rec, &[&key[..], &["--expert", &vggt]].concat(), &near);
     let cs = read_json(&near);
     let all = &cs["overall"];
     assert_eq!(all["stats"]["hits"].as_u64().unwrap(), queries - 1, "{cs}");
@@ -220,6 +209,15 @@ fn eval_libero_smoke_and_cache_stats() {
     let err = all["reuse_relative_error"]["mean"].as_f64().unwrap();
     assert!(err.is_finite() && err > 0.0, "{cs}");
     assert_eq!(cs["hamming_radius"], 64);
+    // The depth expert needs the depth, which this recording does not have.
+    let err = run::strata_fails(&[
+        "eval",
+        "cache-stats",
+        "--frames",
+        &s(&rec),
+        "--depth-expert",
+    ]);
+    assert!(err.contains("recorded without depth"), "{err}");
 
     // `--no-cache` (the paper's SR−C): geometry on every active step, recorded as such. The
     // checkpoint now records the 96 px frames it was (say) trained on, so without
@@ -483,7 +481,7 @@ fn a_depth_expert_strata_trains_on_recorded_depth_and_acts_in_libero() {
     let mut sc = sc;
     sc["router"]["tau_route"] = 0.0.into();
     std::fs::write(ckpt.join("strata_config.json"), sc.to_string()).unwrap();
-    let res = dir.path().join("results.json");
+    let (res, rec) = (dir.path().join("results.json"), dir.path().join("rec"));
     strata(&[
         "eval",
         "libero",
@@ -501,6 +499,8 @@ fn a_depth_expert_strata_trains_on_recorded_depth_and_acts_in_libero() {
         "128",
         "--python",
         &s(&py),
+        "--record",
+        &s(&rec),
         "--out",
         &s(&res),
     ]);
@@ -511,6 +511,39 @@ fn a_depth_expert_strata_trains_on_recorded_depth_and_acts_in_libero() {
     assert_eq!(queries, 2, "{ep}");
     // Exact keys over both cameras: the wrist view moves, so each query is a miss.
     assert!(ep["routes"]["miss"].as_u64().unwrap() >= 1, "{ep}");
+
+    // The recording keeps the depth sent with each query (16-bit millimetres, as the dataset
+    // stores it) and its intrinsics; replayed through the checkpoint's step it meets the same
+    // cache as the server did, and the depth expert alone gives the reuse error of a key option.
+    let ep_dir = rec.join("libero_spatial/task00_trial000");
+    let meta = read_json(&ep_dir.join("episode.json"));
+    let fx = meta["depth_intrinsics"]["image"][0][0].as_f64().unwrap();
+    assert!((fx - 154.51).abs() < 0.01, "{meta}");
+    let depth = image::open(ep_dir.join("0000_wrist_image_depth.png")).unwrap();
+    assert_eq!(depth.color(), image::ColorType::L16);
+    assert_eq!((depth.width(), depth.height()), (128, 128));
+    let stats = dir.path().join("cache.json");
+    cache_stats(&rec, &["--checkpoint", &s(&ckpt)], &stats);
+    let cs = read_json(&stats);
+    assert_eq!(cs["overall"]["stats"]["steps"], queries, "{cs}");
+    assert_eq!(
+        cs["overall"]["stats"]["writes"], ep["cache"]["writes"],
+        "{cs}\n{ep}"
+    );
+    assert_eq!(
+        cs["overall"]["stats"]["hits"], ep["cache"]["hits"],
+        "{cs}\n{ep}"
+    );
+    let near = dir.path().join("near.json");
+    let key = ["--views", "image", "--hamming-radius", "64"];
+    let out = cache_stats(&rec, &[&key[..], &["--depth-expert"]].concat(), &near);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("depth-expert memories"));
+    let cs = read_json(&near);
+    assert_eq!(cs["overall"]["stats"]["hits"], queries - 1, "{cs}");
+    let err = cs["overall"]["reuse_relative_error"]["mean"]
+        .as_f64()
+        .unwrap();
+    assert!(err.is_finite() && err >= 0.0, "{cs}");
 
     // Open loop against the recorded demonstration, through the same serving path: the
     // recorded depth goes with every query (the router is always on, so a query without it

@@ -78,6 +78,34 @@ pub struct DepthMap {
     pub width: usize,
 }
 
+impl DepthMap {
+    /// A one-channel (16-bit) PNG of `metres_per_unit` units, as `lerobot_dataset.py --depth`
+    /// stores depth in a dataset and `eval_libero.py --record --depth` beside the frames; `what`
+    /// names it in errors.
+    pub fn decode_png(bytes: &[u8], metres_per_unit: f64, what: &str) -> Result<Self> {
+        let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+            .map_err(|e| Error::Format(format!("{what}: {e}")))?;
+        if img.color().channel_count() != 1 {
+            return Err(Error::Format(format!(
+                "{what}: a depth map has one channel, this PNG has {}",
+                img.color().channel_count()
+            )));
+        }
+        let (width, height) = (img.width() as usize, img.height() as usize);
+        let metres = img
+            .into_luma16()
+            .into_raw()
+            .into_iter()
+            .map(|v| (v as f64 * metres_per_unit) as f32)
+            .collect();
+        Ok(DepthMap {
+            metres,
+            height,
+            width,
+        })
+    }
+}
+
 /// The depth feature of camera `camera_key`: `observation.images.X` → `observation.depth.X`, as
 /// `tools/libero/lerobot_dataset.py --depth` records them.
 pub fn depth_key_of(camera_key: &str) -> String {
@@ -1428,27 +1456,7 @@ impl LeRobotDataset {
                 self.root.display()
             )
         };
-        let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
-            .map_err(|e| Error::Format(format!("{}: {e}", what())))?;
-        if img.color().channel_count() != 1 {
-            return Err(Error::Format(format!(
-                "{}: a depth map has one channel, this PNG has {}",
-                what(),
-                img.color().channel_count()
-            )));
-        }
-        let (width, height) = (img.width() as usize, img.height() as usize);
-        let metres = img
-            .into_luma16()
-            .into_raw()
-            .into_iter()
-            .map(|v| (v as f64 * scale) as f32)
-            .collect();
-        Ok(DepthMap {
-            metres,
-            height,
-            width,
-        })
+        DepthMap::decode_png(bytes, scale, &what())
     }
 
     /// Bytes of one HF `Image` value (struct {bytes, path}; a plain binary column works too).
