@@ -33,6 +33,10 @@ pub struct OpenLoopArgs {
     /// Episode indices, comma-separated (default: all).
     #[arg(long, value_delimiter = ',')]
     episodes: Vec<usize>,
+    /// The episodes training run RUN held out of training (its `split.json` `dev` list): the
+    /// held-out demonstrations of the dataset it trained on.
+    #[arg(long, value_name = "RUN", conflicts_with = "episodes")]
+    dev_of: Option<PathBuf>,
     /// Every N-th frame of an episode is queried (5: openpi's replanning interval).
     #[arg(long, default_value_t = 5)]
     stride: usize,
@@ -46,6 +50,27 @@ pub struct OpenLoopArgs {
     /// Also write the result JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+/// The dev episodes of training run `run` (`RUN/split.json`).
+fn held_out_episodes(run: &std::path::Path) -> anyhow::Result<Vec<usize>> {
+    let path = run.join(strata_train::trainer::SPLIT_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "--dev-of: reading {} (a `strata train` run folder)",
+            path.display()
+        )
+    })?;
+    let split: Json =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let dev: Vec<usize> = serde_json::from_value(split["dev"].clone())
+        .with_context(|| format!("{}: `dev` is not a list of episode indices", path.display()))?;
+    anyhow::ensure!(
+        !dev.is_empty(),
+        "{}: the run held out no episodes",
+        path.display()
+    );
+    Ok(dev)
 }
 
 /// Absolute errors of one query, per action dim, over the chunk's in-episode steps.
@@ -70,10 +95,10 @@ pub fn run(a: OpenLoopArgs) -> anyhow::Result<()> {
         profile.name,
         profile.images.len()
     );
-    let episodes: Vec<usize> = if a.episodes.is_empty() {
-        (0..ds.num_episodes()).collect()
-    } else {
-        a.episodes.clone()
+    let episodes: Vec<usize> = match &a.dev_of {
+        Some(run) => held_out_episodes(run)?,
+        None if a.episodes.is_empty() => (0..ds.num_episodes()).collect(),
+        None => a.episodes.clone(),
     };
     let ad = ds.action_dim();
     let mut rows = Vec::new();
@@ -112,6 +137,7 @@ pub fn run(a: OpenLoopArgs) -> anyhow::Result<()> {
     let result = json!({
         "checkpoint": a.checkpoint.display().to_string(),
         "dataset": a.dataset.display().to_string(),
+        "held_out_of": a.dev_of.as_ref().map(|r| r.display().to_string()),
         "stride": a.stride,
         "resize": a.resize,
         "action_names": ds.info()["features"]["action"]["names"].clone(),

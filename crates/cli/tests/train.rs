@@ -152,9 +152,29 @@ fn gain_then_two_stage_training_then_the_checkpoint_serves() {
         "summary.json",
         "latest.json",
         "config.json",
+        "split.json",
     ] {
         assert!(run.join(f).is_file(), "{f} missing");
     }
+    // The split names every episode once; the held-out (dev) ones are the open-loop reference.
+    let split: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("split.json")).unwrap()).unwrap();
+    let ids = |k: &str| -> Vec<u64> {
+        split[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect()
+    };
+    let (train_eps, dev_eps) = (ids("train"), ids("dev"));
+    assert!(!dev_eps.is_empty(), "{split}");
+    let mut every: Vec<u64> = [train_eps, dev_eps.clone()].concat();
+    every.sort();
+    let n = strata_data::LeRobotDataset::open(&data)
+        .unwrap()
+        .num_episodes() as u64;
+    assert_eq!(every, (0..n).collect::<Vec<_>>(), "{split}");
     let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let train_lines = lines
         .lines()
@@ -199,6 +219,37 @@ fn gain_then_two_stage_training_then_the_checkpoint_serves() {
         .map(|v| v.as_i64().unwrap())
         .collect();
     assert_eq!(served, [0, 1, 2, 3, 4, 5]);
+    // Open-loop action errors on the episodes the run held out.
+    let ol = dir.path().join("open_loop.json");
+    let (trained_s, data_s) = (trained.to_str().unwrap(), data.to_str().unwrap());
+    let open_loop = [
+        "eval",
+        "open-loop",
+        "--checkpoint",
+        trained_s,
+        "--dataset",
+        data_s,
+    ];
+    let (run_s, ol_s) = (run.to_str().unwrap(), ol.to_str().unwrap());
+    strata(
+        &[
+            &open_loop[..],
+            &["--dev-of", run_s, "--stride", "10", "--out", ol_s],
+        ]
+        .concat(),
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&ol).unwrap()).unwrap();
+    let evaluated: Vec<u64> = r["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["episode"].as_u64().unwrap())
+        .collect();
+    assert_eq!(evaluated, dev_eps, "{r}");
+    let not_a_run = dir.path().to_str().unwrap();
+    let err = run::strata_fails(&[&open_loop[..], &["--dev-of", not_a_run]].concat());
+    assert!(err.contains("split.json"), "{err}");
 
     // Resuming the finished run is a no-op that reports the same summary; a bad dataset path is
     // named.

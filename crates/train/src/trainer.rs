@@ -3,6 +3,7 @@
 //! Run folder:
 //! ```text
 //! RUN/config.json            resolved TrainConfig
+//! RUN/split.json             the dataset's train and dev episode indices (dev: held out)
 //! RUN/metrics.jsonl          one line per update ({"kind":"train",…}) and per dev evaluation
 //! RUN/loss.svg               train / dev loss curves
 //! RUN/summary.json           first/last losses, best checkpoint, seconds per update
@@ -214,6 +215,9 @@ fn gate_for(cfg: &TrainConfig, global_step: u64) -> Gate {
 }
 
 /// Trains `store` on `data` per `cfg`, writing the run folder `opts.out`.
+/// `RUN/split.json`: which dataset episodes the run trains on and which it holds out (`dev`).
+pub const SPLIT_FILE: &str = "split.json";
+
 pub fn train(
     cfg: &TrainConfig,
     store: &ParamStore,
@@ -263,6 +267,14 @@ pub fn train(
         }
     };
     write_json_atomic(&out.join("config.json"), cfg)?;
+    write_json_atomic(
+        &out.join(SPLIT_FILE),
+        &serde_json::json!({
+            "dataset": data.dataset().root().display().to_string(),
+            "train": data.sampler().train_episodes(),
+            "dev": data.sampler().dev_episodes(),
+        }),
+    )?;
     let mut metrics = std::fs::OpenOptions::new()
         .append(true)
         .open(&metrics_path)
