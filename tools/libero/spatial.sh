@@ -20,7 +20,8 @@
 #      as soon as they are recorded, beside the recording and the 10-task models.
 #   5. evaluation: each model on every task (single-task: task 0) x TRIALS, openpi protocol at
 #      RENDER px. There is one result file per model and task, so a stopped evaluation resumes.
-#      Videos are written for the tasks in VIDEO_TASKS.
+#      Videos are written for the tasks in VIDEO_TASKS. Open loop, each model's action chunks
+#      against the demonstrations its run held out of training (its split.json dev episodes).
 #   6. report: spatial_report.py writes the tables and the JSON.
 #
 # Usage: tools/libero/spatial.sh [WORK_DIR]   (default target/spatial)
@@ -136,10 +137,20 @@ evaluate() {  # evaluate MODEL TASKS...
     mv "$out.tmp" "$out"
   done
 }
+open_loop() {  # open_loop MODEL DATASET
+  local out="$WORK/eval/$1/open_loop.json"
+  [ -f "$out" ] && return
+  step "open loop: $1 on the demonstrations its run held out"
+  "$STRATA" eval open-loop --checkpoint "$(latest "$WORK/$1")" --dataset "$2" --dev-of "$WORK/$1" \
+    --out "$out.tmp" > /dev/null
+  mv "$out.tmp" "$out"
+}
 for model in base base-continued strata-depth; do
   evaluate "$model" ${TASKS//,/ }
+  open_loop "$model" "$WORK/demos"
 done
 evaluate single-task 0
+open_loop single-task "$WORK/demos_task0"
 
 # 6. Report.
 step "report"

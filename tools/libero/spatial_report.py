@@ -2,8 +2,9 @@
 with 95 % Wilson intervals, mean steps, policy latency, geometry routes and cache counts, and the
 training curve; the loss curves of all models in one SVG.
 
-Reads WORK/eval/<model>/task<T>.json (`strata eval libero --out`, one per task) and
-WORK/<model>/metrics.jsonl (`strata train`). Writes <out-prefix>_<model>.json per model,
+Reads WORK/eval/<model>/task<T>.json (`strata eval libero --out`, one per task),
+WORK/eval/<model>/open_loop.json (`strata eval open-loop --dev-of`: action errors on the
+demonstrations the run held out) and WORK/<model>/metrics.jsonl (`strata train`). Writes <out-prefix>_<model>.json per model,
 <out-prefix>_summary.json, <out-prefix>_loss.svg, and prints the Markdown tables.
 
 Usage: python spatial_report.py --work target/spatial --out-prefix bench/results/libero_spatial
@@ -81,8 +82,20 @@ def model_result(work: pathlib.Path, model: str) -> dict[str, Any] | None:
         "tasks": tasks,
         "routes": routes,
         "cache": cache,
+        "open_loop_held_out": open_loop(work / "eval" / model / "open_loop.json"),
         "training": curve(work / model),
     }
+
+
+def open_loop(path: pathlib.Path) -> dict[str, Any] | None:
+    """Mean absolute error per action dim on the held-out demonstrations (first action and chunk)."""
+    if not path.exists():
+        return None
+    r = json.loads(path.read_text())
+    o = r["overall"]
+    return {"episodes": [e["episode"] for e in r["episodes"]], "queries": o["queries"],
+            "action_names": r.get("action_names"), "first_action_mae": o["first_action_mae"],
+            "chunk_mae": o["chunk_mae"]}
 
 
 def loss_svg(curves: dict[str, dict[str, list]], path: pathlib.Path) -> None:
@@ -149,6 +162,15 @@ def main(argv: list[str] | None = None) -> int:
             row = next((x for x in r["tasks"] if x["task_id"] == t), None)
             cells.append("-" if row is None else f"{row['successes']}/{row['trials']}")
         print(f"| {t} | " + " | ".join(cells) + " |")
+    held = {m: r["open_loop_held_out"] for m, r in results.items() if r["open_loop_held_out"]}
+    if held:
+        print()
+        print("open loop on the held-out demonstrations, mean absolute error of the first action per dim:")
+        names = next(iter(held.values()))["action_names"] or [f"a{i}" for i in range(7)]
+        print("| model | queries | " + " | ".join(names) + " |")
+        print("|---|---:" + "|---:" * len(names) + "|")
+        for m, h in held.items():
+            print(f"| {m} | {h['queries']} | " + " | ".join(f"{v:.3f}" for v in h["first_action_mae"]) + " |")
     return 0
 
 
