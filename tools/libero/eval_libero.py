@@ -18,8 +18,9 @@ Protocols (--protocol):
            success = done or env.check_success().
 
 Writes JSON (--out, else stdout): the settings, one record per episode (success, steps, policy
-and simulation time, the StrataVLA routes and cache counters when the server sends them), one
-per task and one for the suite. --record DIR saves every frame sent to the policy (PNG) with the
+and simulation time, the StrataVLA routes and cache counters when the server sends them, and on
+LIBERO-Spatial the furthest pick-and-place milestone reached, `progress.py`), one per task and one
+for the suite. --record DIR saves every frame sent to the policy (PNG) with the
 states and the prompt, one folder per episode (`strata eval cache-stats` replays them);
 --video-dir DIR writes one mp4 per episode (this renders every step, so it is slower).
 
@@ -46,6 +47,7 @@ import numpy as np  # noqa: E402
 from openpi_client import image_tools  # noqa: E402
 from openpi_client import websocket_client_policy  # noqa: E402
 from PIL import Image  # noqa: E402
+from progress import Progress  # noqa: E402
 
 
 def log(msg: str) -> None:
@@ -167,6 +169,7 @@ def run_episode(env, client, args, protocol: sim.Protocol, suite: str, task_id: 
     wait, horizon = args.wait_steps, args.wait_steps + max_steps
     t, actions, done, checked, error = 0, 0, False, False, None
     episode_id = f"{suite}/{task_id}/{trial}"
+    progress = Progress(env)
     started = time.perf_counter()
     try:
         while t < horizon:
@@ -210,6 +213,7 @@ def run_episode(env, client, args, protocol: sim.Protocol, suite: str, task_id: 
             with sim_time:
                 obs, _, done, _ = env.step(np.asarray(action, dtype=np.float64).tolist())
             actions += 1
+            progress.update(env, obs)
             if protocol.success_on_check and not done:
                 checked = bool(env.check_success())
             if done or checked:
@@ -248,6 +252,7 @@ def run_episode(env, client, args, protocol: sim.Protocol, suite: str, task_id: 
         "wall_s": time.perf_counter() - started,
         "routes": dict(routes),
         "cache": cache,
+        "progress": progress.result(success),
         "error": error,
     }
 

@@ -73,6 +73,12 @@ def model_result(work: pathlib.Path, model: str) -> dict[str, Any] | None:
     cache = {k: sum((e.get("cache") or {}).get(k, 0) for e in episodes) for k in ("hits", "writes", "router_skips")}
     queries = sum(e["queries"] for e in episodes)
     policy_ms = sum(e["policy_ms"] for e in episodes)
+    # Where the failures stopped: the furthest milestone of each failed episode (progress.py).
+    stopped: dict[str, int] = {}
+    for e in episodes:
+        p = e.get("progress")
+        if p and not e["success"]:
+            stopped[p["furthest"]] = stopped.get(p["furthest"], 0) + 1
     return {
         "model": model,
         "overall": {**rate(sum(e["success"] for e in episodes), len(episodes)),
@@ -80,6 +86,7 @@ def model_result(work: pathlib.Path, model: str) -> dict[str, Any] | None:
                     "policy_ms_per_query": policy_ms / queries if queries else None,
                     "errors": sum(e["error"] is not None for e in episodes)},
         "tasks": tasks,
+        "failures_furthest_milestone": stopped,
         "routes": routes,
         "cache": cache,
         "open_loop_held_out": open_loop(work / "eval" / model / "open_loop.json"),
@@ -162,6 +169,14 @@ def main(argv: list[str] | None = None) -> int:
             row = next((x for x in r["tasks"] if x["task_id"] == t), None)
             cells.append("-" if row is None else f"{row['successes']}/{row['trials']}")
         print(f"| {t} | " + " | ".join(cells) + " |")
+    print()
+    print("failed episodes by the furthest milestone they reached (none: never near the bowl; reached: no grasp; "
+          "held: not carried over the plate; over_plate: not placed):")
+    print("| model | none | reached | held | over_plate |")
+    print("|---|---:|---:|---:|---:|")
+    for m, r in results.items():
+        f = r["failures_furthest_milestone"]
+        print(f"| {m} | " + " | ".join(str(f.get(k, 0)) for k in ("none", "reached", "held", "over_plate")) + " |")
     held = {m: r["open_loop_held_out"] for m, r in results.items() if r["open_loop_held_out"]}
     if held:
         print()

@@ -24,8 +24,14 @@ use strata_serve::server::{RobotProfile, Runner};
 use strata_vla::{dhash, CacheStats, GeometryCache};
 
 /// The Python side, compiled in so the binary does not depend on where the repository is.
-const CLIENT_FILES: [(&str, &str); 2] = [
+const CLIENT_FILES: [(&str, &str); 4] = [
     ("sim.py", include_str!("../../../tools/libero/sim.py")),
+    // The episode's pick-and-place milestones read the scene as the oracle does.
+    (
+        "progress.py",
+        include_str!("../../../tools/libero/progress.py"),
+    ),
+    ("oracle.py", include_str!("../../../tools/libero/oracle.py")),
     (
         "eval_libero.py",
         include_str!("../../../tools/libero/eval_libero.py"),

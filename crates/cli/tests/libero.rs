@@ -134,6 +134,17 @@ fn eval_libero_smoke_and_cache_stats() {
         assert!(ep.get(key).is_some(), "episode record without {key}: {ep}");
     }
     assert!(ep["error"].is_null(), "{ep}");
+    // How far the pick-and-place got (tools/libero/progress.py): a milestone and its distances.
+    let progress = &ep["progress"];
+    let furthest = progress["furthest"].as_str().unwrap();
+    assert!(
+        ["none", "reached", "held", "over_plate", "placed"].contains(&furthest),
+        "{progress}"
+    );
+    assert!(
+        progress["min_eef_to_bowl_m"].as_f64().unwrap() > 0.0,
+        "{progress}"
+    );
     assert_eq!(
         ep["init_state"], 0,
         "openpi's protocol: trial 0 from init state 0"
@@ -236,6 +247,23 @@ fn eval_libero_smoke_and_cache_stats() {
     assert_eq!(ep["cache"]["hits"], 0, "{ep}");
     assert_eq!(ep["cache"]["writes"], 0, "{ep}");
     assert!(ep["routes"].get("hit").is_none_or(|h| h == 0), "{ep}");
+}
+
+/// The milestones `eval_libero.py` reports follow the scripted oracle's phases when it is stopped
+/// after 20, 45, 60, 80 and 220 steps: none, reached, held, over_plate, placed.
+#[test]
+fn progress_milestones_follow_the_oracle() {
+    let out = Command::new(python())
+        .arg("progress.py")
+        .current_dir(Path::new(REPO).join("tools/libero"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("ok: the milestones follow"),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// One oracle demonstration of task 0 at 128 px with depth, recorded once for the tests that
