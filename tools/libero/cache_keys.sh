@@ -14,7 +14,8 @@
 # Settings: RENDER (128)  CAPACITY (8)  RADII ("0 4 8 12")  OUT
 #   (bench/results/libero_cache_keys_oracle_depth.json)  STRATA (target/release/strata)
 #   PY (target/libero-venv/bin/python)
-# Wall time on the 2-core development VM: ~4 min to record, ~1 min for the eight rows.
+# Wall time on the 2-core development VM: ~5 min to record, ~1.5 min for the rows (both measured
+# with two background trainings on the same cores).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 FRAMES=${1:-target/cache_frames_depth}
@@ -29,7 +30,7 @@ PY=${PY:-target/libero-venv/bin/python}
 root=$(pwd)
 
 if [ ! -f "$FRAMES/survey.json" ]; then
-  rm -rf "$FRAMES"
+  rm -rf "$FRAMES/libero_spatial"  # a stopped recording's partial episodes
   (cd tools/libero && "$root/$PY" oracle.py survey --trials 1 --render-size "$RENDER" \
      --record "$root/$FRAMES" --depth --out "$root/$FRAMES/survey.json.tmp")
   mv "$FRAMES/survey.json.tmp" "$FRAMES/survey.json"

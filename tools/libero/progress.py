@@ -17,7 +17,7 @@ import numpy as np
 MILESTONES = ("none", "reached", "held", "over_plate", "placed")
 REACH_M = 0.07
 """The end effector within this of the bowl's origin (bottom centre; the oracle closes on the rim
-5-6 cm out, and starts 9-10 cm away in task 0): reached."""
+5-6 cm out; in task 0 the first 20 approach steps already come within 9.5 cm): reached."""
 HELD_M = 0.02
 """The bowl this far above where it started: held (a pushed bowl slides; it does not rise)."""
 OVER_M = 0.05

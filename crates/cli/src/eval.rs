@@ -915,17 +915,20 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                     if ep.depth_intrinsics.is_some() {
                         // Under the libero profile's depth keys: a depth-expert checkpoint
                         // reads them, any other ignores them.
-                        for (c, keys) in libero.depth.iter().enumerate().take(ep.cameras.len()) {
-                            let (d, key) = (ep.depth(*step, c)?, &keys.depth);
+                        for (c, image_key) in keys.iter().enumerate().take(ep.cameras.len()) {
+                            let Some(route) = libero.depth.iter().find(|d| d.image == *image_key)
+                            else {
+                                continue;
+                            };
+                            let d = ep.depth(*step, c)?;
                             obs.push((
-                                key.to_string(),
+                                route.depth.clone(),
                                 Value::NdArray(NdArray::from_f32(&[d.height, d.width], &d.depth)?),
                             ));
-                            let k: Vec<f32> =
-                                d.intrinsics.iter().flatten().map(|&x| x as f32).collect();
+                            let k: Vec<f64> = d.intrinsics.iter().flatten().copied().collect();
                             obs.push((
-                                keys.intrinsics.clone(),
-                                Value::NdArray(NdArray::from_f32(&[3, 3], &k)?),
+                                route.intrinsics.clone(),
+                                Value::NdArray(NdArray::from_slice(&[3, 3], &k)?),
                             ));
                         }
                     }

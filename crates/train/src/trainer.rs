@@ -214,10 +214,10 @@ fn gate_for(cfg: &TrainConfig, global_step: u64) -> Gate {
     }
 }
 
-/// Trains `store` on `data` per `cfg`, writing the run folder `opts.out`.
 /// `RUN/split.json`: which dataset episodes the run trains on and which it holds out (`dev`).
 pub const SPLIT_FILE: &str = "split.json";
 
+/// Trains `store` on `data` per `cfg`, writing the run folder `opts.out`.
 pub fn train(
     cfg: &TrainConfig,
     store: &ParamStore,
