@@ -133,9 +133,17 @@ fn fused_training_op(x: &Tensor) -> bool {
 /// GELU with the tanh approximation (PyTorch `gelu(approximate="tanh")`, `gelu_pytorch_tanh` of
 /// Gemma and SigLIP), candle's `gelu`. A tracked f32 CPU tensor goes through one fused op with
 /// its own backward; candle's backward of `gelu` composes about a dozen ops.
+///
+/// Untracked f32 CPU tensors (inference) take the same kernel without a backward: candle's
+/// `gelu` calls libm's `tanhf` element by element on one thread, which was 15 % of a π0 chunk.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if x.track_op() && fused_training_op(x) {
-        return x.contiguous()?.apply_op1(GeluTanh);
+    if fused_training_op(x) {
+        let x = x.contiguous()?;
+        return if x.track_op() {
+            x.apply_op1(GeluTanh)
+        } else {
+            x.apply_op1_no_bwd(&GeluTanh)
+        };
     }
     x.gelu()
 }
@@ -180,10 +188,8 @@ impl candle_core::CustomOp1 for GeluTanh {
         l: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let x = f32_slice(s, l, self.name())?;
-        let y = x
-            .iter()
-            .map(|&v| 0.5 * v * (1.0 + tanh_f32(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v))))
-            .collect();
+        let mut y = vec![0f32; x.len()];
+        par_map(x, &mut y, gelu_tanh_simd);
         Ok((candle_core::CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -194,6 +200,78 @@ impl candle_core::CustomOp1 for GeluTanh {
         )?))
     }
 }
+
+#[inline(always)]
+fn gelu_tanh_slice(x: &[f32], y: &mut [f32]) {
+    for (y, &v) in y.iter_mut().zip(x) {
+        *y = 0.5 * v * (1.0 + tanh_f32(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v)));
+    }
+}
+
+/// Elements per task of [`par_map`]: large enough that a task outweighs rayon's hand-off.
+const MAP_CHUNK: usize = 1 << 14;
+
+/// `f(x, y)` over `MAP_CHUNK`-long pieces of `x` and `y` in parallel.
+fn par_map(x: &[f32], y: &mut [f32], f: fn(&[f32], &mut [f32])) {
+    use rayon::prelude::*;
+    if x.len() <= MAP_CHUNK {
+        return f(x, y);
+    }
+    x.par_chunks(MAP_CHUNK)
+        .zip(y.par_chunks_mut(MAP_CHUNK))
+        .for_each(|(x, y)| f(x, y));
+}
+
+/// `fn $name(args)` running the `#[inline(always)]` function `$body` compiled for AVX-512F or
+/// AVX2 + FMA where the CPU has them, else for the build's baseline (x86-64: SSE2, where even
+/// `floor` is a libm call). Only the vector width changes, not results: Rust never contracts
+/// `a * b + c` into an FMA on its own.
+macro_rules! simd_dispatch {
+    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),*) => $body:path) => {
+        $(#[$m])*
+        fn $name($($a: $t),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($a: $t),*) {
+                    $body($($a),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($a: $t),*) {
+                    $body($($a),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports AVX-512F (checked).
+                    return unsafe { avx512($($a),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked).
+                    return unsafe { avx2($($a),*) };
+                }
+            }
+            $body($($a),*)
+        }
+    };
+}
+
+simd_dispatch!(
+    /// [`gelu_tanh_slice`] at the CPU's vector width.
+    fn gelu_tanh_simd(x: &[f32], y: &mut [f32]) => gelu_tanh_slice
+);
+simd_dispatch!(
+    /// [`gelu_tanh_grad_slice`] at the CPU's vector width.
+    fn gelu_tanh_grad_simd(x: &[f32], g: &[f32], dx: &mut [f32]) => gelu_tanh_grad_slice
+);
+simd_dispatch!(
+    /// [`softmax_row`] at the CPU's vector width.
+    fn softmax_row_simd(row: &mut [f32]) => softmax_row
+);
+simd_dispatch!(
+    /// [`masked_softmax_row`] at the CPU's vector width.
+    fn masked_softmax_row_simd(row: &mut [f32], mask: &[f32], scale: f32) => masked_softmax_row
+);
 
 /// `g · gelu'(x)`: with `u = c·(x + 0.044715·x³)`, `t = tanh(u)`,
 /// `gelu'(x) = ½(1 + t) + ½·x·(1 − t²)·c·(1 + 3·0.044715·x²)`.
@@ -211,18 +289,23 @@ impl candle_core::CustomOp2 for GeluTanhGrad {
         s2: &candle_core::CpuStorage,
         l2: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
         let x = f32_slice(s1, l1, self.name())?;
         let g = f32_slice(s2, l2, self.name())?;
-        let dx = x
-            .iter()
-            .zip(g)
-            .map(|(&v, &g)| {
-                let t = tanh_f32(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v));
-                let du = SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
-                g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du)
-            })
-            .collect();
+        let mut dx = vec![0f32; x.len()];
+        dx.par_chunks_mut(MAP_CHUNK)
+            .zip(x.par_chunks(MAP_CHUNK).zip(g.par_chunks(MAP_CHUNK)))
+            .for_each(|(dx, (x, g))| gelu_tanh_grad_simd(x, g, dx));
         Ok((candle_core::CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+#[inline(always)]
+fn gelu_tanh_grad_slice(x: &[f32], g: &[f32], dx: &mut [f32]) {
+    for ((d, &v), &g) in dx.iter_mut().zip(x).zip(g) {
+        let t = tanh_f32(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v));
+        let du = SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
+        *d = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
     }
 }
 
@@ -245,14 +328,18 @@ impl candle_core::CustomOp1 for SoftmaxLastDim {
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(
-            res.apply_op2_no_bwd(&grad_res.contiguous()?, &SoftmaxGrad)?,
-        ))
+        Ok(Some(res.apply_op2_no_bwd(
+            &grad_res.contiguous()?,
+            &SoftmaxGrad { scale: None },
+        )?))
     }
 }
 
 /// `dx = y ⊙ (g − Σ_row g ⊙ y)` per row of the last dim.
-struct SoftmaxGrad;
+/// With `scale`, `dx · scale` (the backward of [`masked_softmax`]).
+struct SoftmaxGrad {
+    scale: Option<f32>,
+}
 
 impl candle_core::CustomOp2 for SoftmaxGrad {
     fn name(&self) -> &'static str {
@@ -279,9 +366,82 @@ impl candle_core::CustomOp2 for SoftmaxGrad {
                     for ((d, &y), &g) in dx.iter_mut().zip(y).zip(g) {
                         *d = y * (g - dot);
                     }
+                    if let Some(k) = self.scale {
+                        // candle's backward of `affine(k, 0)`: g·k + 0.
+                        dx.iter_mut().for_each(|d| *d = *d * k + 0.0);
+                    }
                 });
         }
         Ok((candle_core::CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// `softmax(scores · scale + mask)` over the last dim for training on the CPU (f32): scores
+/// `[B, H, Lq, Lk]`, the additive mask `[B, 1, Lq, Lk]` (no gradient) broadcast over the heads.
+/// One fused op with its own backward instead of four (scale, broadcast add, softmax, and the
+/// backward of each, every one a fresh score-sized buffer); per element the same f32 operations
+/// as that composition, so the same bits forward and backward. Elsewhere the composition runs.
+pub fn masked_softmax(scores: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
+    if fused_training_op(scores) && is_cpu_f32(mask) {
+        let (b, h, lq, lk) = scores.dims4()?;
+        if mask.dims() == [b, 1, lq, lk] {
+            let op = MaskedSoftmax {
+                heads: h,
+                scale: scale as f32,
+            };
+            return scores.contiguous()?.apply_op2(&mask.contiguous()?, op);
+        }
+    }
+    softmax_last_dim(&(scores * scale)?.broadcast_add(mask)?)
+}
+
+struct MaskedSoftmax {
+    heads: usize,
+    scale: f32,
+}
+
+impl candle_core::CustomOp2 for MaskedSoftmax {
+    fn name(&self) -> &'static str {
+        "masked-softmax"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let mut y = f32_slice(s1, l1, self.name())?.to_vec();
+        let mask = f32_slice(s2, l2, self.name())?;
+        let dims = l1.dims();
+        let (lq, lk) = (dims[2], dims[3]);
+        if lk > 0 {
+            let (heads, scale) = (self.heads, self.scale);
+            y.par_chunks_mut(lk).enumerate().for_each(|(row, s)| {
+                // Row `row` is (batch, head, query); its mask row is (batch, query).
+                let (bi, qi) = (row / (heads * lq), row % lq);
+                masked_softmax_row_simd(s, &mask[(bi * lq + qi) * lk..][..lk], scale);
+            });
+        }
+        Ok((candle_core::CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _scores: &Tensor,
+        _mask: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let op = SoftmaxGrad {
+            scale: Some(self.scale),
+        };
+        Ok((
+            Some(res.apply_op2_no_bwd(&grad_res.contiguous()?, &op)?),
+            None,
+        ))
     }
 }
 
@@ -360,6 +520,9 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
     let (b, h, nq, _) = q.dims4()?;
     let nk = k.dim(2)?;
     let q = (q * scale)?;
+    if !tracked(&[&q, k, v]) && [&q, k, v].into_iter().all(is_cpu_f32) {
+        return attention_cpu(&q, k, v, None);
+    }
     let kt = k.t()?;
     let max_elems = if q.device().is_cpu() {
         MAX_SCORE_ELEMS
@@ -389,6 +552,185 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
     Tensor::cat(&chunks, 2)
 }
 
+/// Bytes of scores one task of [`sdpa_cpu`] keeps: a block of query rows against every key,
+/// sized to stay in a core's L2 between the two products and the softmax.
+const SCORE_BLOCK_BYTES: usize = 256 << 10;
+
+/// The additive mask of [`attention_cpu`]: `[B, 1, Lq, Lk]` f32, broadcast over the heads, with
+/// the scale applied to the scores before it is added (`softmax(s·scale + mask)`).
+pub struct CpuMask<'a> {
+    pub mask: &'a Tensor,
+    pub scale: f32,
+}
+
+/// Attention's inference path on the CPU (f32): q `[B, KV, G·Lq, D]` (G query heads per kv head
+/// stacked along the rows, as π0's grouped attention folds them; G = 1 for plain multi-head),
+/// k/v `[B, KV, Lk, D]`; returns `[B, KV, G·Lq, Dv]`. Without a mask q comes already scaled
+/// ([`sdpa`]). Per head and block of query rows: `S = q·kᵀ` into a per-thread buffer, the
+/// (masked) softmax in place, `S·v` into the output. The blocks are independent rayon tasks and
+/// each product runs on one thread, so both cores stay busy without the GEMM's own fan-out, and
+/// no score block larger than [`SCORE_BLOCK_BYTES`] is written (VGGT's global attention over two
+/// views wrote 16 MiB chunks that left the cache between the products). The same products and
+/// softmax as the composed path; only the GEMM's blocking (its summation order) may differ.
+pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) -> Result<Tensor> {
+    use rayon::prelude::*;
+    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
+    let (b, h, nq, d) = q.dims4()?;
+    let nk = k.dim(2)?;
+    let dv = v.dim(3)?;
+    if k.dims() != [b, h, nk, d] || v.dims() != [b, h, nk, dv] {
+        candle_core::bail!(
+            "attention: q {:?}, k {:?}, v {:?} do not fit [B, H, N, D]",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        );
+    }
+    let mask = match mask {
+        Some(m) => {
+            let (mb, one, lq, lk) = m.mask.dims4()?;
+            if mb != b || one != 1 || lk != nk || lq == 0 || nq % lq != 0 {
+                candle_core::bail!(
+                    "attention: mask {:?} does not fit scores [{b}, {h}, {nq}, {nk}]",
+                    m.mask.dims()
+                );
+            }
+            Some((m.mask.contiguous()?, lq, m.scale))
+        }
+        None => None,
+    };
+    let mut out = vec![0f32; b * h * nq * dv];
+    if nk == 0 || nq == 0 {
+        return Tensor::from_vec(out, (b, h, nq, dv), q.device());
+    }
+    let rows = (SCORE_BLOCK_BYTES / 4 / nk).clamp(8, nq.max(8));
+    {
+        let (qs, ql) = q.storage_and_layout();
+        let (ks, kl) = k.storage_and_layout();
+        let (vs, vl) = v.storage_and_layout();
+        let ms = mask.as_ref().map(|(t, _, _)| t.storage_and_layout());
+        fn cpu(s: &candle_core::Storage) -> Result<&candle_core::CpuStorage> {
+            match s {
+                candle_core::Storage::Cpu(s) => Ok(s),
+                _ => candle_core::bail!("attention: CPU tensors expected"),
+            }
+        }
+        let (qd, kd, vd) = (
+            f32_slice(cpu(&qs)?, ql, "attention")?,
+            f32_slice(cpu(&ks)?, kl, "attention")?,
+            f32_slice(cpu(&vs)?, vl, "attention")?,
+        );
+        let md = match &ms {
+            Some((s, l)) => Some(f32_slice(cpu(s)?, l, "attention")?),
+            None => None,
+        };
+        out.par_chunks_mut(nq * dv)
+            .enumerate()
+            .for_each(|(head, out_head)| {
+                let qh = &qd[head * nq * d..][..nq * d];
+                let kh = &kd[head * nk * d..][..nk * d];
+                let vh = &vd[head * nk * dv..][..nk * dv];
+                out_head
+                    .par_chunks_mut(rows * dv)
+                    .enumerate()
+                    .for_each_init(
+                        || vec![0f32; rows * nk],
+                        |scores, (blk, out_blk)| {
+                            let m = out_blk.len() / dv;
+                            let r0 = blk * rows;
+                            let s = &mut scores[..m * nk];
+                            // S[m, nk] = q[r0.., d] · khᵀ (k's rows as columns).
+                            gemm_f32(
+                                m,
+                                nk,
+                                d,
+                                s,
+                                (nk, 1),
+                                &qh[r0 * d..][..m * d],
+                                (d, 1),
+                                kh,
+                                (1, d),
+                            );
+                            match (&mask, md) {
+                                (Some((_, lq, scale)), Some(md)) => {
+                                    // Row r of this head is query r mod Lq of batch head / KV.
+                                    let mb = &md[(head / h) * lq * nk..][..lq * nk];
+                                    for (i, row) in s.chunks_exact_mut(nk).enumerate() {
+                                        let qi = (r0 + i) % lq;
+                                        masked_softmax_row_simd(row, &mb[qi * nk..][..nk], *scale);
+                                    }
+                                }
+                                _ => s.chunks_exact_mut(nk).for_each(softmax_row_simd),
+                            }
+                            // out[m, dv] = S[m, nk] · vh[nk, dv].
+                            gemm_f32(m, dv, nk, out_blk, (dv, 1), s, (nk, 1), vh, (dv, 1));
+                        },
+                    );
+            });
+    }
+    Tensor::from_vec(out, (b, h, nq, dv), q.device())
+}
+
+/// `dst[m, n] = lhs[m, k] · rhs[k, n]` on this thread, every operand given by its (row, column)
+/// strides; the slices must cover the strided extents (checked).
+#[allow(clippy::too_many_arguments)]
+fn gemm_f32(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    (dst_rs, dst_cs): (usize, usize),
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+) {
+    let extent = |rows: usize, cols: usize, rs: usize, cs: usize| {
+        if rows == 0 || cols == 0 {
+            0
+        } else {
+            (rows - 1) * rs + (cols - 1) * cs + 1
+        }
+    };
+    assert!(
+        dst.len() >= extent(m, n, dst_rs, dst_cs),
+        "gemm_f32: dst too short"
+    );
+    assert!(
+        lhs.len() >= extent(m, k, lhs_rs, lhs_cs),
+        "gemm_f32: lhs too short"
+    );
+    assert!(
+        rhs.len() >= extent(k, n, rhs_rs, rhs_cs),
+        "gemm_f32: rhs too short"
+    );
+    // SAFETY: the three slices cover every strided element read or written (asserted above),
+    // and dst does not alias the inputs (it is a distinct `&mut`).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            dst_cs as isize,
+            dst_rs as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            0f32,
+            1f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
 /// Softmax over the last dim of a contiguous f32 CPU tensor, in place (the score blocks of
 /// [`sdpa`] are fresh, so no second buffer is needed), with a vectorised `exp`. Other dtypes and
 /// devices fall back to candle's kernel. Inference only (no backward).
@@ -398,6 +740,11 @@ pub fn softmax_last_dim_inplace(x: Tensor) -> Result<Tensor> {
     }
     x.inplace_op1(&SoftmaxInplace)?;
     Ok(x)
+}
+
+/// Whether `t` is an f32 tensor on the CPU (where the hand-written kernels here apply).
+pub fn is_cpu_f32(t: &Tensor) -> bool {
+    t.dtype() == DType::F32 && t.device().is_cpu()
 }
 
 struct SoftmaxInplace;
@@ -429,22 +776,15 @@ fn softmax_rows(data: &mut [f32], dim: usize) {
     if dim == 0 {
         return;
     }
-    #[cfg(target_arch = "x86_64")]
-    let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-    data.par_chunks_mut(dim).for_each(|row| {
-        #[cfg(target_arch = "x86_64")]
-        if avx512 {
-            // SAFETY: the CPU supports AVX-512F (checked above).
-            unsafe { softmax_row_avx512(row) };
-            return;
-        }
-        softmax_row(row);
-    });
+    data.par_chunks_mut(dim).for_each(softmax_row_simd);
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn softmax_row_avx512(row: &mut [f32]) {
+/// `row ← softmax(row · scale + mask)`.
+#[inline(always)]
+fn masked_softmax_row(row: &mut [f32], mask: &[f32], scale: f32) {
+    for (s, &m) in row.iter_mut().zip(mask) {
+        *s = *s * scale + m;
+    }
     softmax_row(row)
 }
 
@@ -545,6 +885,12 @@ mod tests {
             ("rms_norm", |x, p| rms_norm(x, p, 1e-6)),
             ("softmax", |x, p| softmax_last_dim(&x.broadcast_mul(p)?)),
             ("gelu_tanh", |x, p| gelu_tanh(&x.broadcast_mul(p)?)),
+            ("masked_softmax", |x, p| {
+                let s = x.broadcast_mul(p)?;
+                let last = s.dim(D::Minus1)?;
+                let s4 = s.reshape((1, s.elem_count() / (3 * last), 3, last))?;
+                masked_softmax(&s4, &test_mask(last, s.dtype())?, 0.5)?.reshape(s.shape())
+            }),
             ("rope", |x, p| {
                 // x [1, 2, 3, 8] against angles [1, 3, 4] scaled by p's first four entries.
                 let ang = p.narrow(0, 0, 4)?.reshape((1, 1, 4))?;
@@ -555,6 +901,108 @@ mod tests {
                 rope(&x.reshape((1, 2, 3, 8))?, &a.cos()?, &a.sin()?)
             }),
         ]
+    }
+
+    /// An additive mask `[1, 1, 3, last]` hiding key q + 1 from query q.
+    fn test_mask(last: usize, dtype: DType) -> Result<Tensor> {
+        let m: Vec<f64> = (0..3 * last)
+            .map(|i| if i % last == i / last + 1 { -1e9 } else { 0.0 })
+            .collect();
+        Tensor::from_vec(m, (1, 1, 3, last), &Device::Cpu)?.to_dtype(dtype)
+    }
+
+    #[test]
+    fn blocked_cpu_attention_matches_the_composed_products() {
+        let dev = Device::Cpu;
+        let composed = |q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<(&Tensor, usize, f64)>| {
+            let s = q.matmul(&k.t().unwrap()).unwrap();
+            let s = match mask {
+                Some((m, g, scale)) => {
+                    // Rows are G query heads of Lq rows each: repeat the mask G times.
+                    let m = Tensor::cat(&vec![m; g], 2).unwrap();
+                    (s * scale).unwrap().broadcast_add(&m).unwrap()
+                }
+                None => s,
+            };
+            candle_nn::ops::softmax_last_dim(&s)
+                .unwrap()
+                .matmul(v)
+                .unwrap()
+        };
+        // Unmasked, several query blocks (9000 keys: 8 rows per block, the last one short).
+        let q = Tensor::randn(0f32, 0.3f32, (1, 2, 20, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1f32, (1, 2, 9000, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1f32, (1, 2, 9000, 5), &dev).unwrap();
+        let err = max_abs(
+            &attention_cpu(&q, &k, &v, None).unwrap(),
+            &composed(&q, &k, &v, None),
+        );
+        assert!(err < 1e-5, "unmasked: {err}");
+        // Grouped (3 query heads per kv head, Lq 5) with a mask per batch entry.
+        let q = Tensor::randn(0f32, 1f32, (2, 2, 15, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1f32, (2, 2, 7, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1f32, (2, 2, 7, 8), &dev).unwrap();
+        let allowed = Tensor::randn(0f32, 1f32, (2, 1, 5, 7), &dev)
+            .unwrap()
+            .ge(-0.5)
+            .unwrap();
+        let mask = crate::pi0::additive_mask(&allowed.to_dtype(DType::F32).unwrap()).unwrap();
+        let got = attention_cpu(
+            &q,
+            &k,
+            &v,
+            Some(CpuMask {
+                mask: &mask,
+                scale: 0.35,
+            }),
+        )
+        .unwrap();
+        let err = max_abs(
+            &got,
+            &composed(&q, &k, &v, Some((&mask, 3, 0.35f32 as f64))),
+        );
+        assert!(err < 1e-5, "masked: {err}");
+        // A mask that does not fit is an error naming it.
+        let bad = mask.narrow(2, 0, 4).unwrap();
+        let e = attention_cpu(
+            &q,
+            &k,
+            &v,
+            Some(CpuMask {
+                mask: &bad,
+                scale: 1.0,
+            }),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("mask [2, 1, 4, 7]"), "{e}");
+    }
+
+    #[test]
+    fn masked_softmax_gives_the_bits_of_its_composition() {
+        let dev = Device::Cpu;
+        let s0 = Tensor::randn(0f32, 3f32, (2, 4, 3, 19), &dev).unwrap();
+        let one = test_mask(19, DType::F32).unwrap();
+        let mask = Tensor::cat(&[&one, &one], 0).unwrap();
+        let r = Tensor::randn(0f32, 1f32, (2, 4, 3, 19), &dev).unwrap();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.into_iter().map(f32::to_bits).collect()
+        };
+        let run = |fused: bool| {
+            let s = candle_core::Var::from_tensor(&s0).unwrap();
+            let y = if fused {
+                masked_softmax(s.as_tensor(), &mask, 0.125).unwrap()
+            } else {
+                let scaled = (s.as_tensor() * 0.125).unwrap();
+                softmax_last_dim(&scaled.broadcast_add(&mask).unwrap()).unwrap()
+            };
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            (bits(&y), bits(g.get(&s).unwrap()))
+        };
+        let (y, dy) = run(true);
+        let (y_ref, dy_ref) = run(false);
+        assert_eq!(y, y_ref, "forward");
+        assert_eq!(dy, dy_ref, "backward");
     }
 
     #[test]
@@ -635,7 +1083,7 @@ mod tests {
         let f32_ = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
         for (name, f) in ops()
             .into_iter()
-            .filter(|(n, _)| matches!(*n, "softmax" | "gelu_tanh"))
+            .filter(|(n, _)| matches!(*n, "softmax" | "gelu_tanh" | "masked_softmax"))
         {
             let run = |x: &Tensor, p: &Tensor, r: &Tensor| {
                 let (xv, pv) = (

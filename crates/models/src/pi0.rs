@@ -1332,7 +1332,25 @@ fn grouped_attention(
     let g = h / kvh;
     // Heads j·g .. (j+1)·g share kv head j (repeat_kv): fold them into the row dim.
     let qg = q.reshape((b, kvh, g * lq, hd))?;
-    let scores = (qg.matmul(&k.t()?)? * scale)?.reshape((b, h, lq, lk))?;
+    let untracked = ![q, k, v].iter().any(|t| t.track_op());
+    if untracked && [q, k, v, mask].into_iter().all(crate::nn::is_cpu_f32) {
+        // Inference on the CPU: blocked products with scale, mask and softmax in between.
+        let mask = crate::nn::CpuMask {
+            mask,
+            scale: scale as f32,
+        };
+        let out = crate::nn::attention_cpu(&qg, k, v, Some(mask))?;
+        return out
+            .reshape((b, h, lq, hd))?
+            .transpose(1, 2)?
+            .reshape((b, lq, h * hd));
+    }
+    let scores = qg.matmul(&k.t()?)?.reshape((b, h, lq, lk))?;
+    if scores.dtype() == DType::F32 {
+        let probs = crate::nn::masked_softmax(&scores, mask, scale)?;
+        return attend_values(&probs, v, (b, kvh, g, lq, lk, hd));
+    }
+    let scores = (scores * scale)?;
     // Half-precision scores are upcast before the mask is added (as openpi's f32 logits are):
     // f16 cannot hold the mask value (it would become −inf, and fully masked pad rows NaN).
     let scores = scores
@@ -1340,9 +1358,18 @@ fn grouped_attention(
         .broadcast_add(mask)?
         .to_dtype(DType::F32)?;
     let probs = crate::nn::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
+    attend_values(&probs, v, (b, kvh, g, lq, lk, hd))
+}
+
+/// `probs · v` with heads grouped over their kv head, back to `[B, Lq, H·hd]`.
+fn attend_values(
+    probs: &Tensor,
+    v: &Tensor,
+    (b, kvh, g, lq, lk, hd): (usize, usize, usize, usize, usize, usize),
+) -> candle_core::Result<Tensor> {
     let out = probs
         .reshape((b, kvh, g * lq, lk))?
         .matmul(v)?
-        .reshape((b, h, lq, hd))?;
-    out.transpose(1, 2)?.reshape((b, lq, h * hd))
+        .reshape((b, kvh * g, lq, hd))?;
+    out.transpose(1, 2)?.reshape((b, lq, kvh * g * hd))
 }
