@@ -95,12 +95,13 @@ impl AdamW {
         let slots = params
             .into_iter()
             .map(|(name, var)| {
-                let zeros = var.as_tensor().zeros_like()?;
+                // Two buffers: the CPU step updates both moments in place.
+                let (m, v) = (var.as_tensor().zeros_like()?, var.as_tensor().zeros_like()?);
                 Ok(Slot {
                     group: Group::of(&name),
                     decay: decays(&name),
-                    m: zeros.clone(),
-                    v: zeros,
+                    m,
+                    v,
                     name,
                     var,
                 })
@@ -133,11 +134,14 @@ impl AdamW {
             let Some(g) = grads.get(s.var.as_tensor()) else {
                 continue;
             };
-            sq += g
-                .to_dtype(DType::F64)?
-                .sqr()?
-                .sum_all()?
-                .to_scalar::<f64>()?;
+            sq += match cpu::sum_of_squares(g)? {
+                Some(v) => v,
+                None => g
+                    .to_dtype(DType::F64)?
+                    .sqr()?
+                    .sum_all()?
+                    .to_scalar::<f64>()?,
+            };
         }
         Ok(sq.sqrt())
     }
@@ -169,6 +173,23 @@ impl AdamW {
                 without_grad += 1;
                 continue;
             };
+            let decay = if s.decay && self.cfg.weight_decay != 0.0 {
+                Some(1.0 - lr * self.cfg.weight_decay)
+            } else {
+                None
+            };
+            let consts = cpu::StepConsts {
+                coef: clipped.then_some(coef),
+                b1,
+                b2,
+                decay,
+                inv_bc2: 1.0 / bc2,
+                eps: self.cfg.eps,
+                lr_over_bc1: lr / bc1,
+            };
+            if cpu::step(s.var.as_tensor(), &s.m, &s.v, g, &consts)? {
+                continue;
+            }
             let g = if clipped { (g * coef)? } else { g.clone() };
             s.m = ((&s.m * b1)? + (&g * (1.0 - b1))?)?;
             s.v = ((&s.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
@@ -190,14 +211,15 @@ impl AdamW {
         })
     }
 
-    /// Moments under `adam.m.<name>` / `adam.v.<name>`.
-    pub fn state_tensors(&self) -> HashMap<String, Tensor> {
+    /// Moments under `adam.m.<name>` / `adam.v.<name>`: copies, since the CPU step updates the
+    /// live moments in place.
+    pub fn state_tensors(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
         for s in &self.slots {
-            out.insert(format!("adam.m.{}", s.name), s.m.clone());
-            out.insert(format!("adam.v.{}", s.name), s.v.clone());
+            out.insert(format!("adam.m.{}", s.name), s.m.copy()?);
+            out.insert(format!("adam.v.{}", s.name), s.v.copy()?);
         }
-        out
+        Ok(out)
     }
 
     /// Restores moments saved by [`Self::state_tensors`] (from any device: they move to their
@@ -231,5 +253,143 @@ impl AdamW {
         }
         self.step = step;
         Ok(())
+    }
+}
+
+/// The AdamW update on the CPU in one pass per parameter, in place (parameter and moments):
+/// the composed form in [`AdamW::step`] runs about fourteen single-threaded tensor ops per
+/// parameter, each writing a fresh parameter-sized buffer, which was the largest non-GEMM cost
+/// of a π0 training step (issue 16). Every element goes through the same f32 operations in the
+/// same order as the composed form (each constant rounded to f32 as candle's `affine` does), so
+/// both give the same bits (tested).
+mod cpu {
+    use std::cell::RefCell;
+
+    use candle_core::{CpuStorage, DType, InplaceOp1, Layout, Storage, Tensor};
+    use rayon::prelude::*;
+    use strata_models::Result;
+
+    /// The step's scalars, in f64 as the composed form passes them to candle.
+    pub(super) struct StepConsts {
+        /// Clipping coefficient, when the gradients are clipped.
+        pub coef: Option<f64>,
+        pub b1: f64,
+        pub b2: f64,
+        /// `1 − lr·λ` for a decayed parameter.
+        pub decay: Option<f64>,
+        pub inv_bc2: f64,
+        pub eps: f64,
+        pub lr_over_bc1: f64,
+    }
+
+    const CHUNK: usize = 1 << 14;
+
+    /// Whether `t` is a contiguous f32 CPU tensor.
+    fn eligible(t: &Tensor) -> bool {
+        t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous()
+    }
+
+    /// Σ x² in f64 over a contiguous f32 CPU tensor, summed in order as candle's `sum_all`
+    /// does; `None` for other tensors.
+    pub(super) fn sum_of_squares(g: &Tensor) -> Result<Option<f64>> {
+        if !eligible(g) {
+            return Ok(None);
+        }
+        let (storage, layout) = g.storage_and_layout();
+        let Storage::Cpu(CpuStorage::F32(data)) = &*storage else {
+            return Ok(None);
+        };
+        let Some((a, b)) = layout.contiguous_offsets() else {
+            return Ok(None);
+        };
+        Ok(Some(data[a..b].iter().fold(0f64, |acc, &x| {
+            let x = x as f64;
+            acc + x * x
+        })))
+    }
+
+    /// One AdamW step of parameter `p` with moments `m`, `v` and gradient `g`, in place; false
+    /// (nothing done) unless all four are contiguous f32 CPU tensors.
+    pub(super) fn step(
+        p: &Tensor,
+        m: &Tensor,
+        v: &Tensor,
+        g: &Tensor,
+        c: &StepConsts,
+    ) -> Result<bool> {
+        if ![p, m, v, g].into_iter().all(eligible) {
+            return Ok(false);
+        }
+        let (g_storage, g_layout) = g.storage_and_layout();
+        let Storage::Cpu(CpuStorage::F32(g_data)) = &*g_storage else {
+            return Ok(false);
+        };
+        let Some((a, b)) = g_layout.contiguous_offsets() else {
+            return Ok(false);
+        };
+        let g = &g_data[a..b];
+        with_f32_mut(m, |m| {
+            with_f32_mut(v, |v| {
+                with_f32_mut(p, |p| {
+                    update(p, m, v, g, c);
+                    Ok(())
+                })
+            })
+        })?;
+        Ok(true)
+    }
+
+    /// The composed form element by element: `x * f32(c) + 0` is candle's `affine(c, 0)`.
+    fn update(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], c: &StepConsts) {
+        let f = |x: f64| x as f32;
+        let coef = c.coef.map(f);
+        let (b1, nb1, b2, nb2) = (f(c.b1), f(1.0 - c.b1), f(c.b2), f(1.0 - c.b2));
+        let decay = c.decay.map(f);
+        let (inv_bc2, eps, step) = (f(c.inv_bc2), f(c.eps), f(c.lr_over_bc1));
+        p.par_chunks_mut(CHUNK)
+            .zip(m.par_chunks_mut(CHUNK))
+            .zip(v.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK)))
+            .for_each(|((p, m), (v, g))| {
+                for (((p, m), v), &g) in p.iter_mut().zip(m).zip(v).zip(g) {
+                    let g = match coef {
+                        Some(k) => g * k + 0.0,
+                        None => g,
+                    };
+                    *m = (*m * b1 + 0.0) + (g * nb1 + 0.0);
+                    *v = (*v * b2 + 0.0) + (g * g * nb2 + 0.0);
+                    let pd = match decay {
+                        Some(d) => *p * d + 0.0,
+                        None => *p,
+                    };
+                    let denom = (*v * inv_bc2 + 0.0).sqrt() * 1.0 + eps;
+                    *p = pd - ((*m / denom) * step + 0.0);
+                }
+            });
+    }
+
+    /// Runs `f` on the f32 data of the contiguous CPU tensor `t`, mutably (candle's in-place op
+    /// hook, which holds `t`'s storage lock meanwhile).
+    fn with_f32_mut(t: &Tensor, f: impl FnOnce(&mut [f32]) -> Result<()>) -> Result<()> {
+        struct Mutate<F>(RefCell<Option<F>>, RefCell<Option<Result<()>>>);
+        impl<F: FnOnce(&mut [f32]) -> Result<()>> InplaceOp1 for Mutate<F> {
+            fn name(&self) -> &'static str {
+                "adamw-cpu-step"
+            }
+            fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
+                let CpuStorage::F32(data) = s else {
+                    candle_core::bail!("adamw-cpu-step: f32 only");
+                };
+                let Some((a, b)) = l.contiguous_offsets() else {
+                    candle_core::bail!("adamw-cpu-step: tensor must be contiguous");
+                };
+                if let Some(f) = self.0.borrow_mut().take() {
+                    *self.1.borrow_mut() = Some(f(&mut data[a..b]));
+                }
+                Ok(())
+            }
+        }
+        let op = Mutate(RefCell::new(Some(f)), RefCell::new(None));
+        t.inplace_op1(&op)?;
+        op.1.into_inner().unwrap_or(Ok(()))
     }
 }

@@ -742,7 +742,7 @@ fn save_checkpoint(
         store.save_pi0(&tmp.join("model.safetensors"))?;
     }
     if let Some(opt) = opt {
-        save_safetensors(&tmp.join("optimizer.safetensors"), &opt.state_tensors())?;
+        save_safetensors(&tmp.join("optimizer.safetensors"), &opt.state_tensors()?)?;
     }
     write_json_atomic(&tmp.join("trainer_state.json"), st)?;
     write_atomic(&tmp.join("config.json"), files.pi0_config.as_bytes())?;

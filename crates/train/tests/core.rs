@@ -505,3 +505,102 @@ fn checkpointed_gradients_equal_plain_backward() {
         }
     }
 }
+
+#[test]
+fn cpu_adamw_step_gives_the_bits_of_the_composed_tensor_ops() {
+    // The optimizer's CPU step runs in one fused pass; the reference here is the update written
+    // with candle tensor ops (`torch.optim.AdamW` after `clip_grad_norm_`), as the optimizer
+    // computes it on other devices. Clipping on (‖g‖ ≫ 1), one decayed and one excluded tensor.
+    let cfg = AdamWConfig::default();
+    let mut rng = SplitMix64::new(11);
+    let names = [
+        "paligemma_with_expert.gemma_expert.model.layers.0.mlp.up_proj.weight",
+        "action_in_proj.bias",
+    ];
+    let init: Vec<Tensor> = vec![randn(&mut rng, &[37, 53], 0.5), randn(&mut rng, &[53], 0.5)];
+    let vars: Vec<candle_core::Var> = init
+        .iter()
+        .map(|t| candle_core::Var::from_tensor(t).unwrap())
+        .collect();
+    let mut opt = AdamW::new(
+        names
+            .iter()
+            .map(|n| n.to_string())
+            .zip(vars.iter().cloned())
+            .collect(),
+        cfg.clone(),
+    )
+    .unwrap();
+    let lr = 3e-3;
+    let mut p_ref = init.clone();
+    let mut m_ref: Vec<Tensor> = init.iter().map(|t| t.zeros_like().unwrap()).collect();
+    let mut v_ref = m_ref.clone();
+    for step in 1..=3 {
+        let w: Vec<Tensor> = init
+            .iter()
+            .map(|t| randn(&mut rng, t.dims(), 4.0))
+            .collect();
+        let loss = vars
+            .iter()
+            .zip(&w)
+            .map(|(v, w)| (v.as_tensor() * w).unwrap().sum_all().unwrap())
+            .reduce(|a, b| (a + b).unwrap())
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let stats = opt.step(&grads, &lrs(lr)).unwrap();
+        assert!(stats.clipped, "the test needs the clipped path");
+        // Reference: the gradient of Σ p·w is w.
+        let norm = w
+            .iter()
+            .map(|g| {
+                g.to_dtype(DType::F64)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f64>()
+                    .unwrap()
+            })
+            .sum::<f64>()
+            .sqrt();
+        assert_eq!(norm, stats.grad_norm);
+        let coef = cfg.max_grad_norm / (norm + 1e-6);
+        let (b1, b2) = (cfg.beta1, cfg.beta2);
+        let (bc1, bc2) = (1.0 - b1.powi(step), 1.0 - b2.powi(step));
+        for i in 0..2 {
+            let g = (&w[i] * coef).unwrap();
+            m_ref[i] = ((&m_ref[i] * b1).unwrap() + (&g * (1.0 - b1)).unwrap()).unwrap();
+            v_ref[i] =
+                ((&v_ref[i] * b2).unwrap() + (g.sqr().unwrap() * (1.0 - b2)).unwrap()).unwrap();
+            let p = if decays(names[i]) {
+                (&p_ref[i] * (1.0 - lr * cfg.weight_decay)).unwrap()
+            } else {
+                p_ref[i].clone()
+            };
+            let denom = ((&v_ref[i] / bc2).unwrap().sqrt().unwrap() + cfg.eps).unwrap();
+            let update = ((&m_ref[i] / denom).unwrap() * (lr / bc1)).unwrap();
+            p_ref[i] = (p - update).unwrap();
+        }
+        for i in 0..2 {
+            assert_eq!(
+                bits(vars[i].as_tensor()),
+                bits(&p_ref[i]),
+                "{} after step {step}",
+                names[i]
+            );
+        }
+    }
+    assert!(decays(names[0]) && !decays(names[1]));
+    let state = opt.state_tensors().unwrap();
+    for i in 0..2 {
+        assert_eq!(
+            bits(&state[&format!("adam.m.{}", names[i])]),
+            bits(&m_ref[i])
+        );
+        assert_eq!(
+            bits(&state[&format!("adam.v.{}", names[i])]),
+            bits(&v_ref[i])
+        );
+    }
+}
