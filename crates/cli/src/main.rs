@@ -160,8 +160,21 @@ fn keep_freed_memory() {
     }
 }
 
+/// candle 0.11 runs its element-wise ops on its own thread pool, beside the rayon pool the GEMM
+/// and our kernels use; after each op its idle workers spin 25,000 rounds before parking. On a
+/// machine with as many cores as threads those spins take the cores from the rayon workers of
+/// the next GEMM. Issue 16's side-by-side runs on the 2-core VM (π0 mid chunk, 5 alternating
+/// rounds each): median 764 ms at candle's default, 536 ms at 100 rounds. Set before any
+/// thread starts; `CANDLE_BARRIER_POOL_SPIN_LIMIT` set by the user wins.
+fn short_candle_spin() {
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "100");
+    }
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
+    short_candle_spin();
     let cli = Cli::parse();
     default_sigpipe_unless_serving(&cli.command);
     init_logging(cli.verbose, cli.quiet);
