@@ -34,7 +34,13 @@ pub enum BenchCommand {
     /// AV1 decoding: frames/s of this build's decoders (rav1d ± asm, ffmpeg-next with
     /// `--features video`) and their max pixel difference from FFmpeg's rgb24 output.
     Video(video::VideoBench),
+    /// f32 matrix-multiply throughput (GFLOP/s) on the shapes the models multiply: the roof the
+    /// other rows are measured against.
+    Gemm(gemm::GemmBench),
 }
+
+#[path = "bench_gemm.rs"]
+mod gemm;
 
 #[path = "bench_video.rs"]
 mod video;
@@ -107,9 +113,23 @@ pub struct Pi0Bench {
     /// Untimed warm-up runs.
     #[arg(long, default_value_t = 1)]
     warmup: usize,
-    /// Where to write the JSON result.
-    #[arg(long, default_value = "bench/results/pi0_cpu_mid.json")]
-    out: PathBuf,
+    /// Vocabulary size of random weights (default: the preset's, 257,152). The embedding is
+    /// only gathered from, so inference time does not depend on it; a training step updates the
+    /// whole table, so side-by-side runs pass the baseline's size.
+    #[arg(long)]
+    vocab_size: Option<usize>,
+    /// Time training steps instead: forward (flow-matching loss, mean over every element) +
+    /// backward + AdamW (strata's trainer optimizer: global clipping at 1.0, β (0.9, 0.95), decay
+    /// 0.01) with every π0 tensor trained (full fine-tuning), random weights, f32.
+    #[arg(long)]
+    train: bool,
+    /// Samples per training step (with `--train`).
+    #[arg(long, default_value_t = 4)]
+    batch_size: usize,
+    /// Where to write the JSON result (default `bench/results/pi0_cpu_mid.json`, with `--train`
+    /// `bench/results/pi0_train_cpu_mid.json`).
+    #[arg(long)]
+    out: Option<PathBuf>,
     #[command(flatten)]
     device: DeviceArgs,
 }
@@ -157,6 +177,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Strata(b) => strata(b),
         BenchCommand::Train(b) => crate::train::run_bench(b),
         BenchCommand::Video(b) => video::run(b),
+        BenchCommand::Gemm(b) => gemm::run(b),
     }
 }
 
@@ -240,6 +261,13 @@ fn mid_pi0_config() -> Pi0Config {
 }
 
 fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
+    if b.train {
+        return pi0_train(b);
+    }
+    let out = b
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("bench/results/pi0_cpu_mid.json"));
     let dev = b.device.open()?;
     // Weights come from a safetensors file either way, so loading is measured as users load.
     let tmp = tempfile::tempdir()?;
@@ -250,10 +278,7 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
             (dir.clone(), Pi0Config::from_config_json(&text)?)
         }
         None => {
-            let cfg = match b.preset {
-                SizePreset::Mid => mid_pi0_config(),
-                SizePreset::Full => Pi0Config::default(),
-            };
+            let cfg = preset_pi0_config(b.preset, b.vocab_size);
             let spec = Pi0::used_params(&cfg)?;
             let weights = random_tensors(&spec, 0.02, 0, DType::F32, &Device::Cpu)?;
             candle_core::safetensors::save(&weights, tmp.path().join("model.safetensors"))?;
@@ -343,7 +368,7 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
         "peak_rss_over_weights_after_load": ratio(peak_after_load),
         "peak_rss_over_weights": ratio(peak),
     });
-    write_json(&b.out, &result)?;
+    write_json(&out, &result)?;
     println!(
         "pi0 ({}): prefix {:.0} ms + {} Euler steps {:.0} ms (median of {}) | load {:.0} ms | peak RSS {:.2}x weight bytes ({:.0} MiB weights) -> {}",
         result["preset"].as_str().unwrap_or(""),
@@ -354,7 +379,117 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
         load_ms,
         ratio(peak).unwrap_or(f64::NAN),
         weight_bytes as f64 / (1 << 20) as f64,
-        b.out.display()
+        out.display()
+    );
+    Ok(())
+}
+
+/// The π0 bench's config for `preset`, with the vocabulary resized if asked.
+fn preset_pi0_config(preset: SizePreset, vocab_size: Option<usize>) -> Pi0Config {
+    let mut cfg = match preset {
+        SizePreset::Mid => mid_pi0_config(),
+        SizePreset::Full => Pi0Config::default(),
+    };
+    if let Some(v) = vocab_size {
+        cfg.vocab_size = v;
+    }
+    cfg
+}
+
+/// `strata bench pi0 --train`: seconds per full fine-tuning step of π0 (the PyTorch side is
+/// `tools/bench/torch_train_pi0.py`: lerobot's `PI0Pytorch.forward` + `torch.optim.AdamW`).
+fn pi0_train(b: Pi0Bench) -> anyhow::Result<()> {
+    use strata_train::optim::{AdamW, AdamWConfig};
+    use strata_train::params::Group;
+    let out = b
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("bench/results/pi0_train_cpu_mid.json"));
+    let dev = b.device.open_for_training("strata bench pi0 --train")?;
+    let cfg = preset_pi0_config(b.preset, b.vocab_size);
+    let spec = Pi0::used_params(&cfg)?;
+    let vars = random_tensors(&spec, 0.02, 0, DType::F32, &dev)?
+        .into_iter()
+        .map(|(k, t)| Ok((k, candle_core::Var::from_tensor(&t)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let params: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
+    let tensors = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let model = Pi0::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &dev))?;
+    let mut opt = AdamW::new(vars, AdamWConfig::default())?;
+    let lrs = Group::ALL.iter().map(|g| (*g, 1e-4)).collect();
+
+    let (n, s) = (b.batch_size, cfg.vision.image_size);
+    let inputs = Pi0Inputs {
+        images: (0..b.cameras)
+            .map(|_| Tensor::rand(-1f32, 1f32, (n, 3, s, s), &dev))
+            .collect::<candle_core::Result<_>>()?,
+        image_masks: (0..b.cameras)
+            .map(|_| Tensor::ones(n, DType::U8, &dev))
+            .collect::<candle_core::Result<_>>()?,
+        lang_tokens: Tensor::zeros((n, b.tokens), DType::U32, &dev)?,
+        lang_masks: Tensor::ones((n, b.tokens), DType::U8, &dev)?,
+        state: Tensor::rand(-1f32, 1f32, (n, cfg.max_state_dim), &dev)?,
+    };
+    let shape = (n, cfg.chunk_size, cfg.max_action_dim);
+    let actions = Tensor::randn(0f32, 1f32, shape, &dev)?;
+
+    let rss_before = status_bytes("VmRSS:");
+    let peak_reset = reset_peak_rss();
+    let total = b.warmup + b.runs;
+    let bar = progress(total, "pi0 training steps");
+    let (mut step_ms, mut losses) = (Vec::new(), Vec::new());
+    for i in 0..total {
+        let noise = Tensor::randn(0f32, 1f32, shape, &dev)?;
+        let time = Tensor::rand(0.001f32, 1f32, n, &dev)?;
+        dev.synchronize()?;
+        let t0 = Instant::now();
+        let loss = model
+            .forward_train(&inputs, &actions, &noise, &time)?
+            .loss
+            .mean_all()?;
+        let grads = loss.backward()?;
+        opt.step(&grads, &lrs)?;
+        let loss = loss.to_scalar::<f32>()?;
+        dev.synchronize()?;
+        if i >= b.warmup {
+            step_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            losses.push(loss);
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let result = json!({
+        "benchmark": "pi0_train_step",
+        "device": b.device.device.to_string(),
+        "cpu": cpu_model(),
+        "threads": candle_core::utils::get_num_threads(),
+        "dtype": "f32",
+        "preset": b.preset.to_string(),
+        "config": cfg,
+        "params": params,
+        "batch_size": n,
+        "cameras": b.cameras,
+        "language_tokens": b.tokens,
+        "warmup_runs": b.warmup,
+        "runs": b.runs,
+        "step_median_ms": median(&step_ms),
+        "step_ms": step_ms,
+        "losses": losses,
+        "rss_before_bytes": rss_before,
+        "peak_rss_reset_before_steps": peak_reset,
+        "peak_rss_bytes": peak_rss_bytes(),
+    });
+    write_json(&out, &result)?;
+    println!(
+        "pi0 training step ({}, batch {n}): {:.0} ms (median of {}) | peak RSS {:.0} MiB -> {}",
+        b.preset,
+        median(&step_ms),
+        b.runs,
+        peak_rss_bytes().unwrap_or(0) as f64 / (1 << 20) as f64,
+        out.display()
     );
     Ok(())
 }

@@ -1,0 +1,82 @@
+//! `strata bench gemm`: the f32 matrix-multiply roof of this machine as candle reaches it, on the
+//! shapes the π0 and VGGT rows multiply (issue 16 reports every row as a fraction of it).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use clap::Args;
+use serde_json::json;
+
+#[derive(Args)]
+pub struct GemmBench {
+    /// Shapes `MxKxN` (an `[M, K]` activation times the transpose of an `[N, K]` weight, as
+    /// `Linear` multiplies); default: π0 mid's prefix MLP and projections, its expert MLP, the
+    /// SigLIP MLP and the 600×1024·1024×4096 reference shape of `../shared/notes/cpu-gemm.md`.
+    #[arg(long, value_delimiter = ',')]
+    shapes: Vec<String>,
+    /// Timed calls per shape (the median is reported), after 3 untimed ones.
+    #[arg(long, default_value_t = 20)]
+    runs: usize,
+    /// Where to write the JSON result.
+    #[arg(long, default_value = "bench/results/gemm_cpu.json")]
+    out: PathBuf,
+}
+
+const DEFAULT_SHAPES: [&str; 5] = [
+    "560x512x2048",
+    "560x2048x512",
+    "512x384x1536",
+    "51x256x1024",
+    "600x1024x4096",
+];
+
+fn parse_shape(s: &str) -> anyhow::Result<(usize, usize, usize)> {
+    let dims: Vec<usize> = s
+        .split('x')
+        .map(|d| d.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--shapes: {s:?} is not MxKxN (three positive integers)"))?;
+    match dims[..] {
+        [m, k, n] if m > 0 && k > 0 && n > 0 => Ok((m, k, n)),
+        _ => anyhow::bail!("--shapes: {s:?} is not MxKxN (three positive integers)"),
+    }
+}
+
+pub fn run(b: GemmBench) -> anyhow::Result<()> {
+    let shapes: Vec<String> = if b.shapes.is_empty() {
+        DEFAULT_SHAPES.iter().map(|s| s.to_string()).collect()
+    } else {
+        b.shapes.clone()
+    };
+    let dev = Device::Cpu;
+    let mut rows = Vec::new();
+    for s in &shapes {
+        let (m, k, n) = parse_shape(s)?;
+        let a = Tensor::randn(0f32, 1f32, (m, k), &dev)?;
+        let w = Tensor::randn(0f32, 1f32, (n, k), &dev)?;
+        let wt = w.t()?;
+        for _ in 0..3 {
+            a.matmul(&wt)?;
+        }
+        let mut ms: Vec<f64> = (0..b.runs.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                a.matmul(&wt).map(|_| t.elapsed().as_secs_f64() * 1e3)
+            })
+            .collect::<candle_core::Result<_>>()?;
+        ms.sort_by(f64::total_cmp);
+        let median = ms[ms.len() / 2];
+        let gflops = 2.0 * (m * k * n) as f64 / (median * 1e-3) / 1e9;
+        println!("{m}x{k}x{n}: {median:.3} ms, {gflops:.0} GFLOP/s");
+        rows.push(json!({"m": m, "k": k, "n": n, "median_ms": median, "gflop_per_s": gflops}));
+    }
+    let result = json!({
+        "benchmark": "gemm_f32",
+        "cpu": super::cpu_model(),
+        "threads": candle_core::utils::get_num_threads(),
+        "runs": b.runs,
+        "shapes": rows,
+    });
+    super::write_json(&b.out, &result)
+}

@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# Issue 16's side-by-side CPU benchmark: the official PyTorch code and strata on the same configs,
+# in one sitting, alternating runs (the VM drifts 20-50 % between minutes, so only ratios taken
+# this way mean anything). Writes one JSON with every run, the medians and the ratios.
+#
+#   tools/bench/vs_torch.sh TORCH_DIR [ROUNDS] [OUT]
+#
+# TORCH_DIR is what ../shared/baselines/setup_torch_env.sh made (venv/, lerobot_src/, vggt_src/);
+# BASELINES (default ../shared/baselines beside the repository) holds pi0_build.py and the
+# inference timing scripts; STRATA (default target/release/strata) is the binary; ROWS picks rows
+# (default "vggt pi0 train"). Each round runs every row once per side, PyTorch first in odd rounds
+# and strata first in even ones. Peak RSS is each process's maximum resident set (GNU time %M).
+# Both sides use 2 threads, f32, random weights.
+set -euo pipefail
+torch_dir=${1:?usage: vs_torch.sh TORCH_DIR [ROUNDS] [OUT]}
+rounds=${2:-3}
+out=${3:-bench/results/cpu_vs_torch.json}
+here=$(cd "$(dirname "$0")" && pwd)
+repo=$(cd "$here/../.." && pwd)
+baselines=${BASELINES:-$repo/../shared/baselines}
+strata=${STRATA:-$repo/target/release/strata}
+rows=${ROWS:-vggt pi0 train}
+py="$torch_dir/venv/bin/python"
+for f in "$py" "$baselines/pi0_build.py" "$strata"; do
+    [ -e "$f" ] || { echo "vs_torch.sh: missing $f" >&2; exit 2; }
+done
+export LEROBOT_SRC="$torch_dir/lerobot_src" OMP_NUM_THREADS=2 RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=2
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+runs=$work/runs.jsonl
+: > "$runs"
+echo '{"cameras": 2, "masked_cameras": 0}' > "$work/pi0.json"
+echo '{"cameras": 2, "batch_size": 4}' > "$work/train.json"
+
+# run ROW SIDE CMD...: one timed process; its JSON line (stdout's last) goes to runs.jsonl with
+# the row, side, round and peak RSS.
+run() {
+    local row=$1 side=$2; shift 2
+    echo "== $(date +%T) round $round $row $side" >&2
+    /usr/bin/time -f '%M' -o "$work/rss" "$@" > "$work/stdout" 2> "$work/stderr" || {
+        echo "vs_torch.sh: $row $side failed:" >&2; tail -20 "$work/stderr" >&2; exit 1; }
+    local json
+    if [ "$side" = strata ]; then json=$(cat "$work/strata.json"); else json=$(tail -1 "$work/stdout"); fi
+    "$py" - "$row" "$side" "$round" "$(cat "$work/rss")" "$json" >> "$runs" <<'PY'
+import json, sys
+row, side, rnd, rss_kib, result = sys.argv[1:6]
+print(json.dumps({"row": row, "side": side, "round": int(rnd), "peak_rss_bytes": int(rss_kib) * 1024,
+                  "result": json.loads(result)}))
+PY
+}
+
+torch_side() {
+    case $1 in
+    vggt) run vggt pytorch "$py" "$baselines/torch_baseline_vggt.py" "$torch_dir/vggt_src" 384 6 4 4 518 2 3 ;;
+    pi0) run pi0 pytorch "$py" "$baselines/torch_baseline_pi0.py" "$baselines" "$work/pi0.json" ;;
+    train) run train pytorch "$py" "$here/torch_train_pi0.py" "$baselines" "$work/train.json" ;;
+    esac
+}
+strata_side() {
+    case $1 in
+    vggt) run vggt strata "$strata" -q bench vggt --embed-dim 384 --heads 6 --dino-depth 4 --depth 4 \
+              --img-size 518 --views 2 --runs 3 --warmup 1 --out "$work/strata.json" ;;
+    pi0) run pi0 strata "$strata" -q bench pi0 --cameras 2 --tokens 48 --vocab-size 1024 --runs 5 \
+             --warmup 1 --out "$work/strata.json" ;;
+    train) run train strata "$strata" -q bench pi0 --train --batch-size 4 --cameras 2 --tokens 48 \
+               --vocab-size 1024 --runs 5 --warmup 1 --out "$work/strata.json" ;;
+    esac
+}
+
+for round in $(seq 1 "$rounds"); do
+    for row in $rows; do
+        if [ $((round % 2)) -eq 1 ]; then torch_side "$row"; strata_side "$row"
+        else strata_side "$row"; torch_side "$row"; fi
+    done
+done
+mkdir -p "$(dirname "$out")"
+"$py" "$here/summarize_vs_torch.py" "$runs" "$(lscpu | sed -n 's/^Model name: *//p' | head -1)" \
+    "$(git -C "$repo" rev-parse --short HEAD)" > "$out"
+echo "wrote $out" >&2
+"$py" -c 'import json,sys; d=json.load(open(sys.argv[1])); [print(r["row"], "pytorch", r["pytorch_median_ms"], "strata", r["strata_median_ms"], "ratio", r["ratio"]) for r in d["rows"]]' "$out"
