@@ -552,9 +552,12 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
     Tensor::cat(&chunks, 2)
 }
 
-/// Bytes of scores one task of [`sdpa_cpu`] keeps: a block of query rows against every key,
-/// sized to stay in a core's L2 between the two products and the softmax.
-const SCORE_BLOCK_BYTES: usize = 256 << 10;
+/// Bytes of scores one task of [`attention_cpu`] keeps: a block of query rows against every
+/// key. Fewer rows re-pack k and v into the GEMM's panels more often, more rows let the block
+/// leave the cache between the products. On the VGGT mid row (2 views, 2,748 keys in global
+/// attention; 3 interleaved runs each, median) 256 KiB took 2,192 ms, 512 KiB 1,950 ms, 1 MiB
+/// 1,885 ms and 2 MiB 1,922 ms.
+const SCORE_BLOCK_BYTES: usize = 1 << 20;
 
 /// The additive mask of [`attention_cpu`]: `[B, 1, Lq, Lk]` f32, broadcast over the heads, with
 /// the scale applied to the scores before it is added (`softmax(s·scale + mask)`).
