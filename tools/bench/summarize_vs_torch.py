@@ -1,6 +1,7 @@
 """Summarizes vs_torch.sh's runs (JSONL) into one JSON: per row, each side's per-run times, the
-median over rounds, peak RSS, and the ratio strata / PyTorch (< 1: strata is faster).
-Usage: python summarize_vs_torch.py RUNS_JSONL CPU_MODEL GIT_REV > OUT.json"""
+median over rounds, peak RSS, the ratio strata / PyTorch (< 1: strata is faster), the row's
+matrix-product FLOPs and the fraction of the machine's f32 GEMM roof each side reaches.
+Usage: python summarize_vs_torch.py RUNS_JSONL CPU_MODEL GIT_REV [GEMM_JSON...] > OUT.json"""
 import json, statistics, sys
 
 runs = [json.loads(line) for line in open(sys.argv[1]) if line.strip()]
@@ -14,6 +15,53 @@ WHAT = {
 }
 
 
+def mm(m, k, n, count=1):
+    return 2.0 * m * k * n * count
+
+
+def vit_block(tokens, width, mlp, heads, head_dim, keys=None):
+    keys = tokens if keys is None else keys
+    return (mm(tokens, width, width, 4) + mm(tokens, width, mlp, 2)
+            + mm(tokens, head_dim, keys, heads) + mm(tokens, keys, head_dim, heads))
+
+
+def gemma_layer(tokens, keys, width, mlp, heads, kv_heads, head_dim):
+    return (mm(tokens, width, heads * head_dim, 2) + mm(tokens, width, kv_heads * head_dim, 2)
+            + mm(tokens, width, mlp, 3) + mm(tokens, head_dim, keys, heads) + mm(tokens, keys, head_dim, heads))
+
+
+def pi0_flops(cameras=2, lang=48, chunk=50, steps=10, batch=1, train=False):
+    """Matrix-product FLOPs of the π0 mid config (`strata bench pi0`): SigLIP (patch embedding,
+    6 blocks, projector), the Gemma prefix, the expert; training counts the backward as twice the
+    forward (input and weight gradients)."""
+    patches = 256
+    siglip = mm(patches, 588, 384) + 6 * vit_block(patches, 384, 1536, 6, 64) + mm(patches, 384, 512)
+    lp, ls = cameras * patches + lang, chunk + 1
+    suffix_embed = mm(1, 32, 256) + mm(chunk, 32, 256) + mm(chunk, 512, 256) + mm(chunk, 256, 256) + mm(chunk, 256, 32)
+    if train:
+        layers = 6 * (gemma_layer(lp, lp + ls, 512, 2048, 8, 1, 64) + gemma_layer(ls, lp + ls, 256, 1024, 8, 1, 64))
+        return 3 * batch * (cameras * siglip + layers + suffix_embed)
+    prefix = cameras * siglip + 6 * gemma_layer(lp, lp, 512, 2048, 8, 1, 64)
+    denoise = steps * (suffix_embed + 6 * gemma_layer(ls, lp + ls, 256, 1024, 8, 1, 64))
+    return batch * (prefix + denoise)
+
+
+def vggt_flops(views=2, img=518, embed=384, heads=6, dino=4, trunk=4):
+    """Matrix-product FLOPs of the aggregator: DINO patch embed + blocks per view (1 cls + 4
+    register tokens), then frame (per view) and global (all views) blocks over 5 special + patch
+    tokens."""
+    p = (img // 14) ** 2
+    hd = embed // heads
+    t = p + 5
+    dino_f = views * (mm(p, 588, embed) + dino * vit_block(t, embed, 4 * embed, heads, hd))
+    frame = views * trunk * vit_block(t, embed, 4 * embed, heads, hd)
+    glob = trunk * vit_block(views * t, embed, 4 * embed, heads, hd)
+    return dino_f + frame + glob
+
+
+FLOPS = {"vggt": vggt_flops(), "pi0": pi0_flops(), "train": pi0_flops(batch=4, train=True)}
+
+
 def run_ms(r):
     res = r["result"]
     if r["side"] == "pytorch":
@@ -21,6 +69,8 @@ def run_ms(r):
     return res[{"vggt": "median_ms", "pi0": "chunk_median_ms", "train": "step_median_ms"}[r["row"]]]
 
 
+gemm = [json.load(open(p)) for p in sys.argv[4:]]
+roof = max((s["gflop_per_s"] for g in gemm for s in g["shapes"]), default=None)
 rows = []
 for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
     sides = {}
@@ -33,8 +83,12 @@ for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
             "details": [x["result"] for x in rs],
         }
     p, s = sides["pytorch"]["median_ms"], sides["strata"]["median_ms"]
+    gf = FLOPS[row] / 1e9
+    frac = (lambda ms: gf / (ms / 1e3) / roof) if roof else (lambda ms: None)
     rows.append({"row": row, "what": WHAT[row], "pytorch_median_ms": p, "strata_median_ms": s,
                  "ratio": s / p, "pytorch_peak_rss_bytes": sides["pytorch"]["peak_rss_bytes"],
-                 "strata_peak_rss_bytes": sides["strata"]["peak_rss_bytes"], "sides": sides})
+                 "strata_peak_rss_bytes": sides["strata"]["peak_rss_bytes"], "gemm_gflop": gf,
+                 "pytorch_roof_fraction": frac(p), "strata_roof_fraction": frac(s), "sides": sides})
 print(json.dumps({"benchmark": "cpu_vs_pytorch", "cpu": sys.argv[2], "git": sys.argv[3], "threads": 2,
-                  "dtype": "f32", "rounds": max(x["round"] for x in runs), "rows": rows}, indent=1))
+                  "dtype": "f32", "rounds": max(x["round"] for x in runs),
+                  "gemm_roof_gflop_per_s": roof, "gemm_roof_runs": gemm, "rows": rows}, indent=1))

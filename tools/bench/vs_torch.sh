@@ -67,14 +67,19 @@ strata_side() {
     esac
 }
 
+# The f32 GEMM roof (strata bench gemm) before and after the rounds: every row is also reported
+# as the fraction of it that its matrix products reach.
+roof() { "$strata" -q bench gemm --out "$work/gemm_$1.json" > /dev/null; }
+roof before
 for round in $(seq 1 "$rounds"); do
     for row in $rows; do
         if [ $((round % 2)) -eq 1 ]; then torch_side "$row"; strata_side "$row"
         else strata_side "$row"; torch_side "$row"; fi
     done
 done
+roof after
 mkdir -p "$(dirname "$out")"
 "$py" "$here/summarize_vs_torch.py" "$runs" "$(lscpu | sed -n 's/^Model name: *//p' | head -1)" \
-    "$(git -C "$repo" rev-parse --short HEAD)" > "$out"
+    "$(git -C "$repo" rev-parse --short HEAD)" "$work/gemm_before.json" "$work/gemm_after.json" > "$out"
 echo "wrote $out" >&2
-"$py" -c 'import json,sys; d=json.load(open(sys.argv[1])); [print(r["row"], "pytorch", r["pytorch_median_ms"], "strata", r["strata_median_ms"], "ratio", r["ratio"]) for r in d["rows"]]' "$out"
+"$py" -c 'import json,sys; [print("%-6s PyTorch %8.1f ms  strata %8.1f ms  ratio %.2f" % (r["row"], r["pytorch_median_ms"], r["strata_median_ms"], r["ratio"])) for r in json.load(open(sys.argv[1]))["rows"]]' "$out"

@@ -338,6 +338,8 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     let peak = peak_rss_bytes();
+    let prefix_len = b.cameras * cfg.vision.num_patches() + b.tokens;
+    let products_ms = denoise_products_ms(&cfg, prefix_len, b.steps, &dev)?;
     let base = rss_before.unwrap_or(0);
     let ratio = |p: Option<u64>| p.map(|p| p.saturating_sub(base) as f64 / weight_bytes as f64);
     let result = json!({
@@ -351,11 +353,13 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
         "cameras": b.cameras,
         "language_tokens": b.tokens,
         "euler_steps": b.steps,
-        "prefix_tokens": b.cameras * cfg.vision.num_patches() + b.tokens,
+        "prefix_tokens": prefix_len,
         "warmup_runs": b.warmup,
         "runs": b.runs,
         "prefix_median_ms": median(&prefix_ms),
         "denoise_median_ms": median(&denoise_ms),
+        "denoise_products_ms": products_ms,
+        "denoise_over_products": median(&denoise_ms) / products_ms,
         "chunk_median_ms": median(&prefix_ms.iter().zip(&denoise_ms).map(|(a, b)| a + b).collect::<Vec<_>>()),
         "prefix_ms": prefix_ms,
         "denoise_ms": denoise_ms,
@@ -382,6 +386,61 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
         out.display()
     );
     Ok(())
+}
+
+/// The matrix products of one π0 denoising step against a prefix of `prefix_len` tokens, as
+/// `(m, k, n, count)`: `[m, k] · [k, n]`, `count` times (`PI0Pytorch.denoise_step`: the suffix
+/// embedding, every expert layer's projections, MLP and attention over prefix + suffix keys,
+/// `action_out_proj`).
+fn denoise_products(cfg: &Pi0Config, prefix_len: usize) -> Vec<(usize, usize, usize, usize)> {
+    let e = &cfg.action_expert;
+    let (chunk, ls) = (cfg.chunk_size, cfg.chunk_size + 1);
+    let (q, kv) = (e.num_heads * e.head_dim, e.num_kv_heads * e.head_dim);
+    let g = e.num_heads / e.num_kv_heads.max(1);
+    let lk = prefix_len + ls;
+    let layers = e.depth;
+    vec![
+        (1, cfg.max_state_dim, e.width, 1),
+        (chunk, cfg.max_action_dim, e.width, 1),
+        (chunk, 2 * e.width, e.width, 1),
+        (chunk, e.width, e.width, 1),
+        (ls, e.width, q, layers),
+        (ls, e.width, kv, 2 * layers),
+        (g * ls, e.head_dim, lk, e.num_kv_heads * layers),
+        (g * ls, lk, e.head_dim, e.num_kv_heads * layers),
+        (ls, q, e.width, layers),
+        (ls, e.width, e.mlp_dim, 2 * layers),
+        (ls, e.mlp_dim, e.width, layers),
+        (chunk, e.width, cfg.max_action_dim, 1),
+    ]
+}
+
+/// Milliseconds the products of [`denoise_products`] take through candle's matmul on their own
+/// (random operands, each the median of 7 calls after 2), summed over `steps` steps: the
+/// denominator of issue 16's "denoise loop ≤ 2× its matrix products".
+fn denoise_products_ms(
+    cfg: &Pi0Config,
+    prefix_len: usize,
+    steps: usize,
+    dev: &Device,
+) -> anyhow::Result<f64> {
+    let mut total = 0.0;
+    for (m, k, n, count) in denoise_products(cfg, prefix_len) {
+        let a = Tensor::randn(0f32, 1f32, (m, k), dev)?;
+        let w = Tensor::randn(0f32, 1f32, (n, k), dev)?.t()?;
+        let mut ms = Vec::new();
+        for i in 0..9 {
+            dev.synchronize()?;
+            let t = Instant::now();
+            a.matmul(&w)?;
+            dev.synchronize()?;
+            if i >= 2 {
+                ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        total += median(&ms) * count as f64;
+    }
+    Ok(total * steps as f64)
 }
 
 /// The π0 bench's config for `preset`, with the vocabulary resized if asked.
