@@ -8,6 +8,17 @@ fn strata() -> Command {
     c
 }
 
+/// Runs `strata ARGS --out PATH`, which must succeed, and reads the JSON it wrote.
+fn bench_json(args: &[&str], path: &std::path::Path) -> serde_json::Value {
+    let out = strata().args(args).arg("--out").arg(path).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
 #[test]
 fn golden_passes_on_repo_fixtures() {
     let out = strata().arg("golden").output().unwrap();
@@ -68,36 +79,96 @@ fn golden_exits_nonzero_on_failure() {
 fn bench_writes_json() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("b.json");
-    let out = strata()
-        .args([
-            "bench",
-            "vggt",
-            "--embed-dim",
-            "32",
-            "--depth",
-            "1",
-            "--heads",
-            "2",
-            "--img-size",
-            "56",
-        ])
-        .args(["--runs", "3", "--warmup", "0", "--out"])
-        .arg(&path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let args = [
+        "bench",
+        "vggt",
+        "--embed-dim",
+        "32",
+        "--depth",
+        "1",
+        "--heads",
+        "2",
+        "--img-size",
+        "56",
+        "--runs",
+        "3",
+        "--warmup",
+        "0",
+    ];
+    let v = bench_json(&args, &path);
     assert_eq!(v["runs"], 3);
     assert_eq!(v["times_ms"].as_array().unwrap().len(), 3);
     assert!(v["median_ms"].as_f64().unwrap() > 0.0);
     assert_eq!(v["config"]["embed_dim"], 32);
     assert_eq!(v["tokens_per_view"], 5 + 16);
     assert!(v["peak_rss_bytes"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn bench_gemm_reports_every_shape_and_names_a_bad_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("g.json");
+    let v = bench_json(
+        &["bench", "gemm", "--shapes", "8x16x24,3x5x7", "--runs", "2"],
+        &path,
+    );
+    let shapes = v["shapes"].as_array().unwrap();
+    assert_eq!(shapes.len(), 2);
+    assert_eq!(
+        (
+            shapes[1]["m"].as_u64(),
+            shapes[1]["k"].as_u64(),
+            shapes[1]["n"].as_u64()
+        ),
+        (Some(3), Some(5), Some(7))
+    );
+    assert!(shapes
+        .iter()
+        .all(|s| s["gflop_per_s"].as_f64().unwrap() > 0.0));
+    let out = strata()
+        .args(["bench", "gemm", "--shapes", "8x16", "--out"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("\"8x16\" is not MxKxN"), "{err}");
+}
+
+/// `strata bench pi0 --train` runs full fine-tuning steps of the mid π0 (the issue 16 training
+/// row) and reports them; the loss is finite and every π0 tensor is counted.
+#[test]
+fn bench_pi0_train_times_full_fine_tuning_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.json");
+    let args = [
+        "bench",
+        "pi0",
+        "--train",
+        "--vocab-size",
+        "1024",
+        "--batch-size",
+        "1",
+        "--cameras",
+        "1",
+        "--tokens",
+        "8",
+        "--runs",
+        "2",
+        "--warmup",
+        "0",
+    ];
+    let v = bench_json(&args, &path);
+    assert_eq!(v["benchmark"], "pi0_train_step");
+    assert_eq!(v["step_ms"].as_array().unwrap().len(), 2);
+    let losses = v["losses"].as_array().unwrap();
+    assert!(losses
+        .iter()
+        .all(|l| l.as_f64().unwrap().is_finite() && l.as_f64().unwrap() > 0.0));
+    assert_eq!(v["config"]["vocab_size"], 1024);
+    // The mid π0 at vocabulary 1024 (lerobot's PI0Pytorch at this config: 41.6 M parameters).
+    let params = v["params"].as_u64().unwrap();
+    assert!((30_000_000..45_000_000).contains(&params), "{params}");
 }
 
 #[test]

@@ -396,8 +396,10 @@ async fn health_checks_stay_fast_beside_a_long_request() {
     infer(&mut long, &obs(90, 0.1)).await.unwrap();
     let one = t0.elapsed();
     eprintln!("one geometry miss: {:.0} ms", one.as_secs_f64() * 1e3);
+    // Longer than the 50 ms /healthz bound below, so that a health check waiting for the model
+    // would fail it (a geometry miss took ~250 ms before the blocked CPU attention, 107 ms after).
     assert!(
-        one > Duration::from_millis(150),
+        one > Duration::from_millis(60),
         "the request is too short to test with"
     );
 
@@ -405,7 +407,11 @@ async fn health_checks_stay_fast_beside_a_long_request() {
         let t0 = Instant::now();
         let mut n = 0u8;
         while t0.elapsed() < Duration::from_secs(3) {
-            infer(&mut long, &obs(100 + n, 0.1)).await.unwrap();
+            // With no queue, this client is refused too when a resetter's request got the
+            // model between two of its own.
+            if let Err(e) = infer(&mut long, &obs(100 + n, 0.1)).await {
+                assert!(e.contains("server busy"), "{e}");
+            }
             n = n.wrapping_add(1);
         }
     });
