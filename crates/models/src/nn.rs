@@ -115,19 +115,13 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if !x.track_op() {
         return candle_nn::ops::softmax_last_dim(x);
     }
-    if fused_training_op(x) {
+    if is_cpu_f32(x) {
         return x.contiguous()?.apply_op1(SoftmaxLastDim);
     }
     let e = x
         .broadcast_sub(&x.max_keepdim(D::Minus1)?.detach())?
         .exp()?;
     e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
-}
-
-/// Whether `x` can take the fused differentiable CPU ops below (f32 on the CPU; elsewhere the
-/// composed forms run).
-fn fused_training_op(x: &Tensor) -> bool {
-    x.dtype() == DType::F32 && x.device().is_cpu()
 }
 
 /// GELU with the tanh approximation (PyTorch `gelu(approximate="tanh")`, `gelu_pytorch_tanh` of
@@ -137,7 +131,7 @@ fn fused_training_op(x: &Tensor) -> bool {
 /// Untracked f32 CPU tensors (inference) take the same kernel without a backward: candle's
 /// `gelu` calls libm's `tanhf` element by element on one thread, which was 15 % of a π0 chunk.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if fused_training_op(x) {
+    if is_cpu_f32(x) {
         let x = x.contiguous()?;
         return if x.track_op() {
             x.apply_op1(GeluTanh)
@@ -382,7 +376,7 @@ impl candle_core::CustomOp2 for SoftmaxGrad {
 /// backward of each, every one a fresh score-sized buffer); per element the same f32 operations
 /// as that composition, so the same bits forward and backward. Elsewhere the composition runs.
 pub fn masked_softmax(scores: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
-    if fused_training_op(scores) && is_cpu_f32(mask) {
+    if is_cpu_f32(scores) && is_cpu_f32(mask) {
         let (b, h, lq, lk) = scores.dims4()?;
         if mask.dims() == [b, 1, lq, lk] {
             let op = MaskedSoftmax {
@@ -745,7 +739,8 @@ pub fn softmax_last_dim_inplace(x: Tensor) -> Result<Tensor> {
     Ok(x)
 }
 
-/// Whether `t` is an f32 tensor on the CPU (where the hand-written kernels here apply).
+/// Whether `t` is an f32 tensor on the CPU: where the hand-written kernels here apply (fused
+/// differentiable ops, blocked attention); elsewhere the composed forms run.
 pub fn is_cpu_f32(t: &Tensor) -> bool {
     t.dtype() == DType::F32 && t.device().is_cpu()
 }
