@@ -121,7 +121,7 @@ pub struct Pi0Bench {
     /// Time training steps instead: forward (flow-matching loss, mean over every element) +
     /// backward + AdamW (strata's trainer optimizer: global clipping at 1.0, β (0.9, 0.95), decay
     /// 0.01) with every π0 tensor trained (full fine-tuning), random weights, f32.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "checkpoint")]
     train: bool,
     /// Samples per training step (with `--train`).
     #[arg(long, default_value_t = 4)]
@@ -299,18 +299,7 @@ fn pi0(b: Pi0Bench) -> anyhow::Result<()> {
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let peak_after_load = peak_rss_bytes();
 
-    let s = cfg.vision.image_size;
-    let inputs = Pi0Inputs {
-        images: (0..b.cameras)
-            .map(|_| Tensor::rand(-1f32, 1f32, (1, 3, s, s), &dev))
-            .collect::<candle_core::Result<_>>()?,
-        image_masks: (0..b.cameras)
-            .map(|_| Tensor::ones(1, DType::U8, &dev))
-            .collect::<candle_core::Result<_>>()?,
-        lang_tokens: Tensor::zeros((1, b.tokens), DType::U32, &dev)?,
-        lang_masks: Tensor::ones((1, b.tokens), DType::U8, &dev)?,
-        state: Tensor::rand(-1f32, 1f32, (1, cfg.max_state_dim), &dev)?,
-    };
+    let inputs = random_inputs(&cfg, 1, b.cameras, b.tokens, &dev)?;
     let noise = Tensor::randn(0f32, 1f32, (1, cfg.chunk_size, cfg.max_action_dim), &dev)?;
 
     let total = b.warmup + b.runs;
@@ -426,21 +415,31 @@ fn denoise_products_ms(
 ) -> anyhow::Result<f64> {
     let mut total = 0.0;
     for (m, k, n, count) in denoise_products(cfg, prefix_len) {
-        let a = Tensor::randn(0f32, 1f32, (m, k), dev)?;
-        let w = Tensor::randn(0f32, 1f32, (n, k), dev)?.t()?;
-        let mut ms = Vec::new();
-        for i in 0..9 {
-            dev.synchronize()?;
-            let t = Instant::now();
-            a.matmul(&w)?;
-            dev.synchronize()?;
-            if i >= 2 {
-                ms.push(t.elapsed().as_secs_f64() * 1e3);
-            }
-        }
-        total += median(&ms) * count as f64;
+        total += gemm::matmul_median_ms(m, k, n, 2, 7, dev)? * count as f64;
     }
     Ok(total * steps as f64)
+}
+
+/// `batch` random observations: every camera and language token valid, images in [-1, 1].
+fn random_inputs(
+    cfg: &Pi0Config,
+    batch: usize,
+    cameras: usize,
+    tokens: usize,
+    dev: &Device,
+) -> candle_core::Result<Pi0Inputs> {
+    let s = cfg.vision.image_size;
+    Ok(Pi0Inputs {
+        images: (0..cameras)
+            .map(|_| Tensor::rand(-1f32, 1f32, (batch, 3, s, s), dev))
+            .collect::<candle_core::Result<_>>()?,
+        image_masks: (0..cameras)
+            .map(|_| Tensor::ones(batch, DType::U8, dev))
+            .collect::<candle_core::Result<_>>()?,
+        lang_tokens: Tensor::zeros((batch, tokens), DType::U32, dev)?,
+        lang_masks: Tensor::ones((batch, tokens), DType::U8, dev)?,
+        state: Tensor::rand(-1f32, 1f32, (batch, cfg.max_state_dim), dev)?,
+    })
 }
 
 /// The π0 bench's config for `preset`, with the vocabulary resized if asked.
@@ -480,18 +479,8 @@ fn pi0_train(b: Pi0Bench) -> anyhow::Result<()> {
     let mut opt = AdamW::new(vars, AdamWConfig::default())?;
     let lrs = Group::ALL.iter().map(|g| (*g, 1e-4)).collect();
 
-    let (n, s) = (b.batch_size, cfg.vision.image_size);
-    let inputs = Pi0Inputs {
-        images: (0..b.cameras)
-            .map(|_| Tensor::rand(-1f32, 1f32, (n, 3, s, s), &dev))
-            .collect::<candle_core::Result<_>>()?,
-        image_masks: (0..b.cameras)
-            .map(|_| Tensor::ones(n, DType::U8, &dev))
-            .collect::<candle_core::Result<_>>()?,
-        lang_tokens: Tensor::zeros((n, b.tokens), DType::U32, &dev)?,
-        lang_masks: Tensor::ones((n, b.tokens), DType::U8, &dev)?,
-        state: Tensor::rand(-1f32, 1f32, (n, cfg.max_state_dim), &dev)?,
-    };
+    let n = b.batch_size;
+    let inputs = random_inputs(&cfg, n, b.cameras, b.tokens, &dev)?;
     let shape = (n, cfg.chunk_size, cfg.max_action_dim);
     let actions = Tensor::randn(0f32, 1f32, shape, &dev)?;
 

@@ -31,6 +31,31 @@ const DEFAULT_SHAPES: [&str; 5] = [
     "600x1024x4096",
 ];
 
+/// Median milliseconds of `[m, k] · [n, k]ᵀ` through candle's matmul (random operands, the
+/// transposed weight as `Linear` multiplies), over `runs` calls after `warmup` untimed ones.
+pub(super) fn matmul_median_ms(
+    m: usize,
+    k: usize,
+    n: usize,
+    warmup: usize,
+    runs: usize,
+    dev: &Device,
+) -> anyhow::Result<f64> {
+    let a = Tensor::randn(0f32, 1f32, (m, k), dev)?;
+    let wt = Tensor::randn(0f32, 1f32, (n, k), dev)?.t()?;
+    let mut ms = Vec::with_capacity(runs);
+    for i in 0..warmup + runs {
+        dev.synchronize()?;
+        let t = Instant::now();
+        a.matmul(&wt)?;
+        dev.synchronize()?;
+        if i >= warmup {
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(super::median(&ms))
+}
+
 fn parse_shape(s: &str) -> anyhow::Result<(usize, usize, usize)> {
     let dims: Vec<usize> = s
         .split('x')
@@ -53,20 +78,7 @@ pub fn run(b: GemmBench) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for s in &shapes {
         let (m, k, n) = parse_shape(s)?;
-        let a = Tensor::randn(0f32, 1f32, (m, k), &dev)?;
-        let w = Tensor::randn(0f32, 1f32, (n, k), &dev)?;
-        let wt = w.t()?;
-        for _ in 0..3 {
-            a.matmul(&wt)?;
-        }
-        let mut ms: Vec<f64> = (0..b.runs.max(1))
-            .map(|_| {
-                let t = Instant::now();
-                a.matmul(&wt).map(|_| t.elapsed().as_secs_f64() * 1e3)
-            })
-            .collect::<candle_core::Result<_>>()?;
-        ms.sort_by(f64::total_cmp);
-        let median = ms[ms.len() / 2];
+        let median = matmul_median_ms(m, k, n, 3, b.runs.max(1), &dev)?;
         let gflops = 2.0 * (m * k * n) as f64 / (median * 1e-3) / 1e9;
         println!("{m}x{k}x{n}: {median:.3} ms, {gflops:.0} GFLOP/s");
         rows.push(json!({"m": m, "k": k, "n": n, "median_ms": median, "gflop_per_s": gflops}));

@@ -397,7 +397,8 @@ async fn health_checks_stay_fast_beside_a_long_request() {
     let one = t0.elapsed();
     eprintln!("one geometry miss: {:.0} ms", one.as_secs_f64() * 1e3);
     // Longer than the 50 ms /healthz bound below, so that a health check waiting for the model
-    // would fail it (a geometry miss took ~250 ms before the blocked CPU attention, 107 ms after).
+    // would fail it (a geometry miss took over the former 150 ms bound before the blocked CPU
+    // attention, 107 ms after).
     assert!(
         one > Duration::from_millis(60),
         "the request is too short to test with"

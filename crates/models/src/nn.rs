@@ -77,7 +77,7 @@ impl Module for LayerNorm {
 }
 
 /// Whether any of `ts` takes part in a backward pass.
-fn tracked(ts: &[&Tensor]) -> bool {
+pub(crate) fn tracked(ts: &[&Tensor]) -> bool {
     ts.iter().any(|t| t.track_op())
 }
 
@@ -617,9 +617,11 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
             f32_slice(cpu(&ks)?, kl, "attention")?,
             f32_slice(cpu(&vs)?, vl, "attention")?,
         );
-        let md = match &ms {
-            Some((s, l)) => Some(f32_slice(cpu(s)?, l, "attention")?),
-            None => None,
+        let masked = match (&mask, &ms) {
+            (Some((_, lq, scale)), Some((s, l))) => {
+                Some((f32_slice(cpu(s)?, l, "attention")?, *lq, *scale))
+            }
+            _ => None,
         };
         out.par_chunks_mut(nq * dv)
             .enumerate()
@@ -648,16 +650,16 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
                                 kh,
                                 (1, d),
                             );
-                            match (&mask, md) {
-                                (Some((_, lq, scale)), Some(md)) => {
+                            match masked {
+                                Some((md, lq, scale)) => {
                                     // Row r of this head is query r mod Lq of batch head / KV.
                                     let mb = &md[(head / h) * lq * nk..][..lq * nk];
                                     for (i, row) in s.chunks_exact_mut(nk).enumerate() {
                                         let qi = (r0 + i) % lq;
-                                        masked_softmax_row_simd(row, &mb[qi * nk..][..nk], *scale);
+                                        masked_softmax_row_simd(row, &mb[qi * nk..][..nk], scale);
                                     }
                                 }
-                                _ => s.chunks_exact_mut(nk).for_each(softmax_row_simd),
+                                None => s.chunks_exact_mut(nk).for_each(softmax_row_simd),
                             }
                             // out[m, dv] = S[m, nk] · vh[nk, dv].
                             gemm_f32(m, dv, nk, out_blk, (dv, 1), s, (nk, 1), vh, (dv, 1));

@@ -1332,8 +1332,7 @@ fn grouped_attention(
     let g = h / kvh;
     // Heads j·g .. (j+1)·g share kv head j (repeat_kv): fold them into the row dim.
     let qg = q.reshape((b, kvh, g * lq, hd))?;
-    let untracked = ![q, k, v].iter().any(|t| t.track_op());
-    if untracked && [q, k, v, mask].into_iter().all(crate::nn::is_cpu_f32) {
+    if !crate::nn::tracked(&[q, k, v]) && [q, k, v, mask].into_iter().all(crate::nn::is_cpu_f32) {
         // Inference on the CPU: blocked products with scale, mask and softmax in between.
         let mask = crate::nn::CpuMask {
             mask,

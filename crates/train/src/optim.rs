@@ -134,7 +134,7 @@ impl AdamW {
             let Some(g) = grads.get(s.var.as_tensor()) else {
                 continue;
             };
-            sq += match cpu::sum_of_squares(g)? {
+            sq += match cpu::sum_of_squares(g) {
                 Some(v) => v,
                 None => g
                     .to_dtype(DType::F64)?
@@ -194,10 +194,9 @@ impl AdamW {
             s.m = ((&s.m * b1)? + (&g * (1.0 - b1))?)?;
             s.v = ((&s.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let p = s.var.as_tensor().detach();
-            let p = if s.decay && self.cfg.weight_decay != 0.0 {
-                (&p * (1.0 - lr * self.cfg.weight_decay))?
-            } else {
-                p
+            let p = match decay {
+                Some(d) => (&p * d)?,
+                None => p,
             };
             // p − lr · (m / bc1) / (sqrt(v / bc2) + eps), grouped as torch does.
             let denom = ((&s.v / bc2)?.sqrt()? + self.cfg.eps)?;
@@ -291,21 +290,27 @@ mod cpu {
 
     /// Σ x² in f64 over a contiguous f32 CPU tensor, summed in order as candle's `sum_all`
     /// does; `None` for other tensors.
-    pub(super) fn sum_of_squares(g: &Tensor) -> Result<Option<f64>> {
-        if !eligible(g) {
-            return Ok(None);
+    pub(super) fn sum_of_squares(g: &Tensor) -> Option<f64> {
+        with_f32(g, |data| {
+            data.iter().fold(0f64, |acc, &x| {
+                let x = x as f64;
+                acc + x * x
+            })
+        })
+    }
+
+    /// `f` on the data of `t` if it is a contiguous f32 CPU tensor (its storage read-locked
+    /// meanwhile), else `None`.
+    fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+        if !eligible(t) {
+            return None;
         }
-        let (storage, layout) = g.storage_and_layout();
+        let (storage, layout) = t.storage_and_layout();
         let Storage::Cpu(CpuStorage::F32(data)) = &*storage else {
-            return Ok(None);
+            return None;
         };
-        let Some((a, b)) = layout.contiguous_offsets() else {
-            return Ok(None);
-        };
-        Ok(Some(data[a..b].iter().fold(0f64, |acc, &x| {
-            let x = x as f64;
-            acc + x * x
-        })))
+        let (a, b) = layout.contiguous_offsets()?;
+        Some(f(&data[a..b]))
     }
 
     /// One AdamW step of parameter `p` with moments `m`, `v` and gradient `g`, in place; false
@@ -317,26 +322,23 @@ mod cpu {
         g: &Tensor,
         c: &StepConsts,
     ) -> Result<bool> {
-        if ![p, m, v, g].into_iter().all(eligible) {
+        if ![p, m, v].into_iter().all(eligible) {
             return Ok(false);
         }
-        let (g_storage, g_layout) = g.storage_and_layout();
-        let Storage::Cpu(CpuStorage::F32(g_data)) = &*g_storage else {
-            return Ok(false);
-        };
-        let Some((a, b)) = g_layout.contiguous_offsets() else {
-            return Ok(false);
-        };
-        let g = &g_data[a..b];
-        with_f32_mut(m, |m| {
-            with_f32_mut(v, |v| {
-                with_f32_mut(p, |p| {
-                    update(p, m, v, g, c);
-                    Ok(())
+        let done = with_f32(g, |g| {
+            with_f32_mut(m, |m| {
+                with_f32_mut(v, |v| {
+                    with_f32_mut(p, |p| {
+                        update(p, m, v, g, c);
+                        Ok(())
+                    })
                 })
             })
-        })?;
-        Ok(true)
+        });
+        match done {
+            Some(r) => r.map(|()| true),
+            None => Ok(false),
+        }
     }
 
     /// The composed form element by element: `x * f32(c) + 0` is candle's `affine(c, 0)`.
