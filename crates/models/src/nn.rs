@@ -38,15 +38,146 @@ impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
-        let rows = x.elem_count() / in_dim.max(1);
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = x.reshape((rows, in_dim))?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+            Some(b) if self.fused_inference(x) => {
+                x2.apply_op3_no_bwd(&self.weight, b, &LinearCpu)?
+            }
+            None if self.fused_inference(x) => x2.apply_op2_no_bwd(&self.weight, &LinearCpu)?,
+            Some(b) => x2.matmul(&self.weight.t()?)?.broadcast_add(b)?,
+            None => x2.matmul(&self.weight.t()?)?,
         };
         let mut out = dims.to_vec();
         *out.last_mut().unwrap() = self.weight.dim(0)?;
         y.reshape(out)
+    }
+}
+
+impl Linear {
+    /// Inference on the CPU in f32: one op ([`LinearCpu`]) instead of a zero-filled matmul
+    /// output and a second pass adding the bias.
+    fn fused_inference(&self, x: &Tensor) -> bool {
+        let parts: Vec<&Tensor> = std::iter::once(x)
+            .chain(std::iter::once(&self.weight))
+            .chain(self.bias.as_ref())
+            .collect();
+        parts.iter().all(|t| is_cpu_f32(t))
+            && self.weight.is_contiguous()
+            && self.bias.as_ref().is_none_or(|b| b.is_contiguous())
+            && !tracked(&parts)
+    }
+}
+
+/// `x[M, K] · W[N, K]ᵀ (+ b[N])` for inference (no backward): the output starts as the bias
+/// rows (or is left for the GEMM to write, unread) and the GEMM adds the product to it, so no
+/// zero fill and no bias pass. The bias joins the sum before the GEMM's K blocks after the first
+/// rather than after the last: a reassociation for K above the GEMM's K block (a few hundred).
+struct LinearCpu;
+
+impl LinearCpu {
+    fn run(
+        &self,
+        (xs, xl): (&candle_core::CpuStorage, &candle_core::Layout),
+        (ws, wl): (&candle_core::CpuStorage, &candle_core::Layout),
+        bias: Option<(&candle_core::CpuStorage, &candle_core::Layout)>,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let name = "linear";
+        let (m, k) = xl.shape().dims2()?;
+        let (n, wk) = wl.shape().dims2()?;
+        if wk != k {
+            candle_core::bail!("linear: input [{m}, {k}] against weight [{n}, {wk}]");
+        }
+        let x = f32_slice(xs, xl, name)?;
+        let w = f32_slice(ws, wl, name)?;
+        let mut y: Vec<f32> = match bias {
+            Some((bs, bl)) => {
+                let b = f32_slice(bs, bl, name)?;
+                if b.len() != n {
+                    candle_core::bail!("linear: bias of {} for {n} outputs", b.len());
+                }
+                let mut y = Vec::with_capacity(m * n);
+                for _ in 0..m {
+                    y.extend_from_slice(b);
+                }
+                y
+            }
+            // Nothing for the GEMM to sum: the product is zero.
+            None if k == 0 => vec![0f32; m * n],
+            None => Vec::with_capacity(m * n),
+        };
+        let read_dst = bias.is_some();
+        let threads = candle_core::utils::get_num_threads();
+        let parallelism = if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        if m > 0 && n > 0 && k > 0 {
+            // SAFETY: y holds m·n elements of capacity (initialised when read_dst), x is
+            // [m, k] and w is [n, k], both contiguous (f32_slice); the GEMM writes every
+            // element of y, which does not alias x or w.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    y.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    read_dst,
+                    x.as_ptr(),
+                    1,
+                    k as isize,
+                    w.as_ptr(),
+                    k as isize,
+                    1,
+                    1f32,
+                    1f32,
+                    false,
+                    false,
+                    false,
+                    parallelism,
+                );
+                y.set_len(m * n);
+            }
+        }
+        Ok((candle_core::CpuStorage::F32(y), (m, n).into()))
+    }
+}
+
+impl candle_core::CustomOp2 for LinearCpu {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        self.run((s1, l1), (s2, l2), None)
+    }
+}
+
+impl candle_core::CustomOp3 for LinearCpu {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        self.run((s1, l1), (s2, l2), Some((s3, l3)))
     }
 }
 
@@ -142,6 +273,72 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     x.gelu()
 }
 
+/// Exact GELU, `x·Φ(x)` (PyTorch `gelu()`, VGGT's and DINOv2's MLP), candle's `gelu_erf`.
+/// Untracked f32 CPU tensors (inference: VGGT is frozen) take a vectorised, parallel kernel
+/// ([`gelu_erf_slice`]); candle's calls libm's `erff` element by element on one thread (3 % of
+/// the VGGT mid row's samples, with the second core idle meanwhile). Tracked tensors keep
+/// candle's op and its backward.
+pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
+    if is_cpu_f32(x) && !x.track_op() {
+        return x.contiguous()?.apply_op1_no_bwd(&GeluErf);
+    }
+    x.gelu_erf()
+}
+
+/// Forward of [`gelu_erf`] (inference only).
+struct GeluErf;
+
+impl candle_core::CustomOp1 for GeluErf {
+    fn name(&self) -> &'static str {
+        "gelu-erf"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        elementwise(s, l, self.name(), gelu_erf_simd)
+    }
+}
+
+/// `gelu(x) = ½·x·(1 + erf(x/√2))` with erf from Abramowitz & Stegun 7.1.26
+/// (`1 − erf(z) = t·(a₁ + t·(a₂ + …))·e^{−z²}`, `t = 1/(1 + p·z)` for `z ≥ 0`, absolute error
+/// ≤ 1.5e-7), the form PyTorch's vectorised CPU `erf` evaluates. For `x < 0` the product gives
+/// `1 + erf` directly, so the negative tail has no cancellation against 1.
+#[inline(always)]
+fn gelu_erf_slice<const FMA: bool>(x: &[f32], y: &mut [f32]) {
+    const P: f32 = 0.327_591_1;
+    const A: [f32; 5] = [
+        0.254_829_6,
+        -0.284_496_74,
+        1.421_413_8,
+        -1.453_152,
+        1.061_405_4,
+    ];
+    for (y, &v) in y.iter_mut().zip(x) {
+        let z = (v * std::f32::consts::FRAC_1_SQRT_2).abs();
+        let t = 1.0 / madd::<FMA>(P, z, 1.0);
+        let poly = t * A[..4].iter().rev().fold(A[4], |p, &a| madd::<FMA>(p, t, a));
+        let erfc = poly * exp_f32::<FMA>(-z * z);
+        let one_plus_erf = if v < 0.0 { erfc } else { 2.0 - erfc };
+        *y = 0.5 * v * one_plus_erf;
+    }
+}
+
+/// A custom op's element-wise forward: `f` over the contiguous f32 input, in parallel pieces.
+fn elementwise(
+    s: &candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    op: &str,
+    f: fn(&[f32], &mut [f32]),
+) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+    let x = f32_slice(s, l, op)?;
+    let mut y = vec![0f32; x.len()];
+    par_map(x, &mut y, f);
+    Ok((candle_core::CpuStorage::F32(y), l.shape().clone()))
+}
+
 /// The contiguous f32 slice of a custom op's CPU input.
 fn f32_slice<'a>(
     s: &'a candle_core::CpuStorage,
@@ -163,8 +360,8 @@ const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 /// (libm's `tanhf` was a tenth of a training update). Absolute error ~1e-7, which is what GELU's
 /// `1 + t` and `1 − t²` see; exactly ±1 in the tails.
 #[inline(always)]
-fn tanh_f32(u: f32) -> f32 {
-    1.0 - 2.0 / (exp_f32(2.0 * u) + 1.0)
+fn tanh_f32<const FMA: bool>(u: f32) -> f32 {
+    1.0 - 2.0 / (exp_f32::<FMA>(2.0 * u) + 1.0)
 }
 
 /// Forward of [`gelu_tanh`]: the expression candle's `gelu` evaluates for f32, with
@@ -181,10 +378,7 @@ impl candle_core::CustomOp1 for GeluTanh {
         s: &candle_core::CpuStorage,
         l: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let x = f32_slice(s, l, self.name())?;
-        let mut y = vec![0f32; x.len()];
-        par_map(x, &mut y, gelu_tanh_simd);
-        Ok((candle_core::CpuStorage::F32(y), l.shape().clone()))
+        elementwise(s, l, self.name(), gelu_tanh_simd)
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
@@ -196,9 +390,9 @@ impl candle_core::CustomOp1 for GeluTanh {
 }
 
 #[inline(always)]
-fn gelu_tanh_slice(x: &[f32], y: &mut [f32]) {
+fn gelu_tanh_slice<const FMA: bool>(x: &[f32], y: &mut [f32]) {
     for (y, &v) in y.iter_mut().zip(x) {
-        *y = 0.5 * v * (1.0 + tanh_f32(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v)));
+        *y = 0.5 * v * (1.0 + tanh_f32::<FMA>(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v)));
     }
 }
 
@@ -216,23 +410,28 @@ fn par_map(x: &[f32], y: &mut [f32], f: fn(&[f32], &mut [f32])) {
         .for_each(|(x, y)| f(x, y));
 }
 
-/// `fn $name(args)` running the `#[inline(always)]` function `$body` compiled for AVX-512F or
-/// AVX2 + FMA where the CPU has them, else for the build's baseline (x86-64: SSE2, where even
-/// `floor` is a libm call). Only the vector width changes, not results: Rust never contracts
-/// `a * b + c` into an FMA on its own.
+/// `fn $name(args)` running the `#[inline(always)]` function `$body::<FMA>` compiled for
+/// AVX-512F or AVX2 + FMA where the CPU has them (`FMA = true`: [`madd`] is one fused
+/// multiply-add), else for the build's baseline (`FMA = false`; x86-64: SSE2, where even
+/// `floor` is a libm call and `mul_add` a software routine). Rust never contracts `a * b + c`
+/// on its own, so the two vector builds give the same bits, and the baseline build differs from
+/// them only by [`madd`]'s extra rounding in the exp / tanh / erf polynomials (about an ulp).
 macro_rules! simd_dispatch {
-    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),*) => $body:path) => {
+    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),*) => $body:ident) => {
+        simd_dispatch!($(#[$m])* fn $name($($a: $t),*) -> () => $body);
+    };
+    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),*) -> $r:ty => $body:ident) => {
         $(#[$m])*
-        fn $name($($a: $t),*) {
+        fn $name($($a: $t),*) -> $r {
             #[cfg(target_arch = "x86_64")]
             {
-                #[target_feature(enable = "avx512f")]
-                unsafe fn avx512($($a: $t),*) {
-                    $body($($a),*)
+                #[target_feature(enable = "avx512f,fma")]
+                unsafe fn avx512($($a: $t),*) -> $r {
+                    $body::<true>($($a),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($a: $t),*) {
-                    $body($($a),*)
+                unsafe fn avx2($($a: $t),*) -> $r {
+                    $body::<true>($($a),*)
                 }
                 if std::arch::is_x86_feature_detected!("avx512f") {
                     // SAFETY: the CPU supports AVX-512F (checked).
@@ -245,9 +444,20 @@ macro_rules! simd_dispatch {
                     return unsafe { avx2($($a),*) };
                 }
             }
-            $body($($a),*)
+            $body::<false>($($a),*)
         }
     };
+}
+
+/// `a·b + c`: one rounding (an FMA instruction) in the vector builds of [`simd_dispatch!`],
+/// two in the baseline build, where `mul_add` would be a slow software routine.
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
 }
 
 simd_dispatch!(
@@ -259,12 +469,25 @@ simd_dispatch!(
     fn gelu_tanh_grad_simd(x: &[f32], g: &[f32], dx: &mut [f32]) => gelu_tanh_grad_slice
 );
 simd_dispatch!(
+    /// [`gelu_erf_slice`] at the CPU's vector width.
+    fn gelu_erf_simd(x: &[f32], y: &mut [f32]) => gelu_erf_slice
+);
+simd_dispatch!(
     /// [`softmax_row`] at the CPU's vector width.
     fn softmax_row_simd(row: &mut [f32]) => softmax_row
 );
 simd_dispatch!(
+    /// [`softmax_row_exp`] at the CPU's vector width.
+    fn softmax_row_exp_simd(row: &mut [f32]) -> f32 => softmax_row_exp
+);
+simd_dispatch!(
     /// [`masked_softmax_row`] at the CPU's vector width.
     fn masked_softmax_row_simd(row: &mut [f32], mask: &[f32], scale: f32) => masked_softmax_row
+);
+simd_dispatch!(
+    /// [`masked_softmax_row_exp`] at the CPU's vector width.
+    fn masked_softmax_row_exp_simd(row: &mut [f32], mask: &[f32], scale: f32) -> f32
+        => masked_softmax_row_exp
 );
 
 /// `g · gelu'(x)`: with `u = c·(x + 0.044715·x³)`, `t = tanh(u)`,
@@ -295,9 +518,9 @@ impl candle_core::CustomOp2 for GeluTanhGrad {
 }
 
 #[inline(always)]
-fn gelu_tanh_grad_slice(x: &[f32], g: &[f32], dx: &mut [f32]) {
+fn gelu_tanh_grad_slice<const FMA: bool>(x: &[f32], g: &[f32], dx: &mut [f32]) {
     for ((d, &v), &g) in dx.iter_mut().zip(x).zip(g) {
-        let t = tanh_f32(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v));
+        let t = tanh_f32::<FMA>(SQRT_2_OVER_PI * v * (1.0 + 0.044715 * v * v));
         let du = SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
         *d = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
     }
@@ -547,11 +770,13 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
 }
 
 /// Bytes of scores one task of [`attention_cpu`] keeps: a block of query rows against every
-/// key. Fewer rows re-pack k and v into the GEMM's panels more often, more rows let the block
-/// leave the cache between the products. On the VGGT mid row (2 views, 2,748 keys in global
-/// attention; 3 interleaved runs each, median) 256 KiB took 2,192 ms, 512 KiB 1,950 ms, 1 MiB
-/// 1,885 ms and 2 MiB 1,922 ms.
-const SCORE_BLOCK_BYTES: usize = 1 << 20;
+/// key. Each block's two GEMM calls re-pack k and v into the GEMM's panels, so fewer, larger
+/// blocks win until the block leaves the cache between the products. On the VGGT mid row
+/// (2 views, 2,748 keys in global attention; whole aggregator, 2 interleaved runs each, median of
+/// 3 calls) 1 MiB took 1,693–1,768 ms, 2 MiB 1,600–1,620 ms and 4 MiB 1,598–1,686 ms; in
+/// global attention alone (6 heads × 2,748²) 256 KiB took 106–109 ms, 1 MiB 86–91 ms and 2 MiB
+/// 82–88 ms, with PyTorch's SDPA at 83–85 ms.
+const SCORE_BLOCK_BYTES: usize = 2 << 20;
 
 /// The additive mask of [`attention_cpu`]: `[B, 1, Lq, Lk]` f32, broadcast over the heads, with
 /// the scale applied to the scores before it is added (`softmax(s·scale + mask)`).
@@ -564,11 +789,13 @@ pub struct CpuMask<'a> {
 /// stacked along the rows, as π0's grouped attention folds them; G = 1 for plain multi-head),
 /// k/v `[B, KV, Lk, D]`; returns `[B, KV, G·Lq, Dv]`. Without a mask q comes already scaled
 /// ([`sdpa`]). Per head and block of query rows: `S = q·kᵀ` into a per-thread buffer, the
-/// (masked) softmax in place, `S·v` into the output. The blocks are independent rayon tasks and
+/// unnormalised (masked) softmax `exp(S − max)` in place, `exp(S)·v` into the output, whose rows
+/// are then divided by the softmax sums (dv multiplications per row instead of Lk). The blocks are independent rayon tasks and
 /// each product runs on one thread, so both cores stay busy without the GEMM's own fan-out, and
 /// no score block larger than [`SCORE_BLOCK_BYTES`] is written (VGGT's global attention over two
 /// views wrote 16 MiB chunks that left the cache between the products). The same products and
-/// softmax as the composed path; only the GEMM's blocking (its summation order) may differ.
+/// softmax as the composed path, reassociated in two places: the GEMM's blocking (its summation
+/// order) and the normalisation applied after the sum `Σⱼ eⱼ·vⱼ` rather than to each `eⱼ`.
 pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) -> Result<Tensor> {
     use rayon::prelude::*;
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
@@ -633,8 +860,8 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
                     .par_chunks_mut(rows * dv)
                     .enumerate()
                     .for_each_init(
-                        || vec![0f32; rows * nk],
-                        |scores, (blk, out_blk)| {
+                        || (vec![0f32; rows * nk], vec![0f32; rows]),
+                        |(scores, inv), (blk, out_blk)| {
                             let m = out_blk.len() / dv;
                             let r0 = blk * rows;
                             let s = &mut scores[..m * nk];
@@ -650,19 +877,33 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
                                 kh,
                                 (1, d),
                             );
+                            // exp(S - max) in place and 1/Σ per row, applied to the output
+                            // rows (dv wide) instead of the score rows (nk wide).
+                            let inv = &mut inv[..m];
                             match masked {
                                 Some((md, lq, scale)) => {
                                     // Row r of this head is query r mod Lq of batch head / KV.
                                     let mb = &md[(head / h) * lq * nk..][..lq * nk];
                                     for (i, row) in s.chunks_exact_mut(nk).enumerate() {
                                         let qi = (r0 + i) % lq;
-                                        masked_softmax_row_simd(row, &mb[qi * nk..][..nk], scale);
+                                        inv[i] = masked_softmax_row_exp_simd(
+                                            row,
+                                            &mb[qi * nk..][..nk],
+                                            scale,
+                                        );
                                     }
                                 }
-                                None => s.chunks_exact_mut(nk).for_each(softmax_row_simd),
+                                None => {
+                                    for (i, row) in s.chunks_exact_mut(nk).enumerate() {
+                                        inv[i] = softmax_row_exp_simd(row);
+                                    }
+                                }
                             }
-                            // out[m, dv] = S[m, nk] · vh[nk, dv].
+                            // out[m, dv] = exp(S)[m, nk] · vh[nk, dv], then row i × inv[i].
                             gemm_f32(m, dv, nk, out_blk, (dv, 1), s, (nk, 1), vh, (dv, 1));
+                            for (row, &inv) in out_blk.chunks_exact_mut(dv).zip(inv.iter()) {
+                                normalize_row(row, inv);
+                            }
                         },
                     );
             });
@@ -781,18 +1022,43 @@ fn softmax_rows(data: &mut [f32], dim: usize) {
 
 /// `row ← softmax(row · scale + mask)`.
 #[inline(always)]
-fn masked_softmax_row(row: &mut [f32], mask: &[f32], scale: f32) {
+fn masked_softmax_row<const FMA: bool>(row: &mut [f32], mask: &[f32], scale: f32) {
+    let inv = masked_softmax_row_exp::<FMA>(row, mask, scale);
+    normalize_row(row, inv)
+}
+
+/// [`softmax_row_exp`] of `row · scale + mask`.
+#[inline(always)]
+fn masked_softmax_row_exp<const FMA: bool>(row: &mut [f32], mask: &[f32], scale: f32) -> f32 {
     for (s, &m) in row.iter_mut().zip(mask) {
         *s = *s * scale + m;
     }
-    softmax_row(row)
+    softmax_row_exp::<FMA>(row)
+}
+
+/// `row ← softmax(row)`.
+#[inline(always)]
+fn softmax_row<const FMA: bool>(row: &mut [f32]) {
+    let inv = softmax_row_exp::<FMA>(row);
+    normalize_row(row, inv)
+}
+
+#[inline(always)]
+fn normalize_row(row: &mut [f32], inv: f32) {
+    for v in row.iter_mut() {
+        *v *= inv;
+    }
 }
 
 /// Lanes of the reductions below: independent accumulators let the compiler vectorise them.
 const LANES: usize = 16;
 
+/// The unnormalised half of a softmax: `row ← exp(row − max)`, returning `1 / Σ row`, so
+/// that a caller can apply the normalisation to something smaller than the row (attention
+/// scales its output rows). A row with every score masked (-inf) becomes NaN, as PyTorch's
+/// softmax gives.
 #[inline(always)]
-fn softmax_row(row: &mut [f32]) {
+fn softmax_row_exp<const FMA: bool>(row: &mut [f32]) -> f32 {
     let mut maxes = [f32::NEG_INFINITY; LANES];
     let mut chunks = row.chunks_exact(LANES);
     for c in &mut chunks {
@@ -808,47 +1074,50 @@ fn softmax_row(row: &mut [f32]) {
     if max == f32::NEG_INFINITY {
         // Every score masked: PyTorch returns NaN here; keep that behaviour visible.
         row.fill(f32::NAN);
-        return;
+        return 1.0;
     }
     let mut sums = [0f32; LANES];
     let mut chunks = row.chunks_exact_mut(LANES);
     for c in &mut chunks {
         for (s, v) in sums.iter_mut().zip(c.iter_mut()) {
-            *v = exp_f32(*v - max);
+            *v = exp_f32::<FMA>(*v - max);
             *s += *v;
         }
     }
     let mut sum = 0f32;
     for v in chunks.into_remainder() {
-        *v = exp_f32(*v - max);
+        *v = exp_f32::<FMA>(*v - max);
         sum += *v;
     }
     sum += sums.iter().sum::<f32>();
-    let inv = 1.0 / sum;
-    for v in row.iter_mut() {
-        *v *= inv;
-    }
+    1.0 / sum
 }
 
 /// `exp(x)` for f32 (Cephes `expf`: range reduction by ln 2 and a degree-6 polynomial, about
 /// 1 ulp); branch-free so that loops over it vectorise.
 #[inline(always)]
-fn exp_f32(x: f32) -> f32 {
+fn exp_f32<const FMA: bool>(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LO: f32 = -87.336_54;
     let underflow = x < LO;
     let x = x.clamp(LO, 88.722_83);
-    let n = (x * LOG2E + 0.5).floor();
-    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let n = madd::<FMA>(x, LOG2E, 0.5).floor();
+    let r = madd::<FMA>(n, 2.121_944_4e-4, madd::<FMA>(n, -0.693_359_4, x));
     let z = r * r;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5;
+    let horner = |p: f32, c: f32| madd::<FMA>(p, r, c);
+    let p = [
+        1.398_199_9e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        1.666_666_5e-1,
+        0.5,
+    ]
+    .into_iter()
+    .fold(1.987_569_1e-4, horner);
     // 2^n from the exponent bits: adding 2^23 leaves the integer n + 127 (0..=255 after the
     // clamp) in the low mantissa bits, with no float-to-int conversion (which would not vectorise).
     let biased = (n + (127.0 + 8_388_608.0)).to_bits() & 0xff;
-    let y = (p * z + r + 1.0) * f32::from_bits(biased << 23);
+    let y = (madd::<FMA>(p, z, r) + 1.0) * f32::from_bits(biased << 23);
     // Below the smallest normal result (and for -inf, a masked score) the answer is 0.
     if underflow {
         0.0
@@ -1139,8 +1408,9 @@ mod tests {
         let mut worst = 0f32;
         for i in -8700..=0 {
             let x = i as f32 * 0.01;
-            let rel = (exp_f32(x) - x.exp()).abs() / x.exp();
-            worst = worst.max(rel);
+            for got in [exp_f32::<false>(x), exp_f32::<true>(x)] {
+                worst = worst.max((got - x.exp()).abs() / x.exp());
+            }
         }
         assert!(worst < 3e-7, "worst relative error {worst}");
     }
@@ -1150,11 +1420,71 @@ mod tests {
         let mut worst = 0f32;
         for i in -2000..=2000 {
             let u = i as f32 * 0.005;
-            worst = worst.max((tanh_f32(u) - u.tanh()).abs());
+            for got in [tanh_f32::<false>(u), tanh_f32::<true>(u)] {
+                worst = worst.max((got - u.tanh()).abs());
+            }
         }
         assert!(worst < 2e-7, "worst absolute error {worst}");
-        assert_eq!(tanh_f32(100.0), 1.0);
-        assert_eq!(tanh_f32(-100.0), -1.0);
+        assert_eq!(tanh_f32::<true>(100.0), 1.0);
+        assert_eq!(tanh_f32::<false>(-100.0), -1.0);
+    }
+
+    #[test]
+    fn fused_inference_linear_matches_the_matmul() {
+        // K above the GEMM's K block (the bias then joins the sum early), a strided input,
+        // no bias, and empty dims.
+        let dev = &Device::Cpu;
+        for (rows, k, n, bias) in [(37, 1100, 70, true), (5, 3, 4, false), (0, 8, 3, true)] {
+            let w = Tensor::randn(0f32, 1.0, (n, k), dev).unwrap();
+            let b = bias.then(|| Tensor::randn(0f32, 1.0, n, dev).unwrap());
+            let x = Tensor::randn(0f32, 1.0, (2, k, rows), dev)
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap();
+            let got = Linear::new(w.clone(), b.clone()).forward(&x).unwrap();
+            let mut want = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+            if let Some(b) = &b {
+                want = want.broadcast_add(b).unwrap();
+            }
+            assert_eq!(got.dims(), [2, rows, n]);
+            if rows > 0 {
+                let scale = (k as f64).sqrt();
+                assert!(max_abs(&got, &want) < 1e-5 * scale, "{rows}x{k}x{n}");
+            }
+        }
+        let zero_k = Linear::new(Tensor::zeros((3, 0), DType::F32, dev).unwrap(), None)
+            .forward(&Tensor::zeros((2, 0), DType::F32, dev).unwrap())
+            .unwrap();
+        assert_eq!(zero_k.to_vec2::<f32>().unwrap(), [[0f32; 3]; 2]);
+    }
+
+    #[test]
+    fn gelu_erf_matches_the_f64_definition() {
+        // Against ½·x·(1 + erf(x/√2)) in f64 (candle's f64 gelu_erf): absolute error at most a
+        // few 1e-7 relative to |x|, across the range and both tails.
+        let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 * 0.0025).collect();
+        let x = Tensor::new(xs.as_slice(), &Device::Cpu).unwrap();
+        let want: Vec<f64> = x
+            .to_dtype(DType::F64)
+            .unwrap()
+            .gelu_erf()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        // 100_000 elements: more than one parallel chunk.
+        let many = x.repeat(13).unwrap();
+        let got: Vec<f32> = gelu_erf(&many).unwrap().to_vec1().unwrap();
+        for (i, (&g, &w)) in got.iter().zip(want.iter().cycle()).enumerate() {
+            let err = (g as f64 - w).abs() / (xs[i % xs.len()].abs() as f64).max(1.0);
+            assert!(err < 3e-7, "x = {}: {g} against {w}", xs[i % xs.len()]);
+        }
+        let tails: Vec<f32> = gelu_erf(&Tensor::new(&[-10f32, 10.0, 0.0], &Device::Cpu).unwrap())
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        // gelu(-10) = -10·Φ(-10) ≈ -7.6e-23.
+        assert!(tails[0] <= 0.0 && tails[0] > -1e-21, "{}", tails[0]);
+        assert_eq!(tails[1..], [10.0, 0.0]);
     }
 
     #[test]

@@ -310,7 +310,8 @@ impl Mlp {
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2
+            .forward(&crate::nn::gelu_erf(&self.fc1.forward(x)?)?)
     }
 }
 
