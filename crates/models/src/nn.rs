@@ -3,11 +3,15 @@
 //! candle 0.11's fused kernels (softmax, layer norm, RMS norm, RoPE) record no backward pass: a
 //! gradient through them is silently lost. So every norm / softmax / RoPE here dispatches on
 //! [`Tensor::track_op`]: inputs that take part in a backward pass (a variable, or computed from
-//! one) go through a differentiable composition of primitive ops; everything else (inference,
-//! frozen towers such as VGGT) keeps the fused kernels. The two agree to float rounding (tested).
+//! one) go through ops that record one — on the CPU in f32 our own fused ops with hand-written
+//! backward passes (`fused_norms`, the softmax and GELU ops below), elsewhere a differentiable
+//! composition of primitive ops; everything else (inference, frozen towers such as VGGT) keeps
+//! the fused inference kernels. All agree to float rounding (tested).
 
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
+
+mod fused_norms;
 
 /// `y = x·Wᵀ + b` as one 2-D GEMM over all leading dims (candle's `Linear` would run one GEMM per
 /// batch entry against a broadcast weight).
@@ -40,13 +44,21 @@ impl Module for Linear {
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
-        let y = match &self.bias {
-            Some(b) if self.fused_inference(x) => {
-                x2.apply_op3_no_bwd(&self.weight, b, &LinearCpu)?
+        let y = if self.cpu_f32(x) {
+            let train =
+                tracked(&[x, &self.weight]) || self.bias.as_ref().is_some_and(|b| b.track_op());
+            match (&self.bias, train) {
+                (Some(b), false) => x2.apply_op3_no_bwd(&self.weight, b, &LinearCpu)?,
+                (None, false) => x2.apply_op2_no_bwd(&self.weight, &LinearCpu)?,
+                (Some(b), true) => x2.apply_op3(&self.weight, b, LinearCpu)?,
+                (None, true) => x2.apply_op2(&self.weight, LinearCpu)?,
             }
-            None if self.fused_inference(x) => x2.apply_op2_no_bwd(&self.weight, &LinearCpu)?,
-            Some(b) => x2.matmul(&self.weight.t()?)?.broadcast_add(b)?,
-            None => x2.matmul(&self.weight.t()?)?,
+        } else {
+            let y = x2.matmul(&self.weight.t()?)?;
+            match &self.bias {
+                Some(b) => y.broadcast_add(b)?,
+                None => y,
+            }
         };
         let mut out = dims.to_vec();
         *out.last_mut().unwrap() = self.weight.dim(0)?;
@@ -55,25 +67,135 @@ impl Module for Linear {
 }
 
 impl Linear {
-    /// Inference on the CPU in f32: one op ([`LinearCpu`]) instead of a zero-filled matmul
-    /// output and a second pass adding the bias.
-    fn fused_inference(&self, x: &Tensor) -> bool {
-        let parts: Vec<&Tensor> = std::iter::once(x)
-            .chain(std::iter::once(&self.weight))
-            .chain(self.bias.as_ref())
-            .collect();
-        parts.iter().all(|t| is_cpu_f32(t))
+    /// Whether [`LinearCpu`] applies: f32 on the CPU with a contiguous weight and bias. It
+    /// replaces a zero-filled matmul output and a second pass adding the bias, and in training
+    /// its backward writes `dW` in the weight's layout (candle's matmul backward produces `dWᵀ`,
+    /// added to the gradient through a strided copy) and sums `db` in parallel.
+    fn cpu_f32(&self, x: &Tensor) -> bool {
+        is_cpu_f32(x)
+            && is_cpu_f32(&self.weight)
             && self.weight.is_contiguous()
-            && self.bias.as_ref().is_none_or(|b| b.is_contiguous())
-            && !tracked(&parts)
+            && self
+                .bias
+                .as_ref()
+                .is_none_or(|b| is_cpu_f32(b) && b.is_contiguous())
     }
 }
 
-/// `x[M, K] · W[N, K]ᵀ (+ b[N])` for inference (no backward): the output starts as the bias
-/// rows (or is left for the GEMM to write, unread) and the GEMM adds the product to it, so no
-/// zero fill and no bias pass. The bias joins the sum before the GEMM's K blocks after the first
-/// rather than after the last: a reassociation for K above the GEMM's K block (a few hundred).
+/// `x[M, K] · W[N, K]ᵀ (+ b[N])` on the CPU in f32, with its backward: the output starts as the
+/// bias rows (or is left for the GEMM to write, unread) and the GEMM adds the product to it, so
+/// there is no zero fill and no bias pass. The bias joins the sum before the GEMM's K blocks
+/// after the first rather than after the last: a reassociation for K above the GEMM's K block
+/// (a few hundred). Backward: `dx = g·W`, `dW = gᵀ·x`, `db = Σ_rows g`, each only for an input
+/// that takes part in the backward pass.
 struct LinearCpu;
+
+/// `Parallelism` for a GEMM over the whole machine, as candle's matmul picks it.
+fn gemm_parallelism() -> gemm::Parallelism {
+    let threads = candle_core::utils::get_num_threads();
+    if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    }
+}
+
+/// A row-major `[rows, cols]` view of a slice by its (row, column) strides, for [`gemm_into`].
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+/// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]` over the machine's threads into a fresh (or, with
+/// `init`, pre-filled) m·n buffer; nothing is zero-filled first.
+fn gemm_into(m: usize, n: usize, k: usize, lhs: Mat, rhs: Mat, init: Option<Vec<f32>>) -> Vec<f32> {
+    let read_dst = init.is_some();
+    let mut y = init.unwrap_or_default();
+    assert!(!read_dst || y.len() == m * n, "gemm_into: init is not m·n");
+    if k == 0 || m == 0 || n == 0 {
+        // Nothing for the GEMM to sum: the product is zero.
+        y.resize(m * n, 0.0);
+        return y;
+    }
+    y.reserve_exact(m * n - y.len());
+    // SAFETY: y's buffer holds m·n elements of capacity, initialised when read_dst; the GEMM
+    // writes all of them (m, n, k > 0) before the length is set.
+    unsafe {
+        gemm_raw(
+            (m, n, k),
+            (y.as_mut_ptr(), m * n, n),
+            read_dst,
+            lhs,
+            rhs,
+            gemm_parallelism(),
+        );
+        y.set_len(m * n);
+    }
+    y
+}
+
+/// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]` (added to dst's contents with `read_dst`), dst
+/// rows `dst_rs` apart with unit column stride. Checks that the operands and dst cover their
+/// strided extents.
+///
+/// # Safety
+/// `dst` must be valid for writes of `dst_len` f32s (and reads, initialised, with `read_dst`)
+/// and alias neither operand.
+unsafe fn gemm_raw(
+    (m, n, k): (usize, usize, usize),
+    (dst, dst_len, dst_rs): (*mut f32, usize, usize),
+    read_dst: bool,
+    lhs: Mat,
+    rhs: Mat,
+    parallelism: gemm::Parallelism,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        // Empty product: gemm would not touch dst, or (k = 0) would scale it by alpha.
+        assert!(m == 0 || n == 0, "gemm_raw: k = 0 with a non-empty output");
+        return;
+    }
+    let extent =
+        |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs + 1;
+    assert!(
+        dst_len >= extent(m, n, dst_rs, 1),
+        "gemm_raw: dst too short"
+    );
+    assert!(
+        lhs.data.len() >= extent(m, k, lhs.rs, lhs.cs),
+        "gemm_raw: lhs too short"
+    );
+    assert!(
+        rhs.data.len() >= extent(k, n, rhs.rs, rhs.cs),
+        "gemm_raw: rhs too short"
+    );
+    // SAFETY: every strided element read or written lies inside the checked extents; dst's
+    // validity and non-aliasing are the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_rs as isize,
+            read_dst,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1f32,
+            1f32,
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
 
 impl LinearCpu {
     fn run(
@@ -90,7 +212,7 @@ impl LinearCpu {
         }
         let x = f32_slice(xs, xl, name)?;
         let w = f32_slice(ws, wl, name)?;
-        let mut y: Vec<f32> = match bias {
+        let init = match bias {
             Some((bs, bl)) => {
                 let b = f32_slice(bs, bl, name)?;
                 if b.len() != n {
@@ -100,49 +222,125 @@ impl LinearCpu {
                 for _ in 0..m {
                     y.extend_from_slice(b);
                 }
-                y
+                Some(y)
             }
-            // Nothing for the GEMM to sum: the product is zero.
-            None if k == 0 => vec![0f32; m * n],
-            None => Vec::with_capacity(m * n),
+            None => None,
         };
-        let read_dst = bias.is_some();
-        let threads = candle_core::utils::get_num_threads();
-        let parallelism = if threads > 1 {
-            gemm::Parallelism::Rayon(threads)
-        } else {
-            gemm::Parallelism::None
+        // y[m, n] = x[m, k] · wᵀ (w's rows as columns).
+        let lhs = Mat {
+            data: x,
+            rs: k,
+            cs: 1,
         };
-        if m > 0 && n > 0 && k > 0 {
-            // SAFETY: y holds m·n elements of capacity (initialised when read_dst), x is
-            // [m, k] and w is [n, k], both contiguous (f32_slice); the GEMM writes every
-            // element of y, which does not alias x or w.
-            unsafe {
-                gemm::gemm(
-                    m,
-                    n,
-                    k,
-                    y.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    read_dst,
-                    x.as_ptr(),
-                    1,
-                    k as isize,
-                    w.as_ptr(),
-                    k as isize,
-                    1,
-                    1f32,
-                    1f32,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                );
-                y.set_len(m * n);
-            }
-        }
+        let rhs = Mat {
+            data: w,
+            rs: 1,
+            cs: k,
+        };
+        let y = gemm_into(m, n, k, lhs, rhs, init);
         Ok((candle_core::CpuStorage::F32(y), (m, n).into()))
+    }
+
+    /// `(dx, dW)` of `y = x·Wᵀ` for output gradient `g`, each only where its input is tracked.
+    fn grads(x: &Tensor, w: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = g.contiguous()?;
+        let dx = if x.track_op() {
+            Some(g.apply_op2_no_bwd(w, &LinearGrad::Input)?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            Some(g.apply_op2_no_bwd(&x.contiguous()?, &LinearGrad::Weight)?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
+    }
+}
+
+/// The GEMMs of [`LinearCpu`]'s backward, on the output gradient `g [M, N]` (first operand).
+enum LinearGrad {
+    /// `dx[M, K] = g · W[N, K]`.
+    Input,
+    /// `dW[N, K] = gᵀ · x[M, K]`.
+    Weight,
+}
+
+impl candle_core::CustomOp2 for LinearGrad {
+    fn name(&self) -> &'static str {
+        "linear-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let g = f32_slice(s1, l1, self.name())?;
+        let other = f32_slice(s2, l2, self.name())?;
+        let (m, n) = l1.shape().dims2()?;
+        let (rows, k) = l2.shape().dims2()?;
+        let (y, shape) = match self {
+            LinearGrad::Input if rows == n => {
+                let lhs = Mat {
+                    data: g,
+                    rs: n,
+                    cs: 1,
+                };
+                let rhs = Mat {
+                    data: other,
+                    rs: k,
+                    cs: 1,
+                };
+                (gemm_into(m, k, n, lhs, rhs, None), (m, k))
+            }
+            LinearGrad::Weight if rows == m => {
+                // gᵀ: element (j, i) of the [N, M] lhs is g[i, j].
+                let lhs = Mat {
+                    data: g,
+                    rs: 1,
+                    cs: n,
+                };
+                let rhs = Mat {
+                    data: other,
+                    rs: k,
+                    cs: 1,
+                };
+                (gemm_into(n, k, m, lhs, rhs, None), (n, k))
+            }
+            _ => candle_core::bail!(
+                "linear-grad: gradient {:?} against {:?}",
+                l1.dims(),
+                l2.dims()
+            ),
+        };
+        Ok((candle_core::CpuStorage::F32(y), shape.into()))
+    }
+}
+
+/// `db[N] = Σ_rows g[M, N]`, rows summed in parallel blocks.
+struct SumRows;
+
+impl candle_core::CustomOp1 for SumRows {
+    fn name(&self) -> &'static str {
+        "sum-rows"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let g = f32_slice(s, l, self.name())?;
+        let (m, n) = l.shape().dims2()?;
+        let db = fused_norms::sum_rows(m, n, n, |r, acc| {
+            for (a, &v) in acc.iter_mut().zip(&g[r * n..][..n]) {
+                *a += v;
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(db), n.into()))
     }
 }
 
@@ -159,6 +357,16 @@ impl candle_core::CustomOp2 for LinearCpu {
         l2: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         self.run((s1, l1), (s2, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        LinearCpu::grads(x, w, g)
     }
 }
 
@@ -178,6 +386,23 @@ impl candle_core::CustomOp3 for LinearCpu {
         l3: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         self.run((s1, l1), (s2, l2), Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw) = LinearCpu::grads(x, w, g)?;
+        let db = if b.track_op() {
+            Some(g.contiguous()?.apply_op1_no_bwd(&SumRows)?)
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
     }
 }
 
@@ -218,6 +443,9 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Resul
     if !tracked(&[x, weight, bias]) {
         return candle_nn::ops::layer_norm(&x.contiguous()?, weight, bias, eps);
     }
+    if [x, weight, bias].into_iter().all(is_cpu_f32) {
+        return fused_norms::layer_norm(x, weight, bias, eps);
+    }
     let mean = x.mean_keepdim(D::Minus1)?;
     let centered = x.broadcast_sub(&mean)?;
     let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
@@ -231,6 +459,9 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Resul
 pub fn rms_norm(x: &Tensor, scale: &Tensor, eps: f32) -> Result<Tensor> {
     if !tracked(&[x, scale]) {
         return candle_nn::ops::rms_norm(&x.contiguous()?, scale, eps);
+    }
+    if is_cpu_f32(x) && is_cpu_f32(scale) {
+        return fused_norms::rms_norm(x, scale, eps);
     }
     let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
     x.broadcast_div(&(ms + eps as f64)?.sqrt()?)?
@@ -685,6 +916,9 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     if !tracked(&[x, cos, sin]) {
         return candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin);
     }
+    if [x, cos, sin].into_iter().all(is_cpu_f32) && !tracked(&[cos, sin]) {
+        return fused_norms::rope(x, cos, sin);
+    }
     let full = |t: &Tensor| -> Result<Tensor> {
         let t = Tensor::cat(&[t, t], D::Minus1)?;
         match t.rank() {
@@ -866,17 +1100,17 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
                             let r0 = blk * rows;
                             let s = &mut scores[..m * nk];
                             // S[m, nk] = q[r0.., d] · khᵀ (k's rows as columns).
-                            gemm_f32(
-                                m,
-                                nk,
-                                d,
-                                s,
-                                (nk, 1),
-                                &qh[r0 * d..][..m * d],
-                                (d, 1),
-                                kh,
-                                (1, d),
-                            );
+                            let q_blk = Mat {
+                                data: &qh[r0 * d..][..m * d],
+                                rs: d,
+                                cs: 1,
+                            };
+                            let k_t = Mat {
+                                data: kh,
+                                rs: 1,
+                                cs: d,
+                            };
+                            gemm_f32(m, nk, d, s, nk, q_blk, k_t);
                             // exp(S - max) in place and 1/Σ per row, applied to the output
                             // rows (dv wide) instead of the score rows (nk wide).
                             let inv = &mut inv[..m];
@@ -900,7 +1134,17 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
                                 }
                             }
                             // out[m, dv] = exp(S)[m, nk] · vh[nk, dv], then row i × inv[i].
-                            gemm_f32(m, dv, nk, out_blk, (dv, 1), s, (nk, 1), vh, (dv, 1));
+                            let p = Mat {
+                                data: s,
+                                rs: nk,
+                                cs: 1,
+                            };
+                            let v_blk = Mat {
+                                data: vh,
+                                rs: dv,
+                                cs: 1,
+                            };
+                            gemm_f32(m, dv, nk, out_blk, dv, p, v_blk);
                             for (row, &inv) in out_blk.chunks_exact_mut(dv).zip(inv.iter()) {
                                 normalize_row(row, inv);
                             }
@@ -911,61 +1155,23 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
     Tensor::from_vec(out, (b, h, nq, dv), q.device())
 }
 
-/// `dst[m, n] = lhs[m, k] · rhs[k, n]` on this thread, every operand given by its (row, column)
-/// strides; the slices must cover the strided extents (checked).
-#[allow(clippy::too_many_arguments)]
-fn gemm_f32(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    (dst_rs, dst_cs): (usize, usize),
-    lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
-) {
-    let extent = |rows: usize, cols: usize, rs: usize, cs: usize| {
-        if rows == 0 || cols == 0 {
-            0
-        } else {
-            (rows - 1) * rs + (cols - 1) * cs + 1
-        }
-    };
-    assert!(
-        dst.len() >= extent(m, n, dst_rs, dst_cs),
-        "gemm_f32: dst too short"
-    );
-    assert!(
-        lhs.len() >= extent(m, k, lhs_rs, lhs_cs),
-        "gemm_f32: lhs too short"
-    );
-    assert!(
-        rhs.len() >= extent(k, n, rhs_rs, rhs_cs),
-        "gemm_f32: rhs too short"
-    );
-    // SAFETY: the three slices cover every strided element read or written (asserted above),
-    // and dst does not alias the inputs (it is a distinct `&mut`).
+/// `dst[m, n] = lhs[m, k] · rhs[k, n]` on this thread; dst rows are `dst_rs` apart.
+fn gemm_f32(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, lhs: Mat, rhs: Mat) {
+    if k == 0 {
+        // An empty sum.
+        dst.chunks_mut(dst_rs.max(1))
+            .take(m)
+            .for_each(|row| row[..n].fill(0.0));
+        return;
+    }
+    // SAFETY: dst is a live, exclusive slice of dst.len() elements.
     unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            dst_cs as isize,
-            dst_rs as isize,
+        gemm_raw(
+            (m, n, k),
+            (dst.as_mut_ptr(), dst.len(), dst_rs),
             false,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            0f32,
-            1f32,
-            false,
-            false,
-            false,
+            lhs,
+            rhs,
             gemm::Parallelism::None,
         )
     }
@@ -1160,6 +1366,29 @@ mod tests {
                 let s4 = s.reshape((1, s.elem_count() / (3 * last), 3, last))?;
                 masked_softmax(&s4, &test_mask(last, s.dtype())?, 0.5)?.reshape(s.shape())
             }),
+            ("linear", |x, p| {
+                // W = p ⊗ p (so that dW reaches p), bias p; the f32 CPU path is LinearCpu.
+                let w = p.unsqueeze(1)?.broadcast_mul(&p.unsqueeze(0)?)?;
+                Linear::new(w, Some(p.clone())).forward(x)
+            }),
+            ("linear_no_bias", |x, p| {
+                let w = p.unsqueeze(1)?.broadcast_mul(&p.unsqueeze(0)?)?;
+                Linear::new((w * 0.5)?, None).forward(x)
+            }),
+            ("rope_fixed_angles", |x, p| {
+                // RoPE of x·p with angles that do not depend on p (so the fused op's backward
+                // is the one measured): x as [2, 1, rows/2, last], tables [2, rows/2, last/2].
+                let x = x.broadcast_mul(p)?;
+                let last = x.dim(D::Minus1)?;
+                let rows = x.elem_count() / last;
+                let pos = Tensor::arange(0f32, rows as f32, x.device())?.reshape((rows, 1))?;
+                let freq = Tensor::arange(1f32, (last / 2 + 1) as f32, x.device())?;
+                let a = pos
+                    .broadcast_mul(&(freq.reshape((1, last / 2))? * 0.37)?)?
+                    .to_dtype(x.dtype())?
+                    .reshape((2, rows / 2, last / 2))?;
+                rope(&x.reshape((2, 1, rows / 2, last))?, &a.cos()?, &a.sin()?)?.reshape(x.shape())
+            }),
             ("rope", |x, p| {
                 // x [1, 2, 3, 8] against angles [1, 3, 4] scaled by p's first four entries.
                 let ang = p.narrow(0, 0, 4)?.reshape((1, 1, 4))?;
@@ -1346,14 +1575,29 @@ mod tests {
     #[test]
     fn fused_f32_training_ops_match_the_composed_f64_gradients() {
         let dev = Device::Cpu;
-        let x64 = Tensor::randn(0f64, 2f64, (5, 3, 17), &dev).unwrap();
-        let p64 = (Tensor::randn(0f64, 0.3f64, 17, &dev).unwrap() + 1.0).unwrap();
-        let r64 = Tensor::randn(0f64, 1f64, (5, 3, 17), &dev).unwrap();
+        // Odd rows of 17 (lane remainders) for all but RoPE, which needs an even width.
+        let cases = [
+            (
+                (5usize, 3usize, 17usize),
+                &["softmax", "gelu_tanh", "masked_softmax"][..],
+            ),
+            (
+                (5, 3, 17),
+                &["linear", "linear_no_bias", "layer_norm", "rms_norm"][..],
+            ),
+            ((2, 3, 8), &["rope_fixed_angles"][..]),
+        ];
+        for (shape, names) in cases {
+            let x64 = Tensor::randn(0f64, 2f64, shape, &dev).unwrap();
+            let p64 = (Tensor::randn(0f64, 0.3f64, shape.2, &dev).unwrap() + 1.0).unwrap();
+            let r64 = Tensor::randn(0f64, 1f64, shape, &dev).unwrap();
+            fused_matches_composed(&x64, &p64, &r64, names);
+        }
+    }
+
+    fn fused_matches_composed(x64: &Tensor, p64: &Tensor, r64: &Tensor, names: &[&str]) {
         let f32_ = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
-        for (name, f) in ops()
-            .into_iter()
-            .filter(|(n, _)| matches!(*n, "softmax" | "gelu_tanh" | "masked_softmax"))
-        {
+        for (name, f) in ops().into_iter().filter(|(n, _)| names.contains(n)) {
             let run = |x: &Tensor, p: &Tensor, r: &Tensor| {
                 let (xv, pv) = (
                     candle_core::Var::from_tensor(x).unwrap(),
@@ -1364,8 +1608,8 @@ mod tests {
                 let get = |v: &candle_core::Var| g.get(v).unwrap().to_dtype(DType::F64).unwrap();
                 (y.to_dtype(DType::F64).unwrap(), get(&xv), get(&pv))
             };
-            let (y, gx, gp) = run(&f32_(&x64), &f32_(&p64), &f32_(&r64));
-            let (y_ref, gx_ref, gp_ref) = run(&x64, &p64, &r64);
+            let (y, gx, gp) = run(&f32_(x64), &f32_(p64), &f32_(r64));
+            let (y_ref, gx_ref, gp_ref) = run(x64, p64, r64);
             for (what, got, want) in [
                 ("y", &y, &y_ref),
                 ("dx", &gx, &gx_ref),
