@@ -1,6 +1,7 @@
 """Summarizes vs_torch.sh's runs (JSONL) into one JSON: per row, each side's per-run times, the
-median over rounds, peak RSS, the ratio strata / PyTorch (< 1: strata is faster), the row's
-matrix-product FLOPs and the fraction of the machine's f32 GEMM roof each side reaches.
+median over rounds, peak RSS, the ratio strata / PyTorch (< 1: strata is faster) of the medians
+and the median of the per-round ratios, the row's matrix-product FLOPs and the fraction of the
+machine's f32 GEMM roof each side reaches.
 Usage: python summarize_vs_torch.py RUNS_JSONL CPU_MODEL GIT_REV [GEMM_JSON...] > OUT.json"""
 import json, statistics, sys
 
@@ -83,10 +84,17 @@ for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
             "details": [x["result"] for x in rs],
         }
     p, s = sides["pytorch"]["median_ms"], sides["strata"]["median_ms"]
+    # Both sides of a round run back to back, so their ratio sees the same machine speed: the
+    # median of the per-round ratios is the less drift-prone summary on a VM whose speed wanders.
+    by_round = {side: {x["round"]: run_ms(x) for x in runs if x["row"] == row and x["side"] == side}
+                for side in ("pytorch", "strata")}
+    paired = [by_round["strata"][k] / by_round["pytorch"][k]
+              for k in sorted(by_round["pytorch"]) if k in by_round["strata"]]
     gf = FLOPS[row] / 1e9
     frac = (lambda ms: gf / (ms / 1e3) / roof) if roof else (lambda ms: None)
     rows.append({"row": row, "what": WHAT[row], "pytorch_median_ms": p, "strata_median_ms": s,
-                 "ratio": s / p, "pytorch_peak_rss_bytes": sides["pytorch"]["peak_rss_bytes"],
+                 "ratio": s / p, "paired_ratios": paired, "paired_ratio_median": statistics.median(paired),
+                 "pytorch_peak_rss_bytes": sides["pytorch"]["peak_rss_bytes"],
                  "strata_peak_rss_bytes": sides["strata"]["peak_rss_bytes"], "gemm_gflop": gf,
                  "pytorch_roof_fraction": frac(p), "strata_roof_fraction": frac(s), "sides": sides})
 print(json.dumps({"benchmark": "cpu_vs_pytorch", "cpu": sys.argv[2], "git": sys.argv[3], "threads": 2,

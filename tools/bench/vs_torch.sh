@@ -82,4 +82,4 @@ mkdir -p "$(dirname "$out")"
 "$py" "$here/summarize_vs_torch.py" "$runs" "$(lscpu | sed -n 's/^Model name: *//p' | head -1)" \
     "$(git -C "$repo" rev-parse --short HEAD)" "$work/gemm_before.json" "$work/gemm_after.json" > "$out"
 echo "wrote $out" >&2
-"$py" -c 'import json,sys; [print("%-6s PyTorch %8.1f ms  strata %8.1f ms  ratio %.2f" % (r["row"], r["pytorch_median_ms"], r["strata_median_ms"], r["ratio"])) for r in json.load(open(sys.argv[1]))["rows"]]' "$out"
+"$py" -c 'import json,sys; [print("%-6s PyTorch %8.1f ms  strata %8.1f ms  ratio %.2f  per-round median %.2f" % (r["row"], r["pytorch_median_ms"], r["strata_median_ms"], r["ratio"], r["paired_ratio_median"])) for r in json.load(open(sys.argv[1]))["rows"]]' "$out"
