@@ -506,7 +506,7 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
 
 /// Exact GELU, `x·Φ(x)` (PyTorch `gelu()`, VGGT's and DINOv2's MLP), candle's `gelu_erf`.
 /// Untracked f32 CPU tensors (inference: VGGT is frozen) take a vectorised, parallel kernel
-/// ([`gelu_erf_slice`]); candle's calls libm's `erff` element by element on one thread (3 % of
+/// (`gelu_erf_slice`); candle's calls libm's `erff` element by element on one thread (3 % of
 /// the VGGT mid row's samples, with the second core idle meanwhile). Tracked tensors keep
 /// candle's op and its backward.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
