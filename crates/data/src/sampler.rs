@@ -21,7 +21,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
-use strata_models::rng::SplitMix64;
+use strata_base::rng::SplitMix64;
 
 use crate::{Error, Result};
 

@@ -10,7 +10,7 @@
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
-use strata_models::processing::OPENPI_EPS;
+use strata_base::OPENPI_EPS;
 
 use crate::{Error, Result};
 

@@ -3,12 +3,12 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
+use strata_base::rng::SplitMix64;
 use strata_data::sampler::{
     CategorySceneConfig, EpisodeDesc, Sampler, SamplerConfig, Split, SuiteMixtureConfig,
     SuiteWeight, TemperatureConfig, UniformConfig, LIBERO_SUITE_WEIGHTS,
 };
 use strata_data::Error;
-use strata_models::rng::SplitMix64;
 
 const DRAWS: usize = 200_000;
 

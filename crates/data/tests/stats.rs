@@ -192,7 +192,7 @@ fn openpi_norm_stats_round_trip_through_norm_stats_file() {
 
 #[test]
 fn many_values_round_trip() {
-    let mut rng = strata_models::rng::SplitMix64::new(17);
+    let mut rng = strata_base::rng::SplitMix64::new(17);
     let mut values = |scale: f64| -> Vec<f32> {
         (0..2000)
             .map(|i| (rng.normal() * scale * 10f64.powi(i % 13 - 6)) as f32)

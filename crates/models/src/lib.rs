@@ -15,7 +15,7 @@ pub mod image;
 pub mod nn;
 pub mod pi0;
 pub mod processing;
-pub mod rng;
+pub use strata_base::rng;
 pub mod siglip;
 pub mod vggt;
 

@@ -465,8 +465,7 @@ pub const OPENPI_ACTIONS_KEY: &str = "actions";
 pub const LEROBOT_STATE_KEY: &str = "observation.state";
 pub const LEROBOT_ACTION_KEY: &str = "action";
 
-/// openpi's epsilon in `Normalize`/`Unnormalize` (`src/openpi/transforms.py`).
-pub const OPENPI_EPS: f64 = 1e-6;
+pub use strata_base::OPENPI_EPS;
 /// lerobot's default `eps` in `_NormalizationMixin` (`normalize_processor.py`).
 pub const LEROBOT_EPS: f64 = 1e-8;
 
