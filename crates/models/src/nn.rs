@@ -1024,8 +1024,9 @@ pub struct CpuMask<'a> {
 /// k/v `[B, KV, Lk, D]`; returns `[B, KV, G·Lq, Dv]`. Without a mask q comes already scaled
 /// ([`sdpa`]). Per head and block of query rows: `S = q·kᵀ` into a per-thread buffer, the
 /// unnormalised (masked) softmax `exp(S − max)` in place, `exp(S)·v` into the output, whose rows
-/// are then divided by the softmax sums (dv multiplications per row instead of Lk). The blocks are independent rayon tasks and
-/// each product runs on one thread, so both cores stay busy without the GEMM's own fan-out, and
+/// are then divided by the softmax sums (dv multiplications per row instead of Lk). The blocks
+/// are independent rayon tasks and each product runs on one thread, so both cores stay busy
+/// without the GEMM's own fan-out, and
 /// no score block larger than [`SCORE_BLOCK_BYTES`] is written (VGGT's global attention over two
 /// views wrote 16 MiB chunks that left the cache between the products). The same products and
 /// softmax as the composed path, reassociated in two places: the GEMM's blocking (its summation
