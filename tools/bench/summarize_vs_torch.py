@@ -74,9 +74,10 @@ gemm = [json.load(open(p)) for p in sys.argv[4:]]
 roof = max((s["gflop_per_s"] for g in gemm for s in g["shapes"]), default=None)
 rows = []
 for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
-    sides = {}
+    sides, by_round = {}, {}
     for side in ("pytorch", "strata"):
         rs = [x for x in runs if x["row"] == row and x["side"] == side]
+        by_round[side] = {x["round"]: run_ms(x) for x in rs}
         sides[side] = {
             "runs_ms": [run_ms(x) for x in rs],
             "median_ms": statistics.median(run_ms(x) for x in rs),
@@ -86,8 +87,6 @@ for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
     p, s = sides["pytorch"]["median_ms"], sides["strata"]["median_ms"]
     # Both sides of a round run back to back, so their ratio sees the same machine speed: the
     # median of the per-round ratios is the less drift-prone summary on a VM whose speed wanders.
-    by_round = {side: {x["round"]: run_ms(x) for x in runs if x["row"] == row and x["side"] == side}
-                for side in ("pytorch", "strata")}
     paired = [by_round["strata"][k] / by_round["pytorch"][k]
               for k in sorted(by_round["pytorch"]) if k in by_round["strata"]]
     gf = FLOPS[row] / 1e9
