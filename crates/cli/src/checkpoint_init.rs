@@ -13,7 +13,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
-use strata_vla::policy::{RandomStrata, STRATA_CONFIG_FILE};
+use strata_vla::config::STRATA_CONFIG_FILE;
+use strata_vla::random::RandomStrata;
 
 #[derive(Subcommand)]
 pub enum CheckpointCommand {
@@ -77,17 +78,17 @@ pub fn run(cmd: CheckpointCommand) -> anyhow::Result<()> {
 
 fn spec_for(preset: InitPreset, seed: u64) -> anyhow::Result<RandomStrata> {
     let mut spec = match preset {
-        InitPreset::Tiny => crate::demo::demo_spec(seed),
-        InitPreset::Mid => crate::bench::mid_strata_spec(),
+        InitPreset::Tiny => RandomStrata::tiny(seed),
+        InitPreset::Mid => RandomStrata::mid(),
     };
     spec.seed = seed;
     Ok(spec)
 }
 
 /// Writes a word-level `tokenizer.json` of the demo vocabulary (see
-/// [`strata_models::processing::word_level_tokenizer_json`]).
+/// [`strata_vla::random::word_level_tokenizer_json`]).
 pub fn write_tokenizer(path: &Path, vocab_size: usize) -> anyhow::Result<()> {
-    let text = strata_models::processing::word_level_tokenizer_json(WORDS, vocab_size)?;
+    let text = strata_vla::random::word_level_tokenizer_json(WORDS, vocab_size)?;
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 

@@ -7,11 +7,10 @@ use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use clap::Args;
 use serde_json::json;
-use strata_models::pi0::{FlowMatchingSampler, GemmaConfig, Pi0Config, Pi0Inputs};
+use strata_models::pi0::{FlowMatchingSampler, Pi0Config, Pi0Inputs};
 use strata_models::processing::{preprocess_cameras, CameraFrames};
-use strata_models::siglip::SiglipVisionConfig;
-use strata_models::vggt::AggregatorConfig;
-use strata_vla::policy::{RandomStrata, StepTelemetry, WeightSource};
+use strata_vla::policy::StepTelemetry;
+use strata_vla::random::{RandomStrata, WeightSource};
 use strata_vla::{GeometryEncoder, Route, StrataConfig, StrataPolicy};
 
 #[derive(Args)]
@@ -24,47 +23,6 @@ pub struct DemoArgs {
     out: Option<PathBuf>,
     #[command(flatten)]
     device: crate::device::DeviceArgs,
-}
-
-/// The demo model: π0 at 112 px (SigLIP 64×2, Gemma 128×4, expert 64×4), VGGT 64×2 at 112 px,
-/// one adapter after layer 2.
-pub fn demo_spec(seed: u64) -> RandomStrata {
-    let gemma = |width, mlp_dim| GemmaConfig {
-        width,
-        depth: 4,
-        mlp_dim,
-        num_heads: 8,
-        num_kv_heads: 1,
-        head_dim: 16,
-    };
-    let pi0 = Pi0Config {
-        paligemma: gemma(128, 512),
-        action_expert: gemma(64, 256),
-        vision: SiglipVisionConfig {
-            hidden_size: 64,
-            intermediate_size: 256,
-            num_hidden_layers: 2,
-            num_attention_heads: 4,
-            image_size: 112,
-            ..SiglipVisionConfig::default()
-        },
-        vocab_size: 1024,
-        chunk_size: 10,
-        max_state_dim: 8,
-        max_action_dim: 8,
-        ..Pi0Config::default()
-    };
-    let vggt = AggregatorConfig::reduced(112, 64, 4, 2, 2);
-    let mut strata = StrataConfig::new(128, 4, 128);
-    strata.adapter.interaction_dim = 64;
-    strata.adapter.num_heads = 4;
-    strata.router.router_hidden = 32;
-    RandomStrata {
-        pi0,
-        vggt,
-        strata,
-        seed,
-    }
 }
 
 /// One built-in frame: a gradient table with a coloured block (the "bowl") at `pos`, seen by a
@@ -170,7 +128,7 @@ fn route_name(r: Route) -> &'static str {
 }
 
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
-    let spec = demo_spec(args.seed);
+    let spec = RandomStrata::tiny(args.seed);
     let dev = args.device.open()?;
     let t0 = std::time::Instant::now();
     // Host-drawn weights: the same model on every device and dtype.

@@ -545,7 +545,7 @@ fn expert_reads_depth(checkpoint: &Path) -> anyhow::Result<bool> {
         crate::train::strata_config_in(checkpoint)?.is_some_and(|c| {
             matches!(
                 c.geometry_expert,
-                strata_vla::policy::ExpertConfig::Depth(_)
+                strata_vla::expert::ExpertConfig::Depth(_)
             )
         }),
     )

@@ -152,6 +152,17 @@ impl AggregatorConfig {
         }
     }
 
+    /// The benchmarks' mid aggregator (issue 16's VGGT row): 518 px, embed 384, 6 heads, DINO 4
+    /// and trunk 4 layers.
+    pub fn mid() -> Self {
+        Self::reduced(518, 384, 6, 4, 4)
+    }
+
+    /// The demo checkpoints' tiny aggregator: 112 px, embed 64, 4 heads, DINO 2 and trunk 2.
+    pub fn tiny() -> Self {
+        Self::reduced(112, 64, 4, 2, 2)
+    }
+
     /// The DINO sizes in effect: the explicit override, else those of the named variant.
     pub fn dino_config(&self) -> Result<DinoConfig> {
         if let Some(d) = &self.dino {

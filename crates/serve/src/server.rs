@@ -28,7 +28,7 @@ use strata_models::processing::{
     StateActionProcessor,
 };
 use strata_vla::depth::DepthView;
-use strata_vla::policy::Expert;
+use strata_vla::expert::Expert;
 use strata_vla::{GeometryCache, GeometryExpert, Route, StrataPolicy};
 
 pub use crate::checkpoint::CheckpointOptions;
@@ -225,7 +225,7 @@ impl Runner {
         let vggt = options.vggt.clone().unwrap_or_else(|| dir.join("vggt"));
         let (dtype, device) = (options.dtype, &options.device);
         check_finite_weights(dir, &vggt)?;
-        let policy = if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() {
+        let policy = if dir.join(strata_vla::config::STRATA_CONFIG_FILE).is_file() {
             Model::Strata(Box::new(StrataPolicy::open(dir, &vggt, dtype, device)?))
         } else {
             Model::Pi0(Box::new(Pi0::from_pretrained(dir, dtype, device)?))
@@ -718,7 +718,7 @@ impl ServeOptions {
 /// naming the tensor: served, they would put NaN actions on the arm (issue 13).
 fn check_finite_weights(dir: &Path, vggt: &Path) -> anyhow::Result<()> {
     strata_models::checkpoint::Checkpoint::open(dir)?.check_finite()?;
-    if dir.join(strata_vla::policy::STRATA_CONFIG_FILE).is_file() && vggt.exists() {
+    if dir.join(strata_vla::config::STRATA_CONFIG_FILE).is_file() && vggt.exists() {
         strata_models::checkpoint::Checkpoint::open(vggt)?.check_finite()?;
     }
     Ok(())

@@ -15,7 +15,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use strata_models::pi0::PrefixHook;
 use strata_models::Result;
-use strata_vla::policy::GeometryInjection;
+use strata_vla::adapter::GeometryInjection;
 use strata_vla::router::HeadDropout;
 
 use crate::forward::{condition, loss, objective, Batch, Gate, LossOut, Pass};

@@ -19,8 +19,10 @@ use strata_models::processing::{
     ProcessingRecord, PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
 };
 use strata_models::{Error, Result};
+use strata_vla::config::StrataConfig;
 use strata_vla::depth::DepthView;
-use strata_vla::policy::{views_quality, GeometryExpert, StrataConfig};
+use strata_vla::expert::GeometryExpert;
+use strata_vla::policy::views_quality;
 
 use crate::forward::Batch;
 use crate::labels::WeakLabeler;

@@ -9,7 +9,7 @@
 use candle_core::{DType, Device, Tensor, D};
 use strata_models::pi0::{Embedded, Pi0Inputs, PrefixHook};
 use strata_models::{Error, Result};
-use strata_vla::policy::GeometryInjection;
+use strata_vla::adapter::GeometryInjection;
 use strata_vla::router::HeadDropout;
 
 use crate::params::Model;

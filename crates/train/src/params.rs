@@ -3,7 +3,7 @@
 //!
 //! Paper Appendix "Two-Stage Optimization": Stage I trains the Geometry Adapters and the router
 //! with the base policy frozen; Stage II trains everything except VGGT (which is never part of
-//! this store: its memory comes through [`strata_vla::policy::GeometryExpert`] without gradient).
+//! this store: its memory comes through [`strata_vla::expert::GeometryExpert`] without gradient).
 //! A stage's frozen tensors enter the model *detached*, so candle records no weight gradient for
 //! them (and cannot change them): Stage I leaves every base tensor bit-identical.
 
@@ -17,7 +17,7 @@ use strata_models::checkpoint::{check_tensors, TensorInfo};
 use strata_models::pi0::{Pi0, Pi0Config};
 use strata_models::{Error, Result};
 use strata_vla::adapter::GeometryAdapter;
-use strata_vla::policy::{build_modules, StrataConfig, ADAPTERS_PREFIX, ROUTER_PREFIX};
+use strata_vla::config::{build_modules, StrataConfig, ADAPTERS_PREFIX, ROUTER_PREFIX};
 use strata_vla::router::GeometryRouter;
 
 use crate::config::Precision;
@@ -235,10 +235,10 @@ impl ParamStore {
             let t = vb.get(shape.as_slice(), &name)?;
             tensors.insert(name, t);
         }
-        let strata_path = dir.join(strata_vla::policy::STRATA_CONFIG_FILE);
+        let strata_path = dir.join(strata_vla::config::STRATA_CONFIG_FILE);
         let strata_cfg: StrataConfig = if strata_path.is_file() {
             let cfg: StrataConfig =
-                serde_json::from_str(&read(strata_vla::policy::STRATA_CONFIG_FILE)?)
+                serde_json::from_str(&read(strata_vla::config::STRATA_CONFIG_FILE)?)
                     .map_err(|e| Error::Config(format!("{}: {e}", strata_path.display())))?;
             cfg.check_checkpoint(&ckpt)?;
             let vb = ckpt.var_builder(DType::F32, device);
@@ -250,7 +250,7 @@ impl ParamStore {
         } else {
             let p = &pi0_cfg.paligemma;
             let cfg = StrataConfig::new(p.width, p.depth, geometry_dim);
-            tensors.extend(strata_vla::policy::init_strata_tensors(&cfg, seed, true)?);
+            tensors.extend(strata_vla::random::init_strata_tensors(&cfg, seed, true)?);
             cfg
         };
         if strata_cfg.adapter.geometry_dim != geometry_dim {
@@ -275,7 +275,7 @@ impl ParamStore {
     }
 
     /// Records which geometry expert the run trains with, so its checkpoints name it.
-    pub fn set_geometry_expert(&mut self, expert: strata_vla::policy::ExpertConfig) {
+    pub fn set_geometry_expert(&mut self, expert: strata_vla::expert::ExpertConfig) {
         self.strata_cfg.geometry_expert = expert;
     }
 

@@ -17,7 +17,7 @@ use candle_core::{DType, Tensor};
 use strata_data::{DatasetWriter, Image, ImageStorage};
 use strata_models::rng::SplitMix64;
 use strata_models::{Error, Result};
-use strata_vla::policy::GeometryExpert;
+use strata_vla::expert::GeometryExpert;
 
 /// Camera key of the synthetic dataset.
 pub const CAMERA: &str = "observation.images.image";

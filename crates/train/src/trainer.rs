@@ -748,7 +748,7 @@ fn save_checkpoint(
     write_atomic(&tmp.join("config.json"), files.pi0_config.as_bytes())?;
     if geometry {
         write_json_atomic(
-            &tmp.join(strata_vla::policy::STRATA_CONFIG_FILE),
+            &tmp.join(strata_vla::config::STRATA_CONFIG_FILE),
             store.strata_config(),
         )?;
     }

@@ -48,7 +48,7 @@ impl Fixture {
         let words = format!("{INSTRUCTION} pick");
         std::fs::write(
             dir.path().join("tokenizer.json"),
-            strata_models::processing::word_level_tokenizer_json(&words, 300).unwrap(),
+            strata_vla::random::word_level_tokenizer_json(&words, 300).unwrap(),
         )
         .unwrap();
         Self { dir, oracle }
@@ -334,7 +334,7 @@ fn geometry_disabled_runs_write_plain_pi0_checkpoints_and_resume() {
         full
     );
     let ckpt = fx.dir.path().join("base_full/best");
-    assert!(!ckpt.join(strata_vla::policy::STRATA_CONFIG_FILE).exists());
+    assert!(!ckpt.join(strata_vla::config::STRATA_CONFIG_FILE).exists());
     assert!(!ckpt.join("vggt").exists());
     let names = strata_train::io::load_safetensors(&ckpt.join("model.safetensors")).unwrap();
     assert!(

@@ -6,10 +6,14 @@
 //! With `W_up = 0, b_up = 0` (the initialisation) Δ is exactly zero, so an untrained adapter
 //! leaves the base policy unchanged bit for bit.
 
+use std::cell::RefCell;
+use std::collections::BTreeMap;
+
 use candle_core::{DType, Module, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use strata_models::nn::{sdpa, LayerNorm, Linear};
+use strata_models::pi0::PrefixHook;
 use strata_models::{Error, Result};
 
 /// Sizes of one adapter.
@@ -162,4 +166,50 @@ pub fn injection_ratio(delta: &Tensor, hidden_before: &Tensor) -> Result<f64> {
         .to_scalar::<f64>()?
         .sqrt();
     Ok(if den > 0.0 { num / den } else { 0.0 })
+}
+
+/// The prefix hook that runs the adapters: after each adapted layer, image tokens attend to the
+/// geometry memory; the injection ratio ‖ΔH‖/‖H‖ of each layer is recorded.
+pub struct GeometryInjection<'a> {
+    adapters: &'a BTreeMap<usize, GeometryAdapter>,
+    image_mask: Tensor,
+    memory: Tensor,
+    alpha: Tensor,
+    ratios: RefCell<Vec<(usize, f64)>>,
+}
+
+impl<'a> GeometryInjection<'a> {
+    /// `image_mask` `[B, Lp]` marks image-token positions of the prefix; `alpha` `[B]`.
+    pub fn new(
+        adapters: &'a BTreeMap<usize, GeometryAdapter>,
+        image_mask: Tensor,
+        memory: Tensor,
+        alpha: Tensor,
+    ) -> Self {
+        Self {
+            adapters,
+            image_mask,
+            memory,
+            alpha,
+            ratios: RefCell::new(Vec::new()),
+        }
+    }
+
+    /// (layer, ‖ΔH_l‖₂ / ‖H_l‖₂) of every adapter that ran.
+    pub fn ratios(&self) -> Vec<(usize, f64)> {
+        self.ratios.borrow().clone()
+    }
+}
+
+impl PrefixHook for GeometryInjection<'_> {
+    fn after_prefix_layer(&self, layer: usize, hidden: &Tensor) -> Result<Option<Tensor>> {
+        let Some(ga) = self.adapters.get(&layer) else {
+            return Ok(None);
+        };
+        let (out, delta) = ga.forward(hidden, &self.image_mask, &self.memory, &self.alpha)?;
+        self.ratios
+            .borrow_mut()
+            .push((layer, injection_ratio(&delta, hidden)?));
+        Ok(Some(out))
+    }
 }

@@ -8,8 +8,8 @@ use candle_nn::VarBuilder;
 use strata_models::checkpoint::random_tensors;
 use strata_models::pi0::{Pi0, Pi0Config, Pi0Inputs};
 use strata_models::vggt::{Aggregator, AggregatorConfig};
+use strata_vla::config::build_modules;
 use strata_vla::depth::{DepthGeometry, DepthGeometryConfig, DepthView};
-use strata_vla::policy::build_modules;
 use strata_vla::{GeometryEncoder, GeometryExpert, Route, StrataConfig, StrataPolicy};
 
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
@@ -313,7 +313,7 @@ fn loads_a_strata_checkpoint_folder_with_vggt_beside() {
 /// scales are 1, and a step runs the geometry expert and returns finite actions.
 #[test]
 fn device_drawn_random_weights_build_a_working_policy() {
-    use strata_vla::policy::{RandomStrata, WeightSource};
+    use strata_vla::random::{RandomStrata, WeightSource};
     let s = setup();
     let spec = RandomStrata {
         pi0: pi0_config(),
@@ -445,8 +445,8 @@ fn the_strata_config_records_the_depth_expert_and_reads_old_files_as_vggt() {
     let text = serde_json::to_string(&cfg).unwrap();
     assert!(!text.contains("geometry_expert"), "{text}");
     let back: StrataConfig = serde_json::from_str(&text).unwrap();
-    assert_eq!(back.geometry_expert, strata_vla::policy::ExpertConfig::Vggt);
-    cfg.geometry_expert = strata_vla::policy::ExpertConfig::Depth(DepthGeometryConfig::new(128));
+    assert_eq!(back.geometry_expert, strata_vla::expert::ExpertConfig::Vggt);
+    cfg.geometry_expert = strata_vla::expert::ExpertConfig::Depth(DepthGeometryConfig::new(128));
     let text = serde_json::to_string(&cfg).unwrap();
     assert!(
         text.contains(r#""geometry_expert":{"kind":"depth","grid":19,"dim":128"#),

@@ -83,6 +83,68 @@ impl Default for Pi0Config {
     }
 }
 
+/// Named reduced sizes, in candle-transformers' preset style (`VisionConfig::paligemma_3b_224()`);
+/// the official π0 is [`Pi0Config::default`]. Each is one home for a size the benchmarks, the
+/// demo checkpoints and the tests share.
+impl Pi0Config {
+    /// The benchmarks' mid π0 (issue 16's rows): SigLIP 384 × 6 layers, PaliGemma 512 × 6
+    /// (MLP 2048), expert 256 × 6 (MLP 1024), 8 query heads of 64 and one KV head; the rest
+    /// official (224 px, chunk 50, max dims 32).
+    pub fn mid() -> Self {
+        let gemma = |width, mlp_dim| GemmaConfig {
+            width,
+            depth: 6,
+            mlp_dim,
+            num_heads: 8,
+            num_kv_heads: 1,
+            head_dim: 64,
+        };
+        Self {
+            paligemma: gemma(512, 2048),
+            action_expert: gemma(256, 1024),
+            vision: SiglipVisionConfig {
+                hidden_size: 384,
+                intermediate_size: 1536,
+                num_hidden_layers: 6,
+                num_attention_heads: 6,
+                ..SiglipVisionConfig::default()
+            },
+            ..Self::default()
+        }
+    }
+
+    /// The tiny π0 of the demo checkpoints and of the LIBERO training here (issue 15): SigLIP
+    /// 64 × 2 at 112 px, PaliGemma 128 × 4 (MLP 512), expert 64 × 4 (MLP 256), 8 query heads of
+    /// 16 and one KV head, vocabulary 1024, chunk 10, max state / action dims 8.
+    pub fn tiny() -> Self {
+        let gemma = |width, mlp_dim| GemmaConfig {
+            width,
+            depth: 4,
+            mlp_dim,
+            num_heads: 8,
+            num_kv_heads: 1,
+            head_dim: 16,
+        };
+        Self {
+            paligemma: gemma(128, 512),
+            action_expert: gemma(64, 256),
+            vision: SiglipVisionConfig {
+                hidden_size: 64,
+                intermediate_size: 256,
+                num_hidden_layers: 2,
+                num_attention_heads: 4,
+                image_size: 112,
+                ..SiglipVisionConfig::default()
+            },
+            vocab_size: 1024,
+            chunk_size: 10,
+            max_state_dim: 8,
+            max_action_dim: 8,
+            ..Self::default()
+        }
+    }
+}
+
 impl Pi0Config {
     pub fn validate(&self) -> Result<()> {
         let (p, e) = (&self.paligemma, &self.action_expert);

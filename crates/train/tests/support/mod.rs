@@ -9,7 +9,8 @@ mod tiny;
 use candle_core::{DType, Device, Tensor};
 use strata_models::pi0::{Pi0, Pi0Config};
 use strata_train::params::ParamStore;
-use strata_vla::policy::{init_strata_tensors, StrataConfig};
+use strata_vla::config::StrataConfig;
+use strata_vla::random::init_strata_tensors;
 
 pub fn strata_cfg(geometry_dim: usize) -> StrataConfig {
     let mut c = StrataConfig::new(64, 2, geometry_dim);
@@ -77,7 +78,7 @@ pub fn synthetic_dataset(
     let tok = dir.join("tokenizer.json");
     std::fs::write(
         &tok,
-        strata_models::processing::word_level_tokenizer_json(INSTRUCTION, 300).unwrap(),
+        strata_vla::random::word_level_tokenizer_json(INSTRUCTION, 300).unwrap(),
     )
     .unwrap();
     (oracle, tok)

@@ -232,7 +232,7 @@ pub fn run(b: VideoBench) -> anyhow::Result<()> {
             .join("_");
         PathBuf::from(format!("bench/results/video_{tag}.json"))
     });
-    super::write_json(&out, &result)?;
+    super::timing::write_json(&out, &result)?;
     println!("wrote {}", out.display());
     Ok(())
 }

@@ -53,7 +53,7 @@ pub(super) fn matmul_median_ms(
             ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
-    Ok(super::median(&ms))
+    Ok(super::timing::median(&ms))
 }
 
 fn parse_shape(s: &str) -> anyhow::Result<(usize, usize, usize)> {
@@ -85,10 +85,10 @@ pub fn run(b: GemmBench) -> anyhow::Result<()> {
     }
     let result = json!({
         "benchmark": "gemm_f32",
-        "cpu": super::cpu_model(),
+        "cpu": super::timing::cpu_model(),
         "threads": candle_core::utils::get_num_threads(),
         "runs": b.runs,
         "shapes": rows,
     });
-    super::write_json(&b.out, &result)
+    super::timing::write_json(&b.out, &result)
 }

@@ -1,0 +1,95 @@
+//! Loading a StrataVLA checkpoint folder: π0's config and weights, the adapters and router by
+//! their checkpoint names, `strata_config.json`, and the geometry expert it names.
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device};
+use strata_models::pi0::Pi0;
+use strata_models::{Error, Result};
+
+use crate::adapter::GeometryAdapter;
+use crate::config::{
+    build_modules, StrataConfig, ADAPTERS_PREFIX, ROUTER_PREFIX, STRATA_CONFIG_FILE,
+};
+use crate::depth::DepthGeometry;
+use crate::expert::{Expert, ExpertConfig};
+use crate::geometry::GeometryEncoder;
+use crate::policy::StrataPolicy;
+use crate::router::GeometryRouter;
+
+impl StrataPolicy<GeometryEncoder> {
+    /// Loads a StrataVLA checkpoint folder — π0's `config.json`, the weights (π0 tensors plus
+    /// `geometry_adapters.L.*` and `geometry_router.*`, single or sharded) and
+    /// `strata_config.json` — with VGGT from its own checkpoint (`vggt`: folder or file).
+    /// Every missing, unexpected or mis-shaped tensor of either part is named.
+    pub fn from_pretrained(
+        dir: &std::path::Path,
+        vggt: &std::path::Path,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        let (pi0, adapters, router, cfg) = load_parts(dir, dtype, device)?;
+        if !cfg.geometry_expert.is_vggt() {
+            return Err(Error::Config(format!(
+                "{}: this StrataVLA was trained with the {:?} geometry expert, not VGGT \
+                 (load it with StrataPolicy::open)",
+                dir.join(STRATA_CONFIG_FILE).display(),
+                cfg.geometry_expert
+            )));
+        }
+        let aggregator = strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?;
+        Self::new(pi0, adapters, router, GeometryEncoder::new(aggregator), cfg)
+    }
+}
+
+/// π0, the adapters and the router of a StrataVLA checkpoint folder, and its config.
+fn load_parts(
+    dir: &std::path::Path,
+    dtype: DType,
+    device: &Device,
+) -> Result<(
+    Pi0,
+    BTreeMap<usize, GeometryAdapter>,
+    GeometryRouter,
+    StrataConfig,
+)> {
+    use strata_models::checkpoint::Checkpoint;
+    use strata_models::pi0::Pi0Config;
+    let read = |name: &str| -> Result<String> {
+        let p = dir.join(name);
+        std::fs::read_to_string(&p).map_err(|source| Error::Io {
+            path: p.display().to_string(),
+            source,
+        })
+    };
+    let pi0_cfg = Pi0Config::from_config_json(&read("config.json")?)?;
+    let cfg: StrataConfig = serde_json::from_str(&read(STRATA_CONFIG_FILE)?)
+        .map_err(|e| Error::Config(format!("{}: {e}", dir.join(STRATA_CONFIG_FILE).display())))?;
+    let ckpt = Checkpoint::open(dir)?;
+    let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
+    let pi0 = Pi0::from_checkpoint_sharing(&pi0_cfg, &ckpt, dtype, device, &[&ours[0], &ours[1]])?;
+    cfg.check_checkpoint(&ckpt)?;
+    let (adapters, router) = build_modules(&cfg, ckpt.var_builder(dtype, device))?;
+    Ok((pi0, adapters, router, cfg))
+}
+
+impl StrataPolicy<Expert> {
+    /// A StrataVLA checkpoint folder with the geometry expert its `strata_config.json` names:
+    /// VGGT from `vggt` (folder or file, as [`StrataPolicy::from_pretrained`]) or the depth
+    /// expert from its settings (then `vggt` is not read).
+    pub fn open(
+        dir: &std::path::Path,
+        vggt: &std::path::Path,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        let (pi0, adapters, router, cfg) = load_parts(dir, dtype, device)?;
+        let expert = match &cfg.geometry_expert {
+            ExpertConfig::Vggt => Expert::Vggt(Box::new(GeometryEncoder::new(
+                strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?,
+            ))),
+            ExpertConfig::Depth(d) => Expert::Depth(DepthGeometry::new(d.clone())?),
+        };
+        Self::new(pi0, adapters, router, expert, cfg)
+    }
+}
