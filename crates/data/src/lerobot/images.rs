@@ -14,7 +14,8 @@ use arrow_array::Array;
 use parquet::arrow::arrow_reader::RowSelection;
 
 use super::columns::{binary_at, column, parquet_rows, read_parquet, string_at};
-use super::{fmt_err, CameraKind, EpisodeMeta, LeRobotDataset};
+use super::meta::CameraKind;
+use super::{fmt_err, EpisodeMeta, LeRobotDataset};
 use crate::video::{self, Image};
 use crate::{Error, Result};
 

@@ -13,9 +13,179 @@ use serde_json::Value;
 use super::fmt_err;
 use crate::{Error, Result};
 
+/// The state feature (`shape` gives its size; absent: size 0).
+pub(super) const STATE: &str = "observation.state";
+/// The action feature (`shape` gives its size; absent: size 0).
+pub(super) const ACTION: &str = "action";
+
+/// Where a camera feature's frames are stored: mp4 (`dtype` `video`) or parquet (`image`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum CameraKind {
+    Video,
+    Image,
+}
+
+/// An RGB camera feature (depth maps are not cameras).
+#[derive(Debug, Clone)]
+pub(super) struct Camera {
+    pub(super) key: String,
+    pub(super) kind: CameraKind,
+}
+
+/// What `meta/info.json` says about the dataset, checked: the version, the frame rate, the
+/// cameras and depth features in file order, the vector sizes and the path templates.
+pub(super) struct InfoJson {
+    /// The file as read (kept whole: [`super::LeRobotDataset::info`]).
+    pub(super) info: Value,
+    pub(super) version: String,
+    /// Codebase v3.0 (else v2.1).
+    pub(super) v3: bool,
+    pub(super) fps: f64,
+    pub(super) cameras: Vec<Camera>,
+    pub(super) depth_keys: Vec<String>,
+    pub(super) state_dim: usize,
+    pub(super) action_dim: usize,
+    /// v2.1's episodes per chunk folder (default 1000).
+    pub(super) chunks_size: i64,
+    pub(super) data_tpl: String,
+    pub(super) video_tpl: Option<String>,
+}
+
+impl InfoJson {
+    /// Reads `info_path` (a dataset's `meta/info.json`) and checks the keys the reader needs, in
+    /// the order a reader meets them.
+    pub(super) fn read(info_path: &Path) -> Result<Self> {
+        if !info_path.is_file() {
+            return Err(fmt_err(
+                info_path,
+                "missing: not a LeRobot dataset root (expected meta/info.json)",
+            ));
+        }
+        let (text, info) = read_json_text(info_path)?;
+        let (version, v3) = codebase_version(&info, info_path)?;
+        let fps = info["fps"].as_f64().filter(|f| *f > 0.0).ok_or_else(|| {
+            fmt_err(
+                info_path,
+                format!("fps is missing or not positive: {}", info["fps"]),
+            )
+        })?;
+        let (depth_keys, cameras) = image_features(&info, &text, info_path)?;
+        let state_dim = feature_dim(&info, info_path, STATE)?;
+        let action_dim = feature_dim(&info, info_path, ACTION)?;
+        let chunks_size = info["chunks_size"].as_u64().unwrap_or(1000).max(1) as i64;
+        let data_tpl = info["data_path"]
+            .as_str()
+            .ok_or_else(|| fmt_err(info_path, "no data_path template"))?
+            .to_string();
+        let video_tpl = info["video_path"].as_str().map(str::to_string);
+        if cameras.iter().any(|c| c.kind == CameraKind::Video) && video_tpl.is_none() {
+            return Err(fmt_err(
+                info_path,
+                "video features but no video_path template",
+            ));
+        }
+        Ok(InfoJson {
+            info,
+            version,
+            v3,
+            fps,
+            cameras,
+            depth_keys,
+            state_dim,
+            action_dim,
+            chunks_size,
+            data_tpl,
+            video_tpl,
+        })
+    }
+}
+
+/// `codebase_version` and whether it is v3.0: v3.0 and v2.1 are read, older versions are
+/// refused with the lerobot converter that upgrades them.
+fn codebase_version(info: &Value, info_path: &Path) -> Result<(String, bool)> {
+    let version = info["codebase_version"]
+        .as_str()
+        .ok_or_else(|| fmt_err(info_path, "no codebase_version string"))?
+        .to_string();
+    let v3 = match version.as_str() {
+        "v3.0" => true,
+        "v2.1" => false,
+        v if v.starts_with("v2.0") || v.starts_with("v1.") => {
+            return Err(fmt_err(
+                info_path,
+                format!(
+                    "codebase_version {v:?} is not supported (v3.0 and v2.1 are); convert it with lerobot's \
+                     convert_dataset_v20_to_v21 (and v21_to_v30)"
+                ),
+            ))
+        }
+        v => {
+            return Err(fmt_err(
+                info_path,
+                format!("unknown codebase_version {v:?} (v3.0 and v2.1 are supported)"),
+            ))
+        }
+    };
+    Ok((version, v3))
+}
+
+/// The depth-map features and the RGB cameras, each in info.json's order (`text` is the file,
+/// whose key order serde_json's sorted map loses). Depth maps are not RGB camera views
+/// (`LeRobotDataset::episode_depths` reads them).
+fn image_features(
+    info: &Value,
+    text: &str,
+    info_path: &Path,
+) -> Result<(Vec<String>, Vec<Camera>)> {
+    let features = info["features"]
+        .as_object()
+        .ok_or_else(|| fmt_err(info_path, "no features object"))?;
+    let mut order = feature_order(text);
+    if order.len() != features.len() {
+        order = features.keys().cloned().collect();
+    }
+    let depth_keys: Vec<String> = order
+        .iter()
+        .filter(|k| is_depth_feature(&features[k.as_str()]))
+        .cloned()
+        .collect();
+    let cameras: Vec<Camera> = order
+        .iter()
+        .filter(|k| !is_depth_feature(&features[k.as_str()]))
+        .filter_map(|k| match features[k]["dtype"].as_str() {
+            Some("video") => Some(Camera {
+                key: k.clone(),
+                kind: CameraKind::Video,
+            }),
+            Some("image") => Some(Camera {
+                key: k.clone(),
+                kind: CameraKind::Image,
+            }),
+            _ => None,
+        })
+        .collect();
+    Ok((depth_keys, cameras))
+}
+
+/// `meta/stats.json` when the dataset has one.
+pub(super) fn read_stats(root: &Path) -> Result<Option<Value>> {
+    let stats_path = root.join("meta/stats.json");
+    if !stats_path.is_file() {
+        return Ok(None);
+    }
+    Ok(Some(read_json(&stats_path)?))
+}
+
 pub(super) fn read_json(path: &Path) -> Result<Value> {
+    Ok(read_json_text(path)?.1)
+}
+
+/// A JSON file's text (for [`feature_order`]) and value.
+fn read_json_text(path: &Path) -> Result<(String, Value)> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| fmt_err(path, format!("invalid JSON: {e}")))
+    let value =
+        serde_json::from_str(&text).map_err(|e| fmt_err(path, format!("invalid JSON: {e}")))?;
+    Ok((text, value))
 }
 
 pub(super) fn read_jsonl(path: &Path) -> Result<Vec<Value>> {
@@ -31,7 +201,7 @@ pub(super) fn read_jsonl(path: &Path) -> Result<Vec<Value>> {
 }
 
 /// The keys of info.json's `features` object in file order (serde_json's map is sorted).
-pub(super) fn feature_order(text: &str) -> Vec<String> {
+fn feature_order(text: &str) -> Vec<String> {
     use serde::de::{Deserializer, IgnoredAny, MapAccess, Visitor};
     struct Keys(Vec<String>);
     impl<'de> serde::Deserialize<'de> for Keys {
@@ -111,7 +281,7 @@ pub(crate) enum TemplateValue<'a> {
     Int(i64),
 }
 
-pub(super) fn feature_dim(info: &Value, info_path: &Path, key: &str) -> Result<usize> {
+fn feature_dim(info: &Value, info_path: &Path, key: &str) -> Result<usize> {
     let Some(f) = info["features"].get(key) else {
         return Ok(0);
     };

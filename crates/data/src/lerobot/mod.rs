@@ -36,10 +36,10 @@ use serde_json::Value;
 
 pub(crate) use columns::{col, floats, ints, is_string, read_parquet, strings, vectors};
 pub use depth::{depth_key_of, DepthMap};
-use episodes::{load_episodes_v21, load_episodes_v3, load_tasks_jsonl, load_tasks_v3};
+use episodes::{check_videos_exist, load_episodes, load_tasks};
 use images::SegmentCache;
-use meta::{feature_dim, feature_order, is_depth_feature, read_json};
 pub(crate) use meta::{format_template, TemplateValue};
+use meta::{read_stats, Camera, InfoJson};
 
 use crate::{Error, Result};
 
@@ -70,18 +70,6 @@ pub struct VideoSegment {
     /// Frame `t` of the episode is at `from_timestamp + timestamp[t]` in the file.
     pub from_timestamp: f64,
     pub to_timestamp: f64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum CameraKind {
-    Video,
-    Image,
-}
-
-#[derive(Debug, Clone)]
-struct Camera {
-    key: String,
-    kind: CameraKind,
 }
 
 /// A LeRobot dataset on disk (v3.0 or v2.1). `episode` arguments are positions in
@@ -124,131 +112,41 @@ impl std::fmt::Debug for LeRobotDataset {
     }
 }
 
-const STATE: &str = "observation.state";
-const ACTION: &str = "action";
-
 fn fmt_err(path: &Path, what: impl std::fmt::Display) -> Error {
     Error::Format(format!("{}: {what}", path.display()))
 }
 
 impl LeRobotDataset {
-    /// Opens the dataset at `root` (the folder holding `meta/`, `data/`, `videos/`).
+    /// Opens the dataset at `root` (the folder holding `meta/`, `data/`, `videos/`): checks
+    /// `meta/info.json`, lists the tasks and episodes, reads the frame table, and checks the
+    /// totals info.json announces. Each step fails with the file and key at fault.
     pub fn open(root: impl AsRef<Path>) -> Result<Self> {
         let root = root.as_ref().to_path_buf();
         let info_path = root.join("meta/info.json");
-        if !info_path.is_file() {
-            return Err(fmt_err(
-                &info_path,
-                "missing: not a LeRobot dataset root (expected meta/info.json)",
-            ));
-        }
-        let info_text =
-            std::fs::read_to_string(&info_path).map_err(|e| Error::io(&info_path, e))?;
-        let info: Value = serde_json::from_str(&info_text)
-            .map_err(|e| fmt_err(&info_path, format!("invalid JSON: {e}")))?;
-        let version = info["codebase_version"]
-            .as_str()
-            .ok_or_else(|| fmt_err(&info_path, "no codebase_version string"))?
-            .to_string();
-        let v3 = match version.as_str() {
-            "v3.0" => true,
-            "v2.1" => false,
-            v if v.starts_with("v2.0") || v.starts_with("v1.") => {
-                return Err(fmt_err(
-                    &info_path,
-                    format!(
-                        "codebase_version {v:?} is not supported (v3.0 and v2.1 are); convert it with lerobot's \
-                         convert_dataset_v20_to_v21 (and v21_to_v30)"
-                    ),
-                ))
-            }
-            v => {
-                return Err(fmt_err(
-                    &info_path,
-                    format!("unknown codebase_version {v:?} (v3.0 and v2.1 are supported)"),
-                ))
-            }
-        };
-        let fps = info["fps"].as_f64().filter(|f| *f > 0.0).ok_or_else(|| {
-            fmt_err(
-                &info_path,
-                format!("fps is missing or not positive: {}", info["fps"]),
-            )
-        })?;
-        let features = info["features"]
-            .as_object()
-            .ok_or_else(|| fmt_err(&info_path, "no features object"))?;
-        let mut order = feature_order(&info_text);
-        if order.len() != features.len() {
-            order = features.keys().cloned().collect();
-        }
-        // Depth maps are not RGB camera views (`LeRobotDataset::episode_depths` reads them).
-        let depth_keys: Vec<String> = order
-            .iter()
-            .filter(|k| is_depth_feature(&features[k.as_str()]))
-            .cloned()
-            .collect();
-        let cameras: Vec<Camera> = order
-            .iter()
-            .filter(|k| !is_depth_feature(&features[k.as_str()]))
-            .filter_map(|k| match features[k]["dtype"].as_str() {
-                Some("video") => Some(Camera {
-                    key: k.clone(),
-                    kind: CameraKind::Video,
-                }),
-                Some("image") => Some(Camera {
-                    key: k.clone(),
-                    kind: CameraKind::Image,
-                }),
-                _ => None,
-            })
-            .collect();
-        let state_dim = feature_dim(&info, &info_path, STATE)?;
-        let action_dim = feature_dim(&info, &info_path, ACTION)?;
-        let chunks_size = info["chunks_size"].as_u64().unwrap_or(1000).max(1) as i64;
-        let data_tpl = info["data_path"]
-            .as_str()
-            .ok_or_else(|| fmt_err(&info_path, "no data_path template"))?
-            .to_string();
-        let video_tpl = info["video_path"].as_str().map(str::to_string);
-        if cameras.iter().any(|c| c.kind == CameraKind::Video) && video_tpl.is_none() {
-            return Err(fmt_err(
-                &info_path,
-                "video features but no video_path template",
-            ));
-        }
+        let info = InfoJson::read(&info_path)?;
+        let tasks = load_tasks(&root, info.v3)?;
+        let raw = load_episodes(&root, &info)?;
+        check_videos_exist(&raw, &info.cameras)?;
+        let mut ds = Self::without_frames(root, info, tasks);
+        ds.load_frames(raw)?;
+        ds.stats = read_stats(&ds.root)?;
+        ds.check_totals(&info_path)?;
+        Ok(ds)
+    }
 
-        let tasks = if v3 {
-            load_tasks_v3(&root)?
-        } else {
-            load_tasks_jsonl(&root.join("meta/tasks.jsonl"))?
-        };
-        let raw = if v3 {
-            load_episodes_v3(&root, &data_tpl, video_tpl.as_deref(), &cameras)?
-        } else {
-            load_episodes_v21(
-                &root,
-                &data_tpl,
-                video_tpl.as_deref(),
-                &cameras,
-                chunks_size,
-                fps,
-            )?
-        };
-        for ep in &raw {
-            for (ci, seg) in ep.videos.iter().enumerate() {
-                if let Some(seg) = seg.as_ref().filter(|s| !s.path.is_file()) {
-                    return Err(Error::Video(format!(
-                        "{}: missing mp4 (episode {} of camera {:?})",
-                        seg.path.display(),
-                        ep.index,
-                        cameras[ci].key
-                    )));
-                }
-            }
-        }
-
-        let mut ds = LeRobotDataset {
+    /// The dataset before [`Self::load_frames`]: metadata only, empty frame table.
+    fn without_frames(root: PathBuf, info: InfoJson, tasks: Vec<String>) -> Self {
+        let InfoJson {
+            info,
+            version,
+            fps,
+            cameras,
+            depth_keys,
+            state_dim,
+            action_dim,
+            ..
+        } = info;
+        LeRobotDataset {
             camera_keys: cameras.iter().map(|c| c.key.clone()).collect(),
             depth_keys,
             cache: Mutex::new(SegmentCache::new(4 * cameras.len().max(1))),
@@ -269,24 +167,23 @@ impl LeRobotDataset {
             src_row: Vec::new(),
             data_files: Vec::new(),
             info,
-        };
-        ds.load_frames(raw)?;
-        let stats_path = ds.root.join("meta/stats.json");
-        if stats_path.is_file() {
-            ds.stats = Some(read_json(&stats_path)?);
         }
+    }
+
+    /// info.json's `total_episodes` and `total_frames`, when given, must match what was read: a
+    /// mismatch means files are missing or left over.
+    fn check_totals(&self, info_path: &Path) -> Result<()> {
         let check_total = |key: &str, have: usize| -> Result<()> {
-            match ds.info[key].as_u64() {
+            match self.info[key].as_u64() {
                 Some(n) if n as usize != have => Err(fmt_err(
-                    &info_path,
+                    info_path,
                     format!("{key} is {n} but the dataset holds {have}"),
                 )),
                 _ => Ok(()),
             }
         };
-        check_total("total_episodes", ds.episodes.len())?;
-        check_total("total_frames", ds.timestamps.len())?;
-        Ok(ds)
+        check_total("total_episodes", self.episodes.len())?;
+        check_total("total_frames", self.timestamps.len())
     }
 
     pub fn root(&self) -> &Path {
