@@ -1,4 +1,4 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Every error names the file, key or value at fault.
 #[derive(Debug, thiserror::Error)]
@@ -23,10 +23,16 @@ pub enum Error {
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
+    /// An [`Error::Io`] naming the file: `{path}: {source}`.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
             source,
         }
+    }
+
+    /// A [`Error::Format`] naming the file at fault: `{path}: {what}`.
+    pub fn format(path: impl AsRef<Path>, what: impl std::fmt::Display) -> Self {
+        Error::Format(format!("{}: {what}", path.as_ref().display()))
     }
 }

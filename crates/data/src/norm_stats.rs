@@ -327,12 +327,14 @@ impl FeatureStats {
 
 fn check_finite(ds: &LeRobotDataset, key: &str, e: usize, t: usize, row: &[f32]) -> Result<()> {
     match row.iter().position(|v| !v.is_finite()) {
-        Some(d) => Err(Error::Format(format!(
-            "{}: `{key}` of episode {} frame {t}, dim {d} is {}",
-            ds.root().display(),
-            ds.episodes()[e].index,
-            row[d]
-        ))),
+        Some(d) => Err(Error::format(
+            ds.root(),
+            format!(
+                "`{key}` of episode {} frame {t}, dim {d} is {}",
+                ds.episodes()[e].index,
+                row[d]
+            ),
+        )),
         None => Ok(()),
     }
 }

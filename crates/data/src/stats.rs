@@ -219,7 +219,7 @@ pub(crate) fn write_openpi_file(
         norm_stats: OpenPiStats { state, actions },
     };
     let text = serde_json::to_string_pretty(&file)
-        .map_err(|e| Error::Format(format!("{}: cannot serialize: {e}", path.display())))?;
+        .map_err(|e| Error::format(path, format!("cannot serialize: {e}")))?;
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
@@ -230,19 +230,15 @@ pub(crate) fn write_openpi_file(
 pub fn read_openpi_norm_stats(path: impl AsRef<Path>) -> Result<(ClipNorm, ClipNorm)> {
     let path = path.as_ref();
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let file: OpenPiFile = serde_json::from_str(&text).map_err(|e| {
-        Error::Format(format!(
-            "{}: not an openpi norm_stats.json: {e}",
-            path.display()
-        ))
-    })?;
+    let file: OpenPiFile = serde_json::from_str(&text)
+        .map_err(|e| Error::format(path, format!("not an openpi norm_stats.json: {e}")))?;
     let convert = |key: &str, f: OpenPiFeature| -> Result<ClipNorm> {
         let narrow = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
         let (Some(q01), Some(q99)) = (f.q01, f.q99) else {
-            return Err(Error::Format(format!(
-                "{}: `norm_stats.{key}` has no q01/q99",
-                path.display()
-            )));
+            return Err(Error::format(
+                path,
+                format!("`norm_stats.{key}` has no q01/q99"),
+            ));
         };
         let c = ClipNorm {
             q01: narrow(q01),
@@ -251,7 +247,7 @@ pub fn read_openpi_norm_stats(path: impl AsRef<Path>) -> Result<(ClipNorm, ClipN
             std: narrow(f.std),
         };
         c.check(c.dim(), key)
-            .map_err(|e| Error::Format(format!("{}: `norm_stats.{key}`: {e}", path.display())))?;
+            .map_err(|e| Error::format(path, format!("`norm_stats.{key}`: {e}")))?;
         Ok(c)
     };
     Ok((

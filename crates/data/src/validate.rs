@@ -1426,7 +1426,7 @@ fn image_bytes(a: &dyn Array, i: usize, root: &Path) -> std::result::Result<Vec<
     match path {
         Some(p) => {
             let p = root.join(p);
-            std::fs::read(&p).map_err(|e| format!("{}: {e}", p.display()))
+            std::fs::read(&p).map_err(|e| Error::io(&p, e).to_string())
         }
         None => Err("image with neither bytes nor path".into()),
     }

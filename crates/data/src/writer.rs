@@ -262,7 +262,7 @@ fn props() -> WriterProperties {
 }
 
 fn perr(path: &Path, e: impl std::fmt::Display) -> Error {
-    Error::Format(format!("{}: cannot write parquet: {e}", path.display()))
+    Error::format(path, format!("cannot write parquet: {e}"))
 }
 
 fn mkdirs(path: &Path) -> Result<()> {
@@ -349,7 +349,7 @@ fn pretty_json(v: &impl Serialize, path: &Path) -> Result<()> {
     let fmt = serde_json::ser::PrettyFormatter::with_indent(b"    ");
     let mut ser = serde_json::Serializer::with_formatter(&mut out, fmt);
     v.serialize(&mut ser)
-        .map_err(|e| Error::Format(format!("{}: cannot serialize: {e}", path.display())))?;
+        .map_err(|e| Error::format(path, format!("cannot serialize: {e}")))?;
     out.push(b'\n');
     mkdirs(path)?;
     std::fs::write(path, out).map_err(|e| Error::io(path, e))

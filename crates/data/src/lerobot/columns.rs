@@ -15,7 +15,6 @@ use arrow_schema::DataType;
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection};
 use parquet::arrow::ProjectionMask;
 
-use super::fmt_err;
 use crate::{Error, Result};
 
 /// Reads the named top-level columns (those present; all when `columns` is `None`) of a parquet
@@ -27,7 +26,7 @@ pub(crate) fn read_parquet(
 ) -> Result<Vec<RecordBatch>> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| fmt_err(path, format!("not a readable parquet file: {e}")))?;
+        .map_err(|e| Error::format(path, format!("not a readable parquet file: {e}")))?;
     let builder = match columns {
         Some(cols) => {
             let roots: Vec<usize> = builder
@@ -50,10 +49,10 @@ pub(crate) fn read_parquet(
     let reader = builder
         .with_batch_size(8192)
         .build()
-        .map_err(|e| fmt_err(path, format!("cannot read parquet: {e}")))?;
+        .map_err(|e| Error::format(path, format!("cannot read parquet: {e}")))?;
     reader
         .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| fmt_err(path, format!("cannot read parquet: {e}")))
+        .map_err(|e| Error::format(path, format!("cannot read parquet: {e}")))
 }
 
 /// Context for column errors: file, column, first row of the batch.
@@ -69,19 +68,13 @@ pub(crate) fn col<'a>(path: &'a Path, column: &'a str, row0: usize) -> Col<'a> {
 
 impl Col<'_> {
     fn err(&self, what: impl std::fmt::Display) -> Error {
-        Error::Format(format!(
-            "{}: column {:?}: {what}",
-            self.path.display(),
-            self.column
-        ))
+        Error::format(self.path, format!("column {:?}: {what}", self.column))
     }
     pub(super) fn row_err(&self, row: usize, what: impl std::fmt::Display) -> Error {
-        Error::Format(format!(
-            "{}: column {:?}, row {}: {what}",
-            self.path.display(),
-            self.column,
-            self.row0 + row
-        ))
+        Error::format(
+            self.path,
+            format!("column {:?}, row {}: {what}", self.column, self.row0 + row),
+        )
     }
 }
 
@@ -292,12 +285,12 @@ pub(super) fn column<'b>(batch: &'b RecordBatch, path: &Path, name: &str) -> Res
     batch
         .column_by_name(name)
         .map(|a| a.as_ref())
-        .ok_or_else(|| fmt_err(path, format!("missing column {name:?}")))
+        .ok_or_else(|| Error::format(path, format!("missing column {name:?}")))
 }
 
 pub(super) fn parquet_rows(path: &Path) -> Result<usize> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
     let b = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| fmt_err(path, format!("not a readable parquet file: {e}")))?;
+        .map_err(|e| Error::format(path, format!("not a readable parquet file: {e}")))?;
     Ok(b.metadata().file_metadata().num_rows() as usize)
 }

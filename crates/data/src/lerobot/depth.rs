@@ -84,10 +84,10 @@ impl LeRobotDataset {
             return Ok(None);
         }
         let bad = || {
-            Error::Format(format!(
-                "{}: {key:?} depth.intrinsics must be a 3x3 array of numbers, got {k}",
-                self.root.display()
-            ))
+            Error::format(
+                &self.root,
+                format!("{key:?} depth.intrinsics must be a 3x3 array of numbers, got {k}"),
+            )
         };
         let mut out = [[0f64; 3]; 3];
         let rows = k.as_array().filter(|r| r.len() == 3).ok_or_else(bad)?;
@@ -138,16 +138,17 @@ impl LeRobotDataset {
                 f["dtype"]
             )));
         }
-        let scale = match f["info"]["depth.unit"].as_str() {
-            Some("mm") => 1e-3,
-            Some("m") => 1.0,
-            other => {
-                return Err(Error::Format(format!(
-                    "{}: depth feature {key:?}: depth.unit {other:?}; strata reads \"mm\" or \"m\"",
-                    self.root.display()
-                )))
-            }
-        };
+        let scale =
+            match f["info"]["depth.unit"].as_str() {
+                Some("mm") => 1e-3,
+                Some("m") => 1.0,
+                other => return Err(Error::format(
+                    &self.root,
+                    format!(
+                        "depth feature {key:?}: depth.unit {other:?}; strata reads \"mm\" or \"m\""
+                    ),
+                )),
+            };
         if episode >= self.episodes.len() {
             return Err(Error::Input(format!(
                 "episode {episode} of {}",

@@ -14,7 +14,7 @@ use serde_json::Value;
 
 use super::columns::{col, column, floats, ints, is_string, read_parquet, string_lists, strings};
 use super::meta::{format_template, read_jsonl, Camera, CameraKind, InfoJson, TemplateValue};
-use super::{fmt_err, VideoSegment};
+use super::VideoSegment;
 use crate::{Error, Result};
 
 /// Episode rows before the frames are attached.
@@ -77,13 +77,13 @@ fn tasks_from_pairs(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String
     let mut tasks: Vec<Option<String>> = vec![None; n];
     for (i, s) in pairs {
         if i < 0 || i as usize >= n {
-            return Err(fmt_err(
+            return Err(Error::format(
                 path,
                 format!("task_index {i} for {s:?} is out of 0..{n} (indices must be 0..number of tasks)"),
             ));
         }
         if tasks[i as usize].is_some() {
-            return Err(fmt_err(path, format!("task_index {i} appears twice")));
+            return Err(Error::format(path, format!("task_index {i} appears twice")));
         }
         tasks[i as usize] = Some(s);
     }
@@ -96,12 +96,12 @@ fn tasks_from_pairs(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String
 fn load_tasks_jsonl(path: &Path) -> Result<Vec<String>> {
     let mut pairs = Vec::new();
     for (line, v) in read_jsonl(path)?.into_iter().enumerate() {
-        let i = v["task_index"]
-            .as_i64()
-            .ok_or_else(|| fmt_err(path, format!("line {}: no integer task_index", line + 1)))?;
+        let i = v["task_index"].as_i64().ok_or_else(|| {
+            Error::format(path, format!("line {}: no integer task_index", line + 1))
+        })?;
         let s = v["task"]
             .as_str()
-            .ok_or_else(|| fmt_err(path, format!("line {}: no task string", line + 1)))?;
+            .ok_or_else(|| Error::format(path, format!("line {}: no task string", line + 1)))?;
         pairs.push((i, s.to_string()));
     }
     tasks_from_pairs(path, pairs)
@@ -114,7 +114,10 @@ fn load_tasks_v3(root: &Path) -> Result<Vec<String>> {
         if jsonl.is_file() {
             return load_tasks_jsonl(&jsonl);
         }
-        return Err(fmt_err(&path, "missing (and no meta/tasks.jsonl either)"));
+        return Err(Error::format(
+            &path,
+            "missing (and no meta/tasks.jsonl either)",
+        ));
     }
     let mut pairs = Vec::new();
     let mut row0 = 0;
@@ -133,7 +136,7 @@ fn load_tasks_v3(root: &Path) -> Result<Vec<String>> {
                 (others.len() == 1).then(|| others[0].name().clone())
             })
             .ok_or_else(|| {
-                fmt_err(
+                Error::format(
                     &path,
                     "no task string column (\"task\" or \"__index_level_0__\")",
                 )
@@ -166,7 +169,7 @@ fn episode_files(dir: &Path) -> Result<Vec<PathBuf>> {
     }
     files.sort();
     if files.is_empty() {
-        return Err(fmt_err(
+        return Err(Error::format(
             dir,
             "no episode parquet files (expected chunk-*/file-*.parquet)",
         ));
@@ -345,7 +348,7 @@ impl EpisodeBatch<'_> {
 fn check_unique(path: &Path, eps: &[RawEpisode]) -> Result<()> {
     for w in eps.windows(2) {
         if w[0].index == w[1].index {
-            return Err(fmt_err(
+            return Err(Error::format(
                 path,
                 format!("episode_index {} listed twice", w[0].index),
             ));
@@ -369,7 +372,7 @@ fn load_episodes_v21(
     for (line, v) in read_jsonl(&path)?.into_iter().enumerate() {
         let field = |k: &str| {
             v[k].as_u64()
-                .ok_or_else(|| fmt_err(&path, format!("line {}: no integer {k}", line + 1)))
+                .ok_or_else(|| Error::format(&path, format!("line {}: no integer {k}", line + 1)))
         };
         let index = field("episode_index")? as i64;
         let length = field("length")? as usize;

@@ -14,8 +14,8 @@ use arrow_array::RecordBatch;
 use super::columns::{col, column, floats, ints, read_parquet, vectors};
 use super::episodes::RawEpisode;
 use super::meta::{CameraKind, ACTION, STATE};
-use super::{fmt_err, EpisodeMeta, LeRobotDataset};
-use crate::Result;
+use super::{EpisodeMeta, LeRobotDataset};
+use crate::{Error, Result};
 
 /// The frame columns of every data file, concatenated in reading order (file by file, row by
 /// row), before they are sorted.
@@ -140,7 +140,7 @@ impl LeRobotDataset {
             self.timestamps.push(read.timestamp[i]);
             let t = read.task[i];
             if t < 0 || t as usize >= self.tasks.len() {
-                return Err(fmt_err(
+                return Err(Error::format(
                     &files[read.file[i] as usize],
                     format!(
                         "column \"task_index\", row {}: task_index {t} but there are {} tasks",
@@ -179,7 +179,7 @@ impl LeRobotDataset {
         let mut episodes = Vec::with_capacity(raw.len());
         for ep in raw {
             let Some(&(first, count)) = starts.get(&(ep.index as i64)) else {
-                return Err(fmt_err(
+                return Err(Error::format(
                     &ep.data_file,
                     format!(
                         "no frames of episode {} (its metadata says length {})",
@@ -201,7 +201,7 @@ impl LeRobotDataset {
             from_index += count;
         }
         if let Some((&e, &(first, _))) = starts.iter().next() {
-            return Err(fmt_err(
+            return Err(Error::format(
                 &files[read.file[perm[first]] as usize],
                 format!("frames of episode {e}, which the episode metadata does not list"),
             ));
@@ -217,7 +217,7 @@ fn data_files(raw: &[RawEpisode]) -> Result<Vec<PathBuf>> {
     for ep in raw {
         if !seen.contains(ep.data_file.as_path()) {
             if !ep.data_file.is_file() {
-                return Err(fmt_err(
+                return Err(Error::format(
                     &ep.data_file,
                     format!("missing data file (episode {})", ep.index),
                 ));
@@ -238,7 +238,7 @@ fn sorted_frames(read: &FramesAsRead, files: &[PathBuf]) -> Result<Vec<usize>> {
     for w in perm.windows(2) {
         if key[w[0]] == key[w[1]] {
             let (e, f) = key[w[0]];
-            return Err(fmt_err(
+            return Err(Error::format(
                 &files[read.file[w[1]] as usize],
                 format!("episode {e} has frame_index {f} twice"),
             ));
@@ -252,7 +252,7 @@ fn sorted_frames(read: &FramesAsRead, files: &[PathBuf]) -> Result<Vec<usize>> {
 fn check_episode_frames(ep: &RawEpisode, read: &FramesAsRead, frames: &[usize]) -> Result<()> {
     let count = frames.len();
     if count != ep.length {
-        return Err(fmt_err(
+        return Err(Error::format(
             &ep.data_file,
             format!(
                 "episode {} has {count} frames but its metadata says length {}",
@@ -263,7 +263,7 @@ fn check_episode_frames(ep: &RawEpisode, read: &FramesAsRead, frames: &[usize]) 
     for (t, &i) in frames.iter().enumerate() {
         let (_, f) = read.key[i];
         if f != t as i64 {
-            return Err(fmt_err(
+            return Err(Error::format(
                 &ep.data_file,
                 format!(
                     "episode {}: frame_index {f} where {t} was expected (frames must be 0..length)",

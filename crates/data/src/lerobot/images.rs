@@ -15,7 +15,7 @@ use parquet::arrow::arrow_reader::RowSelection;
 
 use super::columns::{binary_at, column, parquet_rows, read_parquet, string_at};
 use super::meta::CameraKind;
-use super::{fmt_err, EpisodeMeta, LeRobotDataset};
+use super::{EpisodeMeta, LeRobotDataset};
 use crate::video::{self, Image};
 use crate::{Error, Result};
 
@@ -290,7 +290,7 @@ impl LeRobotDataset {
                 }
             }
             if k != rows.len() {
-                return Err(fmt_err(
+                return Err(Error::format(
                     path,
                     format!(
                         "column {key:?}: read {k} rows of the {} selected",

@@ -10,7 +10,6 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::fmt_err;
 use crate::{Error, Result};
 
 /// The state feature (`shape` gives its size; absent: size 0).
@@ -56,7 +55,7 @@ impl InfoJson {
     /// the order a reader meets them.
     pub(super) fn read(info_path: &Path) -> Result<Self> {
         if !info_path.is_file() {
-            return Err(fmt_err(
+            return Err(Error::format(
                 info_path,
                 "missing: not a LeRobot dataset root (expected meta/info.json)",
             ));
@@ -64,7 +63,7 @@ impl InfoJson {
         let (text, info) = read_json_text(info_path)?;
         let (version, v3) = codebase_version(&info, info_path)?;
         let fps = info["fps"].as_f64().filter(|f| *f > 0.0).ok_or_else(|| {
-            fmt_err(
+            Error::format(
                 info_path,
                 format!("fps is missing or not positive: {}", info["fps"]),
             )
@@ -75,11 +74,11 @@ impl InfoJson {
         let chunks_size = info["chunks_size"].as_u64().unwrap_or(1000).max(1) as i64;
         let data_tpl = info["data_path"]
             .as_str()
-            .ok_or_else(|| fmt_err(info_path, "no data_path template"))?
+            .ok_or_else(|| Error::format(info_path, "no data_path template"))?
             .to_string();
         let video_tpl = info["video_path"].as_str().map(str::to_string);
         if cameras.iter().any(|c| c.kind == CameraKind::Video) && video_tpl.is_none() {
-            return Err(fmt_err(
+            return Err(Error::format(
                 info_path,
                 "video features but no video_path template",
             ));
@@ -105,13 +104,13 @@ impl InfoJson {
 fn codebase_version(info: &Value, info_path: &Path) -> Result<(String, bool)> {
     let version = info["codebase_version"]
         .as_str()
-        .ok_or_else(|| fmt_err(info_path, "no codebase_version string"))?
+        .ok_or_else(|| Error::format(info_path, "no codebase_version string"))?
         .to_string();
     let v3 = match version.as_str() {
         "v3.0" => true,
         "v2.1" => false,
         v if v.starts_with("v2.0") || v.starts_with("v1.") => {
-            return Err(fmt_err(
+            return Err(Error::format(
                 info_path,
                 format!(
                     "codebase_version {v:?} is not supported (v3.0 and v2.1 are); convert it with lerobot's \
@@ -120,7 +119,7 @@ fn codebase_version(info: &Value, info_path: &Path) -> Result<(String, bool)> {
             ))
         }
         v => {
-            return Err(fmt_err(
+            return Err(Error::format(
                 info_path,
                 format!("unknown codebase_version {v:?} (v3.0 and v2.1 are supported)"),
             ))
@@ -139,7 +138,7 @@ fn image_features(
 ) -> Result<(Vec<String>, Vec<Camera>)> {
     let features = info["features"]
         .as_object()
-        .ok_or_else(|| fmt_err(info_path, "no features object"))?;
+        .ok_or_else(|| Error::format(info_path, "no features object"))?;
     let mut order = feature_order(text);
     if order.len() != features.len() {
         order = features.keys().cloned().collect();
@@ -183,8 +182,8 @@ pub(super) fn read_json(path: &Path) -> Result<Value> {
 /// A JSON file's text (for [`feature_order`]) and value.
 fn read_json_text(path: &Path) -> Result<(String, Value)> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let value =
-        serde_json::from_str(&text).map_err(|e| fmt_err(path, format!("invalid JSON: {e}")))?;
+    let value = serde_json::from_str(&text)
+        .map_err(|e| Error::format(path, format!("invalid JSON: {e}")))?;
     Ok((text, value))
 }
 
@@ -195,7 +194,7 @@ pub(super) fn read_jsonl(path: &Path) -> Result<Vec<Value>> {
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
             serde_json::from_str(l)
-                .map_err(|e| fmt_err(path, format!("line {}: invalid JSON: {e}", i + 1)))
+                .map_err(|e| Error::format(path, format!("line {}: invalid JSON: {e}", i + 1)))
         })
         .collect()
 }
@@ -286,14 +285,14 @@ fn feature_dim(info: &Value, info_path: &Path, key: &str) -> Result<usize> {
         return Ok(0);
     };
     let shape = f["shape"].as_array().ok_or_else(|| {
-        fmt_err(
+        Error::format(
             info_path,
             format!("features.{key}.shape is missing or not a list"),
         )
     })?;
     shape.iter().try_fold(1usize, |acc, d| {
         d.as_u64().map(|d| acc * d as usize).ok_or_else(|| {
-            fmt_err(
+            Error::format(
                 info_path,
                 format!("features.{key}.shape has a non-integer {d}"),
             )

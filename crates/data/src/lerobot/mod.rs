@@ -112,10 +112,6 @@ impl std::fmt::Debug for LeRobotDataset {
     }
 }
 
-fn fmt_err(path: &Path, what: impl std::fmt::Display) -> Error {
-    Error::Format(format!("{}: {what}", path.display()))
-}
-
 impl LeRobotDataset {
     /// Opens the dataset at `root` (the folder holding `meta/`, `data/`, `videos/`): checks
     /// `meta/info.json`, lists the tasks and episodes, reads the frame table, and checks the
@@ -175,7 +171,7 @@ impl LeRobotDataset {
     fn check_totals(&self, info_path: &Path) -> Result<()> {
         let check_total = |key: &str, have: usize| -> Result<()> {
             match self.info[key].as_u64() {
-                Some(n) if n as usize != have => Err(fmt_err(
+                Some(n) if n as usize != have => Err(Error::format(
                     info_path,
                     format!("{key} is {n} but the dataset holds {have}"),
                 )),
