@@ -27,7 +27,8 @@ use serde::Serialize;
 use serde_json::Value;
 
 use crate::lerobot::{
-    col, floats, format_template, ints, is_string, read_parquet, strings, vectors, TemplateValue,
+    col, floats, format_template, ints, is_string, read_parquet, strings, v21_template_values,
+    vectors, TemplateValue,
 };
 use crate::video::{self, Image};
 use crate::Error;
@@ -762,16 +763,8 @@ impl Validator {
                 continue;
             };
             let chunk = index / layout.chunks_size;
-            let values = |key: &'static str| {
-                [
-                    ("episode_chunk", TemplateValue::Int(chunk)),
-                    ("chunk_index", TemplateValue::Int(chunk)),
-                    ("episode_index", TemplateValue::Int(index)),
-                    ("file_index", TemplateValue::Int(index)),
-                    ("video_key", TemplateValue::Str(key)),
-                ]
-            };
-            let Ok(data) = format_template(&layout.data_tpl, &values("")) else {
+            let values = v21_template_values(chunk, index, "");
+            let Ok(data) = format_template(&layout.data_tpl, &values) else {
                 self.problem(
                     &layout.info_path,
                     None,
@@ -784,13 +777,7 @@ impl Validator {
                 .iter()
                 .map(|cam| match (cam.storage, &layout.video_tpl) {
                     (Storage::Video, Some(tpl)) => {
-                        let vals = [
-                            ("episode_chunk", TemplateValue::Int(chunk)),
-                            ("chunk_index", TemplateValue::Int(chunk)),
-                            ("episode_index", TemplateValue::Int(index)),
-                            ("file_index", TemplateValue::Int(index)),
-                            ("video_key", TemplateValue::Str(&cam.key)),
-                        ];
+                        let vals = v21_template_values(chunk, index, &cam.key);
                         format_template(tpl, &vals).ok().map(|rel| Segment {
                             path: self.root.join(rel),
                             from_timestamp: 0.0,

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use arrow_array::cast::AsArray;
 use arrow_array::types::*;
-use arrow_array::{Array, RecordBatch};
+use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::DataType;
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection};
 use parquet::arrow::ProjectionMask;
@@ -24,9 +24,7 @@ pub(crate) fn read_parquet(
     columns: Option<&[&str]>,
     selection: Option<RowSelection>,
 ) -> Result<Vec<RecordBatch>> {
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| Error::format(path, format!("not a readable parquet file: {e}")))?;
+    let builder = open_parquet(path)?;
     let builder = match columns {
         Some(cols) => {
             let roots: Vec<usize> = builder
@@ -167,22 +165,7 @@ pub(crate) fn vectors(a: &dyn Array, dim: usize, c: &Col) -> Result<Vec<f32>> {
             Ok(all[off..off + n * dim].to_vec())
         }
         DataType::List(_) | DataType::LargeList(_) => {
-            let (offsets, values): (Vec<usize>, _) = match a.data_type() {
-                DataType::List(_) => {
-                    let l = a.as_list::<i32>();
-                    (
-                        l.value_offsets().iter().map(|&o| o as usize).collect(),
-                        l.values().clone(),
-                    )
-                }
-                _ => {
-                    let l = a.as_list::<i64>();
-                    (
-                        l.value_offsets().iter().map(|&o| o as usize).collect(),
-                        l.values().clone(),
-                    )
-                }
-            };
+            let (offsets, values) = list_parts(a).expect("a List or LargeList");
             if values.null_count() > 0 {
                 return Err(c.err("null values inside the lists"));
             }
@@ -249,23 +232,36 @@ pub(crate) fn string_lists(a: &dyn Array, c: &Col) -> Result<Vec<Vec<String>>> {
             .map(|j| string_at(values, j).ok_or_else(|| c.err("null string inside a list")))
             .collect()
     };
+    if let Some((o, values)) = list_parts(a) {
+        return (0..a.len())
+            .map(|i| list(values.as_ref(), o[i], o[i + 1]))
+            .collect();
+    }
+    match a.data_type() {
+        t if is_string(t) => Ok(strings(a, c)?.into_iter().map(|s| vec![s]).collect()),
+        t => Err(c.err(format!("expected a list of strings, found {t}"))),
+    }
+}
+
+/// A List or LargeList column's value offsets (`len + 1` of them: row `i` is
+/// `values[o[i]..o[i + 1]]`) and values; `None` for other types.
+fn list_parts(a: &dyn Array) -> Option<(Vec<usize>, ArrayRef)> {
     match a.data_type() {
         DataType::List(_) => {
             let l = a.as_list::<i32>();
-            let o = l.value_offsets();
-            (0..a.len())
-                .map(|i| list(l.values().as_ref(), o[i] as usize, o[i + 1] as usize))
-                .collect()
+            Some((
+                l.value_offsets().iter().map(|&o| o as usize).collect(),
+                l.values().clone(),
+            ))
         }
         DataType::LargeList(_) => {
             let l = a.as_list::<i64>();
-            let o = l.value_offsets();
-            (0..a.len())
-                .map(|i| list(l.values().as_ref(), o[i] as usize, o[i + 1] as usize))
-                .collect()
+            Some((
+                l.value_offsets().iter().map(|&o| o as usize).collect(),
+                l.values().clone(),
+            ))
         }
-        t if is_string(t) => Ok(strings(a, c)?.into_iter().map(|s| vec![s]).collect()),
-        t => Err(c.err(format!("expected a list of strings, found {t}"))),
+        _ => None,
     }
 }
 
@@ -288,9 +284,15 @@ pub(super) fn column<'b>(batch: &'b RecordBatch, path: &Path, name: &str) -> Res
         .ok_or_else(|| Error::format(path, format!("missing column {name:?}")))
 }
 
+/// The number of rows of a parquet file (from its footer; no column is read).
 pub(super) fn parquet_rows(path: &Path) -> Result<usize> {
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let b = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| Error::format(path, format!("not a readable parquet file: {e}")))?;
+    let b = open_parquet(path)?;
     Ok(b.metadata().file_metadata().num_rows() as usize)
+}
+
+/// A parquet file opened and its footer read, ready to read columns.
+fn open_parquet(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>> {
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| Error::format(path, format!("not a readable parquet file: {e}")))
 }

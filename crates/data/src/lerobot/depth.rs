@@ -138,17 +138,18 @@ impl LeRobotDataset {
                 f["dtype"]
             )));
         }
-        let scale =
-            match f["info"]["depth.unit"].as_str() {
-                Some("mm") => 1e-3,
-                Some("m") => 1.0,
-                other => return Err(Error::format(
+        let scale = match f["info"]["depth.unit"].as_str() {
+            Some("mm") => 1e-3,
+            Some("m") => 1.0,
+            other => {
+                return Err(Error::format(
                     &self.root,
                     format!(
                         "depth feature {key:?}: depth.unit {other:?}; strata reads \"mm\" or \"m\""
                     ),
-                )),
-            };
+                ))
+            }
+        };
         if episode >= self.episodes.len() {
             return Err(Error::Input(format!(
                 "episode {episode} of {}",

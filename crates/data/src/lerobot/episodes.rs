@@ -13,7 +13,9 @@ use arrow_array::RecordBatch;
 use serde_json::Value;
 
 use super::columns::{col, column, floats, ints, is_string, read_parquet, string_lists, strings};
-use super::meta::{format_template, read_jsonl, Camera, CameraKind, InfoJson, TemplateValue};
+use super::meta::{
+    format_template, read_jsonl, v21_template_values, Camera, CameraKind, InfoJson, TemplateValue,
+};
 use super::VideoSegment;
 use crate::{Error, Result};
 
@@ -385,21 +387,18 @@ fn load_episodes_v21(
             _ => Vec::new(),
         };
         let chunk = index / chunks_size;
-        fn vals(chunk: i64, index: i64, key: &str) -> [(&'static str, TemplateValue<'_>); 5] {
-            [
-                ("episode_chunk", TemplateValue::Int(chunk)),
-                ("chunk_index", TemplateValue::Int(chunk)),
-                ("episode_index", TemplateValue::Int(index)),
-                ("file_index", TemplateValue::Int(index)),
-                ("video_key", TemplateValue::Str(key)),
-            ]
-        }
-        let data_file = root.join(format_template(data_tpl, &vals(chunk, index, ""))?);
+        let data_file = root.join(format_template(
+            data_tpl,
+            &v21_template_values(chunk, index, ""),
+        )?);
         let mut videos = Vec::new();
         for cam in cameras {
             videos.push(match (cam.kind, video_tpl) {
                 (CameraKind::Video, Some(tpl)) => Some(VideoSegment {
-                    path: root.join(format_template(tpl, &vals(chunk, index, &cam.key))?),
+                    path: root.join(format_template(
+                        tpl,
+                        &v21_template_values(chunk, index, &cam.key),
+                    )?),
                     from_timestamp: 0.0,
                     to_timestamp: length as f64 / fps,
                 }),

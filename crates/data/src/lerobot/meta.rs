@@ -280,6 +280,23 @@ pub(crate) enum TemplateValue<'a> {
     Int(i64),
 }
 
+/// The fields a v2.1 path template may name for episode `index` of chunk `chunk`
+/// (`index / chunks_size`) and camera `video_key`; `chunk_index` and `file_index` are given too
+/// (the chunk and the episode), so v3.0-style templates format as well.
+pub(crate) fn v21_template_values(
+    chunk: i64,
+    index: i64,
+    video_key: &str,
+) -> [(&'static str, TemplateValue<'_>); 5] {
+    [
+        ("episode_chunk", TemplateValue::Int(chunk)),
+        ("chunk_index", TemplateValue::Int(chunk)),
+        ("episode_index", TemplateValue::Int(index)),
+        ("file_index", TemplateValue::Int(index)),
+        ("video_key", TemplateValue::Str(video_key)),
+    ]
+}
+
 fn feature_dim(info: &Value, info_path: &Path, key: &str) -> Result<usize> {
     let Some(f) = info["features"].get(key) else {
         return Ok(0);

@@ -38,7 +38,7 @@ pub(crate) use columns::{col, floats, ints, is_string, read_parquet, strings, ve
 pub use depth::{depth_key_of, DepthMap};
 use episodes::{check_videos_exist, load_episodes, load_tasks};
 use images::SegmentCache;
-pub(crate) use meta::{format_template, TemplateValue};
+pub(crate) use meta::{format_template, v21_template_values, TemplateValue};
 use meta::{read_stats, Camera, InfoJson};
 
 use crate::{Error, Result};
