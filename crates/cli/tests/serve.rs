@@ -54,7 +54,7 @@ async fn send(ws: &mut Ws, msg: Message) -> Reply {
 }
 
 async fn infer(ws: &mut Ws, v: &Value) -> Value {
-    match send(ws, Message::Binary(encode(v).into())).await {
+    match send(ws, Message::Binary(encode(v).unwrap().into())).await {
         Reply::Map(m) => m,
         Reply::Text(t) => panic!("error reply: {t}"),
     }
@@ -129,17 +129,17 @@ async fn openpi_protocol_errors_and_episodes() {
             "malformed request",
         ),
         (
-            Message::Binary(encode(&Value::Int(3)).into()),
+            Message::Binary(encode(&Value::Int(3)).unwrap().into()),
             "must be a map",
         ),
         (
-            Message::Binary(encode(&f32_image).into()),
+            Message::Binary(encode(&f32_image).unwrap().into()),
             "observation/image: expected a uint8 [H, W, 3] array, got <f4",
         ),
-        (Message::Binary(encode(&nan_state).into()), "NaN"),
-        (Message::Binary(encode(&long_state).into()), "40"),
+        (Message::Binary(encode(&nan_state).unwrap().into()), "NaN"),
+        (Message::Binary(encode(&long_state).unwrap().into()), "40"),
         (
-            Message::Binary(encode(&no_prompt).into()),
+            Message::Binary(encode(&no_prompt).unwrap().into()),
             "missing key \"prompt\"",
         ),
         (Message::Text("hello".into()), "binary msgpack"),
@@ -705,17 +705,22 @@ async fn non_finite_weights_stats_and_actions_never_reach_the_robot() {
     set_action_stat(&absurd, "mean", 3.4e38);
     let server = serve_checkpoint(&absurd, &["--profile", "libero"], &[]);
     let (mut ws, _) = connect(server.port, None).await.unwrap();
-    let err = error_of(&mut ws, Message::Binary(encode(&obs(90, 0.0)).into())).await;
+    let err = error_of(
+        &mut ws,
+        Message::Binary(encode(&obs(90, 0.0)).unwrap().into()),
+    )
+    .await;
     assert!(
         err.starts_with(strata_serve::server::NON_FINITE_ACTIONS),
         "{err}"
     );
     // The connection stays usable and the refusal is counted.
-    assert!(
-        error_of(&mut ws, Message::Binary(encode(&obs(91, 0.0)).into()))
-            .await
-            .starts_with(strata_serve::server::NON_FINITE_ACTIONS)
-    );
+    assert!(error_of(
+        &mut ws,
+        Message::Binary(encode(&obs(91, 0.0)).unwrap().into())
+    )
+    .await
+    .starts_with(strata_serve::server::NON_FINITE_ACTIONS));
     use std::io::{Read, Write};
     let mut s = std::net::TcpStream::connect(("127.0.0.1", server.port)).unwrap();
     write!(
@@ -830,7 +835,11 @@ async fn the_depth_expert_reads_the_profiles_depth_keys() {
     let server = serve_checkpoint(&ckpt, &[], &[]);
     let (mut ws, _) = connect(server.port, None).await.unwrap();
     // Without depth: a named error, and the connection stays up.
-    let err = error_of(&mut ws, Message::Binary(encode(&obs(90, 0.0)).into())).await;
+    let err = error_of(
+        &mut ws,
+        Message::Binary(encode(&obs(90, 0.0)).unwrap().into()),
+    )
+    .await;
     assert!(err.contains("observation/depth_image"), "{err}");
     let near = infer(&mut ws, &obs_with_depth(0.5)).await;
     assert_eq!(route(&near), "miss");
@@ -845,7 +854,7 @@ async fn the_depth_expert_reads_the_profiles_depth_keys() {
             }
         }
     }
-    let err = error_of(&mut ws, Message::Binary(encode(&bad).into())).await;
+    let err = error_of(&mut ws, Message::Binary(encode(&bad).unwrap().into())).await;
     assert!(
         err.contains("observation/depth_wrist_image_intrinsics") && err.contains("[3, 3]"),
         "{err}"

@@ -162,7 +162,9 @@ async fn reply(ws: &mut Ws) -> Result<Value, String> {
 }
 
 async fn infer(ws: &mut Ws, o: &Value) -> Result<Value, String> {
-    ws.send(Message::Binary(encode(o).into())).await.unwrap();
+    ws.send(Message::Binary(encode(o).unwrap().into()))
+        .await
+        .unwrap();
     reply(ws).await
 }
 
@@ -422,7 +424,9 @@ async fn health_checks_stay_fast_beside_a_long_request() {
         for _ in 0..10 {
             let mut ws = connect(port).await;
             ws.send(Message::Binary(
-                encode(&Value::map([("reset", Value::Bool(true))])).into(),
+                encode(&Value::map([("reset", Value::Bool(true))]))
+                    .unwrap()
+                    .into(),
             ))
             .await
             .unwrap();
@@ -485,7 +489,7 @@ fn exit_within(server: &mut server::Server, limit: Duration) -> Option<std::proc
 async fn sigterm_delivers_the_reply_in_flight_and_the_drain_is_bounded() {
     let mut server = serve_checkpoint(long_checkpoint(), &[], &[]);
     let mut ws = connect(server.port).await;
-    ws.send(Message::Binary(encode(&obs(90, 0.1)).into()))
+    ws.send(Message::Binary(encode(&obs(90, 0.1)).unwrap().into()))
         .await
         .unwrap();
     tokio::time::sleep(Duration::from_millis(60)).await;

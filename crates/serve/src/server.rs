@@ -361,17 +361,19 @@ impl Runner {
     fn depth_views(&self, obs: &Value) -> Result<Vec<Option<DepthView>>, String> {
         let mut out = vec![None, None, None];
         for d in &self.profile.depth {
-            let slot = self
+            let (key, slot) = self
                 .profile
                 .images
                 .iter()
                 .find(|(key, _)| *key == d.image)
-                .and_then(|(_, slot)| {
-                    strata_models::processing::IMAGE_KEYS
-                        .iter()
-                        .position(|s| s == slot)
-                })
-                .expect("validated depth image");
+                .ok_or_else(|| {
+                    format!(
+                        "robot profile {}: depth {:?} belongs to image {:?}, which is not one of \
+                         its images",
+                        self.profile.name, d.depth, d.image
+                    )
+                })?;
+            let slot = slot_index(&self.profile, key, slot)?;
             out[slot] = Some(depth_view(obs, d)?);
         }
         Ok(out)
@@ -390,10 +392,7 @@ impl Runner {
         let mut raw = [None, None, None];
         for (key, slot) in &self.profile.images {
             let f = self.frame(obs, key)?;
-            let i = strata_models::processing::IMAGE_KEYS
-                .iter()
-                .position(|s| s == slot)
-                .expect("validated slot");
+            let i = slot_index(&self.profile, key, slot)?;
             match i {
                 0 => cams.base_0_rgb = Some(f.clone()),
                 1 => cams.left_wrist_0_rgb = Some(f.clone()),
@@ -504,6 +503,20 @@ impl Runner {
         }
         Ok(Value::Map(reply))
     }
+}
+
+/// The index in `IMAGE_KEYS` of camera slot `slot`, which `key` maps to. [`RobotProfile::load`]
+/// refuses unknown slots; a profile built in code may still name one.
+fn slot_index(profile: &RobotProfile, key: &str, slot: &str) -> Result<usize, String> {
+    strata_models::processing::IMAGE_KEYS
+        .iter()
+        .position(|s| *s == slot)
+        .ok_or_else(|| {
+            format!(
+                "robot profile {}: {key} maps to unknown slot {slot:?}",
+                profile.name
+            )
+        })
 }
 
 /// One camera's depth view from the observation (see [`DepthKeys`]).

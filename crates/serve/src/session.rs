@@ -304,7 +304,7 @@ impl<'a> Session<'a> {
             self.cache = Some(self.state.inference.new_cache());
             self.episode = None;
             let reply = Value::map([("reset", Value::Bool(true))]);
-            return Some(Message::Binary(encode(&reply).into()));
+            return Some(self.binary(&reply));
         }
         if let Some(id) = obs.get("episode_id") {
             if self.episode.as_ref() != Some(id) {
@@ -312,7 +312,10 @@ impl<'a> Session<'a> {
                 self.episode = Some(id.clone());
             }
         }
-        let cache = self.cache.take().expect("cache present between requests");
+        let cache = self
+            .cache
+            .take()
+            .unwrap_or_else(|| self.state.inference.new_cache());
         let infer_start = Instant::now();
         let rx = match self.state.inference.submit(obs, cache) {
             Ok(rx) => rx,
@@ -347,7 +350,10 @@ impl<'a> Session<'a> {
                     .and_then(|s| s.get("route"))
                     .and_then(Value::as_str)
                     .map(str::to_string);
-                let encoded = encode(&reply);
+                let encoded = match encode(&reply) {
+                    Ok(bytes) => bytes,
+                    Err(e) => return Some(self.error(format!("internal error: reply: {e}"))),
+                };
                 // openpi's `prev_total_ms` is the previous request's receipt-to-reply time.
                 let total = start.elapsed().as_secs_f64() * 1e3;
                 self.prev_total_ms = Some(total);
@@ -368,6 +374,14 @@ impl<'a> Session<'a> {
                 tracing::warn!(event = "bad request", error = %msg);
                 Some(self.error(msg))
             }
+        }
+    }
+
+    /// `reply` as a binary frame, or an error reply when it cannot be encoded.
+    fn binary(&self, reply: &Value) -> Message {
+        match encode(reply) {
+            Ok(bytes) => Message::Binary(bytes.into()),
+            Err(e) => self.error(format!("internal error: reply: {e}")),
         }
     }
 

@@ -50,7 +50,7 @@ pub async fn serve(
              the robot (set --api-key or STRATA_API_KEY)"
         );
     }
-    let metadata = encode(&runner.metadata());
+    let metadata = encode(&runner.metadata())?;
     let inference = InferenceThread::spawn(runner, options.max_queued_requests)?;
     let (drain_tx, draining) = watch::channel(false);
     let budget = BufferBudget::new(options.max_buffered_bytes);

@@ -63,7 +63,8 @@ fn decode_allocation_is_bounded_by_input() {
     // An ndarray whose shape claims 2^40 float64s with 4 bytes of data.
     let mut nd = encode(&Value::NdArray(
         NdArray::from_u8(&[4], &[1, 2, 3, 4]).unwrap(),
-    ));
+    ))
+    .unwrap();
     let at = nd.windows(7).position(|w| w == b"\xc4\x05shape").unwrap() + 7;
     nd.truncate(at);
     nd.extend_from_slice(&[0x91, 0xcf, 0, 0, 1, 0, 0, 0, 0, 0]);
@@ -85,7 +86,7 @@ fn decode_allocation_is_bounded_by_input() {
         "observation/image",
         Value::NdArray(NdArray::from_u8(&[512, 683, 3], &vec![7u8; 512 * 683 * 3]).unwrap()),
     )]);
-    let bytes = encode(&img);
+    let bytes = encode(&img).unwrap();
     let (r, peak) = peak_during(|| decode(&bytes, &limits));
     eprintln!("image message of {} bytes: peak {peak} bytes", bytes.len());
     assert_eq!(r.unwrap(), img);

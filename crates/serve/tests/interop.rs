@@ -39,7 +39,7 @@ fn python_interop() {
     let py = std::fs::read(dir.join("py.msgpack")).expect("py.msgpack");
     let value = decode(&py, &Limits::default()).expect("decode py.msgpack");
     eprintln!("{value:#?}");
-    std::fs::write(dir.join("py_roundtrip.msgpack"), encode(&value)).unwrap();
+    std::fs::write(dir.join("py_roundtrip.msgpack"), encode(&value).unwrap()).unwrap();
 
     let mut arrays = Vec::new();
     let mut scalars = Vec::new();
@@ -80,6 +80,6 @@ fn python_interop() {
             Value::map([("list", Value::Array(vec![Value::Int(-1), Value::Nil]))]),
         ),
     ]);
-    std::fs::write(dir.join("rust.msgpack"), encode(&msg)).unwrap();
+    std::fs::write(dir.join("rust.msgpack"), encode(&msg).unwrap()).unwrap();
     run_peer("check", dir);
 }

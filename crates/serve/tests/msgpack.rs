@@ -6,7 +6,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::{Duration, Instant};
 
 use strata_serve::msgpack::{
-    decode, encode, f16, try_encode, DType, DTypeError, DecodeError, DecodeErrorKind, Limits,
+    decode, encode, f16, DType, DTypeError, DecodeError, DecodeErrorKind, EncodeError, Limits,
     NdArray, Value,
 };
 
@@ -245,7 +245,7 @@ fn golden_bytes_decode_and_encode_exactly() {
         let bytes = hex(h);
         assert_eq!(dec(&bytes).unwrap(), expected, "{name}: decode");
         assert_eq!(
-            encode(&expected),
+            encode(&expected).unwrap(),
             bytes,
             "{name}: encode must match openpi's packer"
         );
@@ -261,7 +261,7 @@ fn golden_small_packer_outputs() {
     ));
     let v = Value::map([("a", arr(&[2], &[1.5f32, 2.0]))]);
     assert_eq!(dec(&a).unwrap(), v);
-    assert_eq!(encode(&v), a);
+    assert_eq!(encode(&v).unwrap(), a);
 
     // `packb(np.array(3.0))`: a 0-d array is an ndarray with shape [], not a scalar.
     let zero_d = hex(concat!(
@@ -271,7 +271,7 @@ fn golden_small_packer_outputs() {
     let v =
         Value::NdArray(NdArray::new(DType::F64, vec![], 3.0f64.to_le_bytes().to_vec()).unwrap());
     assert_eq!(dec(&zero_d).unwrap(), v);
-    assert_eq!(encode(&v), zero_d);
+    assert_eq!(encode(&v).unwrap(), zero_d);
 
     // `packb(np.float32(1.5))`, `np.uint8(200)`, `np.bool_(True)`, `np.int64(-5)`,
     // `np.float16(0.5)`: `data` is `obj.item()`.
@@ -289,7 +289,7 @@ fn golden_small_packer_outputs() {
     for (tail, v) in cases {
         let bytes = hex(&format!("{generic}{tail}"));
         assert_eq!(dec(&bytes).unwrap(), v, "{tail}");
-        assert_eq!(encode(&v), bytes, "{tail}");
+        assert_eq!(encode(&v).unwrap(), bytes, "{tail}");
     }
 }
 
@@ -298,7 +298,7 @@ fn golden_small_packer_outputs() {
 // ---------------------------------------------------------------------------------------------
 
 fn round_trip(v: &Value) {
-    let bytes = encode(v);
+    let bytes = encode(v).unwrap();
     assert_eq!(&dec(&bytes).unwrap(), v, "round trip of {v:?}");
 }
 
@@ -336,7 +336,10 @@ fn every_dtype_round_trips_as_array_and_scalar() {
         let sc = Value::NpScalar(NdArray::new(dtype, vec![], one).unwrap());
         if dtype == DType::F64 {
             // Upstream packs np.float64 as a plain float.
-            assert!(matches!(dec(&encode(&sc)).unwrap(), Value::Float(_)));
+            assert!(matches!(
+                dec(&encode(&sc).unwrap()).unwrap(),
+                Value::Float(_)
+            ));
         } else {
             round_trip(&sc);
         }
@@ -860,11 +863,10 @@ fn huge_declared_lengths_fail_fast() {
 #[test]
 fn encode_errors_instead_of_garbage() {
     let two = Value::NpScalar(NdArray::from_f32(&[2], &[1.0, 2.0]).unwrap());
-    assert!(try_encode(&two).is_err());
-    assert!(catch_unwind(|| encode(&two)).is_err());
+    assert_eq!(encode(&two), Err(EncodeError::ScalarNotOneElement(2)));
     // A one-element array of any shape is a valid scalar, as for numpy `item()`.
     let one = Value::NpScalar(NdArray::from_f32(&[1, 1], &[1.0]).unwrap());
-    assert_eq!(dec(&encode(&one)).unwrap(), scalar(1.0f32));
+    assert_eq!(dec(&encode(&one).unwrap()).unwrap(), scalar(1.0f32));
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -964,7 +966,7 @@ fn mutate(rng: &mut SplitMix64, seed: &[u8]) -> Vec<u8> {
                     })
                     .collect();
                 let end = end.min(b.len());
-                b.splice(start.min(end)..end, encode(&Value::Array(dims)));
+                b.splice(start.min(end)..end, encode(&Value::Array(dims)).unwrap());
             }
             _ => {
                 // Duplicate a range (repeats keys, grows nesting).
@@ -983,25 +985,28 @@ fn fuzz_decode_never_panics() {
         .iter()
         .map(|h| hex(h))
         .collect();
-    seeds.push(encode(&Value::map([
-        (
-            "deep",
-            (0..40).fold(Value::Nil, |v, _| Value::Array(vec![v])),
-        ),
-        (
-            "all",
-            Value::Array(
-                DType::ALL
-                    .iter()
-                    .map(|&d| {
-                        Value::NdArray(
-                            NdArray::new(d, vec![2, 1], vec![1; 2 * d.itemsize()]).unwrap(),
-                        )
-                    })
-                    .collect(),
+    seeds.push(
+        encode(&Value::map([
+            (
+                "deep",
+                (0..40).fold(Value::Nil, |v, _| Value::Array(vec![v])),
             ),
-        ),
-    ])));
+            (
+                "all",
+                Value::Array(
+                    DType::ALL
+                        .iter()
+                        .map(|&d| {
+                            Value::NdArray(
+                                NdArray::new(d, vec![2, 1], vec![1; 2 * d.itemsize()]).unwrap(),
+                            )
+                        })
+                        .collect(),
+                ),
+            ),
+        ]))
+        .unwrap(),
+    );
     let limits = [
         Limits::default(),
         Limits {
@@ -1030,9 +1035,9 @@ fn fuzz_decode_never_panics() {
             Ok(Ok(v)) => {
                 ok += 1;
                 // Whatever decodes re-encodes to something that decodes to the same bytes.
-                let again = encode(&v);
+                let again = encode(&v).unwrap();
                 let v2 = decode(&again, &Limits::default()).expect("re-encoded value decodes");
-                assert_eq!(encode(&v2), again);
+                assert_eq!(encode(&v2).unwrap(), again);
             }
         }
     }

@@ -221,19 +221,17 @@ pub enum EncodeError {
 /// Python object (`dict` with `str` keys, `list`, `np.ndarray`, `np.generic`, ...), so that
 /// `msgpack_numpy.unpackb` yields numpy arrays.
 ///
-/// # Panics
-/// If [`try_encode`] fails: a string, binary, array or map longer than `u32::MAX`, or a
-/// [`Value::NpScalar`] that does not hold exactly one element.
-pub fn encode(value: &Value) -> Vec<u8> {
-    match try_encode(value) {
-        Ok(v) => v,
-        Err(e) => panic!("msgpack encode: {e}"),
-    }
+/// # Errors
+/// A string, binary, array or map longer than `u32::MAX`, or a [`Value::NpScalar`] that does
+/// not hold exactly one element.
+pub fn encode(value: &Value) -> Result<Vec<u8>, EncodeError> {
+    tree::encode(value)
 }
 
-/// [`encode`] without the panics.
+/// [`encode`], under the name it had while `encode` panicked on these errors.
+#[deprecated(note = "`encode` returns this Result now")]
 pub fn try_encode(value: &Value) -> Result<Vec<u8>, EncodeError> {
-    tree::encode(value)
+    encode(value)
 }
 
 // ---------------------------------------------------------------------------------------------
