@@ -13,12 +13,13 @@ use std::sync::Arc;
 use strata_vla::GeometryCache;
 use tokio::sync::oneshot;
 
+use crate::error::RequestError;
 use crate::msgpack::Value;
 use crate::server::Runner;
 
 /// What one request gives back: the reply (or an error message for the client) and the
 /// connection's cache (a fresh one when inference panicked).
-pub type Outcome = (Result<Value, String>, GeometryCache);
+pub type Outcome = (Result<Value, RequestError>, GeometryCache);
 
 struct Job {
     obs: Value,
@@ -73,7 +74,7 @@ impl InferenceThread {
                                 .unwrap_or("a panic");
                             tracing::error!(event = "inference panicked", error = %what);
                             (
-                                Err(format!("internal error: inference failed: {what}")),
+                                Err(RequestError::Internal(format!("inference failed: {what}"))),
                                 crate::server::new_cache(spec),
                             )
                         }

@@ -4,10 +4,12 @@
 //! client (`packages/openpi-client/src/openpi_client/websocket_client_policy.py`) exchange
 //! msgpack messages in which numpy arrays are tagged maps; [`msgpack`] is a Rust codec for
 //! exactly that format, hardened for untrusted input; [`server`] is `strata serve`, the
-//! openpi-compatible websocket server around a StrataVLA checkpoint; [`checkpoint`] reads what a
-//! strata, openpi or lerobot checkpoint folder holds besides the weights.
+//! openpi-compatible websocket server around a StrataVLA checkpoint, and [`error`] what a request
+//! that fails tells its client; [`checkpoint`] reads what a strata, openpi or lerobot checkpoint
+//! folder holds besides the weights.
 
 pub mod checkpoint;
+pub mod error;
 pub mod inference;
 pub mod limits;
 mod metrics;

@@ -24,15 +24,16 @@ use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 use strata_models::pi0::{FlowMatchingSampler, Pi0};
 use strata_models::processing::{
-    preprocess_cameras, CameraFrames, DeltaActions, ProcessingRecord, PromptTokenizer,
+    preprocess_cameras, CameraFrames, DeltaActions, Pi0Images, ProcessingRecord, PromptTokenizer,
     StateActionProcessor,
 };
 use strata_vla::depth::DepthView;
-use strata_vla::policy::Expert;
+use strata_vla::policy::{Expert, StepTelemetry};
 use strata_vla::{GeometryCache, GeometryExpert, Route, StrataPolicy};
 
 pub use crate::checkpoint::CheckpointOptions;
 use crate::checkpoint::{find_tokenizer, load_stats, prompt_limit, resolve_delta};
+pub use crate::error::{RequestError, NON_FINITE_ACTIONS};
 use crate::msgpack::{DType as NpType, NdArray, Value};
 pub use crate::transport::{serve, shutdown_signals, Shutdown};
 
@@ -166,10 +167,6 @@ pub struct Runner {
     default_prompt: Option<String>,
     /// `false`: `--no-cache`, geometry computed on every geometry-active step.
     geometry_cache: bool,
-}
-
-fn bad(msg: impl Into<String>) -> String {
-    msg.into()
 }
 
 impl Runner {
@@ -331,166 +328,24 @@ impl Runner {
         ])
     }
 
-    fn frame(&self, obs: &Value, key: &str) -> Result<Tensor, String> {
-        let v = obs
-            .get(key)
-            .ok_or_else(|| bad(format!("missing key {key:?}")))?;
-        let a = v.as_ndarray().ok_or_else(|| {
-            bad(format!(
-                "{key}: expected a uint8 [H, W, 3] array, got {}",
-                v.type_name()
-            ))
-        })?;
-        if a.dtype() != NpType::U8
-            || a.ndim() != 3
-            || a.shape()[2] != 3
-            || a.shape()[0] == 0
-            || a.shape()[1] == 0
-        {
-            return Err(bad(format!(
-                "{key}: expected a uint8 [H, W, 3] array, got {} {:?}",
-                a.dtype(),
-                a.shape()
-            )));
-        }
-        let (h, w) = (a.shape()[0], a.shape()[1]);
-        Tensor::from_vec(a.data().to_vec(), (h, w, 3), &Device::Cpu).map_err(|e| e.to_string())
-    }
-
-    /// Each camera slot's metric depth from the profile's depth keys (all of them required).
-    fn depth_views(&self, obs: &Value) -> Result<Vec<Option<DepthView>>, String> {
-        let mut out = vec![None, None, None];
-        for d in &self.profile.depth {
-            let (key, slot) = self
-                .profile
-                .images
-                .iter()
-                .find(|(key, _)| *key == d.image)
-                .ok_or_else(|| {
-                    format!(
-                        "robot profile {}: depth {:?} belongs to image {:?}, which is not one of \
-                         its images",
-                        self.profile.name, d.depth, d.image
-                    )
-                })?;
-            let slot = slot_index(&self.profile, key, slot)?;
-            out[slot] = Some(depth_view(obs, d)?);
-        }
-        Ok(out)
-    }
-
     /// One request: observation map → reply map (without the server timing).
-    pub fn infer(&mut self, cache: &mut GeometryCache, obs: &Value) -> Result<Value, String> {
+    pub fn infer(&mut self, cache: &mut GeometryCache, obs: &Value) -> Result<Value, RequestError> {
         if obs.as_map().is_none() {
-            return Err(bad(format!(
-                "a request must be a map (an observation), got {}",
-                obs.type_name()
-            )));
+            return Err(RequestError::NotAMap(obs.type_name()));
         }
         let t0 = Instant::now();
-        let mut cams = CameraFrames::default();
-        let mut raw = [None, None, None];
-        for (key, slot) in &self.profile.images {
-            let f = self.frame(obs, key)?;
-            let i = slot_index(&self.profile, key, slot)?;
-            match i {
-                0 => cams.base_0_rgb = Some(f.clone()),
-                1 => cams.left_wrist_0_rgb = Some(f.clone()),
-                _ => cams.right_wrist_0_rgb = Some(f.clone()),
-            }
-            raw[i] = Some(f);
-        }
-        let key = &self.profile.state;
-        let sv = obs
-            .get(key)
-            .ok_or_else(|| bad(format!("missing key {key:?}")))?;
-        let sa = sv.as_ndarray().ok_or_else(|| {
-            bad(format!(
-                "{key}: expected a 1-D numeric array, got {}",
-                sv.type_name()
-            ))
-        })?;
-        if sa.ndim() != 1 || sa.dtype() == NpType::Bool {
-            return Err(bad(format!(
-                "{key}: expected a 1-D numeric array, got {} {:?}",
-                sa.dtype(),
-                sa.shape()
-            )));
-        }
-        let raw_state = sa.to_f32_vec();
-        if raw_state.iter().any(|x| !x.is_finite()) {
-            return Err(bad(format!("{key}: contains NaN or infinite values")));
-        }
-        let key = &self.profile.prompt;
-        // openpi's `InjectDefaultPrompt`: the default only stands in for a missing prompt.
-        let prompt = match obs.get(key) {
-            Some(v) => v
-                .as_str()
-                .ok_or_else(|| bad(format!("{key}: expected a string")))?,
-            None => self.default_prompt.as_deref().ok_or_else(|| {
-                bad(format!(
-                    "missing key {key:?} (the server has no --default-prompt)"
-                ))
-            })?,
-        };
-        let cfg = self.policy.pi0().config().clone();
-        let state = self
-            .processor
-            .prepare_state(&raw_state)
-            .map_err(|e| e.to_string())?;
-        let state = Tensor::from_vec(state, (1, cfg.max_state_dim), &Device::Cpu)
-            .map_err(|e| e.to_string())?;
-        let tokens = self.tokenizer.tokenize(prompt).map_err(|e| e.to_string())?;
-        let (ids, mask) = tokens.to_tensors(&Device::Cpu).map_err(|e| e.to_string())?;
-        let s = cfg.vision.image_size;
-        let pre = preprocess_cameras(&cams, (s, s)).map_err(|e| e.to_string())?;
+        let cameras = self.cameras(obs)?;
+        let raw_state = self.raw_state(obs)?;
+        let prompt = self.prompt(obs)?;
+        let prepared = self.prepare(&cameras, &raw_state, prompt)?;
         let depth = match &self.policy {
             Model::Strata(p) if p.expert().reads_depth() => self.depth_views(obs)?,
             _ => Vec::new(),
         };
-        let run =
-            || -> strata_models::Result<(Tensor, Option<strata_vla::policy::StepTelemetry>)> {
-                let inputs = pre.to_inputs(ids.unsqueeze(0)?, mask.unsqueeze(0)?, state)?;
-                let black = Tensor::zeros((8, 8, 3), DType::U8, &Device::Cpu)?;
-                let views: Vec<Tensor> = raw
-                    .iter()
-                    .map(|f| f.clone().unwrap_or_else(|| black.clone()))
-                    .collect();
-                let noise = self
-                    .sampler
-                    .noise(&[1, cfg.chunk_size, cfg.max_action_dim], &Device::Cpu)?;
-                let (actions, telemetry) = match &self.policy {
-                    Model::Strata(p) => {
-                        let out = p.step_with_depth(cache, &inputs, &views, &depth, &noise)?;
-                        (out.actions, Some(out.telemetry))
-                    }
-                    Model::Pi0(p) => (p.sample_actions(&inputs, &noise, None)?.actions, None),
-                };
-                let actions = self
-                    .processor
-                    .robot_actions(&actions.squeeze(0)?.to_device(&Device::Cpu)?, &raw_state)?;
-                Ok((actions, telemetry))
-            };
-        let (actions, tel) = run().map_err(|e| e.to_string())?;
-        let (chunk, dim) = actions.dims2().map_err(|e| e.to_string())?;
-        let flat: Vec<f32> = actions
-            .flatten_all()
-            .and_then(|t| t.to_vec1())
-            .map_err(|e| e.to_string())?;
-        if let Some(i) = flat.iter().position(|v| !v.is_finite()) {
-            // Never send a non-finite action to the arm (issue 13): the client raises on the
-            // error frame instead.
-            let bad = flat.iter().filter(|v| !v.is_finite()).count();
-            return Err(format!(
-                "{NON_FINITE_ACTIONS}: {bad} of {} values, first {} at [step {}, dim {}]; no \
-                 actions sent (check the checkpoint's weights and action statistics)",
-                flat.len(),
-                flat[i],
-                i / dim.max(1),
-                i % dim.max(1)
-            ));
-        }
-        let actions = NdArray::from_f32(&[chunk, dim], &flat).map_err(|e| e.to_string())?;
+        let (actions, telemetry) = self
+            .sample(cache, prepared, &cameras.views, &depth, &raw_state)
+            .map_err(RequestError::policy)?;
+        let actions = finite_actions(&actions)?;
         let mut reply = vec![
             ("actions".to_string(), Value::NdArray(actions)),
             (
@@ -498,59 +353,262 @@ impl Runner {
                 Value::map([("infer_ms", Value::Float(t0.elapsed().as_secs_f64() * 1e3))]),
             ),
         ];
-        if let Some(tel) = tel {
+        if let Some(tel) = telemetry {
             reply.push(("strata".into(), strata_telemetry(&tel, cache.stats())));
         }
         Ok(Value::Map(reply))
     }
+
+    /// The profile's camera images, in their π0 slots (a slot without a key stays masked).
+    fn cameras(&self, obs: &Value) -> Result<Cameras, RequestError> {
+        let mut frames = CameraFrames::default();
+        let mut views = [None, None, None];
+        for (key, slot) in &self.profile.images {
+            let f = frame(obs, key)?;
+            let i = slot_index(&self.profile, key, slot)?;
+            match i {
+                0 => frames.base_0_rgb = Some(f.clone()),
+                1 => frames.left_wrist_0_rgb = Some(f.clone()),
+                _ => frames.right_wrist_0_rgb = Some(f.clone()),
+            }
+            views[i] = Some(f);
+        }
+        Ok(Cameras { frames, views })
+    }
+
+    /// The profile's state entry: a finite 1-D numeric array, as `f32`.
+    fn raw_state(&self, obs: &Value) -> Result<Vec<f32>, RequestError> {
+        let key = &self.profile.state;
+        let expected = "a 1-D numeric array";
+        let sv = obs
+            .get(key)
+            .ok_or_else(|| RequestError::MissingKey(key.clone()))?;
+        let sa = sv
+            .as_ndarray()
+            .ok_or_else(|| RequestError::expected(key, expected, sv.type_name()))?;
+        if sa.ndim() != 1 || sa.dtype() == NpType::Bool {
+            let got = format!("{} {:?}", sa.dtype(), sa.shape());
+            return Err(RequestError::expected(key, expected, got));
+        }
+        let raw_state = sa.to_f32_vec();
+        if raw_state.iter().any(|x| !x.is_finite()) {
+            return Err(RequestError::NonFinite(key.clone()));
+        }
+        Ok(raw_state)
+    }
+
+    /// The prompt; openpi's `InjectDefaultPrompt`: the default only stands in for a missing one.
+    fn prompt<'v>(&'v self, obs: &'v Value) -> Result<&'v str, RequestError> {
+        let key = &self.profile.prompt;
+        match obs.get(key) {
+            Some(v) => v.as_str().ok_or_else(|| RequestError::Expected {
+                key: key.clone(),
+                expected: "a string".into(),
+                got: None,
+            }),
+            None => self
+                .default_prompt
+                .as_deref()
+                .ok_or_else(|| RequestError::MissingPrompt(key.clone())),
+        }
+    }
+
+    /// The host-side inputs: normalized state, prompt tokens and resized camera images.
+    fn prepare(
+        &self,
+        cameras: &Cameras,
+        raw_state: &[f32],
+        prompt: &str,
+    ) -> Result<Prepared, RequestError> {
+        let cfg = self.policy.pi0().config();
+        let state = self
+            .processor
+            .prepare_state(raw_state)
+            .map_err(RequestError::policy)?;
+        let state = Tensor::from_vec(state, (1, cfg.max_state_dim), &Device::Cpu)
+            .map_err(RequestError::policy)?;
+        let tokens = self
+            .tokenizer
+            .tokenize(prompt)
+            .map_err(RequestError::policy)?;
+        let (ids, mask) = tokens
+            .to_tensors(&Device::Cpu)
+            .map_err(RequestError::policy)?;
+        let s = cfg.vision.image_size;
+        let images = preprocess_cameras(&cameras.frames, (s, s)).map_err(RequestError::policy)?;
+        Ok(Prepared {
+            state,
+            ids,
+            mask,
+            images,
+        })
+    }
+
+    /// Each camera slot's metric depth from the profile's depth keys (all of them required).
+    fn depth_views(&self, obs: &Value) -> Result<Vec<Option<DepthView>>, RequestError> {
+        let mut out = vec![None, None, None];
+        for d in &self.profile.depth {
+            let (key, slot) = self
+                .profile
+                .images
+                .iter()
+                .find(|(key, _)| *key == d.image)
+                .ok_or_else(|| RequestError::DepthWithoutImage {
+                    profile: self.profile.name.clone(),
+                    depth: d.depth.clone(),
+                    image: d.image.clone(),
+                })?;
+            let slot = slot_index(&self.profile, key, slot)?;
+            out[slot] = Some(depth_view(obs, d)?);
+        }
+        Ok(out)
+    }
+
+    /// The model's chunk, as robot actions `[chunk, action_dim]` (unnormalized, the state added
+    /// back where the actions are deltas), and StrataVLA's telemetry.
+    fn sample(
+        &mut self,
+        cache: &mut GeometryCache,
+        prepared: Prepared,
+        raw: &[Option<Tensor>; 3],
+        depth: &[Option<DepthView>],
+        raw_state: &[f32],
+    ) -> strata_models::Result<(Tensor, Option<StepTelemetry>)> {
+        let cfg = self.policy.pi0().config();
+        let Prepared {
+            state,
+            ids,
+            mask,
+            images,
+        } = prepared;
+        let inputs = images.to_inputs(ids.unsqueeze(0)?, mask.unsqueeze(0)?, state)?;
+        let black = Tensor::zeros((8, 8, 3), DType::U8, &Device::Cpu)?;
+        let views: Vec<Tensor> = raw
+            .iter()
+            .map(|f| f.clone().unwrap_or_else(|| black.clone()))
+            .collect();
+        let noise = self
+            .sampler
+            .noise(&[1, cfg.chunk_size, cfg.max_action_dim], &Device::Cpu)?;
+        let (actions, telemetry) = match &self.policy {
+            Model::Strata(p) => {
+                let out = p.step_with_depth(cache, &inputs, &views, depth, &noise)?;
+                (out.actions, Some(out.telemetry))
+            }
+            Model::Pi0(p) => (p.sample_actions(&inputs, &noise, None)?.actions, None),
+        };
+        let actions = self
+            .processor
+            .robot_actions(&actions.squeeze(0)?.to_device(&Device::Cpu)?, raw_state)?;
+        Ok((actions, telemetry))
+    }
+}
+
+/// The camera images of one request: π0's slots, and the raw frames by slot for the geometry
+/// expert.
+struct Cameras {
+    frames: CameraFrames,
+    views: [Option<Tensor>; 3],
+}
+
+/// What [`Runner::prepare`] makes for the model.
+struct Prepared {
+    state: Tensor,
+    ids: Tensor,
+    mask: Tensor,
+    images: Pi0Images,
+}
+
+/// One camera image: a uint8 `[H, W, 3]` array, as a host tensor.
+fn frame(obs: &Value, key: &str) -> Result<Tensor, RequestError> {
+    let expected = "a uint8 [H, W, 3] array";
+    let v = obs
+        .get(key)
+        .ok_or_else(|| RequestError::MissingKey(key.to_string()))?;
+    let a = v
+        .as_ndarray()
+        .ok_or_else(|| RequestError::expected(key, expected, v.type_name()))?;
+    if a.dtype() != NpType::U8
+        || a.ndim() != 3
+        || a.shape()[2] != 3
+        || a.shape()[0] == 0
+        || a.shape()[1] == 0
+    {
+        let got = format!("{} {:?}", a.dtype(), a.shape());
+        return Err(RequestError::expected(key, expected, got));
+    }
+    let (h, w) = (a.shape()[0], a.shape()[1]);
+    Tensor::from_vec(a.data().to_vec(), (h, w, 3), &Device::Cpu).map_err(RequestError::policy)
+}
+
+/// The actions as the reply's `[chunk, dim]` `<f4` array; never a non-finite one (issue 13):
+/// the client raises on the error frame instead of sending it to the arm.
+fn finite_actions(actions: &Tensor) -> Result<NdArray, RequestError> {
+    let (chunk, dim) = actions.dims2().map_err(RequestError::policy)?;
+    let flat: Vec<f32> = actions
+        .flatten_all()
+        .and_then(|t| t.to_vec1())
+        .map_err(RequestError::policy)?;
+    if let Some(i) = flat.iter().position(|v| !v.is_finite()) {
+        return Err(RequestError::NonFiniteActions {
+            count: flat.iter().filter(|v| !v.is_finite()).count(),
+            total: flat.len(),
+            first: flat[i],
+            step: i / dim.max(1),
+            dim: i % dim.max(1),
+        });
+    }
+    NdArray::from_f32(&[chunk, dim], &flat).map_err(RequestError::policy)
 }
 
 /// The index in `IMAGE_KEYS` of camera slot `slot`, which `key` maps to. [`RobotProfile::load`]
 /// refuses unknown slots; a profile built in code may still name one.
-fn slot_index(profile: &RobotProfile, key: &str, slot: &str) -> Result<usize, String> {
+fn slot_index(profile: &RobotProfile, key: &str, slot: &str) -> Result<usize, RequestError> {
     strata_models::processing::IMAGE_KEYS
         .iter()
         .position(|s| *s == slot)
-        .ok_or_else(|| {
-            format!(
-                "robot profile {}: {key} maps to unknown slot {slot:?}",
-                profile.name
-            )
+        .ok_or_else(|| RequestError::UnknownSlot {
+            profile: profile.name.clone(),
+            key: key.to_string(),
+            slot: slot.to_string(),
         })
 }
 
 /// One camera's depth view from the observation (see [`DepthKeys`]).
-fn depth_view(obs: &Value, keys: &DepthKeys) -> Result<DepthView, String> {
-    let array = |key: &str, what: &str| {
-        let v = obs.get(key).ok_or_else(|| {
-            bad(format!(
-                "missing key {key:?} (this model's geometry expert reads depth: send {what})"
-            ))
+fn depth_view(obs: &Value, keys: &DepthKeys) -> Result<DepthView, RequestError> {
+    let array = |key: &str, what: &'static str| {
+        let v = obs.get(key).ok_or_else(|| RequestError::MissingDepth {
+            key: key.to_string(),
+            what,
         })?;
-        let a = v
-            .as_ndarray()
+        v.as_ndarray()
             .filter(|a| matches!(a.dtype(), NpType::F32 | NpType::F64))
-            .ok_or_else(|| bad(format!("{key}: expected a float array ({what})")))?;
-        Ok::<_, String>(a)
+            .ok_or_else(|| RequestError::Expected {
+                key: key.to_string(),
+                expected: format!("a float array ({what})"),
+                got: None,
+            })
     };
     let d = array(&keys.depth, "a float [H, W] depth map in metres")?;
     if d.ndim() != 2 || d.shape()[0] == 0 || d.shape()[1] == 0 {
-        return Err(bad(format!(
-            "{}: expected a float [H, W] depth map in metres, got shape {:?}",
-            keys.depth,
-            d.shape()
-        )));
+        let got = format!("shape {:?}", d.shape());
+        return Err(RequestError::expected(
+            &keys.depth,
+            "a float [H, W] depth map in metres",
+            got,
+        ));
     }
     let k = array(
         &keys.intrinsics,
         "the [3, 3] pinhole intrinsics of the depth map",
     )?;
     if k.shape() != [3, 3] {
-        return Err(bad(format!(
-            "{}: expected [3, 3] pinhole intrinsics, got shape {:?}",
-            keys.intrinsics,
-            k.shape()
-        )));
+        let got = format!("shape {:?}", k.shape());
+        return Err(RequestError::expected(
+            &keys.intrinsics,
+            "[3, 3] pinhole intrinsics",
+            got,
+        ));
     }
     let kv = k.to_f64_vec();
     let intrinsics = [
@@ -559,10 +617,10 @@ fn depth_view(obs: &Value, keys: &DepthKeys) -> Result<DepthView, String> {
         [kv[6], kv[7], kv[8]],
     ];
     if !(kv.iter().all(|v| v.is_finite()) && kv[0] > 0.0 && kv[4] > 0.0) {
-        return Err(bad(format!(
-            "{}: intrinsics need finite values and positive focal lengths, got {kv:?}",
-            keys.intrinsics
-        )));
+        return Err(RequestError::BadIntrinsics {
+            key: keys.intrinsics.clone(),
+            values: kv,
+        });
     }
     Ok(DepthView {
         depth: d.to_f32_vec(),
@@ -587,7 +645,7 @@ pub(crate) fn new_cache(spec: Option<CacheSpec>) -> GeometryCache {
 }
 
 /// StrataVLA's per-request extras (α, route, per-stage latency, cache counters).
-fn strata_telemetry(tel: &strata_vla::policy::StepTelemetry, st: &strata_vla::CacheStats) -> Value {
+fn strata_telemetry(tel: &StepTelemetry, st: &strata_vla::CacheStats) -> Value {
     let l = &tel.latency_ms;
     let route = match tel.route {
         Route::Bypass => "bypass",
@@ -736,6 +794,3 @@ fn check_finite_weights(dir: &Path, vggt: &Path) -> anyhow::Result<()> {
     }
     Ok(())
 }
-
-/// How an error reply for non-finite actions begins (counted apart in `/metrics`).
-pub const NON_FINITE_ACTIONS: &str = "the policy produced non-finite actions";

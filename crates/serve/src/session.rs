@@ -6,6 +6,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use axum::body::Bytes;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode, Uri};
@@ -15,11 +16,12 @@ use axum::{Extension, Router};
 use strata_vla::GeometryCache;
 use tokio::sync::watch;
 
+use crate::error::RequestError;
 use crate::inference::{Busy, InferenceThread};
 use crate::limits::{BufferBudget, ConnMeter};
 use crate::metrics::{wants_prometheus, Gauges, Metrics};
 use crate::msgpack::{decode, encode, Limits, Value};
-use crate::server::{ServeOptions, NON_FINITE_ACTIONS};
+use crate::server::ServeOptions;
 
 /// What the routes share.
 pub(crate) struct AppState {
@@ -271,40 +273,55 @@ impl<'a> Session<'a> {
     /// One frame from the client → the frame to answer with (None for control frames).
     async fn handle(&mut self, msg: Message) -> Option<Message> {
         let start = Instant::now();
+        match self.answer(msg, start).await {
+            Ok(reply) => reply,
+            Err(e) => Some(self.error(e)),
+        }
+    }
+
+    /// The steps of one request, each of which may end it with the client's error reply.
+    async fn answer(
+        &mut self,
+        msg: Message,
+        start: Instant,
+    ) -> Result<Option<Message>, RequestError> {
+        let Some(bytes) = self.request_bytes(msg)? else {
+            return Ok(None);
+        };
+        let obs = decode_request(bytes, self.options().max_frame_bytes).await?;
+        if self.episode_boundary(&obs) {
+            return binary(&Value::map([("reset", Value::Bool(true))])).map(Some);
+        }
+        let (entries, infer_ms) = self.infer(obs).await?;
+        self.reply(entries, start, infer_ms).map(Some)
+    }
+
+    /// A request's bytes: a binary frame within `--max-frame-mb` (None: a control frame, which
+    /// needs no answer).
+    fn request_bytes(&self, msg: Message) -> Result<Option<Bytes>, RequestError> {
         let bytes = match msg {
             Message::Binary(b) => b,
-            Message::Text(_) => {
-                return Some(
-                    self.error("requests must be binary msgpack frames, got a text frame".into()),
-                )
-            }
+            Message::Text(_) => return Err(RequestError::TextFrame),
             // Pings are answered by tungstenite; pongs and closes need nothing here.
-            _ => return None,
+            _ => return Ok(None),
         };
         let max = self.options().max_frame_bytes;
         if bytes.len() > max {
-            return Some(self.error(format!(
-                "request frame is {} bytes, larger than the server's limit of {max} bytes \
-                 (--max-frame-mb)",
-                bytes.len()
-            )));
+            return Err(RequestError::FrameTooLarge {
+                len: bytes.len(),
+                max,
+            });
         }
-        let limits = Limits {
-            max_bytes: max,
-            ..Limits::default()
-        };
-        // Decoding a large frame is CPU work: off the async workers too.
-        let obs = match tokio::task::spawn_blocking(move || decode(&bytes, &limits)).await {
-            Ok(Ok(v)) => v,
-            Ok(Err(e)) => return Some(self.error(format!("malformed request: {e}"))),
-            Err(e) => return Some(self.error(format!("internal error: {e}"))),
-        };
-        // Episode boundaries: an explicit reset, or a new episode_id.
+        Ok(Some(bytes))
+    }
+
+    /// Episode boundaries: an explicit `{"reset": true}` (answered by itself: returns true), or
+    /// a new `episode_id` (a fresh cache, and the request goes on). Both reset the cache.
+    fn episode_boundary(&mut self, obs: &Value) -> bool {
         if obs.get("reset").and_then(Value::as_bool) == Some(true) {
             self.cache = Some(self.state.inference.new_cache());
             self.episode = None;
-            let reply = Value::map([("reset", Value::Bool(true))]);
-            return Some(self.binary(&reply));
+            return true;
         }
         if let Some(id) = obs.get("episode_id") {
             if self.episode.as_ref() != Some(id) {
@@ -312,6 +329,12 @@ impl<'a> Session<'a> {
                 self.episode = Some(id.clone());
             }
         }
+        false
+    }
+
+    /// Runs the policy on the inference thread with this connection's cache (refused at once
+    /// when the queue is full); the reply's entries and the milliseconds it took.
+    async fn infer(&mut self, obs: Value) -> Result<(Vec<(String, Value)>, f64), RequestError> {
         let cache = self
             .cache
             .take()
@@ -322,73 +345,72 @@ impl<'a> Session<'a> {
             Err((Busy { max_queued }, cache)) => {
                 self.cache = Some(cache);
                 self.state.metrics().busy_requests += 1;
-                return Some(self.error(format!(
-                    "server busy: {max_queued} requests already wait for the model \
-                     (--max-queued-requests); retry"
-                )));
+                return Err(RequestError::Busy { max_queued });
             }
         };
         let (result, cache) = match rx.await {
             Ok(outcome) => outcome,
             Err(_) => (
-                Err("internal error: the inference thread stopped".into()),
+                Err(RequestError::Internal(
+                    "the inference thread stopped".into(),
+                )),
                 self.state.inference.new_cache(),
             ),
         };
         self.cache = Some(cache);
         let infer_ms = infer_start.elapsed().as_secs_f64() * 1e3;
         match result {
-            Ok(Value::Map(mut entries)) => {
-                let mut timing = vec![("infer_ms".to_string(), Value::Float(infer_ms))];
-                if let Some(p) = self.prev_total_ms {
-                    timing.push(("prev_total_ms".to_string(), Value::Float(p)));
-                }
-                entries.push(("server_timing".into(), Value::Map(timing)));
-                let reply = Value::Map(entries);
-                let route = reply
-                    .get("strata")
-                    .and_then(|s| s.get("route"))
-                    .and_then(Value::as_str)
-                    .map(str::to_string);
-                let encoded = match encode(&reply) {
-                    Ok(bytes) => bytes,
-                    Err(e) => return Some(self.error(format!("internal error: reply: {e}"))),
-                };
-                // openpi's `prev_total_ms` is the previous request's receipt-to-reply time.
-                let total = start.elapsed().as_secs_f64() * 1e3;
-                self.prev_total_ms = Some(total);
-                let mut m = self.state.metrics();
-                m.record(total, route.as_deref());
-                if m.requests.is_multiple_of(100) {
-                    tracing::info!(event = "metrics", metrics = %m.json(&self.state.gauges()));
-                }
-                Some(Message::Binary(encoded.into()))
-            }
-            Ok(other) => {
-                Some(self.error(format!("internal error: reply is {}", other.type_name())))
-            }
-            Err(msg) => {
-                if msg.starts_with(NON_FINITE_ACTIONS) {
-                    self.state.metrics().non_finite_actions += 1;
-                }
-                tracing::warn!(event = "bad request", error = %msg);
-                Some(self.error(msg))
+            Ok(Value::Map(entries)) => Ok((entries, infer_ms)),
+            Ok(other) => Err(RequestError::Internal(format!(
+                "reply is {}",
+                other.type_name()
+            ))),
+            Err(e) => {
+                tracing::warn!(event = "bad request", error = %e);
+                Err(e)
             }
         }
     }
 
-    /// `reply` as a binary frame, or an error reply when it cannot be encoded.
-    fn binary(&self, reply: &Value) -> Message {
-        match encode(reply) {
-            Ok(bytes) => Message::Binary(bytes.into()),
-            Err(e) => self.error(format!("internal error: reply: {e}")),
+    /// The reply frame: the policy's entries plus openpi's `server_timing`, recorded in the
+    /// metrics.
+    fn reply(
+        &mut self,
+        mut entries: Vec<(String, Value)>,
+        start: Instant,
+        infer_ms: f64,
+    ) -> Result<Message, RequestError> {
+        let mut timing = vec![("infer_ms".to_string(), Value::Float(infer_ms))];
+        if let Some(p) = self.prev_total_ms {
+            timing.push(("prev_total_ms".to_string(), Value::Float(p)));
         }
+        entries.push(("server_timing".into(), Value::Map(timing)));
+        let reply = Value::Map(entries);
+        let route = reply
+            .get("strata")
+            .and_then(|s| s.get("route"))
+            .and_then(Value::as_str)
+            .map(str::to_string);
+        let frame = binary(&reply)?;
+        // openpi's `prev_total_ms` is the previous request's receipt-to-reply time.
+        let total = start.elapsed().as_secs_f64() * 1e3;
+        self.prev_total_ms = Some(total);
+        let mut m = self.state.metrics();
+        m.record(total, route.as_deref());
+        if m.requests.is_multiple_of(100) {
+            tracing::info!(event = "metrics", metrics = %m.json(&self.state.gauges()));
+        }
+        Ok(frame)
     }
 
     /// An error reply (openpi-client raises text frames as `RuntimeError`), counted.
-    fn error(&self, msg: String) -> Message {
-        self.state.metrics().errors += 1;
-        Message::Text(msg.into())
+    fn error(&self, e: RequestError) -> Message {
+        let mut m = self.state.metrics();
+        m.errors += 1;
+        if matches!(e, RequestError::NonFiniteActions { .. }) {
+            m.non_finite_actions += 1;
+        }
+        Message::Text(e.to_string().into())
     }
 
     /// Sends one frame within the request timeout: a client that stops reading its replies
@@ -416,6 +438,24 @@ impl<'a> Session<'a> {
         )
         .await;
     }
+}
+
+/// The observation, decoded off the async workers (decoding a large frame is CPU work).
+async fn decode_request(bytes: Bytes, max_bytes: usize) -> Result<Value, RequestError> {
+    let limits = Limits {
+        max_bytes,
+        ..Limits::default()
+    };
+    match tokio::task::spawn_blocking(move || decode(&bytes, &limits)).await {
+        Ok(decoded) => decoded.map_err(RequestError::Malformed),
+        Err(e) => Err(RequestError::Internal(e.to_string())),
+    }
+}
+
+/// `reply` as a binary frame.
+fn binary(reply: &Value) -> Result<Message, RequestError> {
+    let bytes = encode(reply).map_err(|e| RequestError::Internal(format!("reply: {e}")))?;
+    Ok(Message::Binary(bytes.into()))
 }
 
 /// Whether an `Authorization` header is `Api-Key KEY`, compared in constant time for a given
