@@ -5,9 +5,9 @@
 #
 #   tools/bench/vs_torch.sh TORCH_DIR [ROUNDS] [OUT]
 #
-# TORCH_DIR is what ../shared/baselines/setup_torch_env.sh made (venv/, lerobot_src/, vggt_src/);
-# BASELINES (default ../shared/baselines beside the repository) holds pi0_build.py and the
-# inference timing scripts; STRATA (default target/release/strata) is the binary; ROWS picks rows
+# TORCH_DIR is the official code's environment (venv/ with torch, lerobot_src/, vggt_src/), made
+# by the baselines' setup script; BASELINES (required) is the folder of those baseline scripts
+# (pi0_build.py and the inference timing scripts), which are not part of this repository; STRATA (default target/release/strata) is the binary; ROWS picks rows
 # (default "vggt pi0 train"). Each round runs every row once per side, PyTorch first in odd rounds
 # and strata first in even ones. Peak RSS is each process's maximum resident set (GNU time %M).
 # Both sides use 2 threads, f32, random weights.
@@ -17,7 +17,7 @@ rounds=${2:-3}
 out=${3:-bench/results/cpu_vs_torch.json}
 here=$(cd "$(dirname "$0")" && pwd)
 repo=$(cd "$here/../.." && pwd)
-baselines=${BASELINES:-$repo/../shared/baselines}
+baselines=${BASELINES:?set BASELINES to the folder holding the baseline scripts (pi0_build.py, torch_baseline_*.py)}
 strata=${STRATA:-$repo/target/release/strata}
 rows=${ROWS:-vggt pi0 train}
 py="$torch_dir/venv/bin/python"

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Builds the CUDA `strata` binary on a machine without a GPU (docs: /work/shared/notes/gpu-build.md)
+# Builds the CUDA `strata` binary on a machine without a GPU (README.md, section GPU)
 # and packs it for the GPU machine, which has no Rust toolchain and gets only a small working tree:
 #   .gpu/strata.xz      the stripped binary (~61 MiB), xz-compressed (~8 MB)
 #   .gpu/run_on_gpu.sh  finds the image's CUDA 13 libraries and runs it
@@ -18,8 +18,7 @@ cargo fetch --quiet
 # The toolkit (nvcc, headers, link libs + libcuda stub) from PyPI, installed once per CUDA_VENV.
 stub=$(ls "$CUDA_VENV"/lib/python3*/site-packages/nvidia/cu13/lib/stubs/libcuda.so 2>/dev/null | head -1 || true)
 if [[ -z $stub ]]; then
-  setup=/work/shared/gpu/setup_cuda13_pip.sh
-  [[ -f $setup ]] || setup=$here/setup_cuda13_pip.sh
+  setup=$here/setup_cuda13_pip.sh
   eval "$(bash "$setup" | tail -1)"
 else
   cu=${stub%/lib/stubs/libcuda.so}

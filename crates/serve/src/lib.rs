@@ -14,6 +14,7 @@ pub mod inference;
 pub mod limits;
 mod metrics;
 pub mod msgpack;
+pub mod profile;
 pub mod server;
 mod session;
 pub mod transport;

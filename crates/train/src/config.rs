@@ -1,6 +1,6 @@
 //! Training configuration and presets.
 //!
-//! Every preset number is the paper's (`../shared/paper/000_a77e592d14013103.txt`, Appendix
+//! Every preset number is the paper's (the StrataVLA paper, Appendix
 //! "Additional Training and Data Details"): the rows of Table `tab:optimization_details`
 //! (lines 588–687: steps, batch, backbone / action / GA / router peak LR, warm-up per stage; a
 //! dash = frozen = 0 here), the samplers of §"Dataset Construction and Sampling" (lines

@@ -1,5 +1,5 @@
 //! Every training preset against the paper, cell by cell: Table `tab:optimization_details`
-//! (`../shared/paper/000_a77e592d14013103.txt` lines 588–687), the samplers and dev splits of
+//! (the StrataVLA paper's appendix, lines 588–687 of its LaTeX source), the samplers and dev splits of
 //! §"Dataset Construction and Sampling", N_force, λ and the router dropout. The table is copied
 //! here by hand from the paper, not from the presets.
 

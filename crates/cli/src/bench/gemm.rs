@@ -12,7 +12,7 @@ use serde_json::json;
 pub struct GemmBench {
     /// Shapes `MxKxN` (an `[M, K]` activation times the transpose of an `[N, K]` weight, as
     /// `Linear` multiplies); default: π0 mid's prefix MLP and projections, its expert MLP, the
-    /// SigLIP MLP and the 600×1024·1024×4096 reference shape of `../shared/notes/cpu-gemm.md`.
+    /// SigLIP MLP and the 600×1024·1024×4096 reference shape of issue 16’s GEMM roof.
     #[arg(long, value_delimiter = ',')]
     shapes: Vec<String>,
     /// Timed calls per shape (the median is reported), after 3 untimed ones.

@@ -1,7 +1,7 @@
 //! LeRobot dataset reader: codebase v3.0 and v2.1, frames from parquet, images from mp4 (shared
 //! v3.0 files or per-episode v2.1 files) or from parquet (HF `Image` structs of PNG/JPEG bytes).
 //!
-//! Layouts (see `/work/shared/notes/data-and-eval.md` and lerobot's `datasets/utils.py`):
+//! Layouts (lerobot's `datasets/utils.py` and `datasets/lerobot_dataset.py`):
 //! - v3.0: `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet` (task string in the column
 //!   `task` — pandas' index column — or `__index_level_0__`, plus `task_index`; `meta/tasks.jsonl`
 //!   is accepted too), `meta/episodes/chunk-*/file-*.parquet` (one row per episode), frames in the
