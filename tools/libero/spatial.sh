@@ -31,6 +31,10 @@
 #   protocol's: 220)   A quick check of the whole path: TASKS=0,1 EPISODES=1 BASE_UPDATES=4 MORE=4
 #   STAGE1=2 TRIALS=1 MAX_STEPS=10 REPORT=target/spatial-smoke/report tools/libero/spatial.sh target/spatial-smoke
 #   REPORT (bench/results/libero_spatial: the prefix of the result files)
+#   SINGLE_UPDATES (BASE_UPDATES + MORE: the single-task model's updates)
+#   ONLY_SINGLE_TASK (0; 1: only the single-task model: its 20 demos, training, evaluation and
+#   report fit one ~3 h session on one core at SINGLE_UPDATES=6000; tools/libero/task0_branches.sh
+#   then branches it as the 10-task base is branched)
 #   STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
 # Wall time on the 2-core development VM (one thread per job, ~1.2 s per update at batch 8):
 # recording ~60 s per kept demo (~3.3 h for 200), training ~7 h for the base and ~1.7 h for each
@@ -53,99 +57,40 @@ VIDEO_TASKS=${VIDEO_TASKS:-0}
 TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}
 MAX_STEPS=${MAX_STEPS:-}
 REPORT=${REPORT:-bench/results/libero_spatial}
+SINGLE_UPDATES=${SINGLE_UPDATES:-$((BASE_UPDATES + MORE))}
+ONLY_SINGLE_TASK=${ONLY_SINGLE_TASK:-0}
 STRATA=${STRATA:-target/release/strata}
 PY=${PY:-target/libero-venv/bin/python}
 [ -x "$STRATA" ] || { echo "no strata binary at $STRATA (cargo build --release -p strata-cli)" >&2; exit 1; }
 [ -x "$PY" ] || { echo "no LIBERO venv at $PY (tools/libero/make_venv.sh target/libero-venv)" >&2; exit 1; }
 [ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
 mkdir -p "$WORK"
-step() { echo "== $(date +%T) $*" >&2; }
-root=$(pwd)
+. tools/libero/spatial_lib.sh
 
-# 1. Demonstrations, kept attempt by attempt; the datasets are written once every task is done.
-record() {  # record OUT TASKS
-  if [ ! -f "$1/meta/info.json" ]; then
-    (cd tools/libero && "$root/$PY" lerobot_dataset.py --out "$root/$1" --tasks "$2" \
-       --episodes-per-task "$EPISODES" --render-size "$RENDER" --action-noise "$NOISE" --depth \
-       --parts "$root/$WORK/parts" --report "$root/$1.report.json")
-  fi
-}
 step "demonstrations of task 0 (the single-task model's data)"
 record "$WORK/demos_task0" 0
-
-# Training configs: the tiny preset, from-scratch rates for the backbone and the expert.
-config() {  # config OUT STAGE1_STEPS STAGE2_STEPS
-  "$STRATA" train --print-config --preset tiny --stage1-steps "$2" --stage2-steps "$3" --batch-size "$BATCH" \
-    | LR="$LR" "$PY" -c '
-import json, os, sys
-c = json.load(sys.stdin)
-lr = float(os.environ["LR"])
-for name in ("stage1", "stage2"):
-    s = c[name]
-    s["warmup"] = min(500, s["steps"] // 10)
-c["stage2"]["lr"].update(backbone=lr, action_expert=lr)
-c.update(eval_every=500, save_every=500, log_every=10)
-json.dump(c, sys.stdout, indent=1)' > "$1"
-}
-
-latest() {  # latest RUN -> its newest checkpoint folder
-  echo "$1/$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["path"])' "$1/latest.json")"
-}
-
-train() {  # train NAME INIT DATASET STAGE1 STAGE2 FLAGS...
-  local name=$1 init=$2 data=$3 s1=$4 s2=$5
-  shift 5
-  local run="$WORK/$name"
-  config "$WORK/$name.config.json" "$s1" "$s2"
-  local resume=()
-  [ -f "$run/latest.json" ] && resume=(--resume)
-  step "training $name: $s1 + $s2 updates from $init ${resume[*]:-}"
-  "$STRATA" train --init "$init" --dataset "$data" --out "$run" --config "$WORK/$name.config.json" \
-    "$@" "${resume[@]}"
-}
 
 # 2-4. Models; the single-task one in the background from here on.
 [ -f "$WORK/pi0/model.safetensors" ] || "$STRATA" checkpoint init --preset tiny --pi0-only --seed 0 "$WORK/pi0"
 step "single-task training in the background (log: $WORK/single-task.log)"
-train single-task "$WORK/pi0" "$WORK/demos_task0" 0 $((BASE_UPDATES + MORE)) --no-geometry \
+train single-task "$WORK/pi0" "$WORK/demos_task0" 0 "$SINGLE_UPDATES" --no-geometry \
   >> "$WORK/single-task.log" 2>&1 &
 single=$!
-step "demonstrations: $EPISODES per task, tasks $TASKS, $RENDER px, depth, noise $NOISE"
-record "$WORK/demos" "$TASKS"
-train base "$WORK/pi0" "$WORK/demos" 0 "$BASE_UPDATES" --no-geometry
-base=$(latest "$WORK/base")
-train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry
-train strata-depth "$base" "$WORK/demos" "$STAGE1" $((MORE - STAGE1)) --geometry-expert depth
+TEN_TASK_MODELS=(base base-continued strata-depth)
+if [ "$ONLY_SINGLE_TASK" = 1 ]; then
+  TEN_TASK_MODELS=()
+else
+  step "demonstrations: $EPISODES per task, tasks $TASKS, $RENDER px, depth, noise $NOISE"
+  record "$WORK/demos" "$TASKS"
+  train base "$WORK/pi0" "$WORK/demos" 0 "$BASE_UPDATES" --no-geometry
+  base=$(latest "$WORK/base")
+  train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry
+  train strata-depth "$base" "$WORK/demos" "$STAGE1" $((MORE - STAGE1)) --geometry-expert depth
+fi
 wait "$single" || { echo "single-task training failed: see $WORK/single-task.log" >&2; exit 1; }
 
-# 5. Evaluation, one file per model and task.
-evaluate() {  # evaluate MODEL TASKS...
-  local model=$1
-  shift
-  local ckpt
-  ckpt=$(latest "$WORK/$model")
-  mkdir -p "$WORK/eval/$model"
-  for t in "$@"; do
-    local out="$WORK/eval/$model/task$t.json"
-    [ -f "$out" ] && continue
-    local extra=()
-    [[ ",$VIDEO_TASKS," == *",$t,"* ]] && extra+=(--video-dir "$WORK/videos/$model")
-    [ -n "$MAX_STEPS" ] && extra+=(--max-steps "$MAX_STEPS")
-    step "evaluating $model on task $t ($TRIALS trials)"
-    "$STRATA" eval libero --checkpoint "$ckpt" --suite libero_spatial --tasks "$t" --trials "$TRIALS" \
-      --render-size "$RENDER" "${extra[@]}" --out "$out.tmp"
-    mv "$out.tmp" "$out"
-  done
-}
-open_loop() {  # open_loop MODEL DATASET
-  local out="$WORK/eval/$1/open_loop.json"
-  [ -f "$out" ] && return
-  step "open loop: $1 on the demonstrations its run held out"
-  "$STRATA" eval open-loop --checkpoint "$(latest "$WORK/$1")" --dataset "$2" --dev-of "$WORK/$1" \
-    --out "$out.tmp" > /dev/null
-  mv "$out.tmp" "$out"
-}
-for model in base base-continued strata-depth; do
+# 5. Evaluation.
+for model in "${TEN_TASK_MODELS[@]}"; do
   evaluate "$model" ${TASKS//,/ }
   open_loop "$model" "$WORK/demos"
 done

@@ -19,7 +19,10 @@ import pathlib
 import sys
 from typing import Any
 
-MODELS = ("base", "base-continued", "strata-depth", "single-task")
+MODELS = ("base", "base-continued", "strata-depth", "single-task", "single-task-continued", "single-task-depth")
+# Each branch continues from its parent's last update (tools/libero/spatial.sh, task0_branches.sh).
+PARENT = {"base-continued": "base", "strata-depth": "base", "single-task-continued": "single-task",
+          "single-task-depth": "single-task"}
 
 
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -112,14 +115,12 @@ def loss_svg(curves: dict[str, dict[str, list]], path: pathlib.Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    offset = 0
     for model in MODELS:
         c = curves.get(model)
         if not c or not c["train"]:
             continue
-        # The branches continue from the base's last update.
-        offset = curves["base"]["train"][-1][0] if model in ("base-continued", "strata-depth") and curves.get(
-            "base", {}).get("train") else 0
+        parent = curves.get(PARENT.get(model, ""), {}).get("train")
+        offset = parent[-1][0] if parent else 0
         steps = [s + offset for s, _ in c["train"]]
         loss = [v for _, v in c["train"]]
         k = max(1, len(loss) // 200)

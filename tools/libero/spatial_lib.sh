@@ -1,0 +1,73 @@
+# The stages of tools/libero/spatial.sh as functions, shared with tools/libero/task0_branches.sh.
+# Sourced, not run: the caller sets WORK, PY, STRATA, EPISODES, NOISE, RENDER, BATCH, LR, TRIALS,
+# VIDEO_TASKS and MAX_STEPS (spatial.sh documents them) and runs from the repository root.
+root=$(pwd)
+step() { echo "== $(date +%T) $*" >&2; }
+
+# Demonstrations, kept attempt by attempt in WORK/parts; the dataset is written once all are done.
+record() {  # record OUT TASKS
+  if [ ! -f "$1/meta/info.json" ]; then
+    (cd tools/libero && "$root/$PY" lerobot_dataset.py --out "$root/$1" --tasks "$2" \
+       --episodes-per-task "$EPISODES" --render-size "$RENDER" --action-noise "$NOISE" --depth \
+       --parts "$root/$WORK/parts" --report "$root/$1.report.json")
+  fi
+}
+
+# Training configs: the tiny preset, from-scratch rates for the backbone and the expert.
+config() {  # config OUT STAGE1_STEPS STAGE2_STEPS
+  "$STRATA" train --print-config --preset tiny --stage1-steps "$2" --stage2-steps "$3" --batch-size "$BATCH" \
+    | LR="$LR" "$PY" -c '
+import json, os, sys
+c = json.load(sys.stdin)
+lr = float(os.environ["LR"])
+for name in ("stage1", "stage2"):
+    s = c[name]
+    s["warmup"] = min(500, s["steps"] // 10)
+c["stage2"]["lr"].update(backbone=lr, action_expert=lr)
+c.update(eval_every=500, save_every=500, log_every=10)
+json.dump(c, sys.stdout, indent=1)' > "$1"
+}
+
+latest() {  # latest RUN -> its newest checkpoint folder
+  echo "$1/$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["path"])' "$1/latest.json")"
+}
+
+train() {  # train NAME INIT DATASET STAGE1 STAGE2 FLAGS...
+  local name=$1 init=$2 data=$3 s1=$4 s2=$5
+  shift 5
+  local run="$WORK/$name"
+  config "$WORK/$name.config.json" "$s1" "$s2"
+  local resume=()
+  [ -f "$run/latest.json" ] && resume=(--resume)
+  step "training $name: $s1 + $s2 updates from $init ${resume[*]:-}"
+  "$STRATA" train --init "$init" --dataset "$data" --out "$run" --config "$WORK/$name.config.json" \
+    "$@" "${resume[@]}"
+}
+
+# Evaluation, one file per model and task, so a stopped evaluation resumes.
+evaluate() {  # evaluate MODEL TASKS...
+  local model=$1
+  shift
+  local ckpt
+  ckpt=$(latest "$WORK/$model")
+  mkdir -p "$WORK/eval/$model"
+  for t in "$@"; do
+    local out="$WORK/eval/$model/task$t.json"
+    [ -f "$out" ] && continue
+    local extra=()
+    [[ ",$VIDEO_TASKS," == *",$t,"* ]] && extra+=(--video-dir "$WORK/videos/$model")
+    [ -n "$MAX_STEPS" ] && extra+=(--max-steps "$MAX_STEPS")
+    step "evaluating $model on task $t ($TRIALS trials)"
+    "$STRATA" eval libero --checkpoint "$ckpt" --suite libero_spatial --tasks "$t" --trials "$TRIALS" \
+      --render-size "$RENDER" "${extra[@]}" --out "$out.tmp"
+    mv "$out.tmp" "$out"
+  done
+}
+open_loop() {  # open_loop MODEL DATASET
+  local out="$WORK/eval/$1/open_loop.json"
+  [ -f "$out" ] && return
+  step "open loop: $1 on the demonstrations its run held out"
+  "$STRATA" eval open-loop --checkpoint "$(latest "$WORK/$1")" --dataset "$2" --dev-of "$WORK/$1" \
+    --out "$out.tmp" > /dev/null
+  mv "$out.tmp" "$out"
+}
