@@ -119,14 +119,6 @@ pub fn raw_views(frames: &[Tensor; 2]) -> Vec<Tensor> {
     vec![frames[0].clone(), frames[1].clone(), black]
 }
 
-fn route_name(r: Route) -> &'static str {
-    match r {
-        Route::Bypass => "bypass",
-        Route::Hit => "hit",
-        Route::Miss => "miss",
-    }
-}
-
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let spec = RandomStrata::tiny(args.seed);
     let dev = args.device.open()?;
@@ -200,7 +192,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         println!(
             "{:>4}  {:<6} {:>6.3} {:>7}  {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}  {:>9}",
             i,
-            route_name(t.route),
+            t.route.name(),
             t.alpha,
             policy.cache_entries(),
             l.vision,
@@ -238,7 +230,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let n = steps.iter().filter(|s| s.route == r).count();
         println!(
             "| {} | {n} | {} |",
-            route_name(r),
+            r.name(),
             mean(r)
                 .map(|m| format!("{m:.1}"))
                 .unwrap_or_else(|| "-".into())

@@ -21,7 +21,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use serde_json::{json, Value as Json};
 use strata_serve::msgpack::{NdArray, Value};
 use strata_serve::server::{RobotProfile, Runner};
-use strata_vla::{dhash, CacheStats, GeometryCache};
+use strata_vla::{dhash, CacheStats, GeometryCache, Route, RouteCounts};
 
 /// The Python side, compiled in so the binary does not depend on where the repository is.
 const CLIENT_FILES: [(&str, &str); 4] = [
@@ -267,7 +267,9 @@ fn libero_venv(a: VenvArgs) -> anyhow::Result<()> {
 // ---------------------------------------------------------------------------------------------
 // strata eval libero
 
-/// Set by SIGINT / SIGTERM while an evaluation runs.
+/// Set by the first SIGINT / SIGTERM while an evaluation runs: the server's signal counter
+/// ([`strata_serve::server::shutdown_signals`]) on a thread of its own, since the evaluation
+/// loop is synchronous.
 fn interrupt_flag() -> anyhow::Result<Arc<AtomicBool>> {
     let flag = Arc::new(AtomicBool::new(false));
     let f = flag.clone();
@@ -276,21 +278,9 @@ fn interrupt_flag() -> anyhow::Result<Arc<AtomicBool>> {
         .build()?;
     std::thread::spawn(move || {
         rt.block_on(async {
-            let ctrl_c = tokio::signal::ctrl_c();
-            #[cfg(unix)]
-            {
-                use tokio::signal::unix::{signal, SignalKind};
-                match signal(SignalKind::terminate()) {
-                    Ok(mut term) => {
-                        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
-                    }
-                    Err(_) => {
-                        let _ = ctrl_c.await;
-                    }
-                }
-            }
-            #[cfg(not(unix))]
-            let _ = ctrl_c.await;
+            let mut signals = strata_serve::server::shutdown_signals();
+            // The counter's sender lives as long as the runtime, so this returns on a signal.
+            let _ = signals.wait_for(|&n| n > 0).await;
         });
         f.store(true, Ordering::SeqCst);
     });
@@ -772,7 +762,7 @@ fn load_png(path: &Path) -> anyhow::Result<(Vec<u8>, usize, usize)> {
 #[derive(Default)]
 struct EpisodeStats {
     stats: CacheStats,
-    routes: [u64; 3],
+    routes: RouteCounts,
     policy_ms: f64,
     /// Per recorded camera: Hamming distances between the dHashes of consecutive steps.
     distances: Vec<Vec<u32>>,
@@ -943,15 +933,13 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                         .infer(&mut cache, &Value::Map(obs))
                         .map_err(|e| anyhow::anyhow!("{}: step {step}: {e}", ep.name))?;
                     out.policy_ms += t.elapsed().as_secs_f64() * 1e3;
-                    match reply
+                    if let Some(r) = reply
                         .get("strata")
                         .and_then(|s| s.get("route"))
                         .and_then(Value::as_str)
+                        .and_then(Route::from_name)
                     {
-                        Some("bypass") => out.routes[0] += 1,
-                        Some("hit") => out.routes[1] += 1,
-                        Some("miss") => out.routes[2] += 1,
-                        _ => {}
+                        out.routes.add(r);
                     }
                 }
                 None => {
@@ -995,7 +983,7 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
     }
 
     let mut total = CacheStats::default();
-    let mut routes = [0u64; 3];
+    let mut routes = RouteCounts::default();
     let mut policy_ms = 0.0;
     let mut table = String::new();
     table.push_str(&format!("cache statistics: {mode}\n"));
@@ -1026,9 +1014,7 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
         total.writes += s.writes;
         total.router_skips += s.router_skips;
         total.peak_entries = total.peak_entries.max(s.peak_entries);
-        for (t, r) in routes.iter_mut().zip(out.routes) {
-            *t += r;
-        }
+        routes.merge(&out.routes);
         policy_ms += out.policy_ms;
         json_rows.push(json!({
             "episode": ep.name,
@@ -1036,7 +1022,7 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
             "hit_rate": s.hit_rate(),
             "write_rate": s.write_rate(),
             "skip_rate": s.skip_rate(),
-            "routes": {"bypass": out.routes[0], "hit": out.routes[1], "miss": out.routes[2]},
+            "routes": out.routes,
             "policy_ms_per_step": if s.steps > 0 { out.policy_ms / s.steps as f64 } else { 0.0 },
             "hamming_to_previous": out.distances,
             "reuse_relative_error": error_summary(&out.reuse_errors)
@@ -1119,7 +1105,7 @@ fn cache_stats(a: CacheStatsArgs) -> anyhow::Result<()> {
                 "hit_rate": total.hit_rate(),
                 "write_rate": total.write_rate(),
                 "skip_rate": total.skip_rate(),
-                "routes": {"bypass": routes[0], "hit": routes[1], "miss": routes[2]},
+                "routes": routes,
                 "policy_ms_per_step": if total.steps > 0 { policy_ms / total.steps as f64 } else { 0.0 },
                 "hamming_to_previous": distance_json,
                 "reuse_relative_error": error_summary(&all_errors)

@@ -4,6 +4,7 @@
 use std::collections::VecDeque;
 
 use axum::http::{HeaderMap, Uri};
+use strata_vla::{Route, RouteCounts};
 
 /// Request counters and recent latencies for `/metrics` and the periodic log line.
 #[derive(Default)]
@@ -21,7 +22,7 @@ pub(crate) struct Metrics {
     pub errors: u64,
     /// Requests refused because the actions were NaN / ±inf (also counted in `errors`).
     pub non_finite_actions: u64,
-    pub routes: [u64; 3],
+    pub routes: RouteCounts,
     pub latencies_ms: VecDeque<f64>,
     /// Over all requests (the quantiles cover the last [`Self::WINDOW`]).
     pub latency_sum_ms: f64,
@@ -30,18 +31,15 @@ pub(crate) struct Metrics {
 impl Metrics {
     const WINDOW: usize = 1000;
 
-    pub fn record(&mut self, ms: f64, route: Option<&str>) {
+    pub fn record(&mut self, ms: f64, route: Option<Route>) {
         self.requests += 1;
         self.latency_sum_ms += ms;
         if self.latencies_ms.len() == Self::WINDOW {
             self.latencies_ms.pop_front();
         }
         self.latencies_ms.push_back(ms);
-        match route {
-            Some("bypass") => self.routes[0] += 1,
-            Some("hit") => self.routes[1] += 1,
-            Some("miss") => self.routes[2] += 1,
-            _ => {}
+        if let Some(r) = route {
+            self.routes.add(r);
         }
     }
 
@@ -55,7 +53,7 @@ impl Metrics {
     }
 
     pub fn json(&self, gauges: &Gauges) -> serde_json::Value {
-        let served = self.routes.iter().sum::<u64>().max(1) as f64;
+        let served = self.routes.total().max(1) as f64;
         serde_json::json!({
             "connections": self.connections,
             "requests": self.requests,
@@ -73,9 +71,9 @@ impl Metrics {
                 "max_queued_requests": gauges.max_queued_requests,
             },
             "latency_ms": {"p50": self.percentile(0.5), "p90": self.percentile(0.9), "p99": self.percentile(0.99)},
-            "routes": {"bypass": self.routes[0], "hit": self.routes[1], "miss": self.routes[2]},
-            "hit_rate": self.routes[1] as f64 / served,
-            "skip_rate": (self.routes[0] + self.routes[1]) as f64 / served,
+            "routes": self.routes,
+            "hit_rate": self.routes.hit as f64 / served,
+            "skip_rate": (self.routes.bypass + self.routes.hit) as f64 / served,
         })
     }
 
@@ -151,10 +149,14 @@ impl Metrics {
             "Request bytes read from clients and not yet answered.",
             &one(gauges.buffered_bytes as f64),
         );
-        let routes = ["bypass", "hit", "miss"]
+        let routes = Route::ALL
             .iter()
-            .zip(self.routes)
-            .map(|(r, n)| (format!("{{route=\"{r}\"}}"), n as f64))
+            .map(|&r| {
+                (
+                    format!("{{route=\"{}\"}}", r.name()),
+                    self.routes.get(r) as f64,
+                )
+            })
             .collect::<Vec<_>>();
         family(
             "strata_geometry_routes_total",

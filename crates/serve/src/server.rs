@@ -29,7 +29,7 @@ use strata_models::processing::{
 use strata_vla::depth::DepthView;
 use strata_vla::expert::Expert;
 use strata_vla::policy::StepTelemetry;
-use strata_vla::{GeometryCache, GeometryExpert, Route, StrataPolicy};
+use strata_vla::{GeometryCache, GeometryExpert, StrataPolicy};
 
 pub use crate::checkpoint::CheckpointOptions;
 use crate::checkpoint::{find_tokenizer, load_stats, prompt_limit, resolve_delta};
@@ -543,16 +543,11 @@ pub(crate) fn new_cache(spec: Option<CacheSpec>) -> GeometryCache {
 /// StrataVLA's per-request extras (α, route, per-stage latency, cache counters).
 fn strata_telemetry(tel: &StepTelemetry, st: &strata_vla::CacheStats) -> Value {
     let l = &tel.latency_ms;
-    let route = match tel.route {
-        Route::Bypass => "bypass",
-        Route::Hit => "hit",
-        Route::Miss => "miss",
-    };
     let ms = |v: f64| Value::Float(v);
     let n = |v: u64| Value::Int(v as i64);
     Value::map([
         ("alpha", Value::Float(tel.alpha as f64)),
-        ("route", Value::String(route.into())),
+        ("route", Value::String(tel.route.name().into())),
         (
             "latency_ms",
             Value::map([

@@ -13,7 +13,7 @@ use axum::http::{HeaderMap, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Extension, Router};
-use strata_vla::GeometryCache;
+use strata_vla::{GeometryCache, Route};
 use tokio::sync::watch;
 
 use crate::error::RequestError;
@@ -390,13 +390,13 @@ impl<'a> Session<'a> {
             .get("strata")
             .and_then(|s| s.get("route"))
             .and_then(Value::as_str)
-            .map(str::to_string);
+            .and_then(Route::from_name);
         let frame = binary(&reply)?;
         // openpi's `prev_total_ms` is the previous request's receipt-to-reply time.
         let total = start.elapsed().as_secs_f64() * 1e3;
         self.prev_total_ms = Some(total);
         let mut m = self.state.metrics();
-        m.record(total, route.as_deref());
+        m.record(total, route);
         if m.requests.is_multiple_of(100) {
             tracing::info!(event = "metrics", metrics = %m.json(&self.state.gauges()));
         }

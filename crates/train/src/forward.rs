@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Tensor, D};
 use strata_models::pi0::{Embedded, Pi0Inputs, PrefixHook};
 use strata_models::{Error, Result};
 use strata_vla::adapter::GeometryInjection;
-use strata_vla::router::HeadDropout;
+use strata_vla::router::{HeadDropout, PrefixTokens};
 
 use crate::params::Model;
 
@@ -143,13 +143,12 @@ pub(crate) fn condition(
     }
     let prefix = pi0.embed_prefix(inputs)?;
     let dev = prefix.embs.device().clone();
-    let n_img = inputs.images.len() * pi0.config().vision.num_patches();
-    let lp = prefix.embs.dim(1)?;
+    let tokens = PrefixTokens::split(pi0, inputs, &prefix)?;
     let routed = model.router.forward_t(
-        &prefix.embs.narrow(1, n_img, lp - n_img)?,
+        &tokens.lang,
         &inputs.lang_masks,
-        &prefix.embs.narrow(1, 0, n_img)?,
-        &prefix.pad_masks.narrow(1, 0, n_img)?.ne(0f32)?,
+        &tokens.visual,
+        &tokens.visual_mask,
         &batch.quality,
         dropout,
     )?;
@@ -168,11 +167,7 @@ pub(crate) fn condition(
         Gate::Router => routed.alpha.clone(),
         Gate::Off => Tensor::zeros(b, DType::F32, &dev)?,
     };
-    let mut m = vec![0u8; lp];
-    m[..n_img].fill(1);
-    let image_mask = Tensor::from_vec(m, (1, lp), &dev)?
-        .broadcast_as((b, lp))?
-        .contiguous()?;
+    let image_mask = tokens.image_mask(b)?;
     Ok(Conditioning {
         prefix,
         router_alpha: routed.alpha,

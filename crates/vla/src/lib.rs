@@ -30,5 +30,5 @@ pub use cache::{dhash, CacheEvent, CacheKeyConfig, CacheStats, GeometryCache};
 pub use config::StrataConfig;
 pub use expert::GeometryExpert;
 pub use geometry::{geometry_memory, GeometryEncoder};
-pub use policy::{Route, StrataPolicy};
+pub use policy::{Route, RouteCounts, StrataPolicy};
 pub use router::{GeometryRouter, RouterConfig, RouterOutput};

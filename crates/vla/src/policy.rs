@@ -20,7 +20,7 @@ use strata_models::{Error, Result};
 use crate::adapter::{GeometryAdapter, GeometryInjection};
 use crate::cache::{dhash, CacheEvent, CacheStats, GeometryCache};
 use crate::depth::DepthView;
-use crate::router::{quality_score, GeometryRouter};
+use crate::router::{quality_score, GeometryRouter, PrefixTokens};
 
 use crate::config::StrataConfig;
 use crate::expert::GeometryExpert;
@@ -33,6 +33,76 @@ pub enum Route {
     Bypass,
     Hit,
     Miss,
+}
+
+impl Route {
+    /// Every route, in the order counts are reported.
+    pub const ALL: [Route; 3] = [Route::Bypass, Route::Hit, Route::Miss];
+
+    /// The route's name in replies, JSON and metrics (its `Serialize` form).
+    pub fn name(self) -> &'static str {
+        match self {
+            Route::Bypass => "bypass",
+            Route::Hit => "hit",
+            Route::Miss => "miss",
+        }
+    }
+
+    /// The route a reply's `strata.route` names.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|r| r.name() == name)
+    }
+}
+
+/// A cache lookup is the route of a step that used geometry.
+impl From<CacheEvent> for Route {
+    fn from(event: CacheEvent) -> Self {
+        match event {
+            CacheEvent::Hit => Route::Hit,
+            CacheEvent::Miss => Route::Miss,
+        }
+    }
+}
+
+/// Steps counted per route; serialises as `{"bypass": n, "hit": n, "miss": n}`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct RouteCounts {
+    pub bypass: u64,
+    pub hit: u64,
+    pub miss: u64,
+}
+
+impl RouteCounts {
+    pub fn add(&mut self, route: Route) {
+        *self.get_mut(route) += 1;
+    }
+
+    pub fn get(&self, route: Route) -> u64 {
+        match route {
+            Route::Bypass => self.bypass,
+            Route::Hit => self.hit,
+            Route::Miss => self.miss,
+        }
+    }
+
+    fn get_mut(&mut self, route: Route) -> &mut u64 {
+        match route {
+            Route::Bypass => &mut self.bypass,
+            Route::Hit => &mut self.hit,
+            Route::Miss => &mut self.miss,
+        }
+    }
+
+    /// Adds `other`'s counts to these.
+    pub fn merge(&mut self, other: &RouteCounts) {
+        for r in Route::ALL {
+            *self.get_mut(r) += other.get(r);
+        }
+    }
+
+    pub fn total(&self) -> u64 {
+        self.bypass + self.hit + self.miss
+    }
 }
 
 /// Wall-clock per stage, in milliseconds.
@@ -217,19 +287,15 @@ impl<E: GeometryExpert> StrataPolicy<E> {
 
         // Router on the prefix embedding: image tokens of valid cameras, valid language tokens.
         let t = Instant::now();
-        let n_img = inputs.images.len() * self.pi0.config().vision.num_patches();
-        let lp = prefix.embs.dim(1)?;
-        let visual = prefix.embs.narrow(1, 0, n_img)?;
-        let visual_mask = prefix.pad_masks.narrow(1, 0, n_img)?.ne(0f32)?;
-        let lang = prefix.embs.narrow(1, n_img, lp - n_img)?;
+        let tokens = PrefixTokens::split(&self.pi0, inputs, &prefix)?;
         let geo_cameras = self.geometry_cameras(inputs, views.len())?;
         let geo_views: Vec<Tensor> = geo_cameras.iter().map(|&i| views[i].clone()).collect();
         let quality = views_quality(&geo_views)?;
         let routed = self.router.forward(
-            &lang,
+            &tokens.lang,
             &inputs.lang_masks.to_device(&dev)?,
-            &visual,
-            &visual_mask,
+            &tokens.visual,
+            &tokens.visual_mask,
             &quality.to_device(&dev)?,
         )?;
         let alpha = routed.alpha_inference;
@@ -261,17 +327,11 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             })?;
             ms.geometry = lap(&dev, t)?;
             let t = Instant::now();
-            let mut mask = vec![0u8; lp];
-            mask[..n_img].fill(1);
-            let image_mask = Tensor::from_vec(mask, (1, lp), &dev)?;
+            let image_mask = tokens.image_mask(1)?;
             let hook = GeometryInjection::new(&self.adapters, image_mask, memory, alpha.clone());
             let kv = self.pi0.prefix_cache_with(&prefix, Some(&hook))?;
             ms.prefix = lap(&dev, t)?;
-            let route = match event {
-                CacheEvent::Hit => Route::Hit,
-                CacheEvent::Miss => Route::Miss,
-            };
-            (route, kv, hook.ratios())
+            (Route::from(event), kv, hook.ratios())
         };
         let t = Instant::now();
         let (kv, pad) = cache_kv;

@@ -13,6 +13,7 @@ use candle_core::{DType, Module, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use strata_models::nn::Linear;
+use strata_models::pi0::{Embedded, Pi0, Pi0Inputs};
 use strata_models::{Error, Result};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -215,4 +216,47 @@ pub fn quality_score(views: &Tensor) -> Result<Tensor> {
     let exposure = ((1.0 - bright)? - dark)?.clamp(0f32, 1f32)?;
     let q = ((contrast * 0.6)? + (exposure * 0.4)?)?;
     Ok(q.mean(1)?)
+}
+
+/// What the router reads of π0's prefix embedding, and where the adapters write: `embed_prefix`
+/// puts every camera's image tokens first and the language tokens after them (openpi `pi0.py`
+/// `embed_prefix`). One function for serving (`StrataPolicy::step`) and training
+/// (`strata_train::forward`), so the two cannot disagree on the split.
+#[derive(Debug, Clone)]
+pub struct PrefixTokens {
+    /// Image-token embeddings `[B, n_img, D]`.
+    pub visual: Tensor,
+    /// Which image tokens are real (their camera is present) `[B, n_img]`.
+    pub visual_mask: Tensor,
+    /// Language-token embeddings `[B, Lp − n_img, D]` (their mask is the inputs' `lang_masks`).
+    pub lang: Tensor,
+    n_img: usize,
+    len: usize,
+}
+
+impl PrefixTokens {
+    /// Splits `prefix`, π0's embedding of `inputs`.
+    pub fn split(pi0: &Pi0, inputs: &Pi0Inputs, prefix: &Embedded) -> Result<Self> {
+        let n_img = inputs.images.len() * pi0.config().vision.num_patches();
+        let len = prefix.embs.dim(1)?;
+        Ok(Self {
+            visual: prefix.embs.narrow(1, 0, n_img)?,
+            visual_mask: prefix.pad_masks.narrow(1, 0, n_img)?.ne(0f32)?,
+            lang: prefix.embs.narrow(1, n_img, len - n_img)?,
+            n_img,
+            len,
+        })
+    }
+
+    /// The adapters' query mask `M_img`, `[batch, Lp]` u8: 1 at every image-token position.
+    pub fn image_mask(&self, batch: usize) -> Result<Tensor> {
+        let mut m = vec![0u8; self.len];
+        m[..self.n_img].fill(1);
+        let mask = Tensor::from_vec(m, (1, self.len), self.visual.device())?;
+        Ok(if batch == 1 {
+            mask
+        } else {
+            mask.broadcast_as((batch, self.len))?.contiguous()?
+        })
+    }
 }
