@@ -8,6 +8,10 @@ use strata_models::checkpoint::{num_params, Checkpoint};
 use strata_models::pi0::{canonical_name, Pi0, Pi0Config, Pi0Inputs, LEGACY_RENAMES};
 use strata_models::Error;
 
+#[path = "../../../tests/support/compare.rs"]
+mod compare;
+use compare::{max_abs, max_rel};
+
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
 
 #[path = "../../../tests/support/tiny.rs"]
@@ -50,24 +54,6 @@ impl Tiny {
             candle_nn::VarBuilder::from_tensors(self.weights.clone(), DType::F32, &Device::Cpu);
         Pi0::new(&tiny_config(), vb).unwrap()
     }
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
-    d.max(0).unwrap().to_scalar::<f32>().unwrap()
-}
-
-fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-    let s = b
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    max_abs(a, b) / s
 }
 
 #[test]

@@ -9,6 +9,10 @@ use strata_models::checkpoint::{num_params, Checkpoint};
 use strata_models::vggt::{Aggregator, AggregatorConfig};
 use strata_models::Error;
 
+#[path = "../../../tests/support/compare.rs"]
+mod compare;
+use compare::max_rel;
+
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
 
 /// The `vggt_tiny` fixture config (98², embed 64, DINO depth 2 / 4 heads, trunk depth 3 / 4 heads).
@@ -29,19 +33,6 @@ fn save(dir: &Path, file: &str, tensors: &HashMap<String, Tensor>) -> PathBuf {
     let p = dir.join(file);
     candle_core::safetensors::save(tensors, &p).unwrap();
     p
-}
-
-fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap();
-    let s = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-    d.to_scalar::<f32>().unwrap() / s.to_scalar::<f32>().unwrap()
 }
 
 /// Loads `path` with the tiny config and checks its last layer against the fixture.

@@ -6,6 +6,10 @@ use strata_models::vggt::{Aggregator, AggregatorConfig, DinoConfig};
 use strata_vla::geometry::{geometry_memory, MEMORY_STRIDE};
 use strata_vla::GeometryEncoder;
 
+#[path = "../../../tests/support/compare.rs"]
+mod compare;
+use compare::max_abs;
+
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
 
 #[test]
@@ -36,11 +40,6 @@ fn memory_keeps_even_rows_and_cols_view_major() {
     }
     assert_eq!(got, want);
     assert!(geometry_memory(&layer, 4, (h, w), 2).is_err());
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
-    d.max(0).unwrap().to_scalar::<f32>().unwrap()
 }
 
 fn encoder_518() -> GeometryEncoder {
@@ -82,12 +81,12 @@ fn camera_frames_become_361_tokens_per_view() {
     let out = enc.aggregator().forward(&images).unwrap();
     let by_hand =
         geometry_memory(out.last(), out.patch_start_idx, out.grid, MEMORY_STRIDE).unwrap();
-    assert_eq!(max_abs_diff(&mem, &by_hand), 0.0);
+    assert_eq!(max_abs(&mem, &by_hand), 0.0);
 
     // Float CHW views in [0, 1] at the model size pass through unchanged.
     let f = Tensor::rand(0f32, 1f32, (1, 1, 3, 518, 518), &Device::Cpu).unwrap();
     let same = enc.prepare(&f).unwrap();
-    assert_eq!(max_abs_diff(&same, &f), 0.0);
+    assert_eq!(max_abs(&same, &f), 0.0);
 }
 
 #[test]
