@@ -10,8 +10,8 @@
 # demonstrations its run held out, and spatial_report.py rewrites the tables.
 #
 # Usage: tools/libero/task0_branches.sh [WORK_DIR]   (default target/spatial; the single-task
-# model must have finished training there). Settings as spatial.sh's, but MORE (2000) and
-# STAGE1 (500). Wall time here: ~25 min of training (both at once) and ~12 min per evaluation.
+# model must have finished training there). Settings as spatial.sh's, but MORE (1200) and
+# STAGE1 (300). Wall time here: ~25 min of training and ~15 min of evaluation (both at once).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}
@@ -20,8 +20,8 @@ NOISE=${NOISE:-0.1}
 RENDER=${RENDER:-128}
 BATCH=${BATCH:-8}
 LR=${LR:-1e-3}
-MORE=${MORE:-2000}
-STAGE1=${STAGE1:-500}
+MORE=${MORE:-1200}
+STAGE1=${STAGE1:-300}
 TRIALS=${TRIALS:-10}
 VIDEO_TASKS=${VIDEO_TASKS:-0}
 MAX_STEPS=${MAX_STEPS:-}
@@ -45,10 +45,11 @@ depth=$!
 wait "$continued" || { echo "single-task-continued failed: see $WORK/single-task-continued.log" >&2; exit 1; }
 wait "$depth" || { echo "single-task-depth failed: see $WORK/single-task-depth.log" >&2; exit 1; }
 
+# The two evaluations side by side too (each: a server and a simulator, about one core).
 for model in single-task-continued single-task-depth; do
-  evaluate "$model" 0
-  open_loop "$model" "$WORK/demos_task0"
+  (evaluate "$model" 0 && open_loop "$model" "$WORK/demos_task0") >> "$WORK/$model.log" 2>&1 &
 done
+wait
 
 step "report"
 "$PY" tools/libero/spatial_report.py --work "$WORK" --out-prefix "$REPORT"
