@@ -14,12 +14,12 @@
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use strata_models::pi0::PrefixHook;
-use strata_models::Result;
 use strata_vla::adapter::GeometryInjection;
 use strata_vla::router::HeadDropout;
 
 use crate::forward::{condition, loss, objective, Batch, Gate, LossOut, Pass};
 use crate::params::Model;
+use crate::Result;
 
 fn as_hook<'a>(h: &'a Option<GeometryInjection<'_>>) -> Option<&'a dyn PrefixHook> {
     h.as_ref().map(|h| h as &dyn PrefixHook)

@@ -31,7 +31,6 @@ use std::collections::BTreeMap;
 
 use candle_core::DType;
 use serde::{Deserialize, Serialize};
-use strata_models::{Error, Result};
 
 use strata_data::sampler::{
     CategorySceneConfig, SamplerConfig, SuiteMixtureConfig, TemperatureConfig,
@@ -40,6 +39,7 @@ use strata_data::sampler::{
 use crate::data::DataConfig;
 use crate::optim::AdamWConfig;
 use crate::params::Group;
+use crate::{Error, Result};
 
 /// Peak learning rate per optimizer group.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -18,7 +18,6 @@ use strata_models::processing::{
     pad_to_dim, preprocess_cameras, resize_with_pad_u8, CameraFrames, DeltaActions,
     ProcessingRecord, PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
 };
-use strata_models::{Error, Result};
 use strata_vla::config::StrataConfig;
 use strata_vla::depth::DepthView;
 use strata_vla::expert::GeometryExpert;
@@ -26,6 +25,7 @@ use strata_vla::policy::views_quality;
 
 use crate::forward::Batch;
 use crate::labels::WeakLabeler;
+use crate::{Error, Result};
 
 /// Sizes the dataset's decoded-segment LRU to `budget_mib` of frames (one frame decoded to
 /// learn their size), never below the dataset's own default of 4 segments per camera.
@@ -34,7 +34,7 @@ fn size_frame_cache(ds: &LeRobotDataset, train: &[usize], budget_mib: usize) -> 
     let (Some(&first), true) = (train.first(), cameras > 0) else {
         return Ok(());
     };
-    let frame = ds.image(first, &ds.camera_keys()[0], 0).map_err(data_err)?;
+    let frame = ds.image(first, &ds.camera_keys()[0], 0)?;
     let lens: Vec<usize> = train.iter().map(|&e| ds.episodes()[e].length).collect();
     let mean_len = lens.iter().sum::<usize>() as f64 / lens.len() as f64;
     let segment_bytes = (mean_len * frame.data.len() as f64).max(1.0);
@@ -103,10 +103,6 @@ struct EpisodeExtra {
     scene: Option<String>,
 }
 
-fn data_err(e: strata_data::Error) -> Error {
-    Error::Input(e.to_string())
-}
-
 /// A dataset prepared for one model.
 pub struct TrainData<'a> {
     ds: LeRobotDataset,
@@ -151,8 +147,8 @@ fn delta_action_rows(
     for &ep in episodes {
         let len = ds.episodes()[ep].length;
         for t in 0..len {
-            let state = ds.state(ep, t).map_err(data_err)?;
-            let (chunk, pad) = ds.action_chunk(ep, t, horizon).map_err(data_err)?;
+            let state = ds.state(ep, t)?;
+            let (chunk, pad) = ds.action_chunk(ep, t, horizon)?;
             for (a, _) in chunk.iter().zip(&pad).filter(|(_, &p)| !p) {
                 let start = out.len();
                 out.extend_from_slice(a);
@@ -197,15 +193,12 @@ fn camera_depth_feature(
             ds.depth_keys()
         )));
     }
-    let k = ds
-        .depth_intrinsics(&depth_key)
-        .map_err(data_err)?
-        .ok_or_else(|| {
-            Error::Config(format!(
-                "{}: depth feature {depth_key:?} has no info.depth.intrinsics",
-                dataset.display()
-            ))
-        })?;
+    let k = ds.depth_intrinsics(&depth_key)?.ok_or_else(|| {
+        Error::Config(format!(
+            "{}: depth feature {depth_key:?} has no info.depth.intrinsics",
+            dataset.display()
+        ))
+    })?;
     Ok((depth_key, k))
 }
 
@@ -219,7 +212,7 @@ impl<'a> TrainData<'a> {
         expert: &'a dyn GeometryExpert,
         labeler: WeakLabeler,
     ) -> Result<Self> {
-        let ds = LeRobotDataset::open(dataset).map_err(data_err)?;
+        let ds = LeRobotDataset::open(dataset)?;
         if ds.state_dim() > pi0.max_state_dim || ds.action_dim() > pi0.max_action_dim {
             return Err(Error::Config(format!(
                 "{}: state {} / action {} dims exceed the model's max {} / {}",
@@ -299,9 +292,9 @@ impl<'a> TrainData<'a> {
                 d
             })
             .collect();
-        let sampler = cfg.sampler.build(&descs).map_err(data_err)?;
+        let sampler = cfg.sampler.build(&descs)?;
         let train = sampler.train_episodes().to_vec();
-        let state_norm = ClipNorm::fit(&ds.state_rows(&train)).map_err(data_err)?;
+        let state_norm = ClipNorm::fit(&ds.state_rows(&train))?;
         let delta = match cfg.delta_action_dims {
             0 => None,
             n if n <= ds.action_dim() && n <= ds.state_dim() => Some(DeltaActions::first(n)),
@@ -319,8 +312,7 @@ impl<'a> TrainData<'a> {
                 let rows = delta_action_rows(&ds, &train, pi0.chunk_size, d)?;
                 ClipNorm::fit(&rows.chunks(ds.action_dim()).collect::<Vec<_>>())
             }
-        }
-        .map_err(data_err)?;
+        }?;
         let tokenizer = PromptTokenizer::from_file(tokenizer, cfg.max_token_len)?;
         size_frame_cache(&ds, &train, cfg.frame_cache_mib)?;
         Ok(Self {
@@ -408,15 +400,14 @@ impl<'a> TrainData<'a> {
     pub fn dev_items(&self) -> Result<Vec<(usize, usize)>> {
         Ok(self
             .sampler
-            .anchors(Split::Dev, self.cfg.dev_stride.max(1))
-            .map_err(data_err)?
+            .anchors(Split::Dev, self.cfg.dev_stride.max(1))?
             .take(self.cfg.max_dev_samples)
             .collect())
     }
 
     /// Instruction of episode position `ep` at frame `t`.
     pub fn task(&self, ep: usize, t: usize) -> Result<String> {
-        Ok(self.ds.task(ep, t).map_err(data_err)?.to_string())
+        Ok(self.ds.task(ep, t)?.to_string())
     }
 
     /// The frame's geometry memory and quality score, computed once per frame while the
@@ -424,7 +415,7 @@ impl<'a> TrainData<'a> {
     fn memory(
         &self,
         key: (usize, usize),
-        views: impl FnOnce() -> Result<Vec<Tensor>>,
+        views: impl FnOnce() -> strata_models::Result<Vec<Tensor>>,
     ) -> Result<(Tensor, Tensor)> {
         let (ep, t) = key;
         if let Some(m) = self.memories.borrow().get(&key) {
@@ -472,7 +463,7 @@ impl<'a> TrainData<'a> {
         self.depth_features
             .iter()
             .map(|(key, intrinsics)| {
-                let d = self.ds.depth(ep, key, t).map_err(data_err)?;
+                let d = self.ds.depth(ep, key, t)?;
                 Ok(DepthView {
                     depth: d.metres,
                     height: d.height,
@@ -501,7 +492,7 @@ impl<'a> TrainData<'a> {
         let (mut memories, mut qualities) = (Vec::new(), Vec::new());
         let (mut labels, mut labelled) = (Vec::new(), Vec::new());
         for &(ep, t) in items {
-            let images = self.ds.images(ep, t).map_err(data_err)?;
+            let images = self.ds.images(ep, t)?;
             let frame = |slot: usize| -> Result<Option<Tensor>> {
                 self.slots[slot]
                     .map(|i| {
@@ -516,7 +507,7 @@ impl<'a> TrainData<'a> {
                 left_wrist_0_rgb: frame(1)?,
                 right_wrist_0_rgb: frame(2)?,
             };
-            let views = || -> Result<Vec<Tensor>> {
+            let views = || -> strata_models::Result<Vec<Tensor>> {
                 frames
                     .slots()
                     .iter()
@@ -536,23 +527,20 @@ impl<'a> TrainData<'a> {
                 slot_images[s].push(pre.images.narrow(0, s, 1)?);
                 slot_masks[s].push(pre.masks[s] as u8);
             }
-            let task = self.ds.task(ep, t).map_err(data_err)?.to_string();
+            let task = self.ds.task(ep, t)?.to_string();
             let tok = self.tokenizer.tokenize(&task)?;
             tokens.extend(tok.tokens.iter().copied());
             tmasks.extend(tok.mask.iter().map(|&m| m as u8));
-            let raw_state = self.ds.state(ep, t).map_err(data_err)?;
-            let state = self.state_norm.apply(raw_state).map_err(data_err)?;
+            let raw_state = self.ds.state(ep, t)?;
+            let state = self.state_norm.apply(raw_state)?;
             states.extend(pad_to_dim(&state, self.max_state_dim)?);
-            let (chunk, pad) = self
-                .ds
-                .action_chunk(ep, t, self.horizon)
-                .map_err(data_err)?;
+            let (chunk, pad) = self.ds.action_chunk(ep, t, self.horizon)?;
             for mut a in chunk {
                 // openpi's order: DeltaActions on the raw values, then Normalize.
                 if let Some(d) = &self.delta {
                     d.to_delta(&mut a, ad, raw_state)?;
                 }
-                actions.extend(self.action_norm.apply(&a).map_err(data_err)?);
+                actions.extend(self.action_norm.apply(&a)?);
             }
             pads.extend(pad.iter().map(|&p| p as u8 as f32));
             let (memory, quality) = self.memory((ep, t), views)?;

@@ -8,11 +8,11 @@
 
 use candle_core::{DType, Device, Tensor, D};
 use strata_models::pi0::{Embedded, Pi0Inputs, PrefixHook};
-use strata_models::{Error, Result};
 use strata_vla::adapter::GeometryInjection;
 use strata_vla::router::HeadDropout;
 
 use crate::params::Model;
+use crate::{Error, Result};
 
 /// One batch, ready for the model.
 #[derive(Debug, Clone)]

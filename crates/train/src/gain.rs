@@ -5,12 +5,12 @@
 use std::collections::BTreeMap;
 
 use strata_models::pi0::FlowMatchingSampler;
-use strata_models::{Error, Result};
 
 use crate::data::TrainData;
 use crate::forward::{per_sample_flow, Gate};
 use crate::labels::{GainTable, TaskGain};
 use crate::params::ParamStore;
+use crate::{Error, Result};
 
 /// ε of g_k's denominator.
 pub const GAIN_EPS: f64 = 1e-8;

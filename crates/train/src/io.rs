@@ -8,14 +8,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use strata_models::{Error, Result};
 
-pub(crate) fn io_err(path: &Path, source: std::io::Error) -> Error {
-    Error::Io {
-        path: path.display().to_string(),
-        source,
-    }
-}
+use crate::{Error, Result};
 
 fn tmp_name(path: &Path) -> PathBuf {
     let name = path
@@ -29,23 +23,25 @@ fn tmp_name(path: &Path) -> PathBuf {
 pub fn sync_dir(dir: &Path) -> Result<()> {
     File::open(dir)
         .and_then(|f| f.sync_all())
-        .map_err(|e| io_err(dir, e))
+        .map_err(|e| Error::io(dir, e))
 }
 
 /// Writes `bytes` to `path` atomically (temp file, fsync, rename, fsync of the folder).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = tmp_name(path);
-    let mut f = File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
-    f.write_all(bytes).map_err(|e| io_err(&tmp, e))?;
-    f.sync_all().map_err(|e| io_err(&tmp, e))?;
+    let mut f = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
+    f.sync_all().map_err(|e| Error::io(&tmp, e))?;
     drop(f);
-    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
     sync_dir(path.parent().unwrap_or(Path::new(".")))
 }
 
 pub fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> Result<()> {
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| Error::Input(format!("{}: {e}", path.display())))?;
+    let text = serde_json::to_string_pretty(value).map_err(|source| Error::JsonWrite {
+        path: path.to_path_buf(),
+        source,
+    })?;
     write_atomic(path, text.as_bytes())
 }
 
@@ -55,8 +51,8 @@ pub fn save_safetensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Resul
     candle_core::safetensors::save(tensors, &tmp)?;
     File::open(&tmp)
         .and_then(|f| f.sync_all())
-        .map_err(|e| io_err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))?;
+        .map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
     sync_dir(path.parent().unwrap_or(Path::new(".")))
 }
 
@@ -64,7 +60,7 @@ pub fn save_safetensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Resul
 /// [`crate::optim::AdamW::load_state`] move each tensor to its variable's device.
 pub fn load_safetensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     if !path.is_file() {
-        return Err(io_err(
+        return Err(Error::io(
             path,
             std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
         ));
@@ -73,6 +69,6 @@ pub fn load_safetensors(path: &Path) -> Result<HashMap<String, Tensor>> {
 }
 
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::json(path, e))
 }

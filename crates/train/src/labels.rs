@@ -10,7 +10,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
-use strata_models::Result;
+
+use crate::Result;
 
 /// The paper's kinds of "metric or relational concept" an instruction can name (Appendix
 /// "Router Warm-up and Weak Supervision", lines 865–868 of the paper).

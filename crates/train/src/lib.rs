@@ -2,11 +2,13 @@
 //! Weak Supervision"): parameters and stages ([`params`]), AdamW groups and schedules
 //! ([`optim`]), the loss ([`forward`]), weak router labels ([`labels`]) and geometry gains
 //! ([`gain`]), batches from LeRobot datasets ([`data`]), the loop with checkpoints and exact
-//! resume ([`trainer`]), crash-safe files ([`io`]).
+//! resume ([`trainer`]), crash-safe files ([`io`]), and one
+//! error type for all of them ([`Error`]).
 
 pub mod checkpointing;
 pub mod config;
 pub mod data;
+pub mod error;
 pub mod forward;
 pub mod gain;
 pub mod io;
@@ -16,3 +18,5 @@ pub mod params;
 pub mod plot;
 pub mod synthetic;
 pub mod trainer;
+
+pub use error::{Error, Result};

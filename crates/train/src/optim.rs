@@ -9,9 +9,9 @@ use std::collections::{BTreeMap, HashMap};
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var};
 use serde::{Deserialize, Serialize};
-use strata_models::{Error, Result};
 
 use crate::params::{decays, Group};
+use crate::{Error, Result};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -266,7 +266,8 @@ mod cpu {
 
     use candle_core::{CpuStorage, DType, InplaceOp1, Layout, Storage, Tensor};
     use rayon::prelude::*;
-    use strata_models::Result;
+
+    use crate::Result;
 
     /// The step's scalars, in f64 as the composed form passes them to candle.
     pub(super) struct StepConsts {

@@ -15,12 +15,12 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use strata_models::checkpoint::{check_tensors, TensorInfo};
 use strata_models::pi0::{Pi0, Pi0Config};
-use strata_models::{Error, Result};
 use strata_vla::adapter::GeometryAdapter;
 use strata_vla::config::{build_modules, StrataConfig, ADAPTERS_PREFIX, ROUTER_PREFIX};
 use strata_vla::router::GeometryRouter;
 
 use crate::config::Precision;
+use crate::{Error, Result};
 
 /// Optimizer groups, each with its own peak learning rate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -219,10 +219,7 @@ impl ParamStore {
         use strata_models::checkpoint::Checkpoint;
         let read = |name: &str| -> Result<String> {
             let p = dir.join(name);
-            std::fs::read_to_string(&p).map_err(|source| Error::Io {
-                path: p.display().to_string(),
-                source,
-            })
+            std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))
         };
         let cfg_text = read("config.json")?;
         let pi0_cfg = Pi0Config::from_config_json(&cfg_text)?;
@@ -239,7 +236,7 @@ impl ParamStore {
         let strata_cfg: StrataConfig = if strata_path.is_file() {
             let cfg: StrataConfig =
                 serde_json::from_str(&read(strata_vla::config::STRATA_CONFIG_FILE)?)
-                    .map_err(|e| Error::Config(format!("{}: {e}", strata_path.display())))?;
+                    .map_err(|e| Error::json(&strata_path, e))?;
             cfg.check_checkpoint(&ckpt)?;
             let vb = ckpt.var_builder(DType::F32, device);
             for (name, shape) in cfg.param_spec()? {

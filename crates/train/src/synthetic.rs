@@ -16,8 +16,9 @@ use std::path::Path;
 use candle_core::{DType, Tensor};
 use strata_data::{DatasetWriter, Image, ImageStorage};
 use strata_models::rng::SplitMix64;
-use strata_models::{Error, Result};
 use strata_vla::expert::GeometryExpert;
+
+use crate::{Error, Result};
 
 /// Camera key of the synthetic dataset.
 pub const CAMERA: &str = "observation.images.image";
@@ -68,7 +69,8 @@ impl OracleGeometry {
 
 impl GeometryExpert for OracleGeometry {
     /// Looks the frame up by its exact pixels (datasets store these images losslessly).
-    fn encode_views(&self, views: &[Tensor]) -> Result<Tensor> {
+    fn encode_views(&self, views: &[Tensor]) -> strata_models::Result<Tensor> {
+        use strata_models::Error;
         let Some(view) = views.first() else {
             return Err(Error::Input("oracle geometry needs one view".into()));
         };
@@ -122,7 +124,6 @@ fn render(size: usize, u: f32, v: f32, phase: usize, noise_seed: u64) -> Image {
 /// Writes the dataset (LeRobot v3.0, images in parquet so that the oracle finds its frames
 /// again) and returns the oracle with memory width `dim`.
 pub fn write_dataset(root: &Path, spec: &SyntheticSpec, dim: usize) -> Result<OracleGeometry> {
-    let data_err = |e: strata_data::Error| Error::Input(e.to_string());
     let mut w = DatasetWriter::create(
         root,
         10.0,
@@ -131,8 +132,7 @@ pub fn write_dataset(root: &Path, spec: &SyntheticSpec, dim: usize) -> Result<Or
         &[(CAMERA, spec.size, spec.size)],
         ImageStorage::Parquet,
         "synthetic",
-    )
-    .map_err(data_err)?;
+    )?;
     let mut rng = SplitMix64::new(spec.seed);
     let mut depth_of = HashMap::new();
     for ep in 0..spec.episodes {
@@ -159,14 +159,14 @@ pub fn write_dataset(root: &Path, spec: &SyntheticSpec, dim: usize) -> Result<Or
                 )));
             }
             let a: Vec<f32> = (0..3).map(|i| 0.3 * (target[i] - g[i])).collect();
-            w.add_frame(&g, &a, &[img], INSTRUCTION).map_err(data_err)?;
+            w.add_frame(&g, &a, &[img], INSTRUCTION)?;
             for i in 0..3 {
                 g[i] += a[i];
             }
         }
-        w.end_episode().map_err(data_err)?;
+        w.end_episode()?;
     }
-    w.finish().map_err(data_err)?;
+    w.finish()?;
     Ok(OracleGeometry {
         depth_of,
         tokens: OracleGeometry::TOKENS,

@@ -28,7 +28,6 @@ use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 use strata_models::pi0::FlowMatchingSampler;
 use strata_models::rng::SplitMix64;
-use strata_models::{Error, Result};
 use strata_vla::router::HeadDropout;
 
 use crate::checkpointing::loss_and_grads;
@@ -37,12 +36,12 @@ use crate::data::TrainData;
 use crate::forward::{per_sample_flow, Gate};
 use crate::gain::compute_gains;
 use crate::io::{
-    io_err, load_safetensors, read_json, save_safetensors, sync_dir, write_atomic,
-    write_json_atomic,
+    load_safetensors, read_json, save_safetensors, sync_dir, write_atomic, write_json_atomic,
 };
 use crate::labels::GainTable;
 use crate::optim::{AdamW, Schedule};
 use crate::params::{Group, ParamStore, Stage};
+use crate::{Error, Result};
 
 /// Where the loop's state stands after `global_step` updates.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -232,7 +231,7 @@ pub fn train(
         ));
     }
     let out = &opts.out;
-    std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| io_err(out, e))?;
+    std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| Error::io(out, e))?;
     let metrics_path = out.join("metrics.jsonl");
     let mut extended = false;
     let mut st = if opts.resume {
@@ -251,7 +250,7 @@ pub fn train(
                 out.display()
             )));
         }
-        std::fs::write(&metrics_path, b"").map_err(|e| io_err(&metrics_path, e))?;
+        std::fs::write(&metrics_path, b"").map_err(|e| Error::io(&metrics_path, e))?;
         TrainerState {
             global_step: 0,
             stage: if cfg.stage1.steps > 0 {
@@ -278,10 +277,10 @@ pub fn train(
     let mut metrics = std::fs::OpenOptions::new()
         .append(true)
         .open(&metrics_path)
-        .map_err(|e| io_err(&metrics_path, e))?;
+        .map_err(|e| Error::io(&metrics_path, e))?;
     let mut log = |r: &Record| -> Result<()> {
-        let line = serde_json::to_string(r).map_err(|e| Error::Input(e.to_string()))?;
-        writeln!(metrics, "{line}").map_err(|e| io_err(&metrics_path, e))
+        let line = serde_json::to_string(r).map_err(Error::JsonEncode)?;
+        writeln!(metrics, "{line}").map_err(|e| Error::io(&metrics_path, e))
     };
 
     let total = cfg.total_steps();
@@ -584,15 +583,15 @@ fn newest_step_dir(out: &Path) -> Result<Option<PathBuf>> {
         return Ok(None);
     }
     let mut steps = Vec::new();
-    for entry in std::fs::read_dir(&dir).map_err(|e| io_err(&dir, e))? {
-        let path = entry.map_err(|e| io_err(&dir, e))?.path();
+    for entry in std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))? {
+        let path = entry.map_err(|e| Error::io(&dir, e))?.path();
         let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
         match name.as_deref() {
             Some(n) if n.starts_with("step_") => steps.push(path),
             Some(n) if n.starts_with(".step_") && n.ends_with(".old") => {
                 let back = dir.join(&n[1..n.len() - 4]);
                 if !back.exists() {
-                    std::fs::rename(&path, &back).map_err(|e| io_err(&path, e))?;
+                    std::fs::rename(&path, &back).map_err(|e| Error::io(&path, e))?;
                     steps.push(back);
                 }
             }
@@ -637,13 +636,13 @@ fn recover_latest(out: &Path) -> Result<PathBuf> {
             &serde_json::json!({"step": step, "path": dir.strip_prefix(out).unwrap_or(&dir)}),
         )?;
     }
-    for entry in std::fs::read_dir(out).map_err(|e| io_err(out, e))? {
-        let path = entry.map_err(|e| io_err(out, e))?.path();
+    for entry in std::fs::read_dir(out).map_err(|e| Error::io(out, e))? {
+        let path = entry.map_err(|e| Error::io(out, e))?.path();
         let stale = path.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
             n.starts_with(".latest.json.tmp-") || n.starts_with(".metrics.jsonl.tmp-")
         });
         if stale {
-            std::fs::remove_file(&path).map_err(|e| io_err(&path, e))?;
+            std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
         }
     }
     Ok(dir)
@@ -666,7 +665,7 @@ fn resume_state(out: &Path, store: &ParamStore, geometry: bool) -> Result<Traine
 /// power cut mid-append leaves one: lines are appended unsynced, checkpoints are the durable
 /// state); anywhere else it is an error.
 fn read_metrics_with(path: &Path, torn_tail: bool) -> Result<Vec<Record>> {
-    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let lines: Vec<(usize, &str)> = text
         .lines()
         .enumerate()
@@ -683,12 +682,12 @@ fn read_metrics_with(path: &Path, torn_tail: bool) -> Result<Vec<Record>> {
                     "dropping a torn last line (the run stopped mid-write)"
                 );
             }
-            Err(e) => {
-                return Err(Error::Input(format!(
-                    "{} line {}: {e}",
-                    path.display(),
-                    i + 1
-                )))
+            Err(source) => {
+                return Err(Error::JsonLine {
+                    path: path.to_path_buf(),
+                    line: i + 1,
+                    source,
+                })
             }
         }
     }
@@ -733,9 +732,9 @@ fn save_checkpoint(
         .unwrap_or_default();
     let tmp = parent.join(format!(".{name}.tmp"));
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     }
-    std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     if geometry {
         store.save(&tmp.join("model.safetensors"))?;
     } else {
@@ -756,29 +755,28 @@ fn save_checkpoint(
         tmp.join("norm_stats.json"),
         &data.state_norm,
         &data.action_norm,
-    )
-    .map_err(|e| Error::Input(e.to_string()))?;
+    )?;
     // Delta actions and the prompt limit, so that `strata serve` undoes what training did.
     data.processing_record().write(&tmp)?;
     let tok = tmp.join("tokenizer.json");
-    std::fs::copy(&files.tokenizer, &tok).map_err(|e| io_err(&files.tokenizer, e))?;
+    std::fs::copy(&files.tokenizer, &tok).map_err(|e| Error::io(&files.tokenizer, e))?;
     if let Some(vggt) = files.vggt.as_ref().filter(|_| geometry) {
-        let target = std::fs::canonicalize(vggt).map_err(|e| io_err(vggt, e))?;
+        let target = std::fs::canonicalize(vggt).map_err(|e| Error::io(vggt, e))?;
         #[cfg(unix)]
-        std::os::unix::fs::symlink(&target, tmp.join("vggt")).map_err(|e| io_err(&target, e))?;
+        std::os::unix::fs::symlink(&target, tmp.join("vggt")).map_err(|e| Error::io(&target, e))?;
     }
     sync_dir(&tmp)?;
     let old = parent.join(format!(".{name}.old"));
     if dir.exists() {
         if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(|e| io_err(&old, e))?;
+            std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
         }
-        std::fs::rename(dir, &old).map_err(|e| io_err(dir, e))?;
+        std::fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?;
     }
-    std::fs::rename(&tmp, dir).map_err(|e| io_err(dir, e))?;
+    std::fs::rename(&tmp, dir).map_err(|e| Error::io(dir, e))?;
     sync_dir(parent)?;
     if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(|e| io_err(&old, e))?;
+        std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
     }
     Ok(())
 }
@@ -787,7 +785,7 @@ fn save_checkpoint(
 fn prune_checkpoints(out: &Path, keep: usize) -> Result<()> {
     let dir = out.join("checkpoints");
     let mut steps: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .map_err(|e| io_err(&dir, e))?
+        .map_err(|e| Error::io(&dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.file_name()
@@ -798,7 +796,7 @@ fn prune_checkpoints(out: &Path, keep: usize) -> Result<()> {
     steps.sort();
     let n = steps.len();
     for p in steps.into_iter().take(n.saturating_sub(keep)) {
-        std::fs::remove_dir_all(&p).map_err(|e| io_err(&p, e))?;
+        std::fs::remove_dir_all(&p).map_err(|e| Error::io(&p, e))?;
     }
     Ok(())
 }

@@ -82,7 +82,7 @@ impl Fixture {
         resume: bool,
         stop_after: Option<u64>,
         s: &ParamStore,
-    ) -> strata_models::Result<()> {
+    ) -> strata_train::Result<()> {
         let data = self.data(cfg, s);
         let opts = RunOptions {
             out,
