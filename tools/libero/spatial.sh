@@ -44,26 +44,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}
-EPISODES=${EPISODES:-20}
-NOISE=${NOISE:-0.1}
-RENDER=${RENDER:-128}
-BATCH=${BATCH:-8}
-LR=${LR:-1e-3}
 BASE_UPDATES=${BASE_UPDATES:-20000}
 MORE=${MORE:-5000}
 STAGE1=${STAGE1:-1000}
-TRIALS=${TRIALS:-10}
-VIDEO_TASKS=${VIDEO_TASKS:-0}
 TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}
-MAX_STEPS=${MAX_STEPS:-}
-REPORT=${REPORT:-bench/results/libero_spatial}
 SINGLE_UPDATES=${SINGLE_UPDATES:-$((BASE_UPDATES + MORE))}
 ONLY_SINGLE_TASK=${ONLY_SINGLE_TASK:-0}
-STRATA=${STRATA:-target/release/strata}
-PY=${PY:-target/libero-venv/bin/python}
-[ -x "$STRATA" ] || { echo "no strata binary at $STRATA (cargo build --release -p strata-cli)" >&2; exit 1; }
-[ -x "$PY" ] || { echo "no LIBERO venv at $PY (tools/libero/make_venv.sh target/libero-venv)" >&2; exit 1; }
-[ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
 mkdir -p "$WORK"
 . tools/libero/spatial_lib.sh
 

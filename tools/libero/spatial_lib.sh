@@ -1,6 +1,20 @@
 # The stages of tools/libero/spatial.sh as functions, shared with tools/libero/task0_branches.sh.
-# Sourced, not run: the caller sets WORK, PY, STRATA, EPISODES, NOISE, RENDER, BATCH, LR, TRIALS,
-# VIDEO_TASKS and MAX_STEPS (spatial.sh documents them) and runs from the repository root.
+# Sourced, not run, from the repository root, after the caller has set WORK, MORE and STAGE1: the
+# settings both scripts share get their defaults here (spatial.sh documents them).
+EPISODES=${EPISODES:-20}
+NOISE=${NOISE:-0.1}
+RENDER=${RENDER:-128}
+BATCH=${BATCH:-8}
+LR=${LR:-1e-3}
+TRIALS=${TRIALS:-10}
+VIDEO_TASKS=${VIDEO_TASKS:-0}
+MAX_STEPS=${MAX_STEPS:-}
+REPORT=${REPORT:-bench/results/libero_spatial}
+STRATA=${STRATA:-target/release/strata}
+PY=${PY:-target/libero-venv/bin/python}
+[ -x "$STRATA" ] || { echo "no strata binary at $STRATA (cargo build --release -p strata-cli)" >&2; exit 1; }
+[ -x "$PY" ] || { echo "no LIBERO venv at $PY (tools/libero/make_venv.sh target/libero-venv)" >&2; exit 1; }
+[ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
 root=$(pwd)
 step() { echo "== $(date +%T) $*" >&2; }
 

@@ -15,22 +15,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}
-EPISODES=${EPISODES:-20}
-NOISE=${NOISE:-0.1}
-RENDER=${RENDER:-128}
-BATCH=${BATCH:-8}
-LR=${LR:-1e-3}
 MORE=${MORE:-1200}
 STAGE1=${STAGE1:-300}
-TRIALS=${TRIALS:-10}
-VIDEO_TASKS=${VIDEO_TASKS:-0}
-MAX_STEPS=${MAX_STEPS:-}
-REPORT=${REPORT:-bench/results/libero_spatial}
-STRATA=${STRATA:-target/release/strata}
-PY=${PY:-target/libero-venv/bin/python}
-[ -x "$STRATA" ] || { echo "no strata binary at $STRATA (cargo build --release -p strata-cli)" >&2; exit 1; }
-[ -x "$PY" ] || { echo "no LIBERO venv at $PY (tools/libero/make_venv.sh target/libero-venv)" >&2; exit 1; }
-[ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
 [ -f "$WORK/single-task/latest.json" ] || { echo "no single-task run in $WORK (tools/libero/spatial.sh with ONLY_SINGLE_TASK=1 first)" >&2; exit 1; }
 . tools/libero/spatial_lib.sh
 
