@@ -16,7 +16,7 @@ mod fixture;
 mod runners;
 
 pub use fixture::{Expected, Fixture};
-pub use runners::{runner_for, runners, Runner};
+pub use runners::{runner_for, runners, FixtureRunner};
 
 use std::collections::BTreeMap;
 use std::fmt;

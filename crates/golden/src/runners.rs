@@ -22,7 +22,7 @@ use strata_vla::{
 use crate::{Fixture, RunOptions};
 
 /// Runs fixtures whose name starts with `prefix`.
-pub struct Runner {
+pub struct FixtureRunner {
     pub prefix: &'static str,
     /// What is run, for reports.
     pub model: &'static str,
@@ -31,8 +31,8 @@ pub struct Runner {
     pub run: fn(&Fixture, &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>>,
 }
 
-static RUNNERS: &[Runner] = &[
-    Runner {
+static RUNNERS: &[FixtureRunner] = &[
+    FixtureRunner {
         prefix: "vggt_",
         model: "VGGT aggregator",
         required: &[
@@ -43,7 +43,7 @@ static RUNNERS: &[Runner] = &[
         ],
         run: run_vggt,
     },
-    Runner {
+    FixtureRunner {
         prefix: "pi0_",
         model: "pi0",
         required: &[
@@ -57,13 +57,13 @@ static RUNNERS: &[Runner] = &[
         ],
         run: run_pi0,
     },
-    Runner {
+    FixtureRunner {
         prefix: "ga_",
         model: "Geometry Adapter",
         required: &["hidden_states"],
         run: run_ga,
     },
-    Runner {
+    FixtureRunner {
         prefix: "router_",
         model: "geometry router",
         required: &[
@@ -77,7 +77,7 @@ static RUNNERS: &[Runner] = &[
         ],
         run: run_router,
     },
-    Runner {
+    FixtureRunner {
         prefix: "dhash_",
         model: "geometry-cache dHash",
         required: &["bits"],
@@ -202,11 +202,11 @@ fn run_dhash(fx: &Fixture, _: &RunOptions) -> anyhow::Result<BTreeMap<String, Te
     )]))
 }
 
-pub fn runners() -> &'static [Runner] {
+pub fn runners() -> &'static [FixtureRunner] {
     RUNNERS
 }
 
-pub fn runner_for(fixture_name: &str) -> Option<&'static Runner> {
+pub fn runner_for(fixture_name: &str) -> Option<&'static FixtureRunner> {
     RUNNERS.iter().find(|r| fixture_name.starts_with(r.prefix))
 }
 

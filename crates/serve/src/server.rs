@@ -39,23 +39,23 @@ pub use crate::profile::{DepthKeys, RobotProfile};
 pub use crate::transport::{serve, shutdown_signals, Shutdown};
 
 /// What is served: StrataVLA, or plain π0 (a checkpoint without `strata_config.json`).
-enum Model {
+enum Served {
     Strata(Box<StrataPolicy<Expert>>),
     Pi0(Box<Pi0>),
 }
 
-impl Model {
+impl Served {
     fn pi0(&self) -> &Pi0 {
         match self {
-            Model::Strata(p) => p.pi0(),
-            Model::Pi0(p) => p,
+            Served::Strata(p) => p.pi0(),
+            Served::Pi0(p) => p,
         }
     }
 }
 
 /// The model and everything around it that one request needs.
 pub struct Runner {
-    policy: Model,
+    policy: Served,
     tokenizer: PromptTokenizer,
     processor: StateActionProcessor,
     sampler: FlowMatchingSampler,
@@ -119,9 +119,9 @@ impl Runner {
         let (dtype, device) = (options.dtype, &options.device);
         check_finite_weights(dir, &vggt)?;
         let policy = if dir.join(strata_vla::config::STRATA_CONFIG_FILE).is_file() {
-            Model::Strata(Box::new(StrataPolicy::open(dir, &vggt, dtype, device)?))
+            Served::Strata(Box::new(StrataPolicy::open(dir, &vggt, dtype, device)?))
         } else {
-            Model::Pi0(Box::new(Pi0::from_pretrained(dir, dtype, device)?))
+            Served::Pi0(Box::new(Pi0::from_pretrained(dir, dtype, device)?))
         };
         let mut processor = stats
             .processor(dir, policy.pi0().config().max_state_dim, &profile)?
@@ -169,11 +169,11 @@ impl Runner {
     /// π0, which has none; `None` without the cache).
     pub fn cache_spec(&self) -> Option<CacheSpec> {
         self.geometry_cache.then(|| match &self.policy {
-            Model::Strata(p) => CacheSpec {
+            Served::Strata(p) => CacheSpec {
                 capacity: p.config().cache_capacity,
                 hamming_radius: p.config().cache_key.hamming_radius,
             },
-            Model::Pi0(_) => CacheSpec {
+            Served::Pi0(_) => CacheSpec {
                 capacity: 1,
                 hamming_radius: 0,
             },
@@ -184,8 +184,8 @@ impl Runner {
     pub fn metadata(&self) -> Value {
         let c = self.policy.pi0().config();
         let (name, layers) = match &self.policy {
-            Model::Strata(p) => ("strata", p.config().layers.clone()),
-            Model::Pi0(_) => ("pi0", Vec::new()),
+            Served::Strata(p) => ("strata", p.config().layers.clone()),
+            Served::Pi0(_) => ("pi0", Vec::new()),
         };
         Value::map([
             ("policy", Value::String(name.into())),
@@ -235,7 +235,7 @@ impl Runner {
         let prompt = self.prompt(obs)?;
         let prepared = self.prepare(&cameras, &raw_state, prompt)?;
         let depth = match &self.policy {
-            Model::Strata(p) if p.expert().reads_depth() => self.depth_views(obs)?,
+            Served::Strata(p) if p.expert().reads_depth() => self.depth_views(obs)?,
             _ => Vec::new(),
         };
         let (actions, telemetry) = self
@@ -387,11 +387,11 @@ impl Runner {
             .sampler
             .noise(&[1, cfg.chunk_size, cfg.max_action_dim], &Device::Cpu)?;
         let (actions, telemetry) = match &self.policy {
-            Model::Strata(p) => {
+            Served::Strata(p) => {
                 let out = p.step_with_depth(cache, &inputs, &views, depth, &noise)?;
                 (out.actions, Some(out.telemetry))
             }
-            Model::Pi0(p) => (p.sample_actions(&inputs, &noise, None)?.actions, None),
+            Served::Pi0(p) => (p.sample_actions(&inputs, &noise, None)?.actions, None),
         };
         let actions = self
             .processor

@@ -17,8 +17,8 @@ use strata_models::pi0::PrefixHook;
 use strata_vla::adapter::GeometryInjection;
 use strata_vla::router::HeadDropout;
 
-use crate::forward::{condition, loss, objective, Batch, Gate, LossOut, Pass};
-use crate::params::Model;
+use crate::forward::{condition, loss, objective, Batch, Gate, LossOut, BatchPass};
+use crate::params::StageModel;
 use crate::Result;
 
 fn as_hook<'a>(h: &'a Option<GeometryInjection<'_>>) -> Option<&'a dyn PrefixHook> {
@@ -29,7 +29,7 @@ fn as_hook<'a>(h: &'a Option<GeometryInjection<'_>>) -> Option<&'a dyn PrefixHoo
 /// joint-attention layers checkpointed. Arguments as [`crate::forward::loss`].
 #[allow(clippy::too_many_arguments)]
 pub fn loss_and_grads(
-    model: &Model,
+    model: &StageModel,
     batch: &Batch,
     gate: Gate,
     noise: &Tensor,
@@ -65,7 +65,7 @@ pub fn loss_and_grads(
     // nothing (the suffix read the prefix's keys and values inside the last layer).
     let last = Var::from_tensor(&s)?;
     let (_, sq) = stack.head(last.as_tensor())?;
-    let pass = Pass {
+    let pass = BatchPass {
         sq_err: sq.narrow(2, 0, batch.actions.dim(2)?)?,
         router_alpha: c.router_alpha.clone(),
         alpha: c.alpha.clone(),

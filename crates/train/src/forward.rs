@@ -11,7 +11,7 @@ use strata_models::pi0::{Embedded, Pi0Inputs, PrefixHook};
 use strata_vla::adapter::GeometryInjection;
 use strata_vla::router::{HeadDropout, PrefixTokens};
 
-use crate::params::Model;
+use crate::params::StageModel;
 use crate::{Error, Result};
 
 /// One batch, ready for the model.
@@ -95,7 +95,7 @@ pub struct LossOut {
 pub const GATE_LOSS_WEIGHT: f64 = 0.05;
 
 /// The model's pass over a batch: π0's per-element flow loss, the router's α, the α used.
-pub(crate) struct Pass {
+pub(crate) struct BatchPass {
     /// `[B, H, action_dim]` squared error.
     pub sq_err: Tensor,
     pub router_alpha: Tensor,
@@ -116,7 +116,7 @@ pub(crate) struct Conditioning {
 impl Conditioning {
     /// The adapters' hook with the given α (the conditioning's own, or a copy the checkpointed
     /// backward differentiates against); `None` without geometry.
-    pub fn hook<'a>(&self, model: &'a Model, alpha: &Tensor) -> Option<GeometryInjection<'a>> {
+    pub fn hook<'a>(&self, model: &'a StageModel, alpha: &Tensor) -> Option<GeometryInjection<'a>> {
         (self.gate != Gate::Off).then(|| {
             GeometryInjection::new(
                 &model.adapters,
@@ -130,7 +130,7 @@ impl Conditioning {
 }
 
 pub(crate) fn condition(
-    model: &Model,
+    model: &StageModel,
     batch: &Batch,
     gate: Gate,
     dropout: Option<HeadDropout>,
@@ -179,13 +179,13 @@ pub(crate) fn condition(
 }
 
 fn pass(
-    model: &Model,
+    model: &StageModel,
     batch: &Batch,
     gate: Gate,
     noise: &Tensor,
     time: &Tensor,
     dropout: Option<HeadDropout>,
-) -> Result<Pass> {
+) -> Result<BatchPass> {
     let c = condition(model, batch, gate, dropout)?;
     let hook = c.hook(model, &c.alpha);
     let out = model.pi0.forward_train_with(
@@ -196,7 +196,7 @@ fn pass(
         time,
         hook.as_ref().map(|h| h as &dyn PrefixHook),
     )?;
-    Ok(Pass {
+    Ok(BatchPass {
         sq_err: out.loss.narrow(2, 0, batch.actions.dim(2)?)?,
         router_alpha: c.router_alpha,
         alpha: c.alpha,
@@ -206,7 +206,7 @@ fn pass(
 /// Forward + loss for `batch` with flow-matching `noise` `[B, H, action_dim]` and `time` `[B]`;
 /// `dropout` is the routing heads' (training; `None` for evaluation).
 pub fn loss(
-    model: &Model,
+    model: &StageModel,
     batch: &Batch,
     gate: Gate,
     noise: &Tensor,
@@ -220,9 +220,9 @@ pub fn loss(
 
 /// The loss of a pass: the flow loss over real chunk steps plus λ·BCE of the router's α.
 pub(crate) fn objective(
-    model: &Model,
+    model: &StageModel,
     batch: &Batch,
-    p: Pass,
+    p: BatchPass,
     gate_weight: f64,
 ) -> Result<LossOut> {
     let action_dim = batch.actions.dim(2)?;
@@ -262,7 +262,7 @@ pub(crate) fn objective(
 /// Per-sample flow loss `[B]` (mean over real steps and action dims), for dev evaluation and
 /// per-task gains.
 pub fn per_sample_flow(
-    model: &Model,
+    model: &StageModel,
     batch: &Batch,
     gate: Gate,
     noise: &Tensor,

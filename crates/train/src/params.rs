@@ -134,7 +134,7 @@ impl Stage {
 }
 
 /// π0 + adapters + router as one stage builds them.
-pub struct Model {
+pub struct StageModel {
     pub pi0: Pi0,
     pub adapters: BTreeMap<usize, GeometryAdapter>,
     pub router: GeometryRouter,
@@ -302,27 +302,27 @@ impl ParamStore {
 
     /// The model of `stage`: its trainable tensors are the variables themselves, the others
     /// detached views of them (no gradient, no update).
-    pub fn build(&self, stage: Stage) -> Result<Model> {
+    pub fn build(&self, stage: Stage) -> Result<StageModel> {
         self.build_in(stage, Precision::F32)
     }
 
     /// [`Self::build`] in `precision` (autocast): every module casts the f32 variables to its
     /// dtype as it is built, and the casts carry the gradients back to the f32 variables.
-    pub fn build_in(&self, stage: Stage, precision: Precision) -> Result<Model> {
+    pub fn build_in(&self, stage: Stage, precision: Precision) -> Result<StageModel> {
         self.assemble(|name| self.is_trained(stage, name), precision)
     }
 
     /// The model with every tensor detached: evaluation without a graph (fused kernels).
-    pub fn build_frozen(&self) -> Result<Model> {
+    pub fn build_frozen(&self) -> Result<StageModel> {
         self.build_frozen_in(Precision::F32)
     }
 
     /// [`Self::build_frozen`] in `precision`.
-    pub fn build_frozen_in(&self, precision: Precision) -> Result<Model> {
+    pub fn build_frozen_in(&self, precision: Precision) -> Result<StageModel> {
         self.assemble(|_| false, precision)
     }
 
-    fn assemble(&self, tracked: impl Fn(&str) -> bool, precision: Precision) -> Result<Model> {
+    fn assemble(&self, tracked: impl Fn(&str) -> bool, precision: Precision) -> Result<StageModel> {
         let map: HashMap<String, Tensor> = self
             .vars
             .iter()
@@ -339,7 +339,7 @@ impl ParamStore {
         let pi0 = Pi0::new(&self.pi0_cfg, vb.clone())?;
         let (adapters, router) =
             build_modules(&self.strata_cfg, vb.to_dtype(precision.adapters.dtype()))?;
-        Ok(Model {
+        Ok(StageModel {
             pi0,
             adapters,
             router,

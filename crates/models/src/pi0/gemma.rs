@@ -89,7 +89,7 @@ pub trait PrefixHook {
 /// What one pass through the layers attends with: query positions `[B, Lq]`, the additive mask
 /// `[B, Lq, Lk]`, earlier keys/values to attend to, whether to record this pass's keys/values,
 /// and the prefix hook.
-pub(super) struct Pass<'a> {
+pub(super) struct PassInputs<'a> {
     pub(super) positions: &'a Tensor,
     pub(super) mask: &'a Tensor,
     pub(super) cache: Option<&'a KvCache>,
@@ -230,9 +230,9 @@ impl Pi0 {
         &self,
         mut prefix: Option<Tensor>,
         mut suffix: Option<Tensor>,
-        pass: Pass<'_>,
+        pass: PassInputs<'_>,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<KvCache>)> {
-        let Pass {
+        let PassInputs {
             positions,
             mask,
             cache,

@@ -39,7 +39,7 @@ pub use gemma::{KvCache, PrefixHook};
 pub use loading::{canonical_name, LEGACY_RENAMES};
 pub use masks::{additive_mask, att_2d, ATTENTION_MASK_VALUE};
 
-use gemma::{GemmaRmsNorm, LayerContext, Pass, StreamLayer};
+use gemma::{GemmaRmsNorm, LayerContext, PassInputs, StreamLayer};
 use loading::{EXPERT, PALIGEMMA};
 
 /// π0's training forward exposed layer by layer: `train_stack` → `layer` 0‥L−1 → `head`. The
@@ -497,7 +497,7 @@ impl Pi0 {
         let (_, _, cache) = self.run_layers(
             Some(prefix.embs.clone()),
             None,
-            Pass {
+            PassInputs {
                 positions: &positions,
                 mask: &mask,
                 cache: None,
@@ -531,7 +531,7 @@ impl Pi0 {
         let (_, out, _) = self.run_layers(
             None,
             Some(suffix.embs),
-            Pass {
+            PassInputs {
                 positions: &positions,
                 mask: &mask,
                 cache: Some(cache),
