@@ -17,7 +17,7 @@ use strata_models::pi0::PrefixHook;
 use strata_vla::adapter::GeometryInjection;
 use strata_vla::router::HeadDropout;
 
-use crate::forward::{condition, loss, objective, Batch, Gate, LossOut, BatchPass};
+use crate::forward::{condition, loss, objective, Batch, BatchPass, Gate, LossOut};
 use crate::params::StageModel;
 use crate::Result;
 

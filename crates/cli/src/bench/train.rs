@@ -1,7 +1,7 @@
 //! `strata bench train`: seconds per update at the mid config (Stage I and II), and dev loss with
 //! and without geometry on a geometry-dependent synthetic task.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::bail;
@@ -42,7 +42,6 @@ pub struct TrainBench {
 
 /// Seconds per update at the mid config, and the synthetic geometry comparison.
 pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
-    use strata_train::synthetic::{write_dataset, SyntheticSpec};
     let dev = b.device.open_for_training("strata bench train")?;
     let tmp = tempfile::tempdir()?;
     let mut report = serde_json::Map::new();
@@ -50,18 +49,42 @@ pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
         "machine".into(),
         serde_json::json!({"threads": rayon_threads(), "device": b.device.device.to_string(), "dtype": "f32"}),
     );
+    report.insert("mid".into(), mid_seconds_per_update(&b, &dev, tmp.path())?);
+    if b.synthetic_updates > 0 {
+        report.insert(
+            "synthetic".into(),
+            synthetic_comparison(&b, &dev, tmp.path())?,
+        );
+    }
+    if let Some(dir) = b.out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(
+        &b.out,
+        serde_json::to_string_pretty(&serde_json::Value::Object(report))?,
+    )?;
+    println!("wrote {}", b.out.display());
+    Ok(())
+}
 
-    // 1. Mid config: π0 mid (SigLIP 384×6 @224, Gemma 512×6, expert 256×6, full vocabulary),
-    //    VGGT mid as the geometry expert, three adapters; seconds per update per stage.
+/// π0 mid (SigLIP 384×6 @224, Gemma 512×6, expert 256×6, full vocabulary) with VGGT mid as the
+/// geometry expert and three adapters: seconds per update per stage, plain and with gradient
+/// checkpointing, and the memory the updates add.
+fn mid_seconds_per_update(
+    b: &TrainBench,
+    dev: &Device,
+    tmp: &Path,
+) -> anyhow::Result<serde_json::Value> {
+    use strata_train::synthetic::{write_dataset, SyntheticSpec};
     let spec = strata_vla::random::RandomStrata::mid();
     let (tensors, vggt_w) = spec.tensors(true)?;
-    let store = ParamStore::new_on(tensors, spec.pi0.clone(), spec.strata.clone(), &dev)?;
+    let store = ParamStore::new_on(tensors, spec.pi0.clone(), spec.strata.clone(), dev)?;
     let agg = strata_models::vggt::Aggregator::new(
         &spec.vggt,
-        candle_nn::VarBuilder::from_tensors(vggt_w, DType::F32, &dev),
+        candle_nn::VarBuilder::from_tensors(vggt_w, DType::F32, dev),
     )?;
     let expert = GeometryEncoder::new(agg);
-    let ds = tmp.path().join("mid_data");
+    let ds = tmp.join("mid_data");
     let size = 224;
     let oracle = write_dataset(
         &ds,
@@ -74,7 +97,7 @@ pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
         16,
     )?;
     drop(oracle);
-    let tok = tmp.path().join("tokenizer.json");
+    let tok = tmp.join("tokenizer.json");
     std::fs::write(
         &tok,
         strata_vla::random::word_level_tokenizer_json(
@@ -135,130 +158,119 @@ pub fn run_bench(b: TrainBench) -> anyhow::Result<()> {
                 "trainable_params": store.trainable(stage).iter().map(|(_, v)| v.elem_count()).sum::<usize>()}),
         );
     }
-    report.insert(
-        "mid".into(),
-        serde_json::json!({
-            "config": "pi0 mid (SigLIP 384x6 @224, Gemma 512x6, expert 256x6, vocab 257152, chunk 50) + VGGT mid (embed 384, depth 4, 518px) + adapters {1,3,5} + router",
-            "batch_size": b.batch_size,
-            "first_batch_seconds_incl_vggt": first_batch_s,
-            "note": "updates timed with the geometry memory memoised (VGGT is frozen and runs once per frame)",
-            "stages": stages,
-        }),
-    );
+    Ok(serde_json::json!({
+        "config": "pi0 mid (SigLIP 384x6 @224, Gemma 512x6, expert 256x6, vocab 257152, chunk 50) + VGGT mid (embed 384, depth 4, 518px) + adapters {1,3,5} + router",
+        "batch_size": b.batch_size,
+        "first_batch_seconds_incl_vggt": first_batch_s,
+        "note": "updates timed with the geometry memory memoised (VGGT is frozen and runs once per frame)",
+        "stages": stages,
+    }))
+}
 
-    // 2. The geometry-dependent synthetic task: dev loss with adapters (oracle geometry through
-    //    the GeometryExpert trait) against the same run with geometry disabled.
-    if b.synthetic_updates > 0 {
-        let mut rows = Vec::new();
-        for seed in 0..b.seeds {
-            let root = tmp.path().join(format!("syn_{seed}"));
-            let oracle = write_dataset(
-                &root.join("data"),
-                &SyntheticSpec {
-                    episodes: 60,
-                    length: 12,
-                    size: 32,
-                    seed: 100 + seed,
-                },
-                16,
+/// The geometry-dependent synthetic task: dev loss with adapters (oracle geometry through the
+/// GeometryExpert trait) against the same run with geometry disabled, per seed.
+fn synthetic_comparison(
+    b: &TrainBench,
+    dev: &Device,
+    tmp: &Path,
+) -> anyhow::Result<serde_json::Value> {
+    use strata_train::synthetic::{write_dataset, SyntheticSpec};
+    let mut rows = Vec::new();
+    for seed in 0..b.seeds {
+        let root = tmp.join(format!("syn_{seed}"));
+        let oracle = write_dataset(
+            &root.join("data"),
+            &SyntheticSpec {
+                episodes: 60,
+                length: 12,
+                size: 32,
+                seed: 100 + seed,
+            },
+            16,
+        )?;
+        let mut row = serde_json::Map::new();
+        row.insert("seed".into(), seed.into());
+        for geometry in [true, false] {
+            let store = synthetic_store(seed, dev)?;
+            std::fs::write(
+                root.join("tokenizer.json"),
+                strata_vla::random::word_level_tokenizer_json(
+                    strata_train::synthetic::INSTRUCTION,
+                    300,
+                )?,
             )?;
-            let mut row = serde_json::Map::new();
-            row.insert("seed".into(), seed.into());
-            for geometry in [true, false] {
-                let store = synthetic_store(seed, &dev)?;
-                std::fs::write(
-                    root.join("tokenizer.json"),
-                    strata_vla::random::word_level_tokenizer_json(
-                        strata_train::synthetic::INSTRUCTION,
-                        300,
-                    )?,
-                )?;
-                let mut cfg = TrainConfig::preset("tiny")?;
-                cfg.seed = seed;
-                cfg.batch_size = 8;
-                cfg.geometry = geometry;
-                let n = b.synthetic_updates;
-                // Same number of updates either way: with geometry, a short Stage I first.
-                cfg.stage1.steps = if geometry { n / 5 } else { 0 };
-                cfg.stage1.warmup = 10.min(cfg.stage1.steps);
-                cfg.stage2.steps = n - cfg.stage1.steps;
-                cfg.stage2.warmup = 20;
-                cfg.n_force = n / 10;
-                cfg.best_window = n;
-                cfg.eval_every = (n / 6).max(1);
-                cfg.save_every = n;
-                cfg.log_every = 10;
-                cfg.data.sampler = strata_data::sampler::SamplerConfig::Uniform(
-                    strata_data::sampler::UniformConfig {
-                        dev_fraction: 0.2,
-                        split_seed: seed,
-                    },
-                );
-                cfg.data.dev_stride = 3;
-                let data = TrainData::new(
-                    &root.join("data"),
-                    &cfg.data,
-                    store.pi0_config(),
-                    store.strata_config(),
-                    &root.join("tokenizer.json"),
-                    &oracle,
-                    WeakLabeler::new(None),
-                )?;
-                let label = if geometry {
-                    "with_geometry"
-                } else {
-                    "geometry_disabled"
-                };
-                let t = Instant::now();
-                let s = train(
-                    &cfg,
-                    &store,
-                    &data,
-                    &CheckpointFiles {
-                        pi0_config: serde_json::to_string(store.pi0_config())?,
-                        tokenizer: root.join("tokenizer.json"),
-                        vggt: None,
-                    },
-                    &RunOptions {
-                        out: root.join(label),
-                        progress: tracing::enabled!(tracing::Level::INFO),
-                        keep_last: 1,
-                        ..RunOptions::default()
-                    },
-                )?;
-                let final_dev = s.dev_losses.last().map(|d| d.1);
-                tracing::info!(
-                    "synthetic seed {seed} {label}: final dev loss {final_dev:?}, best {:?}",
-                    s.best.as_ref().map(|b| b.dev_loss)
-                );
-                row.insert(
-                    label.into(),
-                    serde_json::json!({"dev_losses": s.dev_losses, "best": s.best, "final_dev_loss": final_dev,
-                        "seconds": t.elapsed().as_secs_f64()}),
-                );
-            }
-            rows.push(serde_json::Value::Object(row));
+            let mut cfg = TrainConfig::preset("tiny")?;
+            cfg.seed = seed;
+            cfg.batch_size = 8;
+            cfg.geometry = geometry;
+            let n = b.synthetic_updates;
+            // Same number of updates either way: with geometry, a short Stage I first.
+            cfg.stage1.steps = if geometry { n / 5 } else { 0 };
+            cfg.stage1.warmup = 10.min(cfg.stage1.steps);
+            cfg.stage2.steps = n - cfg.stage1.steps;
+            cfg.stage2.warmup = 20;
+            cfg.n_force = n / 10;
+            cfg.best_window = n;
+            cfg.eval_every = (n / 6).max(1);
+            cfg.save_every = n;
+            cfg.log_every = 10;
+            cfg.data.sampler =
+                strata_data::sampler::SamplerConfig::Uniform(strata_data::sampler::UniformConfig {
+                    dev_fraction: 0.2,
+                    split_seed: seed,
+                });
+            cfg.data.dev_stride = 3;
+            let data = TrainData::new(
+                &root.join("data"),
+                &cfg.data,
+                store.pi0_config(),
+                store.strata_config(),
+                &root.join("tokenizer.json"),
+                &oracle,
+                WeakLabeler::new(None),
+            )?;
+            let label = if geometry {
+                "with_geometry"
+            } else {
+                "geometry_disabled"
+            };
+            let t = Instant::now();
+            let s = train(
+                &cfg,
+                &store,
+                &data,
+                &CheckpointFiles {
+                    pi0_config: serde_json::to_string(store.pi0_config())?,
+                    tokenizer: root.join("tokenizer.json"),
+                    vggt: None,
+                },
+                &RunOptions {
+                    out: root.join(label),
+                    progress: tracing::enabled!(tracing::Level::INFO),
+                    keep_last: 1,
+                    ..RunOptions::default()
+                },
+            )?;
+            let final_dev = s.dev_losses.last().map(|d| d.1);
+            tracing::info!(
+                "synthetic seed {seed} {label}: final dev loss {final_dev:?}, best {:?}",
+                s.best.as_ref().map(|b| b.dev_loss)
+            );
+            row.insert(
+                label.into(),
+                serde_json::json!({"dev_losses": s.dev_losses, "best": s.best, "final_dev_loss": final_dev,
+                    "seconds": t.elapsed().as_secs_f64()}),
+            );
         }
-        report.insert(
-            "synthetic".into(),
-            serde_json::json!({
-                "task": "target at image position (u, v) and hidden depth d in [0.5, 2]; 3-dim actions 0.3*(p - g) toward p = (u d, v d, d); the oracle geometry expert gives d as sinusoidal memory tokens",
-                "model": "small pi0 (SigLIP 32x2 @42, Gemma 64x3, expert 32x3, chunk 4) + one adapter after layer 0 (D_s 32, 4 heads) + router",
-                "updates": b.synthetic_updates,
-                "dataset": {"episodes": 60, "length": 12, "image": 32, "dev_fraction": 0.2},
-                "runs": rows,
-            }),
-        );
+        rows.push(serde_json::Value::Object(row));
     }
-    if let Some(dir) = b.out.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    std::fs::write(
-        &b.out,
-        serde_json::to_string_pretty(&serde_json::Value::Object(report))?,
-    )?;
-    println!("wrote {}", b.out.display());
-    Ok(())
+    Ok(serde_json::json!({
+        "task": "target at image position (u, v) and hidden depth d in [0.5, 2]; 3-dim actions 0.3*(p - g) toward p = (u d, v d, d); the oracle geometry expert gives d as sinusoidal memory tokens",
+        "model": "small pi0 (SigLIP 32x2 @42, Gemma 64x3, expert 32x3, chunk 4) + one adapter after layer 0 (D_s 32, 4 heads) + router",
+        "updates": b.synthetic_updates,
+        "dataset": {"episodes": 60, "length": 12, "image": 32, "dev_fraction": 0.2},
+        "runs": rows,
+    }))
 }
 
 /// The synthetic comparison's model: a small π0 (SigLIP 32×2 at 42 px, Gemma 64×3, expert
