@@ -11,7 +11,7 @@
 #
 # Usage: tools/libero/task0_branches.sh [WORK_DIR]   (default target/spatial; the single-task
 # model must have finished training there). Settings as spatial.sh's, but MORE (1200) and
-# STAGE1 (300). Wall time here: ~25 min of training and ~15 min of evaluation (both at once).
+# STAGE1 (300). Wall time here: ~35 min of training and ~20 min of evaluation (both at once).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}

@@ -83,8 +83,13 @@ pub(super) fn run(b: StrataBench) -> anyhow::Result<()> {
         peaks: serde_json::Map::new(),
     };
     let rows = time_rows(&mut built.policy, &scene, &dev, &mut timer)?;
-    let (episode_ms, routes) =
-        play_episode(&mut built.policy, &scene, &episode_frames, &mut timer)?;
+    let (episode_ms, routes) = play_episode(
+        &mut built.policy,
+        &built.spec.pi0,
+        &scene,
+        &episode_frames,
+        &mut timer,
+    )?;
     timer.bar.finish_and_clear();
     memory.snapshot(&dev, "after_bench");
     let st = built.policy.cache_stats().clone();
@@ -208,7 +213,6 @@ fn build(
 /// The observation every row sees, prepared on the host as a server receives it (the models
 /// move it).
 struct Scene {
-    pi0: Pi0Config,
     tokens: (Tensor, Tensor),
     state: Tensor,
     noise: Tensor,
@@ -232,7 +236,6 @@ impl Scene {
         let inputs = inputs_for(&frames, &spec.pi0, &tokens, &state)?;
         let views = raw_views(&frames);
         Ok(Self {
-            pi0: spec.pi0.clone(),
             tokens,
             state,
             noise,
@@ -382,6 +385,7 @@ fn stage_summaries(steps: &[StepTelemetry], warmup: usize) -> serde_json::Value 
 /// The demo episode from an empty cache: milliseconds and route of each step.
 fn play_episode(
     policy: &mut StrataPolicy<GeometryEncoder>,
+    pi0: &Pi0Config,
     scene: &Scene,
     frames: &[[Tensor; 2]],
     timer: &mut Timer,
@@ -392,7 +396,7 @@ fn play_episode(
     let mut episode_ms = Vec::new();
     let mut routes = Vec::new();
     for f in frames {
-        let inputs = inputs_for(f, &scene.pi0, &scene.tokens, &scene.state)?;
+        let inputs = inputs_for(f, pi0, &scene.tokens, &scene.state)?;
         timer.dev.synchronize()?;
         let t = Instant::now();
         let out = policy.step(&inputs, &raw_views(f), &scene.noise)?;
