@@ -257,8 +257,8 @@ impl Pi0 {
 
 /// Eager attention with grouped kv heads: q `[B, H, Lq, hd]`, k/v `[B, KV, Lk, hd]`, additive
 /// mask `[B, 1, Lq, Lk]` (in [`crate::nn::compute_dtype`] of q's dtype), scale applied to the
-/// scores, softmax in f32. Returns `[B, Lq, H·hd]`.
-fn grouped_attention(
+/// scores, softmax in f32. Returns `[B, Lq, H·hd]`. OFT's Llama uses it too (`oft::llama`).
+pub(crate) fn grouped_attention(
     q: &Tensor,
     k: &Tensor,
     v: &Tensor,

@@ -35,6 +35,7 @@ mod masks;
 
 pub use config::{prompt_max_len_from_config_json, GemmaConfig, Pi0Config};
 pub use flow::FlowMatchingSampler;
+pub(crate) use gemma::grouped_attention;
 pub use gemma::{KvCache, PrefixHook};
 pub use loading::{canonical_name, LEGACY_RENAMES};
 pub use masks::{additive_mask, att_2d, ATTENTION_MASK_VALUE};

@@ -21,6 +21,8 @@ use strata_vla::{
 
 use crate::{Fixture, RunOptions};
 
+mod oft;
+
 /// Runs fixtures whose name starts with `prefix`.
 pub struct FixtureRunner {
     pub prefix: &'static str,
@@ -56,6 +58,26 @@ static RUNNERS: &[FixtureRunner] = &[
             "sample_v_t_step0",
         ],
         run: run_pi0,
+    },
+    FixtureRunner {
+        prefix: "oft_",
+        model: "OpenVLA-OFT",
+        required: &[
+            "dino_patches",
+            "siglip_patches",
+            "vision_backbone_output",
+            "projector_output",
+            "multimodal_embeddings",
+            "multimodal_attention_mask",
+            "last_hidden_states",
+            "action_positions_mask",
+            "actions_hidden_states",
+            "predicted_actions",
+            "loss",
+            "unnormalized_actions",
+            "predict_actions",
+        ],
+        run: oft::run_oft,
     },
     FixtureRunner {
         prefix: "ga_",

@@ -1,0 +1,225 @@
+//! The `oft_` runner: OpenVLA-OFT's training forward (`run_forward_pass`) and
+//! `predict_action` on the fixture's inputs, with every intermediate the fixture stores.
+
+use std::collections::BTreeMap;
+
+use anyhow::{anyhow, Context};
+use candle_core::{DType, Tensor};
+use serde_json::Value;
+use strata_models::oft::{LlamaConfig, Oft, OftActionConfig, OftConfig, OftNormStats, VitConfig};
+
+use candle_nn::VarBuilder;
+use strata_models::checkpoint::check_tensors;
+
+use super::{bool_of, f64_of, input, usize_of};
+use crate::{Fixture, RunOptions};
+
+/// `config.vision_backbone` entries are named with a description (`"featurizer (DINOv2, …)"`):
+/// the one whose name is `key` or starts with `key ` .
+fn backbone<'a>(vision: &'a Value, key: &str) -> anyhow::Result<(&'a Value, String)> {
+    let obj = vision
+        .as_object()
+        .ok_or_else(|| anyhow!("config.vision_backbone is not an object"))?;
+    obj.iter()
+        .find(|(k, _)| *k == key || k.starts_with(&format!("{key} ")))
+        .map(|(k, v)| (v, format!("vision_backbone.{k}")))
+        .ok_or_else(|| anyhow!("config.vision_backbone has no {key:?} entry"))
+}
+
+fn vit_of(obj: &Value, path: &str) -> anyhow::Result<VitConfig> {
+    let prefix = usize_of(obj, path, "reg_tokens")?;
+    Ok(VitConfig {
+        embed_dim: usize_of(obj, path, "embed_dim")?,
+        depth: usize_of(obj, path, "depth")?,
+        num_heads: usize_of(obj, path, "num_heads")?,
+        mlp_hidden: usize_of(obj, path, "mlp_hidden")?,
+        patch_size: usize_of(obj, path, "patch_size")?,
+        img_size: usize_of(obj, path, "img_size")?,
+        class_token: bool_of(obj, path, "class_token")?,
+        reg_tokens: prefix,
+        layer_scale: bool_of(obj, path, "layer_scale")?,
+        attn_pool: obj.get("global_pool").and_then(Value::as_str) == Some("map"),
+        layer_norm_eps: f64_of(obj, path, "layer_norm_eps")?,
+    })
+}
+
+/// The OFT config of an `oft_*` fixture json (`config.oft`, `config.vision_backbone`,
+/// `config.llm`, `config.action_head`).
+pub fn oft_config(config: &Value) -> anyhow::Result<OftConfig> {
+    let section = |name: &str| {
+        config
+            .get(name)
+            .ok_or_else(|| anyhow!("config.{name} is missing"))
+    };
+    let (o, vision, llm) = (
+        section("oft")?,
+        section("vision_backbone")?,
+        section("llm")?,
+    );
+    let (dino, dino_path) = backbone(vision, "featurizer")?;
+    let (siglip, siglip_path) = backbone(vision, "fused_featurizer")?;
+    let text_config: LlamaConfig =
+        serde_json::from_value(llm.clone()).context("reading config.llm as a LlamaConfig")?;
+    let blocks = config
+        .pointer("/action_head/model")
+        .and_then(Value::as_str)
+        .and_then(|s| {
+            let rest = &s[s.find("num_blocks=")? + 11..];
+            rest[..rest.find(|c: char| !c.is_ascii_digit())?]
+                .parse()
+                .ok()
+        })
+        .unwrap_or(2);
+    let cfg = OftConfig {
+        featurizer: vit_of(dino, &dino_path)?,
+        fused_featurizer: vit_of(siglip, &siglip_path)?,
+        text_config,
+        action: OftActionConfig {
+            num_actions_chunk: usize_of(o, "oft", "NUM_ACTIONS_CHUNK")?,
+            action_dim: usize_of(o, "oft", "ACTION_DIM")?,
+            proprio_dim: usize_of(o, "oft", "PROPRIO_DIM")?,
+            num_images_in_input: usize_of(o, "oft", "num_images_in_input")?,
+            use_proprio: bool_of(o, "oft", "use_proprio")?,
+            num_head_blocks: blocks,
+        },
+    };
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// The fixture's dataset statistics (`config.normalization.dataset_statistics`, key
+/// `config.oft.unnorm_key`).
+fn norm_stats(config: &Value, cfg: &OftConfig) -> anyhow::Result<OftNormStats> {
+    let stats = config
+        .pointer("/normalization/dataset_statistics")
+        .ok_or_else(|| anyhow!("config.normalization.dataset_statistics is missing"))?;
+    let key = config.pointer("/oft/unnorm_key").and_then(Value::as_str);
+    let proprio = cfg.action.use_proprio.then_some(cfg.action.proprio_dim);
+    Ok(OftNormStats::from_json(
+        &stats.to_string(),
+        key,
+        cfg.action.action_dim,
+        proprio,
+    )?)
+}
+
+/// A `[rows, dim]` f64 table as an f32 tensor of `shape`.
+fn f32_tensor(values: Vec<f64>, shape: &[usize]) -> anyhow::Result<Tensor> {
+    let v: Vec<f32> = values.into_iter().map(|x| x as f32).collect();
+    Ok(Tensor::from_vec(v, shape, &candle_core::Device::Cpu)?)
+}
+
+pub(super) fn run_oft(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>> {
+    let cfg = oft_config(fx.config()?).context("reading the fixture config")?;
+    let stats = norm_stats(fx.config()?, &cfg)?;
+    // The whole official key set, including the tensors OFT never reads (`unused_params`).
+    let infos = fx.weight_infos();
+    check_tensors(
+        &fx.json_path.display().to_string(),
+        infos.iter().map(|(n, i)| (n.as_str(), i.clone())),
+        &Oft::param_spec(&cfg)?,
+        "",
+        &[],
+    )?;
+    let vb = VarBuilder::from_tensors(fx.weights(), opts.dtype, &opts.device);
+    let model = Oft::new(&cfg, vb)?;
+    let mut m = BTreeMap::new();
+
+    // normalize_proprio on the raw proprio (the inference path's input).
+    let raw = fx
+        .input("proprio_raw")?
+        .to_dtype(DType::F64)?
+        .to_vec2::<f64>()?;
+    let normalized: Vec<Vec<f64>> = raw
+        .iter()
+        .map(|row| stats.normalize_proprio(row))
+        .collect::<Result<_, _>>()?;
+    let dim = cfg.action.proprio_dim;
+    m.insert(
+        "normalized_proprio".into(),
+        f32_tensor(normalized.concat(), &[raw.len(), dim])?,
+    );
+
+    // Training forward (run_forward_pass).
+    let inputs = strata_models::oft::OftInputs {
+        pixel_values: input(fx, opts, "pixel_values")?,
+        input_ids: fx.input("input_ids")?.to_device(&opts.device)?,
+        attention_mask: fx.input("attention_mask")?.to_device(&opts.device)?,
+        proprio: Some(input(fx, opts, "proprio")?),
+    };
+    let labels = fx.input("labels")?.to_device(&opts.device)?;
+    let out = model.forward(&inputs, &labels, None)?;
+    let losses = model.l1_losses(&out.normalized_actions, &input(fx, opts, "actions")?)?;
+    m.insert("dino_patches".into(), out.vision.dino.clone());
+    m.insert("siglip_patches".into(), out.vision.siglip.clone());
+    m.insert("vision_backbone_output".into(), out.vision.fused.clone());
+    m.insert(
+        "projector_output".into(),
+        out.embedded.projected_patches.clone(),
+    );
+    if let Some(t) = &out.embedded.proprio_token {
+        m.insert("proprio_projector_output".into(), t.clone());
+    }
+    m.insert("multimodal_embeddings".into(), out.embedded.embeds.clone());
+    m.insert(
+        "multimodal_attention_mask".into(),
+        out.embedded.attention_mask.clone(),
+    );
+    m.insert("last_hidden_states".into(), out.last_hidden.clone());
+    m.insert("action_positions_mask".into(), out.action_positions.clone());
+    m.insert("actions_hidden_states".into(), out.actions_hidden.clone());
+    m.insert("predicted_actions".into(), out.normalized_actions.clone());
+    m.insert("loss".into(), losses.loss.reshape(1)?);
+    m.insert("curr_action_l1_loss".into(), losses.curr_action.reshape(1)?);
+    m.insert(
+        "next_actions_l1_loss".into(),
+        losses.next_actions.reshape(1)?,
+    );
+    m.insert(
+        "unnormalized_actions".into(),
+        unnormalize(&stats, &out.normalized_actions)?,
+    );
+
+    // predict_action, one prompt per element (its own length), proprio from normalize_proprio.
+    let ids = fx
+        .input("predict_input_ids")?
+        .to_dtype(DType::I64)?
+        .to_vec2::<i64>()?;
+    let lens = fx
+        .input("predict_prompt_len")?
+        .to_dtype(DType::I64)?
+        .to_vec1::<i64>()?;
+    let prompts: Vec<Vec<u32>> = ids
+        .iter()
+        .zip(&lens)
+        .map(|(row, &n)| row[..n as usize].iter().map(|&t| t as u32).collect())
+        .collect();
+    let proprio = f32_tensor(normalized.concat(), &[raw.len(), dim])?
+        .to_device(&opts.device)?
+        .to_dtype(opts.dtype)?;
+    let pred = model.predict_action(&prompts, &inputs.pixel_values, Some(&proprio), None)?;
+    m.insert(
+        "predict_actions_hidden_states".into(),
+        pred.actions_hidden.clone(),
+    );
+    m.insert(
+        "predict_normalized_actions".into(),
+        pred.normalized_actions.clone(),
+    );
+    m.insert(
+        "predict_actions".into(),
+        unnormalize(&stats, &pred.normalized_actions)?,
+    );
+    Ok(m)
+}
+
+/// `_unnormalize_actions` of f32 normalized actions `[B, chunk, A]`, in f64, stored as f32.
+fn unnormalize(stats: &OftNormStats, normalized: &Tensor) -> anyhow::Result<Tensor> {
+    let dims = normalized.dims().to_vec();
+    let flat = normalized
+        .to_dtype(DType::F32)?
+        .to_dtype(DType::F64)?
+        .flatten_all()?
+        .to_vec1::<f64>()?;
+    f32_tensor(stats.unnormalize_actions(&flat)?, &dims)
+}
