@@ -3,13 +3,13 @@
 //! backward, and the composed forms ([`super::rms_norm`] and its siblings off the CPU) cost
 //! five to seven ops forward, each a fresh buffer, and about twice that backward, with
 //! single-threaded reductions for the weight gradients. The formulas are the usual ones; the
-//! tests in `nn.rs` check them against the composed f64 forms, whose gradients are checked by
+//! tests in `nn/mod.rs` check them against the composed f64 forms, whose gradients are checked by
 //! finite differences.
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{f32_slice, MAP_CHUNK};
+use super::kernels::{f32_slice, MAP_CHUNK};
 
 /// Rows of `dim` per parallel task: about [`MAP_CHUNK`] elements.
 fn rows_per_task(dim: usize) -> usize {

@@ -1,0 +1,350 @@
+//! The models' dense projections, each one 2-D GEMM: [`Linear`] (`y = x·Wᵀ + b`, with an f32
+//! CPU custom op, `LinearCpu`, that writes the bias and product in one pass and has its own
+//! backward) and [`patch_embed`] (a stride-p `Conv2d` as a GEMM over the patches).
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use super::gemm::{gemm_into, Mat};
+use super::kernels::f32_slice;
+use super::{fused_norms, is_cpu_f32, tracked};
+
+/// `y = x·Wᵀ + b` as one 2-D GEMM over all leading dims (candle's `Linear` would run one GEMM per
+/// batch entry against a broadcast weight).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+
+    /// Loads `weight` `[out, in]` and, if `bias`, `bias` `[out]` (PyTorch `nn.Linear` names).
+    pub fn load(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get((out_dim, in_dim), "weight")?;
+        let bias = if bias {
+            Some(vb.get(out_dim, "bias")?)
+        } else {
+            None
+        };
+        Ok(Self::new(weight, bias))
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = x.reshape((rows, in_dim))?;
+        let y = if self.cpu_f32(x) {
+            let train =
+                tracked(&[x, &self.weight]) || self.bias.as_ref().is_some_and(|b| b.track_op());
+            match (&self.bias, train) {
+                (Some(b), false) => x2.apply_op3_no_bwd(&self.weight, b, &LinearCpu)?,
+                (None, false) => x2.apply_op2_no_bwd(&self.weight, &LinearCpu)?,
+                (Some(b), true) => x2.apply_op3(&self.weight, b, LinearCpu)?,
+                (None, true) => x2.apply_op2(&self.weight, LinearCpu)?,
+            }
+        } else {
+            let y = x2.matmul(&self.weight.t()?)?;
+            match &self.bias {
+                Some(b) => y.broadcast_add(b)?,
+                None => y,
+            }
+        };
+        let mut out = dims.to_vec();
+        *out.last_mut().unwrap() = self.weight.dim(0)?;
+        y.reshape(out)
+    }
+}
+
+impl Linear {
+    /// Whether [`LinearCpu`] applies: f32 on the CPU with a contiguous weight and bias. It
+    /// replaces a zero-filled matmul output and a second pass adding the bias, and in training
+    /// its backward writes `dW` in the weight's layout (candle's matmul backward produces `dWᵀ`,
+    /// added to the gradient through a strided copy) and sums `db` in parallel.
+    fn cpu_f32(&self, x: &Tensor) -> bool {
+        is_cpu_f32(x)
+            && is_cpu_f32(&self.weight)
+            && self.weight.is_contiguous()
+            && self
+                .bias
+                .as_ref()
+                .is_none_or(|b| is_cpu_f32(b) && b.is_contiguous())
+    }
+}
+
+/// `x[M, K] · W[N, K]ᵀ (+ b[N])` on the CPU in f32, with its backward: the output starts as the
+/// bias rows (or is left for the GEMM to write, unread) and the GEMM adds the product to it, so
+/// there is no zero fill and no bias pass. The bias joins the sum before the GEMM's K blocks
+/// after the first rather than after the last: a reassociation for K above the GEMM's K block
+/// (a few hundred). Backward: `dx = g·W`, `dW = gᵀ·x`, `db = Σ_rows g`, each only for an input
+/// that takes part in the backward pass.
+struct LinearCpu;
+
+impl LinearCpu {
+    fn run(
+        &self,
+        (xs, xl): (&candle_core::CpuStorage, &candle_core::Layout),
+        (ws, wl): (&candle_core::CpuStorage, &candle_core::Layout),
+        bias: Option<(&candle_core::CpuStorage, &candle_core::Layout)>,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let name = "linear";
+        let (m, k) = xl.shape().dims2()?;
+        let (n, wk) = wl.shape().dims2()?;
+        if wk != k {
+            candle_core::bail!("linear: input [{m}, {k}] against weight [{n}, {wk}]");
+        }
+        let x = f32_slice(xs, xl, name)?;
+        let w = f32_slice(ws, wl, name)?;
+        let init = match bias {
+            Some((bs, bl)) => {
+                let b = f32_slice(bs, bl, name)?;
+                if b.len() != n {
+                    candle_core::bail!("linear: bias of {} for {n} outputs", b.len());
+                }
+                let mut y = Vec::with_capacity(m * n);
+                for _ in 0..m {
+                    y.extend_from_slice(b);
+                }
+                Some(y)
+            }
+            None => None,
+        };
+        // y[m, n] = x[m, k] · wᵀ (w's rows as columns).
+        let lhs = Mat {
+            data: x,
+            rs: k,
+            cs: 1,
+        };
+        let rhs = Mat {
+            data: w,
+            rs: 1,
+            cs: k,
+        };
+        let y = gemm_into(m, n, k, lhs, rhs, init);
+        Ok((candle_core::CpuStorage::F32(y), (m, n).into()))
+    }
+
+    /// `(dx, dW)` of `y = x·Wᵀ` for output gradient `g`, each only where its input is tracked.
+    fn grads(x: &Tensor, w: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = g.contiguous()?;
+        let dx = if x.track_op() {
+            Some(g.apply_op2_no_bwd(w, &LinearGrad::Input)?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            Some(g.apply_op2_no_bwd(&x.contiguous()?, &LinearGrad::Weight)?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
+    }
+}
+
+/// The GEMMs of [`LinearCpu`]'s backward, on the output gradient `g [M, N]` (first operand).
+enum LinearGrad {
+    /// `dx[M, K] = g · W[N, K]`.
+    Input,
+    /// `dW[N, K] = gᵀ · x[M, K]`.
+    Weight,
+}
+
+impl candle_core::CustomOp2 for LinearGrad {
+    fn name(&self) -> &'static str {
+        "linear-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let g = f32_slice(s1, l1, self.name())?;
+        let other = f32_slice(s2, l2, self.name())?;
+        let (m, n) = l1.shape().dims2()?;
+        let (rows, k) = l2.shape().dims2()?;
+        let (y, shape) = match self {
+            LinearGrad::Input if rows == n => {
+                let lhs = Mat {
+                    data: g,
+                    rs: n,
+                    cs: 1,
+                };
+                let rhs = Mat {
+                    data: other,
+                    rs: k,
+                    cs: 1,
+                };
+                (gemm_into(m, k, n, lhs, rhs, None), (m, k))
+            }
+            LinearGrad::Weight if rows == m => {
+                // gᵀ: element (j, i) of the [N, M] lhs is g[i, j].
+                let lhs = Mat {
+                    data: g,
+                    rs: 1,
+                    cs: n,
+                };
+                let rhs = Mat {
+                    data: other,
+                    rs: k,
+                    cs: 1,
+                };
+                (gemm_into(n, k, m, lhs, rhs, None), (n, k))
+            }
+            _ => candle_core::bail!(
+                "linear-grad: gradient {:?} against {:?}",
+                l1.dims(),
+                l2.dims()
+            ),
+        };
+        Ok((candle_core::CpuStorage::F32(y), shape.into()))
+    }
+}
+
+/// `db[N] = Σ_rows g[M, N]`, rows summed in parallel blocks.
+struct SumRows;
+
+impl candle_core::CustomOp1 for SumRows {
+    fn name(&self) -> &'static str {
+        "sum-rows"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let g = f32_slice(s, l, self.name())?;
+        let (m, n) = l.shape().dims2()?;
+        let db = fused_norms::sum_rows(m, n, n, |r, acc| {
+            for (a, &v) in acc.iter_mut().zip(&g[r * n..][..n]) {
+                *a += v;
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(db), n.into()))
+    }
+}
+
+impl candle_core::CustomOp2 for LinearCpu {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        self.run((s1, l1), (s2, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        LinearCpu::grads(x, w, g)
+    }
+}
+
+impl candle_core::CustomOp3 for LinearCpu {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        self.run((s1, l1), (s2, l2), Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw) = LinearCpu::grads(x, w, g)?;
+        let db = if b.track_op() {
+            Some(g.contiguous()?.apply_op1_no_bwd(&SumRows)?)
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// A `Conv2d(C, O, kernel=p, stride=p)` patch embedding as one GEMM over the non-overlapping
+/// patches (PyTorch weight order: out, channel, ky, kx): `x` [N, C, H, W] → [N, (H/p)·(W/p), O],
+/// patches row-major.
+pub fn patch_embed(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let (n, c_in, h, w) = x.dims4()?;
+    let (out, _, p, _) = weight.dims4()?;
+    let (gh, gw) = (h / p, w / p);
+    let patches = x
+        .reshape((n, c_in, gh, p, gw, p))?
+        .permute((0, 2, 4, 1, 3, 5))?
+        .reshape((n * gh * gw, c_in * p * p))?;
+    let w2 = weight.reshape((out, c_in * p * p))?;
+    patches
+        .matmul(&w2.t()?)?
+        .broadcast_add(bias)?
+        .reshape((n, gh * gw, out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::tests::max_abs;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn fused_inference_linear_matches_the_matmul() {
+        // K above the GEMM's K block (the bias then joins the sum early), a strided input,
+        // no bias, and empty dims.
+        let dev = &Device::Cpu;
+        for (rows, k, n, bias) in [(37, 1100, 70, true), (5, 3, 4, false), (0, 8, 3, true)] {
+            let w = Tensor::randn(0f32, 1.0, (n, k), dev).unwrap();
+            let b = bias.then(|| Tensor::randn(0f32, 1.0, n, dev).unwrap());
+            let x = Tensor::randn(0f32, 1.0, (2, k, rows), dev)
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap();
+            let got = Linear::new(w.clone(), b.clone()).forward(&x).unwrap();
+            let mut want = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+            if let Some(b) = &b {
+                want = want.broadcast_add(b).unwrap();
+            }
+            assert_eq!(got.dims(), [2, rows, n]);
+            if rows > 0 {
+                let scale = (k as f64).sqrt();
+                assert!(max_abs(&got, &want) < 1e-5 * scale, "{rows}x{k}x{n}");
+            }
+        }
+        let zero_k = Linear::new(Tensor::zeros((3, 0), DType::F32, dev).unwrap(), None)
+            .forward(&Tensor::zeros((2, 0), DType::F32, dev).unwrap())
+            .unwrap();
+        assert_eq!(zero_k.to_vec2::<f32>().unwrap(), [[0f32; 3]; 2]);
+    }
+}
