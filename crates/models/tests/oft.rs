@@ -264,3 +264,163 @@ fn bad_inputs_get_named_errors() {
     let e = err(model.forward(&inputs, &labels, None));
     assert!(e.contains("55 action slots") && e.contains("56"), "{e}");
 }
+
+const HEADS: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../tests/fixtures/oft_heads"
+);
+
+/// A released-layout folder: the VLA safetensors, the two `torch.save` heads written by
+/// `tools/oft/make_head_checkpoints.py` (real torch; action head in bfloat16 as finetune.py
+/// trains it, `module.` keys), `dataset_statistics.json` and a `config.json`.
+fn released_folder(t: &Tiny) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let vla: HashMap<String, Tensor> = t
+        .weights
+        .iter()
+        .filter(|(k, _)| !k.starts_with("action_head.") && !k.starts_with("proprio_projector."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    candle_core::safetensors::save(&vla, dir.path().join("model.safetensors")).unwrap();
+    for f in [
+        "action_head--150000_checkpoint.pt",
+        "proprio_projector--150000_checkpoint.pt",
+    ] {
+        std::fs::copy(format!("{HEADS}/{f}"), dir.path().join(f)).unwrap();
+    }
+    let cfg = tiny_config();
+    let config = serde_json::json!({
+        "vision_backbone_id": "dinosiglip-vit-so-224px",
+        "llm_backbone_id": "llama2-7b-pure",
+        "arch_specifier": "no-align+fused-gelu-mlp",
+        "text_config": cfg.text_config,
+        "pad_token_id": 32000,
+        "strata_vision": [cfg.featurizer, cfg.fused_featurizer],
+    });
+    std::fs::write(dir.path().join("config.json"), config.to_string()).unwrap();
+    let fixture: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(format!("{FIXTURES}/oft_tiny.json")).unwrap(),
+    )
+    .unwrap();
+    let stats = &fixture["config"]["normalization"]["dataset_statistics"];
+    std::fs::write(
+        dir.path().join("dataset_statistics.json"),
+        stats.to_string(),
+    )
+    .unwrap();
+    dir
+}
+
+#[test]
+fn loads_the_released_folder_layout() {
+    let t = tiny();
+    let dir = released_folder(&t);
+    let (model, stats) = Oft::from_pretrained(dir.path(), None, DType::F32, &Device::Cpu).unwrap();
+    assert_eq!(stats.unnorm_key, "tiny_libero_synthetic");
+    // The same model with the action head rounded to bfloat16, as the .pt stores it.
+    let mut rounded = t.weights.clone();
+    for (k, v) in rounded.iter_mut() {
+        if k.starts_with("action_head.") {
+            *v = v
+                .to_dtype(DType::BF16)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap();
+        }
+    }
+    let vb = candle_nn::VarBuilder::from_tensors(rounded, DType::F32, &Device::Cpu);
+    let want_model = Oft::new(&tiny_config(), vb).unwrap();
+    let px = &t.io["input.pixel_values"];
+    let proprio = &t.io["input.proprio"];
+    let run = |m: &Oft| {
+        m.predict_action(&[t.prompt()], px, Some(proprio), None)
+            .unwrap()
+            .normalized_actions
+    };
+    let (got, want) = (run(&model), run(&want_model));
+    assert_eq!(
+        got.to_vec3::<f32>().unwrap(),
+        want.to_vec3::<f32>().unwrap()
+    );
+    // bfloat16 head weights move the actions, but only a little.
+    let err = max_abs(&got, &t.io["output.predict_normalized_actions"]);
+    assert!(err > 0.0 && err < 0.05, "max abs {err}");
+}
+
+#[test]
+fn folder_problems_get_named_errors() {
+    let t = tiny();
+    let open = |dir: &std::path::Path, key: Option<&str>| {
+        Oft::from_pretrained(dir, key, DType::F32, &Device::Cpu)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string()
+    };
+    // No action head anywhere.
+    let dir = released_folder(&t);
+    std::fs::remove_file(dir.path().join("action_head--150000_checkpoint.pt")).unwrap();
+    let e = open(dir.path(), None);
+    assert!(e.contains("action_head--<step>_checkpoint.pt"), "{e}");
+    // Two steps of the same head.
+    let dir = released_folder(&t);
+    std::fs::copy(
+        dir.path().join("action_head--150000_checkpoint.pt"),
+        dir.path().join("action_head--50000_checkpoint.pt"),
+    )
+    .unwrap();
+    let e = open(dir.path(), None);
+    assert!(e.contains("several") && e.contains("--50000"), "{e}");
+    // A head file that is not a torch.save archive.
+    let dir = released_folder(&t);
+    std::fs::write(
+        dir.path().join("proprio_projector--150000_checkpoint.pt"),
+        b"not a zip",
+    )
+    .unwrap();
+    let e = open(dir.path(), None);
+    assert!(e.contains("proprio_projector--150000_checkpoint.pt"), "{e}");
+    // A VLA tensor missing, another mis-shaped: both named.
+    let dir = released_folder(&t);
+    let mut vla =
+        candle_core::safetensors::load(dir.path().join("model.safetensors"), &Device::Cpu).unwrap();
+    vla.remove("projector.fc3.bias");
+    vla.insert(
+        "language_model.model.norm.weight".into(),
+        Tensor::zeros(63, DType::F32, &Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&vla, dir.path().join("model.safetensors")).unwrap();
+    let e = open(dir.path(), None);
+    assert!(
+        e.contains("projector.fc3.bias") && e.contains("language_model.model.norm.weight"),
+        "{e}"
+    );
+    // Statistics: several datasets and no key, or a key that is not there.
+    let dir = released_folder(&t);
+    let path = dir.path().join("dataset_statistics.json");
+    let mut stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    stats["libero_10_no_noops"] = stats["tiny_libero_synthetic"].clone();
+    std::fs::write(&path, stats.to_string()).unwrap();
+    let e = open(dir.path(), None);
+    assert!(
+        e.contains("unnorm_key") && e.contains("libero_10_no_noops"),
+        "{e}"
+    );
+    let e = open(dir.path(), Some("libero_spatial_no_noops"));
+    assert!(
+        e.contains("libero_spatial_no_noops") && e.contains("tiny_libero_synthetic"),
+        "{e}"
+    );
+    assert!(Oft::from_pretrained(
+        dir.path(),
+        Some("libero_10_no_noops"),
+        DType::F32,
+        &Device::Cpu
+    )
+    .is_ok());
+    // No statistics at all, no config.
+    std::fs::remove_file(&path).unwrap();
+    assert!(open(dir.path(), None).contains("dataset_statistics.json"));
+    std::fs::remove_file(dir.path().join("config.json")).unwrap();
+    assert!(open(dir.path(), None).contains("config.json"));
+}
