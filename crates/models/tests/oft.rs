@@ -6,9 +6,7 @@ use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Tensor};
 use strata_models::checkpoint::num_params;
-use strata_models::oft::{
-    pixel_values, tokens, Oft, OftActionConfig, OftConfig, OpenVlaConfig, VitConfig,
-};
+use strata_models::oft::{pixel_values, tokens, Oft, OftConfig, OpenVlaConfig};
 
 #[path = "../../../tests/support/compare.rs"]
 mod compare;
@@ -134,33 +132,10 @@ fn tiny() -> Tiny {
     Tiny { weights, io }
 }
 
-/// The tiny fixture's config, as the golden runner reads it.
+/// The tiny fixture's config (`OftConfig::tiny`), checked against what the golden runner reads
+/// from the fixture json.
 fn tiny_config() -> OftConfig {
-    let vit = |embed_dim, num_heads, mlp_hidden, dino: bool| VitConfig {
-        embed_dim,
-        depth: 3,
-        num_heads,
-        mlp_hidden,
-        patch_size: 14,
-        img_size: 42,
-        class_token: dino,
-        reg_tokens: if dino { 4 } else { 0 },
-        layer_scale: dino,
-        attn_pool: !dino,
-        layer_norm_eps: 1e-6,
-    };
-    let mut text = strata_models::oft::LlamaConfig::llama2_7b_openvla();
-    text.hidden_size = 64;
-    text.intermediate_size = 172;
-    text.num_hidden_layers = 2;
-    text.num_attention_heads = 4;
-    text.num_key_value_heads = Some(4);
-    OftConfig {
-        featurizer: vit(32, 2, 128, true),
-        fused_featurizer: vit(48, 4, 179, false),
-        text_config: text,
-        action: OftActionConfig::libero(),
-    }
+    OftConfig::tiny()
 }
 
 impl Tiny {

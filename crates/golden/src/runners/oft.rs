@@ -223,3 +223,16 @@ fn unnormalize(stats: &OftNormStats, normalized: &Tensor) -> anyhow::Result<Tens
         .to_vec1::<f64>()?;
     f32_tensor(stats.unnormalize_actions(&flat)?, &dims)
 }
+
+#[cfg(test)]
+mod tests {
+    /// `OftConfig::tiny()` (used by tests and demos) is exactly the golden fixture's model.
+    #[test]
+    fn tiny_preset_is_the_fixture_config() {
+        let dir = crate::repo_fixture_dir().unwrap();
+        let text = std::fs::read_to_string(dir.join("oft_tiny.json")).unwrap();
+        let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let cfg = super::oft_config(&json["config"]).unwrap();
+        assert_eq!(cfg, strata_models::oft::OftConfig::tiny());
+    }
+}
