@@ -14,7 +14,7 @@ use crate::cache::{CacheKeyConfig, GeometryCache};
 use crate::expert::ExpertConfig;
 use crate::router::{GeometryRouter, RouterConfig};
 
-/// What StrataVLA adds to π0, with the paper's defaults.
+/// What StrataVLA adds to a base policy (π0 or OpenVLA-OFT), with the paper's defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StrataConfig {
@@ -52,6 +52,16 @@ impl StrataConfig {
             geometry_cameras: None,
             cache_key: CacheKeyConfig::default(),
             geometry_expert: ExpertConfig::Vggt,
+        }
+    }
+
+    /// Defaults for OpenVLA-OFT with a Llama of width `hidden` and `depth` layers: adapters
+    /// after decoder layers {4, 15, 24} (those that exist; paper, "Model and implementation
+    /// details"), the rest as [`Self::new`].
+    pub fn openvla_oft(hidden: usize, depth: usize, geometry_dim: usize) -> Self {
+        Self {
+            layers: [4, 15, 24].into_iter().filter(|&l| l < depth).collect(),
+            ..Self::new(hidden, depth, geometry_dim)
         }
     }
 

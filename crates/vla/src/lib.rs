@@ -9,6 +9,8 @@
 //! - [`config`]: [`StrataConfig`], what StrataVLA adds to π0, and its modules' checkpoint names.
 //! - [`policy`]: [`StrataPolicy`], one step from observation to action chunk; [`loading`] opens
 //!   its checkpoint folders.
+//! - [`oft_policy`]: [`StrataOft`], StrataVLA on OpenVLA-OFT (adapters after Llama layers
+//!   {4, 15, 24}).
 //! - [`random`]: random-weight models (demo, tests, benchmarks) and their presets.
 //!
 //! Where geometry enters π0 reads in two files: π0's `PrefixHook` (`strata_models::pi0::gemma`)
@@ -21,6 +23,7 @@ pub mod depth;
 pub mod expert;
 pub mod geometry;
 pub mod loading;
+pub mod oft_policy;
 pub mod policy;
 pub mod random;
 pub mod router;
@@ -30,5 +33,6 @@ pub use cache::{dhash, CacheEvent, CacheKeyConfig, CacheStats, GeometryCache};
 pub use config::StrataConfig;
 pub use expert::GeometryExpert;
 pub use geometry::{geometry_memory, GeometryEncoder};
+pub use oft_policy::StrataOft;
 pub use policy::{Route, RouteCounts, StrataPolicy};
 pub use router::{GeometryRouter, RouterConfig, RouterOutput};

@@ -310,21 +310,18 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             (Route::Bypass, kv, Vec::new())
         } else {
             let t = Instant::now();
-            // The key is hashed from the host frames; the memory itself stays on the expert's
-            // device (a hit hands back the cached tensor, never a host copy).
-            let mut key = Vec::with_capacity(geo_views.len());
-            for i in self.cfg.cache_key.key_views(geo_views.len())? {
-                key.extend(dhash(&geo_views[i].unsqueeze(0)?)?);
-            }
-            let (expert, calls) = (&self.expert, &self.expert_calls);
-            let (memory, event) = cache.get_or_compute(key, || {
-                calls.fetch_add(1, Ordering::Relaxed);
-                if expert.reads_depth() {
-                    expert.encode_depth(&camera_depth(depth, &geo_cameras, views.len())?)
-                } else {
-                    expert.encode_views(&geo_views)
-                }
-            })?;
+            let (memory, event) = lookup_memory(
+                cache,
+                Geometry {
+                    cfg: &self.cfg,
+                    expert: &self.expert,
+                    calls: &self.expert_calls,
+                },
+                &geo_views,
+                depth,
+                &geo_cameras,
+                views.len(),
+            )?;
             ms.geometry = lap(&dev, t)?;
             let t = Instant::now();
             let image_mask = tokens.image_mask(1)?;
@@ -359,20 +356,60 @@ impl<E: GeometryExpert> StrataPolicy<E> {
             .iter()
             .map(|m| Ok(m.to_dtype(DType::F32)?.to_vec1::<f32>()?[0] != 0.0))
             .collect::<Result<_>>()?;
-        let chosen: Vec<usize> = match &self.cfg.geometry_cameras {
-            Some(list) => {
-                if let Some(&bad) = list.iter().find(|&&i| i >= cameras) {
-                    return Err(Error::Config(format!(
-                        "geometry camera {bad} does not exist ({} cameras)",
-                        cameras
-                    )));
-                }
-                list.clone()
-            }
-            None => (0..cameras).filter(|&i| valid[i]).collect(),
-        };
-        Ok(chosen)
+        choose_cameras(&self.cfg, &valid[..cameras.min(valid.len())])
     }
+}
+
+/// The cameras the geometry expert reads among those whose `valid` flags are given:
+/// [`StrataConfig::geometry_cameras`], else the valid ones.
+pub(crate) fn choose_cameras(cfg: &StrataConfig, valid: &[bool]) -> Result<Vec<usize>> {
+    match &cfg.geometry_cameras {
+        Some(list) => {
+            if let Some(&bad) = list.iter().find(|&&i| i >= valid.len()) {
+                return Err(Error::Config(format!(
+                    "geometry camera {bad} does not exist ({} cameras)",
+                    valid.len()
+                )));
+            }
+            Ok(list.clone())
+        }
+        None => Ok((0..valid.len()).filter(|&i| valid[i]).collect()),
+    }
+}
+
+/// What a step needs to produce geometry: the config (cache key), the expert and its call
+/// counter.
+pub(crate) struct Geometry<'a, E: GeometryExpert> {
+    pub(crate) cfg: &'a StrataConfig,
+    pub(crate) expert: &'a E,
+    pub(crate) calls: &'a AtomicU64,
+}
+
+/// The geometry memory of one observation: the cache's entry for the views' dHash key, or the
+/// expert's encoding of `geo_views` (or of their depth, for an expert that reads depth) on a
+/// miss; `n_views` is the observation's camera count (for error messages). The key is hashed from the host frames; the memory stays on the expert's device (a
+/// hit hands back the cached tensor, never a host copy).
+pub(crate) fn lookup_memory<E: GeometryExpert>(
+    cache: &mut GeometryCache,
+    g: Geometry<'_, E>,
+    geo_views: &[Tensor],
+    depth: &[Option<DepthView>],
+    geo_cameras: &[usize],
+    n_views: usize,
+) -> Result<(Tensor, CacheEvent)> {
+    let mut key = Vec::with_capacity(geo_views.len());
+    for i in g.cfg.cache_key.key_views(geo_views.len())? {
+        key.extend(dhash(&geo_views[i].unsqueeze(0)?)?);
+    }
+    cache.get_or_compute(key, || {
+        g.calls.fetch_add(1, Ordering::Relaxed);
+        if g.expert.reads_depth() {
+            g.expert
+                .encode_depth(&camera_depth(depth, geo_cameras, n_views)?)
+        } else {
+            g.expert.encode_views(geo_views)
+        }
+    })
 }
 
 /// The depth views of the geometry `cameras` (a named error for a camera sent without depth).

@@ -276,15 +276,35 @@ impl Oft {
         labels: &Tensor,
         hook: Option<&dyn PrefixHook>,
     ) -> Result<OftForward> {
+        self.decode(self.prepare(inputs, labels)?, hook)
+    }
+
+    /// Steps 1–2: the action slots, the vision features and the Llama's input. StrataVLA's
+    /// router reads the embeddings before [`Self::decode`] runs.
+    pub fn prepare(&self, inputs: &OftInputs, labels: &Tensor) -> Result<Prepared> {
         let slots = self.action_slots(labels)?;
         let vision = self.vision_features(&inputs.pixel_values)?;
         let embedded = self.embed(inputs, &vision, &slots.mask)?;
+        Ok(Prepared {
+            slots,
+            vision,
+            embedded,
+        })
+    }
+
+    /// Steps 3–4: the bidirectional Llama (with `hook` after each layer) and the action head.
+    pub fn decode(&self, prepared: Prepared, hook: Option<&dyn PrefixHook>) -> Result<OftForward> {
+        let Prepared {
+            slots,
+            vision,
+            embedded,
+        } = prepared;
         let last_hidden = self
             .llm
             .forward(&embedded.embeds, &embedded.attention_mask, hook)?;
         let actions_hidden = self.gather_action_hidden(&last_hidden, &slots.positions)?;
         let normalized_actions = self.action_head.forward(&actions_hidden)?;
-        let (b, l) = labels.dims2()?;
+        let (b, l) = slots.mask.dims2()?;
         Ok(OftForward {
             vision,
             embedded,
@@ -293,6 +313,11 @@ impl Oft {
             actions_hidden,
             normalized_actions,
         })
+    }
+
+    /// The Llama's input embeddings of `ids` `[B, L]` (StrataVLA's router reads the prompt's).
+    pub fn embed_tokens(&self, ids: &Tensor) -> Result<Tensor> {
+        Ok(self.llm.embed(&ids.to_dtype(DType::U32)?)?)
     }
 
     /// `predict_action` for a batch of prompts (ids from BOS through `Out:`, each with its own
@@ -451,7 +476,16 @@ impl Oft {
     }
 }
 
+/// What [`Oft::prepare`] hands to [`Oft::decode`].
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    slots: ActionSlots,
+    pub vision: VisionFeatures,
+    pub embedded: Embedded,
+}
+
 /// Action slots of a label batch: the `[B, L]` u8 mask and, row by row, the label indices.
+#[derive(Debug, Clone)]
 struct ActionSlots {
     mask: Tensor,
     positions: Vec<usize>,

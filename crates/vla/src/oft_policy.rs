@@ -1,0 +1,239 @@
+//! `StrataOft`: StrataVLA on OpenVLA-OFT (paper, appendix "Additional OpenVLA-OFT Results"):
+//! Geometry Adapters after decoder layers {4, 15, 24} (zero-based), the image-patch rows of the
+//! Llama sequence as queries, the same router, cache and geometry expert as on π0.
+//!
+//! Per step: OFT's vision features and input embeddings (`Oft::prepare`) → the router's gate α
+//! → below τ_route the step *is* plain OFT → otherwise the cache or the expert gives the
+//! geometry memory and the adapters run inside the one bidirectional Llama pass
+//! (`Oft::decode`). OFT has no KV cache to reuse: the whole chunk is that one pass.
+//!
+//! The paper does not say what OFT's router reads. Here, as on π0, the text head reads the
+//! language embeddings (the Llama input embeddings of the prompt, BOS through `Out:`) and the
+//! visual head the projected image patches (before the proprio token).
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use candle_core::{DType, Tensor};
+use serde::Serialize;
+use strata_models::oft::Oft;
+use strata_models::{Error, Result};
+
+use crate::adapter::{GeometryAdapter, GeometryInjection};
+use crate::cache::{CacheStats, GeometryCache};
+use crate::config::StrataConfig;
+use crate::depth::DepthView;
+use crate::expert::GeometryExpert;
+use crate::policy::{choose_cameras, lookup_memory, views_quality, Geometry, Route};
+use crate::router::GeometryRouter;
+
+/// Wall-clock per stage of an OFT step, in milliseconds.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct OftStageMs {
+    /// Both ViTs, the projector and the input embeddings.
+    pub vision: f64,
+    pub router: f64,
+    /// Cache lookup and, on a miss, the geometry expert.
+    pub geometry: f64,
+    /// The Llama pass (with the adapters) and the action head.
+    pub decode: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct OftStepTelemetry {
+    pub alpha: f32,
+    pub route: Route,
+    pub latency_ms: OftStageMs,
+    /// (layer, injection ratio) per adapter that ran.
+    pub injection_ratios: Vec<(usize, f64)>,
+}
+
+#[derive(Debug, Clone)]
+pub struct OftStepOutput {
+    /// `[1, chunk, ACTION_DIM]`, normalized (`OftNormStats::unnormalize_actions` gives the
+    /// robot's units).
+    pub actions: Tensor,
+    pub telemetry: OftStepTelemetry,
+}
+
+/// One OFT observation: the prompt ids (BOS through `Out:`), `pixel_values` `[1, 12, H, W]`,
+/// the normalized proprio `[1, PROPRIO_DIM]`, and the raw frames of each image for the
+/// geometry expert and the quality score (uint8 HWC or float CHW in [0, 1]).
+pub struct OftObservation<'a> {
+    pub prompt: &'a [u32],
+    pub pixel_values: &'a Tensor,
+    pub proprio: Option<&'a Tensor>,
+    pub views: &'a [Tensor],
+    /// Metric depth per view, for an expert that reads depth (else empty).
+    pub depth: &'a [Option<DepthView>],
+}
+
+/// OFT + router + geometry cache + adapters around a geometry expert.
+pub struct StrataOft<E: GeometryExpert> {
+    oft: Oft,
+    adapters: BTreeMap<usize, GeometryAdapter>,
+    router: GeometryRouter,
+    expert: E,
+    cache: GeometryCache,
+    cfg: StrataConfig,
+    expert_calls: AtomicU64,
+}
+
+impl<E: GeometryExpert> StrataOft<E> {
+    pub fn new(
+        oft: Oft,
+        adapters: BTreeMap<usize, GeometryAdapter>,
+        router: GeometryRouter,
+        expert: E,
+        cfg: StrataConfig,
+    ) -> Result<Self> {
+        let text = &oft.config().text_config;
+        let depth = text.num_hidden_layers;
+        if let Some(&l) = cfg.layers.iter().find(|&&l| l >= depth) {
+            return Err(Error::Config(format!(
+                "adapter layer {l} does not exist (OFT's Llama has {depth} layers)"
+            )));
+        }
+        if cfg.adapter.hidden_size != text.hidden_size || cfg.router.hidden_size != text.hidden_size
+        {
+            return Err(Error::Config(format!(
+                "adapter/router width {}/{} differs from OFT's Llama width {}",
+                cfg.adapter.hidden_size, cfg.router.hidden_size, text.hidden_size
+            )));
+        }
+        if cfg.adapter.geometry_dim != expert.dim() {
+            return Err(Error::Config(format!(
+                "adapters expect geometry width {}, the expert gives {}",
+                cfg.adapter.geometry_dim,
+                expert.dim()
+            )));
+        }
+        cfg.cache_key.validate()?;
+        Ok(Self {
+            cache: GeometryCache::new(cfg.cache_capacity)
+                .with_hamming_radius(cfg.cache_key.hamming_radius),
+            oft,
+            adapters,
+            router,
+            expert,
+            cfg,
+            expert_calls: AtomicU64::new(0),
+        })
+    }
+
+    pub fn oft(&self) -> &Oft {
+        &self.oft
+    }
+
+    pub fn config(&self) -> &StrataConfig {
+        &self.cfg
+    }
+
+    pub fn cache_stats(&self) -> &CacheStats {
+        self.cache.stats()
+    }
+
+    /// Geometry-expert invocations since construction.
+    pub fn expert_calls(&self) -> u64 {
+        self.expert_calls.load(Ordering::Relaxed)
+    }
+
+    /// New episode: clears the geometry cache and its statistics.
+    pub fn reset(&mut self) {
+        self.cache.reset();
+    }
+
+    /// One step against the policy's own cache.
+    pub fn step(&mut self, obs: &OftObservation) -> Result<OftStepOutput> {
+        let mut cache = std::mem::replace(&mut self.cache, GeometryCache::new(1));
+        let out = self.step_with(&mut cache, obs);
+        self.cache = cache;
+        out
+    }
+
+    /// One step (batch 1) against a caller-owned geometry cache.
+    pub fn step_with(
+        &self,
+        cache: &mut GeometryCache,
+        obs: &OftObservation,
+    ) -> Result<OftStepOutput> {
+        let n_images = self.oft.config().action.num_images_in_input;
+        if obs.views.len() != n_images {
+            return Err(Error::Input(format!(
+                "{} raw views for an OFT model that takes {n_images} images",
+                obs.views.len()
+            )));
+        }
+        let mut ms = OftStageMs::default();
+        let t = Instant::now();
+        let prompts = [obs.prompt.to_vec()];
+        let (inputs, labels) = self
+            .oft
+            .action_prompt(&prompts, obs.pixel_values, obs.proprio)?;
+        let prepared = self.oft.prepare(&inputs, &labels)?;
+        ms.vision = t.elapsed().as_secs_f64() * 1e3;
+
+        let t = Instant::now();
+        let geo_cameras = choose_cameras(&self.cfg, &vec![true; n_images])?;
+        let geo_views: Vec<Tensor> = geo_cameras.iter().map(|&i| obs.views[i].clone()).collect();
+        let alpha = self.alpha(obs.prompt, &prepared.embedded.projected_patches, &geo_views)?;
+        let alpha_value = alpha.to_dtype(DType::F32)?.to_vec1::<f32>()?[0];
+        ms.router = t.elapsed().as_secs_f64() * 1e3;
+
+        let (route, out, ratios) = if alpha_value == 0.0 {
+            cache.record_bypass();
+            let t = Instant::now();
+            let out = self.oft.decode(prepared, None)?;
+            ms.decode = t.elapsed().as_secs_f64() * 1e3;
+            (Route::Bypass, out, Vec::new())
+        } else {
+            let t = Instant::now();
+            let geometry = Geometry {
+                cfg: &self.cfg,
+                expert: &self.expert,
+                calls: &self.expert_calls,
+            };
+            let (memory, event) = lookup_memory(
+                cache,
+                geometry,
+                &geo_views,
+                obs.depth,
+                &geo_cameras,
+                n_images,
+            )?;
+            ms.geometry = t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
+            let s = prepared.embedded.embeds.dim(1)?;
+            let image_mask = self.oft.image_token_mask(1, s)?;
+            let hook = GeometryInjection::new(&self.adapters, image_mask, memory, alpha.clone());
+            let out = self.oft.decode(prepared, Some(&hook))?;
+            ms.decode = t.elapsed().as_secs_f64() * 1e3;
+            (Route::from(event), out, hook.ratios())
+        };
+        Ok(OftStepOutput {
+            actions: out.normalized_actions,
+            telemetry: OftStepTelemetry {
+                alpha: alpha_value,
+                route,
+                latency_ms: ms,
+                injection_ratios: ratios,
+            },
+        })
+    }
+
+    /// The router's inference gate `[1]`: text head on the prompt's input embeddings, visual
+    /// head on the projected image patches, quality from the geometry views.
+    fn alpha(&self, prompt: &[u32], patches: &Tensor, geo_views: &[Tensor]) -> Result<Tensor> {
+        let dev = patches.device();
+        let ids = Tensor::from_vec(prompt.to_vec(), (1, prompt.len()), dev)?;
+        let lang = self.oft.embed_tokens(&ids)?;
+        let lang_mask = Tensor::ones((1, prompt.len()), DType::U8, dev)?;
+        let visual_mask = Tensor::ones((1, patches.dim(1)?), DType::U8, dev)?;
+        let quality = views_quality(geo_views)?.to_device(dev)?;
+        Ok(self
+            .router
+            .forward(&lang, &lang_mask, patches, &visual_mask, &quality)?
+            .alpha_inference)
+    }
+}
