@@ -41,6 +41,14 @@ impl std::fmt::Display for InitPreset {
     }
 }
 
+/// Which base policy a random checkpoint holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitBase {
+    Pi0,
+    Oft,
+}
+
 #[derive(Args)]
 pub struct InitArgs {
     /// Model sizes.
@@ -52,9 +60,13 @@ pub struct InitArgs {
     /// Replace an existing non-empty folder.
     #[arg(long)]
     force: bool,
-    /// Plain π0 only (no adapters, router, strata_config.json or VGGT): the base policy.
-    #[arg(long)]
+    /// Plain base policy only (no adapters, router, strata_config.json or VGGT).
+    #[arg(long, alias = "base-only")]
     pi0_only: bool,
+    /// The base policy: π0, or OpenVLA-OFT (an OFT folder: `config.json` as OpenVLA's, the
+    /// heads inside `model.safetensors`, `dataset_statistics.json`).
+    #[arg(long, value_enum, default_value_t = InitBase::Pi0)]
+    base: InitBase,
     /// The checkpoint folder to write.
     dir: PathBuf,
 }
@@ -102,13 +114,16 @@ fn save(path: &Path, tensors: &HashMap<String, candle_core::Tensor>) -> anyhow::
 }
 
 fn init(a: InitArgs) -> anyhow::Result<()> {
-    let spec = spec_for(a.preset, a.seed)?;
     if a.dir.exists() && std::fs::read_dir(&a.dir)?.next().is_some() && !a.force {
         bail!(
             "{} exists and is not empty (pass --force to replace it)",
             a.dir.display()
         );
     }
+    if a.base == InitBase::Oft {
+        return init_oft(&a);
+    }
+    let spec = spec_for(a.preset, a.seed)?;
     let vggt_dir = a.dir.join("vggt");
     let made = if a.pi0_only { &a.dir } else { &vggt_dir };
     std::fs::create_dir_all(made).with_context(|| format!("creating {}", made.display()))?;
@@ -175,5 +190,127 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
             a.dir.display()
         );
     }
+    Ok(())
+}
+
+/// A random-weight OpenVLA-OFT folder (`--base oft`): [`OftConfig::tiny`] (42 px) or
+/// [`OftConfig::mid`]; with StrataVLA, adapters after Llama layer 1 (tiny) or {1, 3, 5} (mid):
+/// the paper's {4, 15, 24} exist only at full depth. Statistics are the identity (q01 = −1,
+/// q99 = 1, the gripper unmasked as in LIBERO's).
+fn init_oft(a: &InitArgs) -> anyhow::Result<()> {
+    use strata_models::oft::{Oft, OftConfig};
+    use strata_vla::StrataConfig;
+    let (cfg, vggt_cfg, layers) = match a.preset {
+        InitPreset::Tiny => (
+            OftConfig::tiny(),
+            strata_models::vggt::AggregatorConfig::tiny(),
+            vec![1],
+        ),
+        InitPreset::Mid => (
+            OftConfig::mid(),
+            strata_models::vggt::AggregatorConfig::mid(),
+            vec![1, 3, 5],
+        ),
+    };
+    let vggt_dir = a.dir.join("vggt");
+    let made = if a.pi0_only { &a.dir } else { &vggt_dir };
+    std::fs::create_dir_all(made).with_context(|| format!("creating {}", made.display()))?;
+    println!("generating OFT {} weights (seed {})...", a.preset, a.seed);
+    let cpu = candle_core::Device::Cpu;
+    let f32 = candle_core::DType::F32;
+    let mut main = strata_models::checkpoint::random_tensors(
+        &Oft::param_spec(&cfg)?,
+        0.02,
+        a.seed,
+        f32,
+        &cpu,
+    )?;
+    let d = cfg.text_config.hidden_size;
+    let mut strata =
+        StrataConfig::openvla_oft(d, cfg.text_config.num_hidden_layers, 2 * vggt_cfg.embed_dim);
+    strata.layers = layers;
+    if a.preset == InitPreset::Tiny {
+        strata.adapter.interaction_dim = 64;
+        strata.adapter.num_heads = 4;
+        strata.router.router_hidden = 32;
+    }
+    let write = |path: PathBuf, value: &serde_json::Value| -> anyhow::Result<()> {
+        std::fs::write(&path, serde_json::to_string_pretty(value)?)
+            .with_context(|| format!("writing {}", path.display()))
+    };
+    let mut n_vggt = 0;
+    if !a.pi0_only {
+        main.extend(strata_vla::random::init_strata_tensors(
+            &strata,
+            a.seed + 2,
+            true,
+        )?);
+        let spec = strata_models::vggt::Aggregator::param_spec(&vggt_cfg)?;
+        let vggt = strata_models::checkpoint::random_tensors(&spec, 0.02, a.seed + 1, f32, &cpu)?;
+        n_vggt = vggt.values().map(|t| t.elem_count()).sum::<usize>();
+        let vggt: HashMap<_, _> = vggt
+            .into_iter()
+            .map(|(k, v)| (format!("aggregator.{k}"), v))
+            .collect();
+        save(&vggt_dir.join("model.safetensors"), &vggt)?;
+        write(
+            vggt_dir.join(strata_models::vggt::AGGREGATOR_CONFIG_FILE),
+            &serde_json::to_value(&vggt_cfg)?,
+        )?;
+        write(
+            a.dir.join(STRATA_CONFIG_FILE),
+            &serde_json::to_value(&strata)?,
+        )?;
+    }
+    let n_main = main.values().map(|t| t.elem_count()).sum::<usize>();
+    save(&a.dir.join("model.safetensors"), &main)?;
+    write(
+        a.dir.join("config.json"),
+        &json!({
+            "model_type": "openvla",
+            "vision_backbone_id": "dinosiglip-vit-so-224px",
+            "llm_backbone_id": "llama2-7b-pure",
+            "arch_specifier": "no-align+fused-gelu-mlp",
+            "use_fused_vision_backbone": true,
+            "image_resize_strategy": "resize-naive",
+            "text_config": cfg.text_config,
+            "pad_token_id": 32000,
+            "pad_to_multiple_of": 64,
+            "image_sizes": [cfg.featurizer.img_size, cfg.fused_featurizer.img_size],
+            "strata_vision": [cfg.featurizer, cfg.fused_featurizer],
+            "strata_action": cfg.action,
+        }),
+    )?;
+    let bounds = |dim: usize, mask: Option<Vec<bool>>| {
+        let mut b = json!({"q01": vec![-1.0; dim], "q99": vec![1.0; dim],
+                           "mean": vec![0.0; dim], "std": vec![1.0; dim]});
+        if let Some(m) = mask {
+            b["mask"] = json!(m);
+        }
+        b
+    };
+    let mut action_mask = vec![true; cfg.action.action_dim];
+    *action_mask.last_mut().unwrap() = false;
+    write(
+        a.dir.join("dataset_statistics.json"),
+        &json!({"strata_random": {
+            "action": bounds(cfg.action.action_dim, Some(action_mask)),
+            "proprio": bounds(cfg.action.proprio_dim, None),
+        }}),
+    )?;
+    write_tokenizer(&a.dir.join("tokenizer.json"), cfg.text_config.vocab_size)?;
+    write(
+        a.dir.join("checkpoint.json"),
+        &json!({
+            "what": "random-weight OpenVLA-OFT made by `strata checkpoint init --base oft`; not a trained policy",
+            "preset": a.preset, "seed": a.seed, "base_only": a.pi0_only,
+            "parameters": {"main": n_main, "vggt": n_vggt},
+            "proprio_dim": cfg.action.proprio_dim, "action_dim": cfg.action.action_dim,
+        }),
+    )?;
+    println!(
+        "wrote {} ({n_main} + {n_vggt} VGGT parameters): serve it with `strata serve --checkpoint {0}`",
+        a.dir.display()
+    );
     Ok(())
 }

@@ -29,6 +29,10 @@ pub struct ServeArgs {
     /// without it such observations get an error reply.
     #[arg(long)]
     default_prompt: Option<String>,
+    /// OpenVLA-OFT checkpoints: the dataset in `dataset_statistics.json` whose statistics
+    /// un-normalize the actions (e.g. `libero_spatial_no_noops`); needed when it holds several.
+    #[arg(long)]
+    unnorm_key: Option<String>,
     /// Address to listen on (`0.0.0.0` for every interface).
     #[arg(long, default_value = "127.0.0.1")]
     host: String,
@@ -131,6 +135,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
             vggt: a.vggt.clone(),
             tokenizer: a.tokenizer.clone(),
             default_prompt: a.default_prompt.clone(),
+            unnorm_key: a.unnorm_key.clone(),
             dtype: a.device.dtype,
             device: dev,
         },

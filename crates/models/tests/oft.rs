@@ -240,50 +240,11 @@ fn bad_inputs_get_named_errors() {
     assert!(e.contains("55 action slots") && e.contains("56"), "{e}");
 }
 
-const HEADS: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../tests/fixtures/oft_heads"
-);
+#[path = "../../../tests/support/oft_folder.rs"]
+mod oft_folder;
 
-/// A released-layout folder: the VLA safetensors, the two `torch.save` heads written by
-/// `tools/oft/make_head_checkpoints.py` (real torch; action head in bfloat16 as finetune.py
-/// trains it, `module.` keys), `dataset_statistics.json` and a `config.json`.
 fn released_folder(t: &Tiny) -> tempfile::TempDir {
-    let dir = tempfile::tempdir().unwrap();
-    let vla: HashMap<String, Tensor> = t
-        .weights
-        .iter()
-        .filter(|(k, _)| !k.starts_with("action_head.") && !k.starts_with("proprio_projector."))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    candle_core::safetensors::save(&vla, dir.path().join("model.safetensors")).unwrap();
-    for f in [
-        "action_head--150000_checkpoint.pt",
-        "proprio_projector--150000_checkpoint.pt",
-    ] {
-        std::fs::copy(format!("{HEADS}/{f}"), dir.path().join(f)).unwrap();
-    }
-    let cfg = tiny_config();
-    let config = serde_json::json!({
-        "vision_backbone_id": "dinosiglip-vit-so-224px",
-        "llm_backbone_id": "llama2-7b-pure",
-        "arch_specifier": "no-align+fused-gelu-mlp",
-        "text_config": cfg.text_config,
-        "pad_token_id": 32000,
-        "strata_vision": [cfg.featurizer, cfg.fused_featurizer],
-    });
-    std::fs::write(dir.path().join("config.json"), config.to_string()).unwrap();
-    let fixture: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(format!("{FIXTURES}/oft_tiny.json")).unwrap(),
-    )
-    .unwrap();
-    let stats = &fixture["config"]["normalization"]["dataset_statistics"];
-    std::fs::write(
-        dir.path().join("dataset_statistics.json"),
-        stats.to_string(),
-    )
-    .unwrap();
-    dir
+    oft_folder::released_folder(&t.weights)
 }
 
 #[test]

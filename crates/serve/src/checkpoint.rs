@@ -25,6 +25,9 @@ pub struct CheckpointOptions {
     /// The prompt of observations that carry none (openpi `serve_policy.py --default-prompt`,
     /// `InjectDefaultPrompt`).
     pub default_prompt: Option<String>,
+    /// OpenVLA-OFT: the dataset whose statistics un-normalize the actions (`unnorm_key`);
+    /// required when `dataset_statistics.json` holds several.
+    pub unnorm_key: Option<String>,
     pub dtype: DType,
     pub device: Device,
 }
@@ -35,6 +38,7 @@ impl Default for CheckpointOptions {
             vggt: None,
             tokenizer: None,
             default_prompt: None,
+            unnorm_key: None,
             dtype: DType::F32,
             device: Device::Cpu,
         }

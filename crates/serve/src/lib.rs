@@ -6,7 +6,7 @@
 //! exactly that format, hardened for untrusted input; [`server`] is `strata serve`, the
 //! openpi-compatible websocket server around a StrataVLA checkpoint, and [`error`] what a request
 //! that fails tells its client; [`checkpoint`] reads what a strata, openpi or lerobot checkpoint
-//! folder holds besides the weights.
+//! folder holds besides the weights; [`oft`] serves OpenVLA-OFT folders through the same protocol.
 
 pub mod checkpoint;
 pub mod error;
@@ -14,6 +14,7 @@ pub mod inference;
 pub mod limits;
 mod metrics;
 pub mod msgpack;
+pub mod oft;
 pub mod profile;
 pub mod server;
 mod session;

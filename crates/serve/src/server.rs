@@ -35,6 +35,7 @@ pub use crate::checkpoint::CheckpointOptions;
 use crate::checkpoint::{find_tokenizer, load_stats, prompt_limit, resolve_delta};
 pub use crate::error::{RequestError, NON_FINITE_ACTIONS};
 use crate::msgpack::{DType as NpType, NdArray, Value};
+use crate::oft::OftRunner;
 pub use crate::profile::{DepthKeys, RobotProfile};
 pub use crate::transport::{serve, shutdown_signals, Shutdown};
 
@@ -53,16 +54,13 @@ impl Served {
     }
 }
 
-/// The model and everything around it that one request needs.
-pub struct Runner {
-    policy: Served,
-    tokenizer: PromptTokenizer,
-    processor: StateActionProcessor,
-    sampler: FlowMatchingSampler,
-    profile: RobotProfile,
-    default_prompt: Option<String>,
-    /// `false`: `--no-cache`, geometry computed on every geometry-active step.
-    geometry_cache: bool,
+/// The model and everything around it that one request needs: a π0 / StrataVLA folder
+/// (below) or an OpenVLA-OFT one ([`crate::oft`]).
+pub struct Runner(Engine);
+
+enum Engine {
+    Pi0(Box<Pi0Runner>),
+    Oft(Box<OftRunner>),
 }
 
 impl Runner {
@@ -92,6 +90,80 @@ impl Runner {
         Self::open(dir, profile, &options)
     }
 
+    /// A checkpoint folder: OpenVLA-OFT when its `config.json` is an `OpenVLAConfig`
+    /// ([`crate::oft`]), else π0 as strata, openpi or lerobot writes it ([`Pi0Runner::open`]);
+    /// either with StrataVLA when the folder holds `strata_config.json`.
+    pub fn open(
+        dir: &Path,
+        profile: RobotProfile,
+        options: &CheckpointOptions,
+    ) -> anyhow::Result<Self> {
+        Ok(Self(if crate::oft::is_oft_folder(dir) {
+            Engine::Oft(Box::new(OftRunner::open(dir, profile, options)?))
+        } else {
+            Engine::Pi0(Box::new(Pi0Runner::open(dir, profile, options)?))
+        }))
+    }
+
+    /// Serves without the geometry cache (`--no-cache`).
+    pub fn without_geometry_cache(self) -> Self {
+        Self(match self.0 {
+            Engine::Pi0(r) => Engine::Pi0(Box::new(r.without_geometry_cache())),
+            Engine::Oft(r) => Engine::Oft(Box::new(r.without_geometry_cache())),
+        })
+    }
+
+    /// The prompt token limit the checkpoint was trained with.
+    pub fn max_token_len(&self) -> usize {
+        match &self.0 {
+            Engine::Pi0(r) => r.max_token_len(),
+            Engine::Oft(r) => r.max_token_len(),
+        }
+    }
+
+    pub fn new_cache(&self) -> GeometryCache {
+        new_cache(self.cache_spec())
+    }
+
+    /// A connection's geometry cache (the config's capacity and key radius; 1 entry for a
+    /// plain base policy, which has none; `None` without the cache).
+    pub fn cache_spec(&self) -> Option<CacheSpec> {
+        match &self.0 {
+            Engine::Pi0(r) => r.cache_spec(),
+            Engine::Oft(r) => r.cache_spec(),
+        }
+    }
+
+    /// The metadata frame sent on connect.
+    pub fn metadata(&self) -> Value {
+        match &self.0 {
+            Engine::Pi0(r) => r.metadata(),
+            Engine::Oft(r) => r.metadata(),
+        }
+    }
+
+    /// One request: observation map → reply map (without the server timing).
+    pub fn infer(&mut self, cache: &mut GeometryCache, obs: &Value) -> Result<Value, RequestError> {
+        match &mut self.0 {
+            Engine::Pi0(r) => r.infer(cache, obs),
+            Engine::Oft(r) => r.infer(cache, obs),
+        }
+    }
+}
+
+/// A π0 or StrataVLA-on-π0 folder and everything one request needs.
+pub(crate) struct Pi0Runner {
+    policy: Served,
+    tokenizer: PromptTokenizer,
+    processor: StateActionProcessor,
+    sampler: FlowMatchingSampler,
+    profile: RobotProfile,
+    default_prompt: Option<String>,
+    /// `false`: `--no-cache`, geometry computed on every geometry-active step.
+    geometry_cache: bool,
+}
+
+impl Pi0Runner {
     /// A checkpoint folder as strata, openpi or lerobot writes it: StrataVLA when it holds
     /// `strata_config.json`, plain π0 otherwise; the stats from openpi's `norm_stats.json` or
     /// lerobot's processor files; the prompt limit and delta actions from what the checkpoint
@@ -159,10 +231,6 @@ impl Runner {
     /// The prompt token limit the checkpoint was trained with.
     pub fn max_token_len(&self) -> usize {
         self.tokenizer.max_len()
-    }
-
-    pub fn new_cache(&self) -> GeometryCache {
-        new_cache(self.cache_spec())
     }
 
     /// A connection's geometry cache (the config's capacity and key radius; 1 entry for plain
@@ -407,7 +475,7 @@ struct Cameras {
     views: [Option<Tensor>; 3],
 }
 
-/// What [`Runner::prepare`] makes for the model.
+/// What [`Pi0Runner::prepare`] makes for the model.
 struct Prepared {
     state: Tensor,
     ids: Tensor,
@@ -416,7 +484,7 @@ struct Prepared {
 }
 
 /// One camera image: a uint8 `[H, W, 3]` array, as a host tensor.
-fn frame(obs: &Value, key: &str) -> Result<Tensor, RequestError> {
+pub(crate) fn frame(obs: &Value, key: &str) -> Result<Tensor, RequestError> {
     let expected = "a uint8 [H, W, 3] array";
     let v = obs
         .get(key)
@@ -439,7 +507,7 @@ fn frame(obs: &Value, key: &str) -> Result<Tensor, RequestError> {
 
 /// The actions as the reply's `[chunk, dim]` `<f4` array; never a non-finite one (issue 13):
 /// the client raises on the error frame instead of sending it to the arm.
-fn finite_actions(actions: &Tensor) -> Result<NdArray, RequestError> {
+pub(crate) fn finite_actions(actions: &Tensor) -> Result<NdArray, RequestError> {
     let (chunk, dim) = actions.dims2().map_err(RequestError::policy)?;
     let flat: Vec<f32> = actions
         .flatten_all()
@@ -471,7 +539,7 @@ fn slot_index(profile: &RobotProfile, key: &str, slot: &str) -> Result<usize, Re
 }
 
 /// One camera's depth view from the observation (see [`DepthKeys`]).
-fn depth_view(obs: &Value, keys: &DepthKeys) -> Result<DepthView, RequestError> {
+pub(crate) fn depth_view(obs: &Value, keys: &DepthKeys) -> Result<DepthView, RequestError> {
     let array = |key: &str, what: &'static str| {
         let v = obs.get(key).ok_or_else(|| RequestError::MissingDepth {
             key: key.to_string(),

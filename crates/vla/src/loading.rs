@@ -1,9 +1,10 @@
-//! Loading a StrataVLA checkpoint folder: π0's config and weights, the adapters and router by
+//! Loading a StrataVLA checkpoint folder (on π0 or on OpenVLA-OFT): the base policy's config and weights, the adapters and router by
 //! their checkpoint names, `strata_config.json`, and the geometry expert it names.
 
 use std::collections::BTreeMap;
 
 use candle_core::{DType, Device};
+use strata_models::oft::{Oft, OftNormStats};
 use strata_models::pi0::Pi0;
 use strata_models::{Error, Result};
 
@@ -14,6 +15,7 @@ use crate::config::{
 use crate::depth::DepthGeometry;
 use crate::expert::{Expert, ExpertConfig};
 use crate::geometry::GeometryEncoder;
+use crate::oft_policy::StrataOft;
 use crate::policy::StrataPolicy;
 use crate::router::GeometryRouter;
 
@@ -91,5 +93,41 @@ impl StrataPolicy<Expert> {
             ExpertConfig::Depth(d) => Expert::Depth(DepthGeometry::new(d.clone())?),
         };
         Self::new(pi0, adapters, router, expert, cfg)
+    }
+}
+
+impl StrataOft<Expert> {
+    /// A StrataVLA-on-OFT checkpoint folder: the OFT folder ([`Oft::from_pretrained`]: VLA
+    /// safetensors, heads, `dataset_statistics.json`) whose safetensors also hold
+    /// `geometry_adapters.L.*` and `geometry_router.*`, plus `strata_config.json` and the
+    /// geometry expert it names (VGGT from `vggt`, or the depth expert).
+    pub fn open(
+        dir: &std::path::Path,
+        vggt: &std::path::Path,
+        unnorm_key: Option<&str>,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<(Self, OftNormStats)> {
+        use strata_models::checkpoint::Checkpoint;
+        let path = dir.join(STRATA_CONFIG_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|source| Error::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let cfg: StrataConfig = serde_json::from_str(&text)
+            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
+        let (oft, stats) =
+            Oft::from_pretrained_sharing(dir, unnorm_key, dtype, device, &[&ours[0], &ours[1]])?;
+        let ckpt = Checkpoint::open(dir)?;
+        cfg.check_checkpoint(&ckpt)?;
+        let (adapters, router) = build_modules(&cfg, ckpt.var_builder(dtype, device))?;
+        let expert = match &cfg.geometry_expert {
+            ExpertConfig::Vggt => Expert::Vggt(Box::new(GeometryEncoder::new(
+                strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?,
+            ))),
+            ExpertConfig::Depth(d) => Expert::Depth(DepthGeometry::new(d.clone())?),
+        };
+        Ok((Self::new(oft, adapters, router, expert, cfg)?, stats))
     }
 }

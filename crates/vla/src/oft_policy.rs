@@ -130,6 +130,11 @@ impl<E: GeometryExpert> StrataOft<E> {
         &self.cfg
     }
 
+    /// The geometry expert.
+    pub fn expert(&self) -> &E {
+        &self.expert
+    }
+
     pub fn cache_stats(&self) -> &CacheStats {
         self.cache.stats()
     }

@@ -329,6 +329,18 @@ impl Oft {
         dtype: DType,
         device: &Device,
     ) -> Result<(Self, OftNormStats)> {
+        Self::from_pretrained_sharing(dir, unnorm_key, dtype, device, &[])
+    }
+
+    /// [`Self::from_pretrained`] for a folder whose safetensors also hold other modules'
+    /// tensors under `others` prefixes (StrataVLA's `geometry_adapters.` / `geometry_router.`).
+    pub fn from_pretrained_sharing(
+        dir: impl AsRef<Path>,
+        unnorm_key: Option<&str>,
+        dtype: DType,
+        device: &Device,
+        others: &[&str],
+    ) -> Result<(Self, OftNormStats)> {
         let files = OftCheckpointFiles::find(dir)?;
         let read = |p: &Path| {
             std::fs::read_to_string(p).map_err(|source| Error::Io {
@@ -359,7 +371,7 @@ impl Oft {
                 );
             }
         }
-        let model = Self::from_checkpoint(&cfg, &ckpt, heads, dtype, device, &[])?;
+        let model = Self::from_checkpoint(&cfg, &ckpt, heads, dtype, device, others)?;
         let proprio_dim = cfg.action.use_proprio.then_some(cfg.action.proprio_dim);
         let stats_text = match (&files.dataset_statistics, &vla_cfg.norm_stats) {
             (Some(p), _) => read(p)?,

@@ -18,6 +18,7 @@ mod config;
 mod heads;
 mod llama;
 mod loading;
+mod prompt;
 mod stats;
 mod vit;
 
@@ -28,6 +29,7 @@ pub use config::{tokens, LlamaConfig, OftActionConfig, OftConfig, VitConfig};
 pub use heads::{ActionHead, Projector, ProprioProjector};
 pub use llama::Llama;
 pub use loading::{OftCheckpointFiles, OpenVlaConfig, ACTION_HEAD, PROPRIO_PROJECTOR};
+pub use prompt::OftPromptTokenizer;
 pub use stats::{Bounds, OftNormStats};
 pub use vit::Vit;
 
