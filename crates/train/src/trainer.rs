@@ -20,6 +20,7 @@
 //! uninterrupted run's losses bit for bit on CPU (same thread count), because everything random
 //! (sampling, flow noise and time) comes from saved generator states.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -33,14 +34,14 @@ use strata_vla::router::HeadDropout;
 use crate::checkpointing::loss_and_grads;
 use crate::config::{FlowTime, StageConfig, TrainConfig};
 use crate::data::TrainData;
-use crate::forward::{per_sample_flow, Gate};
+use crate::forward::{per_sample_flow, Gate, LossOut};
 use crate::gain::compute_gains;
 use crate::io::{
     load_safetensors, read_json, save_safetensors, sync_dir, write_atomic, write_json_atomic,
 };
 use crate::labels::GainTable;
-use crate::optim::{AdamW, Schedule};
-use crate::params::{Group, ParamStore, Stage};
+use crate::optim::{AdamW, Schedule, UpdateStats};
+use crate::params::{Group, ParamStore, Stage, StageModel};
 use crate::{Error, Result};
 
 /// Where the loop's state stands after `global_step` updates.
@@ -224,47 +225,102 @@ pub fn train(
     files: &CheckpointFiles,
     opts: &RunOptions,
 ) -> Result<Summary> {
+    check_config(cfg)?;
+    let out = &opts.out;
+    std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| Error::io(out, e))?;
+    let metrics_path = out.join("metrics.jsonl");
+    let (mut st, extended) = open_state(cfg, store, out, &metrics_path, opts.resume)?;
+    write_run_files(cfg, data, out)?;
+    let log = MetricsLog::open(metrics_path)?;
+    let total = cfg.total_steps();
+    let mut run = Run {
+        cfg,
+        store,
+        data,
+        files,
+        opts,
+        log,
+        total,
+        window_start: total.saturating_sub(cfg.best_window),
+        dev_items: data.dev_items()?,
+        bar: progress_bar(opts.progress, total, st.global_step),
+    };
+    let started = Instant::now();
+    let steps_at_start = st.global_step;
+    let mut stopped_early = false;
+    for stage in [Stage::One, Stage::Two] {
+        let steps = stage_cfg(cfg, stage).steps;
+        if st.finished || steps == 0 || (stage == Stage::One && st.stage == Stage::Two) {
+            continue;
+        }
+        if run.run_stage(&mut st, stage, extended)? {
+            stopped_early = true;
+            break;
+        }
+    }
+    run.bar.finish_and_clear();
+    run.write_summary(&st, started, st.global_step - steps_at_start, stopped_early)
+}
+
+/// Refuses a configuration the loop cannot run (beyond `TrainConfig::validate`).
+fn check_config(cfg: &TrainConfig) -> Result<()> {
     cfg.validate()?;
     if !cfg.geometry && cfg.stage1.steps > 0 {
         return Err(Error::Config(
             "geometry disabled: Stage I (adapters + router only) has nothing to train; set stage1.steps to 0".into(),
         ));
     }
-    let out = &opts.out;
-    std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| Error::io(out, e))?;
-    let metrics_path = out.join("metrics.jsonl");
-    let mut extended = false;
-    let mut st = if opts.resume {
+    Ok(())
+}
+
+/// The state the run starts from — a resumed run's newest checkpoint (its later metric lines
+/// dropped) or a fresh state in an empty folder — and whether a finished run is being extended.
+fn open_state(
+    cfg: &TrainConfig,
+    store: &ParamStore,
+    out: &Path,
+    metrics_path: &Path,
+    resume: bool,
+) -> Result<(TrainerState, bool)> {
+    if resume {
         let mut st = resume_state(out, store, cfg.geometry)?;
-        truncate_metrics(&metrics_path, st.global_step)?;
+        truncate_metrics(metrics_path, st.global_step)?;
         // A finished run resumed with more updates continues: its stage's cosine schedule is
         // spread over the new length from where the run stands, and AdamW starts with fresh
         // moments (the final checkpoint keeps none): a warm restart.
-        extended = st.finished && st.global_step < cfg.total_steps();
+        let extended = st.finished && st.global_step < cfg.total_steps();
         st.finished &= !extended;
-        st
-    } else {
-        if out.join("latest.json").exists() || newest_step_dir(out)?.is_some() {
-            return Err(Error::Config(format!(
-                "{} already holds a run (pass --resume to continue it, or choose another folder)",
-                out.display()
-            )));
-        }
-        std::fs::write(&metrics_path, b"").map_err(|e| Error::io(&metrics_path, e))?;
-        TrainerState {
-            global_step: 0,
-            stage: if cfg.stage1.steps > 0 {
-                Stage::One
-            } else {
-                Stage::Two
-            },
-            stage_step: 0,
-            sampler_rng: cfg.seed ^ 0x5EED_5A3F_0000_0001,
-            flow_rng: cfg.seed.wrapping_add(0x0F10_3000),
-            best: None,
-            finished: false,
-        }
-    };
+        return Ok((st, extended));
+    }
+    if out.join("latest.json").exists() || newest_step_dir(out)?.is_some() {
+        return Err(Error::Config(format!(
+            "{} already holds a run (pass --resume to continue it, or choose another folder)",
+            out.display()
+        )));
+    }
+    std::fs::write(metrics_path, b"").map_err(|e| Error::io(metrics_path, e))?;
+    Ok((fresh_state(cfg), false))
+}
+
+/// A new run's state: no updates yet, generators seeded from the run seed.
+fn fresh_state(cfg: &TrainConfig) -> TrainerState {
+    TrainerState {
+        global_step: 0,
+        stage: if cfg.stage1.steps > 0 {
+            Stage::One
+        } else {
+            Stage::Two
+        },
+        stage_step: 0,
+        sampler_rng: cfg.seed ^ 0x5EED_5A3F_0000_0001,
+        flow_rng: cfg.seed.wrapping_add(0x0F10_3000),
+        best: None,
+        finished: false,
+    }
+}
+
+/// Writes RUN/config.json and RUN/split.json.
+fn write_run_files(cfg: &TrainConfig, data: &TrainData, out: &Path) -> Result<()> {
     write_json_atomic(&out.join("config.json"), cfg)?;
     write_json_atomic(
         &out.join(SPLIT_FILE),
@@ -273,200 +329,109 @@ pub fn train(
             "train": data.sampler().train_episodes(),
             "dev": data.sampler().dev_episodes(),
         }),
-    )?;
-    let mut metrics = std::fs::OpenOptions::new()
-        .append(true)
-        .open(&metrics_path)
-        .map_err(|e| Error::io(&metrics_path, e))?;
-    let mut log = |r: &Record| -> Result<()> {
+    )
+}
+
+/// The terminal progress bar (hidden without `--progress`), at `position` updates.
+fn progress_bar(show: bool, total: u64, position: u64) -> indicatif::ProgressBar {
+    if !show {
+        return indicatif::ProgressBar::hidden();
+    }
+    let b = indicatif::ProgressBar::new(total);
+    b.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} stage {prefix} [{bar:30}] {pos}/{len} {msg} ({eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    b.set_position(position);
+    b
+}
+
+/// RUN/metrics.jsonl, open for appending one record per line.
+struct MetricsLog {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl MetricsLog {
+    /// Opens the (existing) file for appending.
+    fn open(path: PathBuf) -> Result<MetricsLog> {
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .map_err(|e| Error::io(&path, e))?;
+        Ok(MetricsLog { path, file })
+    }
+
+    /// Appends `r` as one JSON line (unsynced: checkpoints are the durable state).
+    fn write(&mut self, r: &Record) -> Result<()> {
         let line = serde_json::to_string(r).map_err(Error::JsonEncode)?;
-        writeln!(metrics, "{line}").map_err(|e| Error::io(&metrics_path, e))
-    };
+        writeln!(self.file, "{line}").map_err(|e| Error::io(&self.path, e))
+    }
+}
 
-    let total = cfg.total_steps();
-    let window_start = total.saturating_sub(cfg.best_window);
-    let dev_items = data.dev_items()?;
-    let bar = if opts.progress {
-        let b = indicatif::ProgressBar::new(total);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} stage {prefix} [{bar:30}] {pos}/{len} {msg} ({eta})",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        b.set_position(st.global_step);
-        b
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    let started = Instant::now();
-    let steps_at_start = st.global_step;
-    let mut stopped_early = false;
-    for stage in [Stage::One, Stage::Two] {
-        let sc = *stage_cfg(cfg, stage);
-        if st.finished || sc.steps == 0 || (stage == Stage::One && st.stage == Stage::Two) {
-            continue;
-        }
-        bar.set_prefix(stage.label());
+/// What every step of one run reads: its inputs, the metrics log, the dev items and the bar.
+struct Run<'a, 'd> {
+    cfg: &'a TrainConfig,
+    store: &'a ParamStore,
+    data: &'a TrainData<'d>,
+    files: &'a CheckpointFiles,
+    opts: &'a RunOptions,
+    log: MetricsLog,
+    total: u64,
+    /// Dev evaluations after this update may become `best/`.
+    window_start: u64,
+    dev_items: Vec<(usize, usize)>,
+    bar: indicatif::ProgressBar,
+}
+
+/// One stage's model, optimizer, schedule and generators, as the updates advance them.
+struct StageLoop {
+    stage: Stage,
+    sc: StageConfig,
+    /// In f32 the model's tensors are the variables themselves, so one build sees every
+    /// update; a half-precision build holds cast copies, so it is rebuilt every update
+    /// (autocast casts the weights once per forward too).
+    model: StageModel,
+    model_is_current: bool,
+    opt: AdamW,
+    schedule: Schedule,
+    rng: SplitMix64,
+    flow: FlowMatchingSampler,
+}
+
+/// What one update computed, for its `train` record.
+struct Update {
+    gate: Gate,
+    lrs: BTreeMap<Group, f64>,
+    loss: LossOut,
+    stats: UpdateStats,
+}
+
+impl Run<'_, '_> {
+    /// Runs `stage`'s remaining updates from `st`, with dev evaluations and checkpoints on their
+    /// cadence; returns whether `opts.stop_after` stopped the run.
+    fn run_stage(&mut self, st: &mut TrainerState, stage: Stage, extended: bool) -> Result<bool> {
+        let cfg = self.cfg;
+        self.bar.set_prefix(stage.label());
         if stage == Stage::Two && cfg.geometry {
-            if let Some((source, tasks)) = stage_two_gains(cfg, store, data, out)? {
-                // Logged once per run: a resumed Stage II has the line already.
-                let logged = read_metrics(&metrics_path)?
-                    .iter()
-                    .any(|r| matches!(r, Record::Gains { .. }));
-                if !logged {
-                    log(&Record::Gains {
-                        step: st.global_step,
-                        source,
-                        tasks,
-                    })?;
-                }
-            }
+            self.log_stage_two_gains(st.global_step)?;
         }
-        let precision = cfg.precision;
-        // In f32 the model's tensors are the variables themselves, so one build sees every
-        // update; a half-precision build holds cast copies, so it is rebuilt every update
-        // (autocast casts the weights once per forward too).
-        let mut model = store.build_in(stage, precision)?;
-        let mut model_is_current = true;
-        let trainable: Vec<_> = store
-            .trainable(stage)
-            .into_iter()
-            .filter(|(k, _)| {
-                cfg.geometry || !matches!(Group::of(k), Group::Adapter | Group::Router)
-            })
-            .collect();
-        let mut opt = AdamW::new(trainable, cfg.adamw.clone())?;
-        if st.stage_step > 0 && !extended {
-            let dir = latest_dir(out)?;
-            opt.load_state(
-                &load_safetensors(&dir.join("optimizer.safetensors"))?,
-                st.stage_step,
-            )?;
-        }
-        let schedule = Schedule {
-            warmup: sc.warmup,
-            total: sc.steps,
-            min_ratio: cfg.min_lr_ratio,
-        };
-        let mut rng = SplitMix64::new(st.sampler_rng);
-        let mut flow = FlowMatchingSampler::new(st.flow_rng);
-        while st.stage_step < sc.steps {
+        let mut lp = self.stage_loop(stage, st, extended)?;
+        let steps = lp.sc.steps;
+        while st.stage_step < steps {
             let t0 = Instant::now();
-            let items: Vec<(usize, usize)> = (0..cfg.batch_size)
-                .map(|_| data.sampler().sample(&mut rng))
-                .collect();
-            let batch = data.batch(&items)?.to_device(store.device())?;
-            let gate = gate_for(cfg, st.global_step);
-            let horizon = batch.actions.dim(1)?;
-            let noise = flow.noise(
-                &[cfg.batch_size, horizon, data.action_dim()],
-                store.device(),
-            )?;
-            let time = match cfg.flow_time {
-                FlowTime::Beta => flow.time(cfg.batch_size, store.device())?,
-                FlowTime::Uniform => flow.uniform_time(cfg.batch_size, store.device())?,
-            };
-            let gate_weight = if cfg.geometry {
-                cfg.gate_loss_weight
-            } else {
-                0.0
-            };
-            // Fresh masks every update, a function of the run seed and the update so a resumed
-            // run draws the same ones.
-            let dropout = HeadDropout {
-                p: cfg.router_dropout,
-                seed: cfg.seed ^ st.global_step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD809,
-            };
-            if !model_is_current {
-                model = store.build_in(stage, precision)?;
-            }
-            model_is_current = precision.is_f32();
-            let (out_l, grads) = loss_and_grads(
-                &model,
-                &batch,
-                gate,
-                &noise,
-                &time,
-                gate_weight,
-                Some(dropout),
-                cfg.gradient_checkpointing,
-            )?;
-            let factor = schedule.factor(st.stage_step);
-            let lrs = sc.lr.scaled(factor);
-            let upd = opt.step(&grads, &lrs)?;
-            st.stage_step += 1;
-            st.global_step += 1;
-            st.sampler_rng = rng.state();
-            st.flow_rng = flow.state();
-            let flow_loss = out_l.flow.to_scalar::<f32>()? as f64;
-            log(&Record::Train {
-                step: st.global_step,
-                stage,
-                stage_step: st.stage_step,
-                loss: out_l.total.to_scalar::<f32>()? as f64,
-                flow: flow_loss,
-                gate: out_l
-                    .gate
-                    .as_ref()
-                    .map(|g| g.to_scalar::<f32>().map(f64::from))
-                    .transpose()?,
-                labelled: out_l.labelled,
-                gate_mode: match gate {
-                    Gate::Forced(_) => "forced",
-                    Gate::Router => "router",
-                    Gate::Off => "off",
-                }
-                .into(),
-                alpha_mean: mean(&out_l.alpha)?,
-                router_alpha_mean: mean(&out_l.router_alpha)?,
-                lr: lrs
-                    .iter()
-                    .map(|(g, v)| (g.name().to_string(), *v))
-                    .collect(),
-                grad_norm: upd.grad_norm,
-                clipped: upd.clipped,
-                without_grad: upd.without_grad,
-                seconds: t0.elapsed().as_secs_f64(),
-            })?;
-            bar.set_position(st.global_step);
-            bar.set_message(format!("flow {flow_loss:.4}"));
+            let u = self.update(&mut lp, st)?;
+            let flow_loss = u.loss.flow.to_scalar::<f32>()? as f64;
+            self.log.write(&u.record(stage, st, flow_loss, t0)?)?;
+            self.bar.set_position(st.global_step);
+            self.bar.set_message(format!("flow {flow_loss:.4}"));
 
-            let stage_done = st.stage_step == sc.steps;
-            let run_done = st.global_step == total;
-            if st.global_step % cfg.eval_every == 0 || run_done {
-                let dev = dev_loss(store, data, &dev_items, cfg, st.global_step)?;
-                let in_window = st.global_step > window_start;
-                let mut is_best = false;
-                if let (Some(dev), true) = (dev, in_window) {
-                    if st.best.as_ref().is_none_or(|b| dev < b.dev_loss) {
-                        st.best = Some(BestCheckpoint {
-                            step: st.global_step,
-                            dev_loss: dev,
-                        });
-                        is_best = true;
-                    }
-                }
-                if let Some(dev) = dev {
-                    log(&Record::Dev {
-                        step: st.global_step,
-                        dev_loss: dev,
-                        samples: dev_items.len(),
-                        in_best_window: in_window,
-                        best: is_best,
-                    })?;
-                }
-                if is_best {
-                    save_checkpoint(
-                        &out.join("best"),
-                        store,
-                        None,
-                        &st,
-                        files,
-                        data,
-                        cfg.geometry,
-                    )?;
-                }
+            let stage_done = st.stage_step == steps;
+            let run_done = st.global_step == self.total;
+            if st.global_step.is_multiple_of(cfg.eval_every) || run_done {
+                self.evaluate(st)?;
             }
             if stage_done {
                 st.stage = Stage::Two;
@@ -477,60 +442,281 @@ pub fn train(
                 };
                 st.finished = run_done;
             }
-            if st.global_step % cfg.save_every == 0 || stage_done {
-                let opt_state = (!stage_done).then_some(&opt);
-                let dir = out
-                    .join("checkpoints")
-                    .join(format!("step_{:06}", st.global_step));
-                save_checkpoint(&dir, store, opt_state, &st, files, data, cfg.geometry)?;
-                write_json_atomic(
-                    &out.join("latest.json"),
-                    &serde_json::json!({"step": st.global_step, "path": dir.strip_prefix(out).unwrap_or(&dir)}),
-                )?;
-                prune_checkpoints(out, opts.keep_last.max(1))?;
-                plot_losses(&metrics_path, &out.join("loss.svg"))?;
+            if st.global_step.is_multiple_of(cfg.save_every) || stage_done {
+                self.save_step(st, (!stage_done).then_some(&lp.opt))?;
             }
-            if opts.stop_after == Some(st.global_step) && !run_done {
-                stopped_early = true;
-                break;
+            if self.opts.stop_after == Some(st.global_step) && !run_done {
+                return Ok(true);
             }
             if stage_done {
                 break;
             }
         }
-        if stopped_early {
-            break;
-        }
+        Ok(false)
     }
-    bar.finish_and_clear();
-    plot_losses(&metrics_path, &out.join("loss.svg"))?;
-    let records = read_metrics(&metrics_path)?;
-    let flows: Vec<f64> = records
-        .iter()
-        .filter_map(|r| match r {
-            Record::Train { flow, .. } => Some(*flow),
-            _ => None,
+
+    /// Measures or loads Stage II's gain table ([`stage_two_gains`]) and logs it once per run
+    /// (a resumed Stage II has the line already).
+    fn log_stage_two_gains(&mut self, step: u64) -> Result<()> {
+        let Some((source, tasks)) = stage_two_gains(self.cfg, self.store, self.data, self.out())?
+        else {
+            return Ok(());
+        };
+        let logged = read_metrics(&self.log.path)?
+            .iter()
+            .any(|r| matches!(r, Record::Gains { .. }));
+        if !logged {
+            self.log.write(&Record::Gains {
+                step,
+                source,
+                tasks,
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Builds `stage`'s model and its AdamW over the trainable tensors (moments restored from
+    /// the latest checkpoint mid-stage, unless a finished run is being extended), its schedule,
+    /// and the generators at `st`'s saved states.
+    fn stage_loop(&self, stage: Stage, st: &TrainerState, extended: bool) -> Result<StageLoop> {
+        let (cfg, store) = (self.cfg, self.store);
+        let sc = *stage_cfg(cfg, stage);
+        let model = store.build_in(stage, cfg.precision)?;
+        let trainable: Vec<_> = store
+            .trainable(stage)
+            .into_iter()
+            .filter(|(k, _)| {
+                cfg.geometry || !matches!(Group::of(k), Group::Adapter | Group::Router)
+            })
+            .collect();
+        let mut opt = AdamW::new(trainable, cfg.adamw.clone())?;
+        if st.stage_step > 0 && !extended {
+            let dir = latest_dir(self.out())?;
+            opt.load_state(
+                &load_safetensors(&dir.join("optimizer.safetensors"))?,
+                st.stage_step,
+            )?;
+        }
+        let schedule = Schedule {
+            warmup: sc.warmup,
+            total: sc.steps,
+            min_ratio: cfg.min_lr_ratio,
+        };
+        Ok(StageLoop {
+            stage,
+            sc,
+            model,
+            model_is_current: true,
+            opt,
+            schedule,
+            rng: SplitMix64::new(st.sampler_rng),
+            flow: FlowMatchingSampler::new(st.flow_rng),
         })
-        .collect();
-    let k = flows.len().min(10);
-    let done = st.global_step - steps_at_start;
-    let summary = Summary {
-        steps: st.global_step,
-        first_flow_losses: flows[..k].to_vec(),
-        last_flow_losses: flows[flows.len() - k..].to_vec(),
-        dev_losses: records
+    }
+
+    /// One update: samples the batch, draws flow noise and time, takes AdamW's step at the
+    /// scheduled learning rates and advances `st` (steps and generator states).
+    fn update(&self, lp: &mut StageLoop, st: &mut TrainerState) -> Result<Update> {
+        let (cfg, store, data) = (self.cfg, self.store, self.data);
+        let items: Vec<(usize, usize)> = (0..cfg.batch_size)
+            .map(|_| data.sampler().sample(&mut lp.rng))
+            .collect();
+        let batch = data.batch(&items)?.to_device(store.device())?;
+        let gate = gate_for(cfg, st.global_step);
+        let horizon = batch.actions.dim(1)?;
+        let noise = lp.flow.noise(
+            &[cfg.batch_size, horizon, data.action_dim()],
+            store.device(),
+        )?;
+        let time = match cfg.flow_time {
+            FlowTime::Beta => lp.flow.time(cfg.batch_size, store.device())?,
+            FlowTime::Uniform => lp.flow.uniform_time(cfg.batch_size, store.device())?,
+        };
+        let gate_weight = if cfg.geometry {
+            cfg.gate_loss_weight
+        } else {
+            0.0
+        };
+        // Fresh masks every update, a function of the run seed and the update so a resumed
+        // run draws the same ones.
+        let dropout = HeadDropout {
+            p: cfg.router_dropout,
+            seed: cfg.seed ^ st.global_step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD809,
+        };
+        if !lp.model_is_current {
+            lp.model = store.build_in(lp.stage, cfg.precision)?;
+        }
+        lp.model_is_current = cfg.precision.is_f32();
+        let (loss, grads) = loss_and_grads(
+            &lp.model,
+            &batch,
+            gate,
+            &noise,
+            &time,
+            gate_weight,
+            Some(dropout),
+            cfg.gradient_checkpointing,
+        )?;
+        let lrs = lp.sc.lr.scaled(lp.schedule.factor(st.stage_step));
+        let stats = lp.opt.step(&grads, &lrs)?;
+        st.stage_step += 1;
+        st.global_step += 1;
+        st.sampler_rng = lp.rng.state();
+        st.flow_rng = lp.flow.state();
+        Ok(Update {
+            gate,
+            lrs,
+            loss,
+            stats,
+        })
+    }
+
+    /// The dev loss after `st.global_step` updates, logged; inside the final window a new best
+    /// is recorded in `st` and saved to RUN/best/.
+    fn evaluate(&mut self, st: &mut TrainerState) -> Result<()> {
+        let dev = dev_loss(
+            self.store,
+            self.data,
+            &self.dev_items,
+            self.cfg,
+            st.global_step,
+        )?;
+        let in_window = st.global_step > self.window_start;
+        let mut is_best = false;
+        if let (Some(dev), true) = (dev, in_window) {
+            if st.best.as_ref().is_none_or(|b| dev < b.dev_loss) {
+                st.best = Some(BestCheckpoint {
+                    step: st.global_step,
+                    dev_loss: dev,
+                });
+                is_best = true;
+            }
+        }
+        if let Some(dev) = dev {
+            self.log.write(&Record::Dev {
+                step: st.global_step,
+                dev_loss: dev,
+                samples: self.dev_items.len(),
+                in_best_window: in_window,
+                best: is_best,
+            })?;
+        }
+        if is_best {
+            let best = self.out().join("best");
+            self.save(&best, None, st)?;
+        }
+        Ok(())
+    }
+
+    /// Saves RUN/checkpoints/step_N (with `opt`'s moments, `None` at a stage's end), points
+    /// latest.json at it, prunes older step folders and redraws loss.svg.
+    fn save_step(&self, st: &TrainerState, opt: Option<&AdamW>) -> Result<()> {
+        let out = self.out();
+        let dir = out
+            .join("checkpoints")
+            .join(format!("step_{:06}", st.global_step));
+        self.save(&dir, opt, st)?;
+        write_json_atomic(
+            &out.join("latest.json"),
+            &serde_json::json!({"step": st.global_step, "path": dir.strip_prefix(out).unwrap_or(&dir)}),
+        )?;
+        prune_checkpoints(out, self.opts.keep_last.max(1))?;
+        plot_losses(&self.log.path, &out.join("loss.svg"))
+    }
+
+    /// [`save_checkpoint`] with this run's store, files and data.
+    fn save(&self, dir: &Path, opt: Option<&AdamW>, st: &TrainerState) -> Result<()> {
+        save_checkpoint(
+            dir,
+            self.store,
+            opt,
+            st,
+            self.files,
+            self.data,
+            self.cfg.geometry,
+        )
+    }
+
+    /// Redraws loss.svg and writes RUN/summary.json from the whole of metrics.jsonl (`done`:
+    /// the updates this invocation took since `started`).
+    fn write_summary(
+        &self,
+        st: &TrainerState,
+        started: Instant,
+        done: u64,
+        stopped_early: bool,
+    ) -> Result<Summary> {
+        let out = self.out();
+        plot_losses(&self.log.path, &out.join("loss.svg"))?;
+        let records = read_metrics(&self.log.path)?;
+        let flows: Vec<f64> = records
             .iter()
             .filter_map(|r| match r {
-                Record::Dev { step, dev_loss, .. } => Some((*step, *dev_loss)),
+                Record::Train { flow, .. } => Some(*flow),
                 _ => None,
             })
-            .collect(),
-        best: st.best.clone(),
-        seconds_per_update: started.elapsed().as_secs_f64() / done.max(1) as f64,
-        stopped_early,
-    };
-    write_json_atomic(&out.join("summary.json"), &summary)?;
-    Ok(summary)
+            .collect();
+        let k = flows.len().min(10);
+        let summary = Summary {
+            steps: st.global_step,
+            first_flow_losses: flows[..k].to_vec(),
+            last_flow_losses: flows[flows.len() - k..].to_vec(),
+            dev_losses: records
+                .iter()
+                .filter_map(|r| match r {
+                    Record::Dev { step, dev_loss, .. } => Some((*step, *dev_loss)),
+                    _ => None,
+                })
+                .collect(),
+            best: st.best.clone(),
+            seconds_per_update: started.elapsed().as_secs_f64() / done.max(1) as f64,
+            stopped_early,
+        };
+        write_json_atomic(&out.join("summary.json"), &summary)?;
+        Ok(summary)
+    }
+
+    /// The run folder.
+    fn out(&self) -> &Path {
+        &self.opts.out
+    }
+}
+
+impl Update {
+    /// The update's `train` line for metrics.jsonl (`st` already advanced past it).
+    fn record(&self, stage: Stage, st: &TrainerState, flow: f64, t0: Instant) -> Result<Record> {
+        let l = &self.loss;
+        Ok(Record::Train {
+            step: st.global_step,
+            stage,
+            stage_step: st.stage_step,
+            loss: l.total.to_scalar::<f32>()? as f64,
+            flow,
+            gate: l
+                .gate
+                .as_ref()
+                .map(|g| g.to_scalar::<f32>().map(f64::from))
+                .transpose()?,
+            labelled: l.labelled,
+            gate_mode: match self.gate {
+                Gate::Forced(_) => "forced",
+                Gate::Router => "router",
+                Gate::Off => "off",
+            }
+            .into(),
+            alpha_mean: mean(&l.alpha)?,
+            router_alpha_mean: mean(&l.router_alpha)?,
+            lr: self
+                .lrs
+                .iter()
+                .map(|(g, v)| (g.name().to_string(), *v))
+                .collect(),
+            grad_norm: self.stats.grad_norm,
+            clipped: self.stats.clipped,
+            without_grad: self.stats.without_grad,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
 }
 
 /// Mean per-sample dev flow loss with fixed noise and times (the same draws at every

@@ -11,7 +11,7 @@ use clap::Args;
 use serde_json::{json, Value as Json};
 use strata_serve::msgpack::{NdArray, Value};
 use strata_serve::server::{RobotProfile, Runner};
-use strata_vla::{dhash, CacheStats, GeometryCache, Route, RouteCounts};
+use strata_vla::{dhash, CacheStats, GeometryCache, GeometryExpert, Route, RouteCounts};
 
 #[derive(Args)]
 pub struct CacheStatsArgs {
@@ -228,6 +228,9 @@ fn distance_summary(d: &[u32]) -> (f64, u32, f64) {
     (mean, *d.iter().min().expect("non-empty"), zeros)
 }
 
+/// The observation keys of the recorded cameras, in order (the libero profile's).
+const IMAGE_KEYS: [&str; 2] = ["observation/image", "observation/wrist_image"];
+
 pub(super) fn run(a: CacheStatsArgs) -> anyhow::Result<()> {
     let episodes = find_episodes(&a.frames)?;
     if episodes.is_empty() {
@@ -236,7 +239,27 @@ pub(super) fn run(a: CacheStatsArgs) -> anyhow::Result<()> {
             a.frames.display()
         );
     }
-    let mut runner = match &a.checkpoint {
+    let mut runner = open_runner(&a)?;
+    let expert = open_expert(&a)?;
+    let mode = mode_line(runner.is_some(), expert.as_deref());
+    let libero = RobotProfile::libero();
+    let mut rows = Vec::new();
+    for ep in &episodes {
+        let out = replay_episode(&a, ep, runner.as_mut(), expert.as_deref(), &libero)?;
+        rows.push((ep, out));
+    }
+    let report = Report::of(mode, &rows);
+    print!("{}", report.table);
+    if let Some(path) = &a.out {
+        write_report(&a, mode, rows.len(), &report, path)?;
+    }
+    Ok(())
+}
+
+/// With `--checkpoint`, the StrataVLA step that replays the frames (refusing the key options
+/// that only the bare cache takes).
+fn open_runner(a: &CacheStatsArgs) -> anyhow::Result<Option<Runner>> {
+    let runner = match &a.checkpoint {
         Some(dir) => Some(Runner::from_checkpoint_on(
             dir,
             a.vggt.as_deref(),
@@ -252,7 +275,13 @@ pub(super) fn run(a: CacheStatsArgs) -> anyhow::Result<()> {
              its strata_config.json `cache_key`"
         );
     }
-    let expert: Option<Box<dyn strata_vla::GeometryExpert>> = match (&a.expert, a.depth_expert) {
+    Ok(runner)
+}
+
+/// The geometry expert that computes the bare cache's memories (`--expert` VGGT or
+/// `--depth-expert`), if any.
+fn open_expert(a: &CacheStatsArgs) -> anyhow::Result<Option<Box<dyn GeometryExpert>>> {
+    Ok(match (&a.expert, a.depth_expert) {
         (Some(path), _) => {
             let dev = a.device.open()?;
             let agg = strata_models::vggt::Aggregator::from_pretrained(path, a.device.dtype, &dev)
@@ -265,292 +294,432 @@ pub(super) fn run(a: CacheStatsArgs) -> anyhow::Result<()> {
             strata_vla::depth::DepthGeometryConfig::new(crate::train::DEPTH_DEFAULT_DIM),
         )?)),
         (None, false) => None,
-    };
-    let mode = match (&runner, &expert) {
-        (Some(_), _) => "StrataVLA step (router + dHash cache + geometry expert on misses)",
-        (None, Some(e)) if e.reads_depth() => {
+    })
+}
+
+/// The table's first line: what replays the frames.
+fn mode_line(checkpoint: bool, expert: Option<&dyn GeometryExpert>) -> &'static str {
+    match (checkpoint, expert) {
+        (true, _) => "StrataVLA step (router + dHash cache + geometry expert on misses)",
+        (false, Some(e)) if e.reads_depth() => {
             "dHash keys + LRU cache with depth-expert memories (no router: every step geometry-active)"
         }
-        (None, Some(_)) => {
+        (false, Some(_)) => {
             "dHash keys + LRU cache with VGGT memories (no router: every step geometry-active)"
         }
-        (None, None) => "dHash keys + LRU cache only (no router: every step geometry-active)",
+        (false, None) => "dHash keys + LRU cache only (no router: every step geometry-active)",
+    }
+}
+
+/// Replays one episode through a fresh cache: per step, the dHashes (and their distances to
+/// the previous step's), then the checkpoint's StrataVLA step or the bare cache.
+fn replay_episode(
+    a: &CacheStatsArgs,
+    ep: &Recorded,
+    mut runner: Option<&mut Runner>,
+    expert: Option<&dyn GeometryExpert>,
+    libero: &RobotProfile,
+) -> anyhow::Result<EpisodeStats> {
+    let mut cache = match &runner {
+        Some(r) => r.new_cache(),
+        None => GeometryCache::new(a.capacity).with_hamming_radius(a.hamming_radius),
     };
-    let keys = ["observation/image", "observation/wrist_image"];
-    let libero = RobotProfile::libero();
-    let mut rows = Vec::new();
-    for ep in &episodes {
-        let mut cache = match &runner {
-            Some(r) => r.new_cache(),
-            None => GeometryCache::new(a.capacity).with_hamming_radius(a.hamming_radius),
-        };
-        let mut out = EpisodeStats {
-            distances: vec![Vec::new(); ep.cameras.len()],
-            view_reuse_errors: vec![Vec::new(); ep.cameras.len()],
-            ..EpisodeStats::default()
-        };
-        let chosen: Vec<usize> = if a.views.is_empty() {
-            (0..ep.cameras.len()).collect()
-        } else {
-            a.views
-                .iter()
-                .map(|v| {
-                    ep.cameras.iter().position(|c| c == v).with_context(|| {
-                        format!("--views {v}: {} recorded {:?}", ep.name, ep.cameras)
-                    })
-                })
-                .collect::<anyhow::Result<_>>()?
-        };
-        let mut prev: Vec<Option<u64>> = vec![None; ep.cameras.len()];
-        for (i, step) in ep.steps.iter().enumerate() {
-            let frames = ep
-                .cameras
-                .iter()
-                .map(|c| load_png(&ep.dir.join(format!("{step:04}_{c}.png"))))
-                .collect::<anyhow::Result<Vec<_>>>()?;
-            let mut hashes = Vec::with_capacity(frames.len());
-            for (c, (data, h, w)) in frames.iter().enumerate() {
-                let view = Tensor::from_slice(data.as_slice(), (1, *h, *w, 3), &Device::Cpu)?;
-                let hash = dhash(&view)?[0];
-                if let Some(p) = prev[c] {
-                    out.distances[c].push((p ^ hash).count_ones());
-                }
-                prev[c] = Some(hash);
-                hashes.push(hash);
-            }
-            match runner.as_mut() {
-                Some(r) => {
-                    let mut obs: Vec<(String, Value)> = Vec::new();
-                    for (key, (data, h, w)) in keys.iter().zip(&frames) {
-                        obs.push((
-                            key.to_string(),
-                            Value::NdArray(NdArray::from_u8(&[*h, *w, 3], data)?),
-                        ));
-                    }
-                    if ep.depth_intrinsics.is_some() {
-                        // Under the libero profile's depth keys: a depth-expert checkpoint
-                        // reads them, any other ignores them.
-                        for (c, image_key) in keys.iter().enumerate().take(ep.cameras.len()) {
-                            let Some(route) = libero.depth.iter().find(|d| d.image == *image_key)
-                            else {
-                                continue;
-                            };
-                            let d = ep.depth(*step, c)?;
-                            obs.push((
-                                route.depth.clone(),
-                                Value::NdArray(NdArray::from_f32(&[d.height, d.width], &d.depth)?),
-                            ));
-                            let k: Vec<f64> = d.intrinsics.iter().flatten().copied().collect();
-                            obs.push((
-                                route.intrinsics.clone(),
-                                Value::NdArray(NdArray::from_slice(&[3, 3], &k)?),
-                            ));
-                        }
-                    }
-                    let state = &ep.states[i];
-                    obs.push((
-                        "observation/state".into(),
-                        Value::NdArray(NdArray::from_f32(&[state.len()], state)?),
-                    ));
-                    obs.push(("prompt".into(), Value::String(ep.prompt.clone())));
-                    let t = Instant::now();
-                    let reply = r
-                        .infer(&mut cache, &Value::Map(obs))
-                        .map_err(|e| anyhow::anyhow!("{}: step {step}: {e}", ep.name))?;
-                    out.policy_ms += t.elapsed().as_secs_f64() * 1e3;
-                    if let Some(r) = reply
-                        .get("strata")
-                        .and_then(|s| s.get("route"))
-                        .and_then(Value::as_str)
-                        .and_then(Route::from_name)
-                    {
-                        out.routes.add(r);
-                    }
-                }
-                None => {
-                    let key: Vec<u64> = chosen.iter().map(|&c| hashes[c]).collect();
-                    // The expert's memory of this step from every camera (only on a miss, or
-                    // for a hit's fresh memory): frames for VGGT, recorded depth for depth.
-                    let fresh = |e: &dyn strata_vla::GeometryExpert| -> anyhow::Result<Tensor> {
-                        if e.reads_depth() {
-                            let depth = (0..ep.cameras.len())
-                                .map(|c| ep.depth(*step, c))
-                                .collect::<anyhow::Result<Vec<_>>>()?;
-                            return Ok(e.encode_depth(&depth)?);
-                        }
-                        let views = frames
-                            .iter()
-                            .map(|(data, h, w)| {
-                                Tensor::from_slice(data.as_slice(), (*h, *w, 3), &Device::Cpu)
-                            })
-                            .collect::<candle_core::Result<Vec<_>>>()?;
-                        Ok(e.encode_views(&views)?)
-                    };
-                    let (memory, event) = cache.get_or_compute(key, || match &expert {
-                        Some(e) => fresh(e.as_ref())
-                            .map_err(|err| strata_models::Error::Input(format!("{err:#}"))),
-                        None => Ok(Tensor::zeros(1, candle_core::DType::U8, &Device::Cpu)?),
-                    })?;
-                    if let (Some(e), strata_vla::CacheEvent::Hit) = (&expert, event) {
-                        let now = fresh(e.as_ref())?;
-                        out.reuse_errors.push(relative_error(&memory, &now)?);
-                        let per_view = memory.dim(1)? / ep.cameras.len();
-                        for (c, errs) in out.view_reuse_errors.iter_mut().enumerate() {
-                            let part = |m: &Tensor| m.narrow(1, c * per_view, per_view);
-                            errs.push(relative_error(&part(&memory)?, &part(&now)?)?);
-                        }
-                    }
-                }
+    let mut out = EpisodeStats {
+        distances: vec![Vec::new(); ep.cameras.len()],
+        view_reuse_errors: vec![Vec::new(); ep.cameras.len()],
+        ..EpisodeStats::default()
+    };
+    let chosen = key_views(a, ep)?;
+    let mut prev: Vec<Option<u64>> = vec![None; ep.cameras.len()];
+    for (i, step) in ep.steps.iter().enumerate() {
+        let s = RecordedStep::load(ep, i, *step)?;
+        let hashes = s.hashes(&mut prev, &mut out.distances)?;
+        match runner.as_deref_mut() {
+            Some(r) => policy_step(r, &mut cache, &s, libero, &mut out)?,
+            None => {
+                let key: Vec<u64> = chosen.iter().map(|&c| hashes[c]).collect();
+                cache_step(&mut cache, &s, key, expert, &mut out)?;
             }
         }
-        out.stats = cache.stats().clone();
-        rows.push((ep, out));
+    }
+    out.stats = cache.stats().clone();
+    Ok(out)
+}
+
+/// The recorded cameras whose dHashes key the bare cache (`--views`, default all).
+fn key_views(a: &CacheStatsArgs, ep: &Recorded) -> anyhow::Result<Vec<usize>> {
+    if a.views.is_empty() {
+        return Ok((0..ep.cameras.len()).collect());
+    }
+    a.views
+        .iter()
+        .map(|v| {
+            ep.cameras
+                .iter()
+                .position(|c| c == v)
+                .with_context(|| format!("--views {v}: {} recorded {:?}", ep.name, ep.cameras))
+        })
+        .collect()
+}
+
+/// One recorded step of an episode and its PNG frames (RGB bytes, height, width per camera).
+struct RecordedStep<'a> {
+    ep: &'a Recorded,
+    index: usize,
+    step: u64,
+    frames: Vec<(Vec<u8>, usize, usize)>,
+}
+
+impl<'a> RecordedStep<'a> {
+    /// Reads step `step` (the `index`-th recorded) of `ep`: one `<step>_<camera>.png` per camera.
+    fn load(ep: &'a Recorded, index: usize, step: u64) -> anyhow::Result<Self> {
+        let frames = ep
+            .cameras
+            .iter()
+            .map(|c| load_png(&ep.dir.join(format!("{step:04}_{c}.png"))))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(RecordedStep {
+            ep,
+            index,
+            step,
+            frames,
+        })
     }
 
-    let mut total = CacheStats::default();
-    let mut routes = RouteCounts::default();
-    let mut policy_ms = 0.0;
-    let mut table = String::new();
-    table.push_str(&format!("cache statistics: {mode}\n"));
-    table.push_str(
-        "| episode | steps | hits | writes | skips | peak entries | hit % | write % | skip % |\n",
-    );
-    table.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
-    let line = |name: &str, s: &CacheStats| {
-        format!(
-            "| {name} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} |\n",
-            s.steps,
-            s.hits,
-            s.writes,
-            s.router_skips,
-            s.peak_entries,
-            100.0 * s.hit_rate(),
-            100.0 * s.write_rate(),
-            100.0 * s.skip_rate()
-        )
-    };
-    let mut json_rows = Vec::new();
-    for (ep, out) in &rows {
-        let s = &out.stats;
-        table.push_str(&line(&ep.name, s));
-        total.steps += s.steps;
-        total.active_steps += s.active_steps;
-        total.hits += s.hits;
-        total.writes += s.writes;
-        total.router_skips += s.router_skips;
-        total.peak_entries = total.peak_entries.max(s.peak_entries);
-        routes.merge(&out.routes);
-        policy_ms += out.policy_ms;
-        json_rows.push(json!({
-            "episode": ep.name,
-            "stats": s,
-            "hit_rate": s.hit_rate(),
-            "write_rate": s.write_rate(),
-            "skip_rate": s.skip_rate(),
-            "routes": out.routes,
-            "policy_ms_per_step": if s.steps > 0 { out.policy_ms / s.steps as f64 } else { 0.0 },
-            "hamming_to_previous": out.distances,
-            "reuse_relative_error": error_summary(&out.reuse_errors)
-                .map(|(mean, max)| json!({"hits": out.reuse_errors.len(), "mean": mean, "max": max})),
-        }));
+    /// Each camera's dHash; the Hamming distance to the previous step's (`prev`, then
+    /// updated) is appended to `distances`.
+    fn hashes(
+        &self,
+        prev: &mut [Option<u64>],
+        distances: &mut [Vec<u32>],
+    ) -> anyhow::Result<Vec<u64>> {
+        let mut hashes = Vec::with_capacity(self.frames.len());
+        for (c, (data, h, w)) in self.frames.iter().enumerate() {
+            let view = Tensor::from_slice(data.as_slice(), (1, *h, *w, 3), &Device::Cpu)?;
+            let hash = dhash(&view)?[0];
+            if let Some(p) = prev[c] {
+                distances[c].push((p ^ hash).count_ones());
+            }
+            prev[c] = Some(hash);
+            hashes.push(hash);
+        }
+        Ok(hashes)
     }
-    table.push_str(&line("**all**", &total));
-    let all_errors: Vec<f64> = rows
-        .iter()
-        .flat_map(|(_, o)| o.reuse_errors.clone())
-        .collect();
-    if let Some((mean, max)) = error_summary(&all_errors) {
-        table.push_str(&format!(
-            "reused memory vs a fresh one over {} hits: relative error mean {mean:.4}, max {max:.4}\n",
-            all_errors.len()
-        ));
-    }
-    let cameras = rows
-        .first()
-        .map(|(ep, _)| ep.cameras.clone())
-        .unwrap_or_default();
-    let mut view_error_json = serde_json::Map::new();
-    for (c, camera) in cameras.iter().enumerate() {
-        let errs: Vec<f64> = rows
-            .iter()
-            .flat_map(|(_, o)| o.view_reuse_errors.get(c).into_iter().flatten().copied())
-            .collect();
-        if let Some((mean, max)) = error_summary(&errs) {
-            table.push_str(&format!(
-                "  over the {camera} view's tokens alone: mean {mean:.4}, max {max:.4}\n"
+
+    /// The observation `strata serve` received at this step: frames, depth (when recorded),
+    /// state and prompt.
+    fn observation(&self, libero: &RobotProfile) -> anyhow::Result<Value> {
+        let ep = self.ep;
+        let mut obs: Vec<(String, Value)> = Vec::new();
+        for (key, (data, h, w)) in IMAGE_KEYS.iter().zip(&self.frames) {
+            obs.push((
+                key.to_string(),
+                Value::NdArray(NdArray::from_u8(&[*h, *w, 3], data)?),
             ));
-            view_error_json.insert(camera.clone(), json!({"mean": mean, "max": max}));
+        }
+        if ep.depth_intrinsics.is_some() {
+            // Under the libero profile's depth keys: a depth-expert checkpoint
+            // reads them, any other ignores them.
+            for (c, image_key) in IMAGE_KEYS.iter().enumerate().take(ep.cameras.len()) {
+                let Some(route) = libero.depth.iter().find(|d| d.image == *image_key) else {
+                    continue;
+                };
+                let d = ep.depth(self.step, c)?;
+                obs.push((
+                    route.depth.clone(),
+                    Value::NdArray(NdArray::from_f32(&[d.height, d.width], &d.depth)?),
+                ));
+                let k: Vec<f64> = d.intrinsics.iter().flatten().copied().collect();
+                obs.push((
+                    route.intrinsics.clone(),
+                    Value::NdArray(NdArray::from_slice(&[3, 3], &k)?),
+                ));
+            }
+        }
+        let state = &ep.states[self.index];
+        obs.push((
+            "observation/state".into(),
+            Value::NdArray(NdArray::from_f32(&[state.len()], state)?),
+        ));
+        obs.push(("prompt".into(), Value::String(ep.prompt.clone())));
+        Ok(Value::Map(obs))
+    }
+
+    /// The expert's memory of this step from every camera: frames for VGGT, recorded depth
+    /// for the depth expert.
+    fn fresh_memory(&self, e: &dyn GeometryExpert) -> anyhow::Result<Tensor> {
+        if e.reads_depth() {
+            let depth = (0..self.ep.cameras.len())
+                .map(|c| self.ep.depth(self.step, c))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            return Ok(e.encode_depth(&depth)?);
+        }
+        let views = self
+            .frames
+            .iter()
+            .map(|(data, h, w)| Tensor::from_slice(data.as_slice(), (*h, *w, 3), &Device::Cpu))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(e.encode_views(&views)?)
+    }
+}
+
+/// Runs the checkpoint's StrataVLA step on this step's observation with `cache`, counting its
+/// route and time.
+fn policy_step(
+    r: &mut Runner,
+    cache: &mut GeometryCache,
+    s: &RecordedStep,
+    libero: &RobotProfile,
+    out: &mut EpisodeStats,
+) -> anyhow::Result<()> {
+    let obs = s.observation(libero)?;
+    let t = Instant::now();
+    let reply = r
+        .infer(cache, &obs)
+        .map_err(|e| anyhow::anyhow!("{}: step {}: {e}", s.ep.name, s.step))?;
+    out.policy_ms += t.elapsed().as_secs_f64() * 1e3;
+    if let Some(route) = reply
+        .get("strata")
+        .and_then(|strata| strata.get("route"))
+        .and_then(Value::as_str)
+        .and_then(Route::from_name)
+    {
+        out.routes.add(route);
+    }
+    Ok(())
+}
+
+/// Looks `key` up in the bare cache (the expert's memory, or a placeholder, written on a
+/// miss); with an expert, a hit's reused memory is compared with a fresh one, overall and per
+/// view.
+fn cache_step(
+    cache: &mut GeometryCache,
+    s: &RecordedStep,
+    key: Vec<u64>,
+    expert: Option<&dyn GeometryExpert>,
+    out: &mut EpisodeStats,
+) -> anyhow::Result<()> {
+    let (memory, event) = cache.get_or_compute(key, || match expert {
+        Some(e) => s
+            .fresh_memory(e)
+            .map_err(|err| strata_models::Error::Input(format!("{err:#}"))),
+        None => Ok(Tensor::zeros(1, candle_core::DType::U8, &Device::Cpu)?),
+    })?;
+    if let (Some(e), strata_vla::CacheEvent::Hit) = (expert, event) {
+        let now = s.fresh_memory(e)?;
+        out.reuse_errors.push(relative_error(&memory, &now)?);
+        let per_view = memory.dim(1)? / s.ep.cameras.len();
+        for (c, errs) in out.view_reuse_errors.iter_mut().enumerate() {
+            let part = |m: &Tensor| m.narrow(1, c * per_view, per_view);
+            errs.push(relative_error(&part(&memory)?, &part(&now)?)?);
         }
     }
-    table.push_str("(skips: steps that did not run the geometry expert, hits + router bypasses; peak entries: the largest of the episodes)\n");
-    // How far consecutive observations are from hitting: dHash Hamming distance per camera.
-    table.push_str(
-        "\n| episode | camera | mean Hamming distance to the previous step | min | identical % |\n",
-    );
-    table.push_str("|---|---|---:|---:|---:|\n");
-    let mut all_d: Vec<Vec<u32>> = vec![Vec::new(); cameras.len()];
-    for (ep, out) in &rows {
-        for (c, d) in out.distances.iter().enumerate() {
-            let (mean, min, zeros) = distance_summary(d);
-            table.push_str(&format!(
-                "| {} | {} | {mean:.1} | {min} | {:.1} |\n",
-                ep.name,
-                ep.cameras[c],
-                100.0 * zeros
+    Ok(())
+}
+
+/// The printed table and the totals the JSON report adds to it.
+#[derive(Default)]
+struct Report {
+    table: String,
+    total: CacheStats,
+    routes: RouteCounts,
+    policy_ms: f64,
+    json_rows: Vec<Json>,
+    all_errors: Vec<f64>,
+    view_error_json: serde_json::Map<String, Json>,
+    distance_json: serde_json::Map<String, Json>,
+    /// The first episode's cameras.
+    cameras: Vec<String>,
+}
+
+impl Report {
+    /// The cache table, the reuse errors and the Hamming-distance table, in that order.
+    fn of(mode: &str, rows: &[(&Recorded, EpisodeStats)]) -> Report {
+        let mut r = Report {
+            table: format!("cache statistics: {mode}\n"),
+            cameras: rows
+                .first()
+                .map(|(ep, _)| ep.cameras.clone())
+                .unwrap_or_default(),
+            ..Report::default()
+        };
+        r.cache_rows(rows);
+        r.reuse_error_lines(rows);
+        r.table.push_str("(skips: steps that did not run the geometry expert, hits + router bypasses; peak entries: the largest of the episodes)\n");
+        r.distance_rows(rows);
+        r
+    }
+
+    /// Hits / writes / skips per episode and overall, summed into the totals; the per-episode
+    /// JSON rows.
+    fn cache_rows(&mut self, rows: &[(&Recorded, EpisodeStats)]) {
+        self.table.push_str(
+            "| episode | steps | hits | writes | skips | peak entries | hit % | write % | skip % |\n",
+        );
+        self.table
+            .push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        let line = |name: &str, s: &CacheStats| {
+            format!(
+                "| {name} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} |\n",
+                s.steps,
+                s.hits,
+                s.writes,
+                s.router_skips,
+                s.peak_entries,
+                100.0 * s.hit_rate(),
+                100.0 * s.write_rate(),
+                100.0 * s.skip_rate()
+            )
+        };
+        for (ep, out) in rows {
+            let s = &out.stats;
+            self.table.push_str(&line(&ep.name, s));
+            let total = &mut self.total;
+            total.steps += s.steps;
+            total.active_steps += s.active_steps;
+            total.hits += s.hits;
+            total.writes += s.writes;
+            total.router_skips += s.router_skips;
+            total.peak_entries = total.peak_entries.max(s.peak_entries);
+            self.routes.merge(&out.routes);
+            self.policy_ms += out.policy_ms;
+            let mut row = stats_json(
+                s,
+                &out.routes,
+                out.policy_ms,
+                json!(out.distances),
+                &out.reuse_errors,
+            );
+            row["episode"] = json!(ep.name);
+            self.json_rows.push(row);
+        }
+        self.table.push_str(&line("**all**", &self.total));
+    }
+
+    /// The reused memories' relative error over every hit, then over each camera's tokens.
+    fn reuse_error_lines(&mut self, rows: &[(&Recorded, EpisodeStats)]) {
+        self.all_errors = rows
+            .iter()
+            .flat_map(|(_, o)| o.reuse_errors.clone())
+            .collect();
+        if let Some((mean, max)) = error_summary(&self.all_errors) {
+            self.table.push_str(&format!(
+                "reused memory vs a fresh one over {} hits: relative error mean {mean:.4}, max {max:.4}\n",
+                self.all_errors.len()
             ));
-            if let Some(acc) = all_d.get_mut(c) {
-                acc.extend(d);
+        }
+        for (c, camera) in self.cameras.iter().enumerate() {
+            let errs: Vec<f64> = rows
+                .iter()
+                .flat_map(|(_, o)| o.view_reuse_errors.get(c).into_iter().flatten().copied())
+                .collect();
+            if let Some((mean, max)) = error_summary(&errs) {
+                self.table.push_str(&format!(
+                    "  over the {camera} view's tokens alone: mean {mean:.4}, max {max:.4}\n"
+                ));
+                self.view_error_json
+                    .insert(camera.clone(), json!({"mean": mean, "max": max}));
             }
         }
     }
-    let mut distance_json = serde_json::Map::new();
-    for (c, d) in all_d.iter().enumerate() {
-        let (mean, min, zeros) = distance_summary(d);
-        table.push_str(&format!(
-            "| **all** | {} | {mean:.1} | {min} | {:.1} |\n",
-            cameras[c],
-            100.0 * zeros
-        ));
-        distance_json.insert(
-            cameras[c].clone(),
-            json!({"pairs": d.len(), "mean": mean, "min": min, "identical_rate": zeros}),
+
+    /// How far consecutive observations are from hitting: dHash Hamming distance per camera,
+    /// per episode and overall.
+    fn distance_rows(&mut self, rows: &[(&Recorded, EpisodeStats)]) {
+        self.table.push_str(
+            "\n| episode | camera | mean Hamming distance to the previous step | min | identical % |\n",
         );
-    }
-    print!("{table}");
-    if let Some(path) = &a.out {
-        let doc = json!({
-            "frames": a.frames.display().to_string(),
-            "checkpoint": a.checkpoint.as_ref().map(|p| p.display().to_string()),
-            "mode": mode,
-            "capacity": if a.checkpoint.is_some() { Json::Null } else { json!(a.capacity) },
-            "episodes": json_rows,
-            "overall": {
-                "episodes": rows.len(),
-                "stats": total,
-                "hit_rate": total.hit_rate(),
-                "write_rate": total.write_rate(),
-                "skip_rate": total.skip_rate(),
-                "routes": routes,
-                "policy_ms_per_step": if total.steps > 0 { policy_ms / total.steps as f64 } else { 0.0 },
-                "hamming_to_previous": distance_json,
-                "reuse_relative_error": error_summary(&all_errors)
-                    .map(|(mean, max)| json!({"hits": all_errors.len(), "mean": mean, "max": max})),
-                "reuse_relative_error_per_view": view_error_json,
-            },
-            "hamming_radius": if a.checkpoint.is_some() { Json::Null } else { json!(a.hamming_radius) },
-            "expert": match (&a.expert, a.depth_expert) {
-                (Some(p), _) => json!(p.display().to_string()),
-                (None, true) => json!(format!("depth (DepthGeometryConfig::new({}))", crate::train::DEPTH_DEFAULT_DIM)),
-                (None, false) => Json::Null,
-            },
-            "views": if a.checkpoint.is_some() { Json::Null } else { json!(if a.views.is_empty() { cameras.clone() } else { a.views.clone() }) },
-            "table": table,
-        });
-        if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent)?;
+        self.table.push_str("|---|---|---:|---:|---:|\n");
+        let mut all_d: Vec<Vec<u32>> = vec![Vec::new(); self.cameras.len()];
+        for (ep, out) in rows {
+            for (c, d) in out.distances.iter().enumerate() {
+                let (mean, min, zeros) = distance_summary(d);
+                self.table.push_str(&format!(
+                    "| {} | {} | {mean:.1} | {min} | {:.1} |\n",
+                    ep.name,
+                    ep.cameras[c],
+                    100.0 * zeros
+                ));
+                if let Some(acc) = all_d.get_mut(c) {
+                    acc.extend(d);
+                }
+            }
         }
-        std::fs::write(path, serde_json::to_string_pretty(&doc)?)?;
-        println!("wrote {}", path.display());
+        for (c, d) in all_d.iter().enumerate() {
+            let (mean, min, zeros) = distance_summary(d);
+            self.table.push_str(&format!(
+                "| **all** | {} | {mean:.1} | {min} | {:.1} |\n",
+                self.cameras[c],
+                100.0 * zeros
+            ));
+            self.distance_json.insert(
+                self.cameras[c].clone(),
+                json!({"pairs": d.len(), "mean": mean, "min": min, "identical_rate": zeros}),
+            );
+        }
     }
+}
+
+/// The keys an episode's JSON row and the overall summary share: the cache counts and rates,
+/// routes, policy time per step, dHash distances (`hamming`) and the reuse error of `errors`
+/// (serde_json's maps are sorted, so where the other keys go is the same either way).
+fn stats_json(
+    s: &CacheStats,
+    routes: &RouteCounts,
+    policy_ms: f64,
+    hamming: Json,
+    errors: &[f64],
+) -> Json {
+    json!({
+        "stats": s,
+        "hit_rate": s.hit_rate(),
+        "write_rate": s.write_rate(),
+        "skip_rate": s.skip_rate(),
+        "routes": routes,
+        "policy_ms_per_step": if s.steps > 0 { policy_ms / s.steps as f64 } else { 0.0 },
+        "hamming_to_previous": hamming,
+        "reuse_relative_error": error_summary(errors)
+            .map(|(mean, max)| json!({"hits": errors.len(), "mean": mean, "max": max})),
+    })
+}
+
+/// Writes the `--out` JSON: the options, every episode's row, the overall totals and the table.
+fn write_report(
+    a: &CacheStatsArgs,
+    mode: &str,
+    episodes: usize,
+    r: &Report,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let mut overall = stats_json(
+        &r.total,
+        &r.routes,
+        r.policy_ms,
+        json!(r.distance_json),
+        &r.all_errors,
+    );
+    overall["episodes"] = json!(episodes);
+    overall["reuse_relative_error_per_view"] = json!(r.view_error_json);
+    let doc = json!({
+        "frames": a.frames.display().to_string(),
+        "checkpoint": a.checkpoint.as_ref().map(|p| p.display().to_string()),
+        "mode": mode,
+        "capacity": if a.checkpoint.is_some() { Json::Null } else { json!(a.capacity) },
+        "episodes": r.json_rows,
+        "overall": overall,
+        "hamming_radius": if a.checkpoint.is_some() { Json::Null } else { json!(a.hamming_radius) },
+        "expert": match (&a.expert, a.depth_expert) {
+            (Some(p), _) => json!(p.display().to_string()),
+            (None, true) => json!(format!("depth (DepthGeometryConfig::new({}))", crate::train::DEPTH_DEFAULT_DIM)),
+            (None, false) => Json::Null,
+        },
+        "views": if a.checkpoint.is_some() { Json::Null } else { json!(if a.views.is_empty() { r.cameras.clone() } else { a.views.clone() }) },
+        "table": r.table,
+    });
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    std::fs::write(path, serde_json::to_string_pretty(&doc)?)?;
+    println!("wrote {}", path.display());
     Ok(())
 }

@@ -247,74 +247,155 @@ pub(super) fn run(a: LiberoArgs) -> anyhow::Result<()> {
     for (name, text) in CLIENT_FILES {
         std::fs::write(work.path().join(name), text)?;
     }
-
-    // The server: this binary, on a free port, logging to a file shown on failure.
-    let port = free_port()?;
-    let log_path = work.path().join("serve.log");
-    let log = std::fs::File::create(&log_path)?;
-    let exe = std::env::current_exe().context("locating the strata binary")?;
-    let mut serve = Command::new(&exe);
-    serve
-        .args(["serve", "--checkpoint"])
-        .arg(&a.checkpoint)
-        .args(["--port", &port.to_string()]);
-    if let Some(v) = &a.vggt {
-        serve.arg("--vggt").arg(v);
-    }
-    if a.no_cache {
-        serve.arg("--no-cache");
-    }
-    serve.args(a.device.to_args());
-    let mut server = ChildGuard {
-        child: serve
-            .stdin(Stdio::null())
-            .stdout(log.try_clone()?)
-            .stderr(log)
-            .spawn()
-            .with_context(|| format!("starting {} serve", exe.display()))?,
-        name: "strata serve",
-    };
-    let deadline = Instant::now() + Duration::from_secs(a.server_timeout_s);
-    while !healthy(port) {
-        if let Some(status) = server.child.try_wait()? {
-            bail!(
-                "{} exited ({status}) before answering /healthz:\n{}",
-                server.name,
-                tail(&log_path, 20)
-            );
-        }
-        if interrupted.load(Ordering::SeqCst) {
-            bail!("interrupted");
-        }
-        if Instant::now() > deadline {
-            bail!(
-                "{} did not answer /healthz within {} s:\n{}",
-                server.name,
-                a.server_timeout_s,
-                tail(&log_path, 20)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let mut server = Server::start(&a, work.path())?;
+    server.wait_healthy(&a, &interrupted)?;
     tracing::info!(
-        "strata serve: {} on 127.0.0.1:{port} ({}, {})",
+        "strata serve: {} on 127.0.0.1:{} ({}, {})",
         a.checkpoint.display(),
+        server.port,
         a.device.device,
         a.device.dtype_name()
     );
-
-    // The client.
     let out = a
         .out
         .clone()
         .unwrap_or_else(|| work.path().join("results.json"));
-    let mut client = Command::new(&python);
+    let mut client = start_client(&a, &python, work.path(), server.port, &out)?;
+    let status = server.wait_for(&mut client, &interrupted)?;
+    let log_path = server.log.clone();
+    drop(server);
+    if !status.success() {
+        bail!(
+            "the {} failed ({status}); server log:\n{}",
+            client.name,
+            tail(&log_path, 10)
+        );
+    }
+    let results = complete_results(&a, &out)?;
+    print!("{}", results_table(&results)?);
+    if a.out.is_some() {
+        println!("results: {}", out.display());
+    }
+    Ok(())
+}
+
+/// The `strata serve` child, its port and the log file shown on failure.
+struct Server {
+    child: ChildGuard,
+    port: u16,
+    log: PathBuf,
+}
+
+impl Server {
+    /// Starts this binary's `strata serve` on a free port, logging to `work`/serve.log.
+    fn start(a: &LiberoArgs, work: &Path) -> anyhow::Result<Server> {
+        let port = free_port()?;
+        let log_path = work.join("serve.log");
+        let log = std::fs::File::create(&log_path)?;
+        let exe = std::env::current_exe().context("locating the strata binary")?;
+        let mut serve = Command::new(&exe);
+        serve
+            .args(["serve", "--checkpoint"])
+            .arg(&a.checkpoint)
+            .args(["--port", &port.to_string()]);
+        if let Some(v) = &a.vggt {
+            serve.arg("--vggt").arg(v);
+        }
+        if a.no_cache {
+            serve.arg("--no-cache");
+        }
+        serve.args(a.device.to_args());
+        let child = ChildGuard {
+            child: serve
+                .stdin(Stdio::null())
+                .stdout(log.try_clone()?)
+                .stderr(log)
+                .spawn()
+                .with_context(|| format!("starting {} serve", exe.display()))?,
+            name: "strata serve",
+        };
+        Ok(Server {
+            child,
+            port,
+            log: log_path,
+        })
+    }
+
+    /// Waits until the server answers /healthz: an error if it exits first, the run is
+    /// interrupted or `--server-timeout-s` passes.
+    fn wait_healthy(&mut self, a: &LiberoArgs, interrupted: &AtomicBool) -> anyhow::Result<()> {
+        let deadline = Instant::now() + Duration::from_secs(a.server_timeout_s);
+        while !healthy(self.port) {
+            if let Some(status) = self.child.child.try_wait()? {
+                bail!(
+                    "{} exited ({status}) before answering /healthz:\n{}",
+                    self.child.name,
+                    self.log_tail(20)
+                );
+            }
+            if interrupted.load(Ordering::SeqCst) {
+                bail!("interrupted");
+            }
+            if Instant::now() > deadline {
+                bail!(
+                    "{} did not answer /healthz within {} s:\n{}",
+                    self.child.name,
+                    a.server_timeout_s,
+                    self.log_tail(20)
+                );
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        Ok(())
+    }
+
+    /// Waits for the LIBERO client to exit: an error if the run is interrupted or the server
+    /// exits first.
+    fn wait_for(
+        &mut self,
+        client: &mut ChildGuard,
+        interrupted: &AtomicBool,
+    ) -> anyhow::Result<std::process::ExitStatus> {
+        loop {
+            if let Some(status) = client.child.try_wait()? {
+                return Ok(status);
+            }
+            if interrupted.load(Ordering::SeqCst) {
+                bail!("interrupted: stopped the LIBERO client and the server");
+            }
+            if let Some(s) = self.child.child.try_wait()? {
+                bail!(
+                    "{} exited ({s}) during the evaluation:\n{}",
+                    self.child.name,
+                    self.log_tail(20)
+                );
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// The last `lines` lines of the server's log.
+    fn log_tail(&self, lines: usize) -> String {
+        tail(&self.log, lines)
+    }
+}
+
+/// Starts the Python LIBERO client against the server on `port`, writing its results to
+/// `out` (removed first).
+fn start_client(
+    a: &LiberoArgs,
+    python: &Path,
+    work: &Path,
+    port: u16,
+    out: &Path,
+) -> anyhow::Result<ChildGuard> {
+    let mut client = Command::new(python);
     client
-        .arg(work.path().join("eval_libero.py"))
+        .arg(work.join("eval_libero.py"))
         .args(["--port", &port.to_string()])
         .args(["--suite", a.suite.name(), "--protocol", a.protocol.name()])
         .arg("--out")
-        .arg(&out);
+        .arg(out);
     let opt = |c: &mut Command, flag: &str, v: Option<String>| {
         if let Some(v) = v {
             c.arg(flag).arg(v);
@@ -330,7 +411,7 @@ pub(super) fn run(a: LiberoArgs) -> anyhow::Result<()> {
     opt(
         &mut client,
         "--render-size",
-        render_size(&a)?.map(|v| v.to_string()),
+        render_size(a)?.map(|v| v.to_string()),
     );
     opt(
         &mut client,
@@ -352,8 +433,8 @@ pub(super) fn run(a: LiberoArgs) -> anyhow::Result<()> {
         // The privileged depth expert: the client renders and sends the cameras' depth.
         client.arg("--depth");
     }
-    let _ = std::fs::remove_file(&out);
-    let mut client = ChildGuard {
+    let _ = std::fs::remove_file(out);
+    Ok(ChildGuard {
         child: client
             .stdin(Stdio::null())
             .stdout(Stdio::inherit())
@@ -361,44 +442,20 @@ pub(super) fn run(a: LiberoArgs) -> anyhow::Result<()> {
             .spawn()
             .with_context(|| format!("starting the LIBERO client with {}", python.display()))?,
         name: "LIBERO client",
-    };
-    let status = loop {
-        if let Some(status) = client.child.try_wait()? {
-            break status;
-        }
-        if interrupted.load(Ordering::SeqCst) {
-            bail!("interrupted: stopped the LIBERO client and the server");
-        }
-        if let Some(s) = server.child.try_wait()? {
-            bail!(
-                "{} exited ({s}) during the evaluation:\n{}",
-                server.name,
-                tail(&log_path, 20)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    drop(server);
-    if !status.success() {
-        bail!(
-            "the {} failed ({status}); server log:\n{}",
-            client.name,
-            tail(&log_path, 10)
-        );
-    }
-    let text = std::fs::read_to_string(&out)
+    })
+}
+
+/// Reads the client's results and rewrites them with what the server did with geometry
+/// memories (`settings.geometry_cache`) beside the client's own settings.
+fn complete_results(a: &LiberoArgs, out: &Path) -> anyhow::Result<Json> {
+    let text = std::fs::read_to_string(out)
         .with_context(|| format!("reading the client's results {}", out.display()))?;
     let mut results: Json = serde_json::from_str(&text)
         .with_context(|| format!("parsing the client's results {}", out.display()))?;
-    // What the server did with geometry memories, beside the client's own settings.
     results["settings"]["geometry_cache"] = Json::Bool(!a.no_cache);
-    std::fs::write(&out, serde_json::to_string_pretty(&results)?)
+    std::fs::write(out, serde_json::to_string_pretty(&results)?)
         .with_context(|| format!("writing {}", out.display()))?;
-    print!("{}", results_table(&results)?);
-    if a.out.is_some() {
-        println!("results: {}", out.display());
-    }
-    Ok(())
+    Ok(results)
 }
 
 /// Whether the checkpoint's StrataVLA reads depth (`strata_config.json` names the depth
