@@ -610,3 +610,60 @@ fn a_depth_expert_strata_trains_on_recorded_depth_and_acts_in_libero() {
         );
     }
 }
+
+/// OpenVLA-OFT in the loop (issue 18): random tiny OFT folders — plain and StrataVLA — served
+/// by `strata serve` and driven by the same openpi LIBERO client for a few steps.
+#[test]
+fn oft_checkpoints_act_in_libero() {
+    let py = python();
+    let dir = tempfile::tempdir().unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    for base_only in [true, false] {
+        let ckpt = dir.path().join(format!("oft-{base_only}"));
+        let mut init = vec!["checkpoint", "init", "--base", "oft"];
+        if base_only {
+            init.push("--base-only");
+        }
+        let c = s(&ckpt);
+        init.push(&c);
+        strata(&init);
+        let res = dir.path().join(format!("oft-{base_only}.json"));
+        let (r, p) = (s(&res), s(&py));
+        strata(&[
+            "eval",
+            "libero",
+            "--checkpoint",
+            &c,
+            "--suite",
+            "libero_spatial",
+            "--tasks",
+            "0",
+            "--trials",
+            "1",
+            "--max-steps",
+            "10",
+            "--render-size",
+            "128",
+            "--python",
+            &p,
+            "--out",
+            &r,
+        ]);
+        let r = read_json(&res);
+        let ep = &r["episodes"][0];
+        assert!(ep["error"].is_null(), "{ep}");
+        assert_eq!(ep["steps"].as_u64().unwrap(), 10, "{ep}");
+        let queries = ep["queries"].as_u64().unwrap();
+        assert_eq!(queries, 2, "one query per 5 actions of OFT's 8-step chunk");
+        let routed: u64 = ep["routes"]
+            .as_object()
+            .map(|m| m.values().map(|v| v.as_u64().unwrap()).sum())
+            .unwrap_or(0);
+        if base_only {
+            assert_eq!(routed, 0, "plain OFT sends no StrataVLA telemetry: {ep}");
+        } else {
+            assert_eq!(routed, queries, "{ep}");
+            assert_eq!(ep["cache"]["steps"].as_u64().unwrap(), queries);
+        }
+    }
+}
