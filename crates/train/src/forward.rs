@@ -232,22 +232,17 @@ pub(crate) fn objective(
     let count = (keep.sum_all()?.to_scalar::<f32>()? as f64 * action_dim as f64).max(1.0);
     let flow = (p.sq_err.broadcast_mul(&keep)?.sum_all()? / count)?;
 
-    // Gate loss on labelled samples with q ≥ τ_q.
     let tau_q = model.router.config().tau_q;
-    let usable = (batch.quality.ge(tau_q)?.to_dtype(DType::F32)? * &batch.gate_labelled)?;
-    let labelled = usable.sum_all()?.to_scalar::<f32>()? as usize;
-    let (total, gate_loss) = if labelled > 0 {
-        // In f32 whatever the router's precision (1 − 1e-6 is 1 in bf16).
-        let a = p
-            .router_alpha
-            .to_dtype(DType::F32)?
-            .clamp(1e-6f32, 1.0 - 1e-6)?;
-        let y = &batch.gate_label;
-        let bce = ((y * a.log()?)? + ((1.0 - y)? * (1.0 - &a)?.log()?)?)?.neg()?;
-        let bce = ((bce * &usable)?.sum_all()? / labelled as f64)?;
-        ((&flow + (&bce * gate_weight)?)?, Some(bce))
-    } else {
-        (flow.clone(), None)
+    let (gate_loss, labelled) = gate_bce(
+        &p.router_alpha,
+        &batch.quality,
+        &batch.gate_label,
+        &batch.gate_labelled,
+        tau_q,
+    )?;
+    let total = match &gate_loss {
+        Some(bce) => (&flow + (bce * gate_weight)?)?,
+        None => flow.clone(),
     };
     Ok(LossOut {
         total,
@@ -257,6 +252,39 @@ pub(crate) fn objective(
         router_alpha: p.router_alpha,
         labelled,
     })
+}
+
+/// The router's weak-supervision loss: mean BCE of its α against the gate labels over the
+/// labelled samples whose views pass the quality gate (q ≥ τ_q), with their count; `None`
+/// without any. Shared by the π0 and OFT objectives.
+pub(crate) fn gate_bce(
+    router_alpha: &Tensor,
+    quality: &Tensor,
+    gate_label: &Tensor,
+    gate_labelled: &Tensor,
+    tau_q: f64,
+) -> Result<(Option<Tensor>, usize)> {
+    let usable = (quality.ge(tau_q)?.to_dtype(DType::F32)? * gate_labelled)?;
+    let labelled = usable.sum_all()?.to_scalar::<f32>()? as usize;
+    if labelled == 0 {
+        return Ok((None, 0));
+    }
+    // In f32 whatever the router's precision (1 − 1e-6 is 1 in bf16); f64 for an f64 router.
+    let dt = if router_alpha.dtype() == DType::F64 {
+        DType::F64
+    } else {
+        DType::F32
+    };
+    let a = router_alpha.to_dtype(dt)?;
+    let a = if dt == DType::F64 {
+        a.clamp(1e-6f64, 1.0 - 1e-6)?
+    } else {
+        a.clamp(1e-6f32, 1.0 - 1e-6)?
+    };
+    let y = &gate_label.to_dtype(dt)?;
+    let bce = ((y * a.log()?)? + ((1.0 - y)? * (1.0 - &a)?.log()?)?)?.neg()?;
+    let bce = ((bce * usable.to_dtype(dt)?)?.sum_all()? / labelled as f64)?;
+    Ok((Some(bce), labelled))
 }
 
 /// Per-sample flow loss `[B]` (mean over real steps and action dims), for dev evaluation and

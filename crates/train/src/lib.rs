@@ -2,7 +2,8 @@
 //! Weak Supervision"): parameters and stages ([`params`]), AdamW groups and schedules
 //! ([`optim`]), the loss ([`forward`]), weak router labels ([`labels`]) and geometry gains
 //! ([`gain`]), batches from LeRobot datasets ([`data`]), the loop with checkpoints and exact
-//! resume ([`trainer`]), crash-safe files ([`io`]), and one
+//! resume ([`trainer`]), StrataVLA on OpenVLA-OFT with its L1 objective ([`oft`]), crash-safe
+//! files ([`io`]), and one
 //! error type for all of them ([`Error`]).
 
 pub mod checkpointing;
@@ -13,6 +14,7 @@ pub mod forward;
 pub mod gain;
 pub mod io;
 pub mod labels;
+pub mod oft;
 pub mod optim;
 pub mod params;
 pub mod plot;

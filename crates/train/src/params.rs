@@ -26,9 +26,12 @@ use crate::{Error, Result};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Group {
-    /// SigLIP, the projector and the PaliGemma language model (embeddings included).
+    /// π0: SigLIP, the projector and the PaliGemma language model (embeddings included).
+    /// OpenVLA-OFT: the Prismatic VLM (both ViTs, the projector, the Llama).
     Backbone,
-    /// The action expert plus the state/action/time projections.
+    /// π0: the action expert plus the state/action/time projections. OpenVLA-OFT: the L1
+    /// action head and the proprio projector (the paper's "Action" column: "the continuous
+    /// parallel-decoding head for OpenVLA-OFT").
     ActionExpert,
     /// `geometry_adapters.*`.
     Adapter,
@@ -50,7 +53,9 @@ impl Group {
             Group::Adapter
         } else if name.starts_with(&format!("{ROUTER_PREFIX}.")) {
             Group::Router
-        } else if name.starts_with("paligemma_with_expert.paligemma.") {
+        } else if name.starts_with("paligemma_with_expert.paligemma.")
+            || OFT_BACKBONE.iter().any(|p| name.starts_with(p))
+        {
             Group::Backbone
         } else {
             // gemma_expert.*, state_proj, action_in_proj, action_time_mlp_*, action_out_proj
@@ -67,6 +72,9 @@ impl Group {
         }
     }
 }
+
+/// OpenVLA-OFT's VLM prefixes (`OpenVLAForActionPrediction` names).
+const OFT_BACKBONE: [&str; 3] = ["vision_backbone.", "projector.", "language_model."];
 
 /// Whether AdamW's weight decay applies: not to biases, norm weights (LayerNorm / RMSNorm) or
 /// the scalar gates γ, w_text, w_vis, b (paper Appendix, optimizer details).

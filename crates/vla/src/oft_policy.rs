@@ -8,8 +8,9 @@
 //! (`Oft::decode`). OFT has no KV cache to reuse: the whole chunk is that one pass.
 //!
 //! The paper does not say what OFT's router reads. Here, as on π0, the text head reads the
-//! language embeddings (the Llama input embeddings of the prompt, BOS through `Out:`) and the
-//! visual head the projected image patches (before the proprio token).
+//! language embeddings (the Llama input embeddings of the prompt: BOS through the empty token
+//! before the action slots, [`prompt_mask`]) and the visual head the projected image patches
+//! (before the proprio token). Training (`strata_train::oft`) reads the same.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -17,7 +18,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Tensor};
 use serde::Serialize;
-use strata_models::oft::Oft;
+use strata_models::oft::{Oft, OftInputs};
 use strata_models::{Error, Result};
 
 use crate::adapter::{GeometryAdapter, GeometryInjection};
@@ -26,7 +27,7 @@ use crate::config::StrataConfig;
 use crate::depth::DepthView;
 use crate::expert::GeometryExpert;
 use crate::policy::{choose_cameras, lookup_memory, views_quality, Geometry, Route};
-use crate::router::GeometryRouter;
+use crate::router::{GeometryRouter, HeadDropout, RouterOutput};
 
 /// Wall-clock per stage of an OFT step, in milliseconds.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -182,7 +183,16 @@ impl<E: GeometryExpert> StrataOft<E> {
         let t = Instant::now();
         let geo_cameras = choose_cameras(&self.cfg, &vec![true; n_images])?;
         let geo_views: Vec<Tensor> = geo_cameras.iter().map(|&i| obs.views[i].clone()).collect();
-        let alpha = self.alpha(obs.prompt, &prepared.embedded.projected_patches, &geo_views)?;
+        let quality = views_quality(&geo_views)?;
+        let alpha = router_alpha(
+            &self.oft,
+            &self.router,
+            &inputs,
+            &labels,
+            &prepared.embedded.projected_patches,
+            &quality,
+        )?
+        .alpha_inference;
         let alpha_value = alpha.to_dtype(DType::F32)?.to_vec1::<f32>()?[0];
         ms.router = t.elapsed().as_secs_f64() * 1e3;
 
@@ -226,19 +236,61 @@ impl<E: GeometryExpert> StrataOft<E> {
             },
         })
     }
+}
 
-    /// The router's inference gate `[1]`: text head on the prompt's input embeddings, visual
-    /// head on the projected image patches, quality from the geometry views.
-    fn alpha(&self, prompt: &[u32], patches: &Tensor, geo_views: &[Tensor]) -> Result<Tensor> {
-        let dev = patches.device();
-        let ids = Tensor::from_vec(prompt.to_vec(), (1, prompt.len()), dev)?;
-        let lang = self.oft.embed_tokens(&ids)?;
-        let lang_mask = Tensor::ones((1, prompt.len()), DType::U8, dev)?;
-        let visual_mask = Tensor::ones((1, patches.dim(1)?), DType::U8, dev)?;
-        let quality = views_quality(geo_views)?.to_device(dev)?;
-        Ok(self
-            .router
-            .forward(&lang, &lang_mask, patches, &visual_mask, &quality)?
-            .alpha_inference)
+/// `[B, L]` u8: the prompt positions of OFT's `input_ids` — attended (`attention_mask` 1),
+/// before the first labelled position (the first action slot), so BOS through the empty token.
+pub fn prompt_mask(inputs: &OftInputs, labels: &Tensor) -> Result<Tensor> {
+    use strata_models::oft::tokens::IGNORE_INDEX;
+    let (b, l) = labels.dims2()?;
+    let labels = labels.to_dtype(DType::I64)?.to_vec2::<i64>()?;
+    let attend = inputs.attention_mask.to_dtype(DType::U8)?.to_vec2::<u8>()?;
+    let mut m = vec![0u8; b * l];
+    for r in 0..b {
+        for k in 0..l {
+            if labels[r][k] != IGNORE_INDEX {
+                break;
+            }
+            m[r * l + k] = u8::from(attend[r][k] != 0);
+        }
     }
+    Ok(Tensor::from_vec(m, (b, l), inputs.input_ids.device())?)
+}
+
+/// The router on an OFT batch: text head on the prompt's input embeddings ([`prompt_mask`]),
+/// visual head on the projected image patches `[B, N, D]` (all real), `quality` `[B]`.
+pub fn router_alpha(
+    oft: &Oft,
+    router: &GeometryRouter,
+    inputs: &OftInputs,
+    labels: &Tensor,
+    patches: &Tensor,
+    quality: &Tensor,
+) -> Result<RouterOutput> {
+    router_alpha_t(oft, router, inputs, labels, patches, quality, None)
+}
+
+/// [`router_alpha`] with the heads' training dropout.
+pub fn router_alpha_t(
+    oft: &Oft,
+    router: &GeometryRouter,
+    inputs: &OftInputs,
+    labels: &Tensor,
+    patches: &Tensor,
+    quality: &Tensor,
+    dropout: Option<HeadDropout>,
+) -> Result<RouterOutput> {
+    let dev = patches.device();
+    let lang = oft.embed_tokens(&inputs.input_ids)?;
+    let lang_mask = prompt_mask(inputs, labels)?.to_device(dev)?;
+    let (b, n, _) = patches.dims3()?;
+    let visual_mask = Tensor::ones((b, n), DType::U8, dev)?;
+    router.forward_t(
+        &lang,
+        &lang_mask,
+        patches,
+        &visual_mask,
+        &quality.to_device(dev)?,
+        dropout,
+    )
 }

@@ -24,6 +24,15 @@ const MAX_SCORE_ELEMS: usize = 4 << 20;
 /// launches and memory is plentiful, so VGGT-1B's global attention over two views takes 2 chunks.
 const MAX_SCORE_ELEMS_ACCEL: usize = 64 << 20;
 
+/// The dtype attention's softmax runs in: f32, or f64 for an f64 model.
+pub(crate) fn softmax_dtype(dtype: DType) -> DType {
+    if dtype == DType::F64 {
+        DType::F64
+    } else {
+        DType::F32
+    }
+}
+
 /// `softmax(q·kᵀ·scale)·v` without a mask (PyTorch `F.scaled_dot_product_attention`), for
 /// q `[B, H, Nq, D]`, k/v `[B, H, Nk, D]`. The scale is folded into q; softmax is taken in f32.
 pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
@@ -41,7 +50,9 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
     };
     let rows_per_chunk = (max_elems / (b * h * nk).max(1)).max(1);
     let attend = |q: &Tensor| -> Result<Tensor> {
-        let scores = q.matmul(&kt)?.to_dtype(DType::F32)?;
+        // f32 softmax for f32 and the half types; an f64 model keeps f64 (gradient checks).
+        let scores = q.matmul(&kt)?;
+        let scores = scores.to_dtype(softmax_dtype(scores.dtype()))?;
         let p = if scores.track_op() {
             softmax_last_dim(&scores)?
         } else {

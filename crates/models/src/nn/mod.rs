@@ -40,6 +40,7 @@ mod rope;
 mod softmax;
 
 pub use activations::{gelu_erf, gelu_tanh};
+pub(crate) use attention::softmax_dtype;
 pub use attention::{attention_cpu, sdpa, CpuMask};
 pub use linear::{patch_embed, Linear};
 pub use norms::{layer_norm, rms_norm, LayerNorm};

@@ -8,8 +8,8 @@ use candle_nn::VarBuilder;
 
 use super::{fused_norms, is_cpu_f32, tracked};
 
-/// PyTorch `nn.LayerNorm` over the last dim, computed in f32 whatever the model dtype (as the
-/// official code does under autocast).
+/// PyTorch `nn.LayerNorm` over the last dim, computed in f32 for f32 and half-precision models
+/// (as the official code does under autocast); an f64 model keeps f64 (gradient checks).
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     weight: Tensor,
@@ -20,8 +20,8 @@ pub struct LayerNorm {
 impl LayerNorm {
     pub fn load(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            weight: vb.get(dim, "weight")?.to_dtype(DType::F32)?,
-            bias: vb.get(dim, "bias")?.to_dtype(DType::F32)?,
+            weight: vb.get(dim, "weight")?.to_dtype(norm_dtype(vb.dtype()))?,
+            bias: vb.get(dim, "bias")?.to_dtype(norm_dtype(vb.dtype()))?,
             eps: eps as f32,
         })
     }
@@ -30,7 +30,17 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dtype = x.dtype();
-        layer_norm(&x.to_dtype(DType::F32)?, &self.weight, &self.bias, self.eps)?.to_dtype(dtype)
+        let up = self.weight.dtype();
+        layer_norm(&x.to_dtype(up)?, &self.weight, &self.bias, self.eps)?.to_dtype(dtype)
+    }
+}
+
+/// f32, or f64 for an f64 model.
+fn norm_dtype(dtype: DType) -> DType {
+    if dtype == DType::F64 {
+        DType::F64
+    } else {
+        DType::F32
     }
 }
 

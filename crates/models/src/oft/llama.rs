@@ -12,8 +12,9 @@ use crate::nn::Linear;
 use crate::pi0::PrefixHook;
 use crate::Result;
 
-/// Llama RMSNorm: `w · x · rsqrt(mean(x²) + eps)`, the normalisation in f32
-/// (`LlamaRMSNorm.forward`).
+/// Llama RMSNorm: `w · x · rsqrt(mean(x²) + eps)`, the normalisation in at least f32
+/// (`LlamaRMSNorm.forward` computes it in f32; an f64 model keeps f64, so its gradients can be
+/// checked against finite differences).
 #[derive(Debug, Clone)]
 struct RmsNorm {
     weight: Tensor,
@@ -30,8 +31,9 @@ impl RmsNorm {
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let dtype = x.dtype();
-        let w = self.weight.to_dtype(DType::F32)?;
-        crate::nn::rms_norm(&x.to_dtype(DType::F32)?, &w, self.eps)?.to_dtype(dtype)
+        let up = crate::nn::compute_dtype(dtype);
+        let w = self.weight.to_dtype(up)?;
+        crate::nn::rms_norm(&x.to_dtype(up)?, &w, self.eps)?.to_dtype(dtype)
     }
 }
 

@@ -294,7 +294,7 @@ pub(crate) fn grouped_attention(
     let scores = scores
         .to_dtype(crate::nn::compute_dtype(scores.dtype()))?
         .broadcast_add(mask)?
-        .to_dtype(DType::F32)?;
+        .to_dtype(crate::nn::softmax_dtype(scores.dtype()))?;
     let probs = crate::nn::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
     attend_values(&probs, v, (b, kvh, g, lq, lk, hd))
 }

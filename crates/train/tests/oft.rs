@@ -1,0 +1,327 @@
+//! Training StrataVLA on OpenVLA-OFT with its L1 objective: Stage I leaves the base
+//! bit-identical, every trainable tensor gets a gradient, autograd agrees with finite
+//! differences, and the loss falls.
+
+use std::collections::{BTreeMap, HashMap};
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarBuilder;
+use strata_models::oft::{Oft, OftConfig, OftInputs};
+use strata_train::config::StageConfig;
+use strata_train::forward::Gate;
+use strata_train::oft::{loss, paper_stages, update, OftBatch, OftParamStore, OftStageModel};
+use strata_train::optim::{AdamW, AdamWConfig};
+use strata_train::params::{Group, Stage};
+use strata_vla::config::build_modules;
+use strata_vla::random::init_strata_tensors;
+use strata_vla::StrataConfig;
+
+const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
+const GEOMETRY_DIM: usize = 24;
+
+fn fixture() -> (HashMap<String, Tensor>, HashMap<String, Tensor>) {
+    let all =
+        candle_core::safetensors::load(format!("{FIXTURES}/oft_tiny.safetensors"), &Device::Cpu)
+            .unwrap();
+    all.into_iter()
+        .partition(|(k, _)| !k.starts_with("input.") && !k.starts_with("output."))
+}
+
+fn strata_cfg() -> StrataConfig {
+    let d = OftConfig::tiny().text_config.hidden_size;
+    let mut c = StrataConfig::openvla_oft(d, 2, GEOMETRY_DIM);
+    c.layers = vec![0, 1];
+    c.adapter.interaction_dim = 16;
+    c.adapter.num_heads = 2;
+    c.router.router_hidden = 8;
+    c
+}
+
+/// The fixture's OFT tensors that OFT reads, plus adapters and router (`zero_up`: the paper's
+/// init).
+fn tensors(weights: &HashMap<String, Tensor>, zero_up: bool) -> HashMap<String, Tensor> {
+    let used = Oft::used_params(&OftConfig::tiny()).unwrap();
+    let mut t: HashMap<String, Tensor> = weights
+        .iter()
+        .filter(|(k, _)| used.contains_key(*k))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    t.extend(init_strata_tensors(&strata_cfg(), 3, zero_up).unwrap());
+    t
+}
+
+fn batch(io: &HashMap<String, Tensor>, dtype: DType) -> OftBatch {
+    let f = |k: &str| io[k].to_dtype(dtype).unwrap();
+    let memory = Tensor::randn(0f32, 1.0, (1, 12, GEOMETRY_DIM), &Device::Cpu)
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap();
+    OftBatch {
+        inputs: OftInputs {
+            pixel_values: f("input.pixel_values"),
+            input_ids: io["input.input_ids"].clone(),
+            attention_mask: io["input.attention_mask"].clone(),
+            proprio: Some(f("input.proprio")),
+        },
+        labels: io["input.labels"].clone(),
+        actions: f("input.actions"),
+        memory,
+        quality: Tensor::new(&[0.8f32], &Device::Cpu).unwrap(),
+        gate_label: Tensor::new(&[1f32], &Device::Cpu).unwrap(),
+        gate_labelled: Tensor::new(&[1f32], &Device::Cpu).unwrap(),
+    }
+}
+
+fn lrs(sc: &StageConfig) -> BTreeMap<Group, f64> {
+    sc.lr.scaled(1.0)
+}
+
+#[test]
+fn paper_row_is_the_oft_row() {
+    let (one, two) = paper_stages();
+    assert_eq!((one.steps, one.warmup), (8_000, 500));
+    assert_eq!((one.lr.adapter, one.lr.router), (1.0e-4, 3.0e-4));
+    assert_eq!((one.lr.backbone, one.lr.action_expert), (0.0, 0.0));
+    assert_eq!((two.steps, two.warmup), (72_000, 1_000));
+    assert_eq!(
+        (
+            two.lr.backbone,
+            two.lr.action_expert,
+            two.lr.adapter,
+            two.lr.router
+        ),
+        (1.0e-5, 3.0e-5, 5.0e-5, 1.0e-4)
+    );
+    assert_eq!(
+        Group::of("vision_backbone.featurizer.pos_embed"),
+        Group::Backbone
+    );
+    assert_eq!(
+        Group::of("language_model.model.norm.weight"),
+        Group::Backbone
+    );
+    assert_eq!(Group::of("projector.fc1.weight"), Group::Backbone);
+    assert_eq!(
+        Group::of("action_head.model.fc1.weight"),
+        Group::ActionExpert
+    );
+    assert_eq!(
+        Group::of("proprio_projector.fc1.weight"),
+        Group::ActionExpert
+    );
+}
+
+#[test]
+fn stage_one_trains_adapters_and_router_only() {
+    let (w, io) = fixture();
+    let store = OftParamStore::new(
+        tensors(&w, true),
+        OftConfig::tiny(),
+        strata_cfg(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let before: HashMap<String, Vec<f32>> = store
+        .vars()
+        .iter()
+        .map(|(k, v)| {
+            (
+                k.clone(),
+                v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+            )
+        })
+        .collect();
+    let trainable = store.trainable(Stage::One);
+    assert!(trainable
+        .iter()
+        .all(|(k, _)| matches!(Group::of(k), Group::Adapter | Group::Router)));
+    // Every Stage I tensor gets a gradient (zero W_up gives the others zeros, but a gradient).
+    let model = store.model(Stage::One).unwrap();
+    let b = batch(&io, DType::F32);
+    let out = loss(&model, &b, Gate::Forced(1.0), 0.05, None).unwrap();
+    let grads = out.total.backward().unwrap();
+    for (k, v) in &trainable {
+        assert!(grads.get(v.as_tensor()).is_some(), "no gradient for {k}");
+    }
+    let mut opt = AdamW::new(trainable, AdamWConfig::default()).unwrap();
+    let (one, _) = paper_stages();
+    update(
+        &store,
+        &mut opt,
+        Stage::One,
+        &b,
+        Gate::Forced(1.0),
+        0.05,
+        &lrs(&one),
+    )
+    .unwrap();
+    let mut changed = 0;
+    for (k, v) in store.vars() {
+        let now: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let moved = now != before[k];
+        match Group::of(k) {
+            Group::Adapter | Group::Router => changed += usize::from(moved),
+            _ => assert!(!moved, "{k} changed in Stage I"),
+        }
+    }
+    assert!(changed > 0);
+}
+
+/// Stage II with non-zero up-projections: every trainable tensor of OFT, the adapters and the
+/// router gets a non-zero gradient (the L1 head loss reaches all of them; the unused checkpoint
+/// tensors are not in the store). The adapter after the last Llama layer is not trainable (no
+/// action row reads what it changes) and indeed gets zeros; of the two visual router heads
+/// only the larger (`s_vis = max(p_occ, p_crowd)`) gets a gradient on one sample.
+#[test]
+fn stage_two_every_parameter_gets_a_gradient() {
+    let (w, io) = fixture();
+    let store = OftParamStore::new(
+        tensors(&w, false),
+        OftConfig::tiny(),
+        strata_cfg(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let model = store.model(Stage::Two).unwrap();
+    let out = loss(&model, &batch(&io, DType::F32), Gate::Router, 0.05, None).unwrap();
+    let grads = out.total.backward().unwrap();
+    let mut zero = Vec::new();
+    let trainable = store.trainable(Stage::Two);
+    for (k, v) in store.vars() {
+        if !trainable.iter().any(|(n, _)| n == k) {
+            assert!(k.starts_with("geometry_adapters.1."), "{k} is not trained");
+            let g = grads.get(v.as_tensor()).unwrap();
+            assert_eq!(
+                g.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap(),
+                0.0
+            );
+        }
+    }
+    for (k, v) in trainable.clone() {
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {k}"));
+        let n = g
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(n.is_finite(), "{k}");
+        if n == 0.0 {
+            zero.push(k);
+        }
+    }
+    let heads = |z: &[String], head: &str| z.iter().filter(|k| k.contains(head)).count();
+    let (occ, crowd) = (heads(&zero, ".occ_out."), heads(&zero, ".crowd_out."));
+    assert!(occ + crowd == 2 && (occ == 0 || crowd == 0), "{zero:?}");
+    assert_eq!(zero.len(), 2, "all-zero gradients: {zero:?}");
+}
+
+/// Autograd against central differences in f64 on scalars from every part of the model.
+#[test]
+fn gradients_match_finite_differences() {
+    let (w, io) = fixture();
+    let vars: BTreeMap<String, Var> = tensors(&w, false)
+        .into_iter()
+        .map(|(k, t)| {
+            (
+                k,
+                Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap(),
+            )
+        })
+        .collect();
+    let b = batch(&io, DType::F64);
+    let build = |vars: &BTreeMap<String, Var>| -> OftStageModel {
+        let t: HashMap<String, Tensor> = vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let vb = VarBuilder::from_tensors(t, DType::F64, &Device::Cpu);
+        let oft = Oft::new(&OftConfig::tiny(), vb.clone()).unwrap();
+        let (adapters, router) = build_modules(&strata_cfg(), vb).unwrap();
+        OftStageModel {
+            oft,
+            adapters,
+            router,
+        }
+    };
+    let total = |vars: &BTreeMap<String, Var>| {
+        let m = build(vars);
+        loss(&m, &b, Gate::Router, 0.05, None).unwrap().total
+    };
+    let grads = total(&vars).backward().unwrap();
+    let probes = [
+        ("action_head.model.fc2.bias", 0),
+        ("action_head.model.fc1.weight", 1),
+        ("proprio_projector.fc1.weight", 5),
+        ("language_model.model.layers.1.self_attn.q_proj.weight", 70),
+        ("language_model.model.layers.0.mlp.down_proj.weight", 9),
+        ("language_model.model.norm.weight", 3),
+        ("projector.fc1.weight", 17),
+        ("vision_backbone.featurizer.blocks.0.attn.qkv.weight", 33),
+        ("vision_backbone.featurizer.reg_token", 2),
+        ("vision_backbone.fused_featurizer.blocks.1.mlp.fc1.bias", 4),
+        ("geometry_adapters.0.up_proj.weight", 11),
+        ("geometry_adapters.1.q_proj.weight", 7),
+        ("geometry_router.w_text", 0),
+        ("geometry_router.text_proj.weight", 6),
+    ];
+    let eps = 1e-5;
+    for (name, i) in probes {
+        let var = vars.get(name).unwrap_or_else(|| panic!("no {name}"));
+        let g = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap();
+        let analytic: f64 = g.get(i).unwrap().to_scalar().unwrap();
+        let orig = var
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        let at = |delta: f64| {
+            let mut v = orig.clone();
+            v[i] += delta;
+            var.set(&Tensor::from_vec(v, var.as_tensor().shape(), &Device::Cpu).unwrap())
+                .unwrap();
+            total(&vars).to_scalar::<f64>().unwrap()
+        };
+        let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
+        at(0.0);
+        let scale = analytic.abs().max(numeric.abs()).max(1e-6);
+        assert!(
+            (analytic - numeric).abs() / scale < 1e-3,
+            "{name}[{i}]: autograd {analytic:e}, finite differences {numeric:e}"
+        );
+    }
+}
+
+#[test]
+fn stage_two_lowers_the_l1_loss() {
+    let (w, io) = fixture();
+    let store = OftParamStore::new(
+        tensors(&w, true),
+        OftConfig::tiny(),
+        strata_cfg(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let b = batch(&io, DType::F32);
+    let mut opt = AdamW::new(store.trainable(Stage::Two), AdamWConfig::default()).unwrap();
+    let lr: BTreeMap<Group, f64> = Group::ALL.iter().map(|&g| (g, 1e-3)).collect();
+    let mut first = None;
+    let mut last = 0.0;
+    for _ in 0..30 {
+        let (out, _) = update(&store, &mut opt, Stage::Two, &b, Gate::Router, 0.05, &lr).unwrap();
+        last = out.l1.to_scalar::<f32>().unwrap();
+        first.get_or_insert(last);
+    }
+    let first = first.unwrap();
+    println!("L1: {first:.4} -> {last:.4} in 30 updates");
+    assert!(last < 0.5 * first, "L1 {first} -> {last}");
+}
