@@ -360,3 +360,24 @@ fn folder_problems_get_named_errors() {
     std::fs::remove_file(dir.path().join("config.json")).unwrap();
     assert!(open(dir.path(), None).contains("config.json"));
 }
+
+/// The fixture's training ids and labels are finetune.py's layout of its prompt and actions.
+#[test]
+fn training_tokens_are_finetunes_layout() {
+    let t = tiny();
+    let ids = t.io["input.input_ids"].to_vec2::<i64>().unwrap()[0].clone();
+    let labels = t.io["input.labels"].to_vec2::<i64>().unwrap()[0].clone();
+    let actions = t.io["input.actions"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let prompt = t.prompt();
+    let (got_ids, got_labels) = strata_models::oft::training_tokens(&prompt, &actions);
+    let n = got_ids.len();
+    let want_ids: Vec<u32> = ids[..n].iter().map(|&i| i as u32).collect();
+    assert_eq!(got_ids, want_ids);
+    assert_eq!(got_labels, labels[..n].to_vec());
+    // The rest is padding.
+    assert!(ids[n..].iter().all(|&i| i == 32_000));
+}

@@ -478,6 +478,45 @@ impl Oft {
     }
 }
 
+/// finetune.py's training sequence for one sample (`RLDSBatchTransform` + the collator): the
+/// prompt ids (BOS through `Out:`), then the empty token 29871, the `chunk · ACTION_DIM` action
+/// tokens of the normalized actions (step-major; [`action_token_ids`]) and STOP; labels are
+/// `IGNORE_INDEX` on the prompt and the empty token, the action ids on the slots, STOP on STOP.
+pub fn training_tokens(prompt: &[u32], normalized_actions: &[f32]) -> (Vec<u32>, Vec<i64>) {
+    use config::tokens::*;
+    let mut ids = prompt.to_vec();
+    if ids.last() != Some(&EMPTY) {
+        ids.push(EMPTY);
+    }
+    let mut labels = vec![IGNORE_INDEX; ids.len()];
+    let actions = action_token_ids(normalized_actions);
+    labels.extend(actions.iter().map(|&t| t as i64));
+    ids.extend(actions);
+    ids.push(STOP);
+    labels.push(STOP as i64);
+    (ids, labels)
+}
+
+/// `ActionTokenizer.__call__` (`prismatic/vla/action_tokenizer.py`, 256 bins): the token of
+/// each normalized action value, `32000 − digitize(clip(a, −1, 1), linspace(−1, 1, 256))`
+/// (ids 31744..=31999; `32000` is the Llama-2 vocabulary before padding).
+pub fn action_token_ids(normalized_actions: &[f32]) -> Vec<u32> {
+    const BINS: usize = 256;
+    const VOCAB: u32 = 32_000;
+    let edges: Vec<f64> = (0..BINS)
+        .map(|i| -1.0 + 2.0 * i as f64 / (BINS - 1) as f64)
+        .collect();
+    normalized_actions
+        .iter()
+        .map(|&a| {
+            let a = (a as f64).clamp(-1.0, 1.0);
+            // np.digitize(right=False): the number of edges <= a.
+            let bin = edges.partition_point(|&e| e <= a) as u32;
+            VOCAB - bin
+        })
+        .collect()
+}
+
 /// What [`Oft::prepare`] hands to [`Oft::decode`].
 #[derive(Debug, Clone)]
 pub struct Prepared {
