@@ -123,12 +123,7 @@ struct Tiny {
 }
 
 fn tiny() -> Tiny {
-    let all =
-        candle_core::safetensors::load(format!("{FIXTURES}/oft_tiny.safetensors"), &Device::Cpu)
-            .unwrap();
-    let (weights, io) = all
-        .into_iter()
-        .partition(|(k, _)| !k.starts_with("input.") && !k.starts_with("output."));
+    let (weights, io) = oft_folder::fixture();
     Tiny { weights, io }
 }
 

@@ -16,7 +16,6 @@ use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
-use strata_models::checkpoint::{check_tensors, TensorInfo};
 use strata_models::oft::{Oft, OftConfig, OftInputs};
 use strata_models::pi0::PrefixHook;
 use strata_vla::adapter::{GeometryAdapter, GeometryInjection};
@@ -27,7 +26,7 @@ use strata_vla::router::{GeometryRouter, HeadDropout};
 use crate::config::{GroupLrs, StageConfig};
 use crate::forward::{gate_bce, Gate};
 use crate::optim::{AdamW, UpdateStats};
-use crate::params::{Group, Stage};
+use crate::params::{checked_vars, Group, Stage};
 use crate::{Error, Result};
 
 /// Table `tab:optimization_details`, row "LIBERO / OpenVLA-OFT" (paper lines 667–685), batch
@@ -99,31 +98,16 @@ impl OftParamStore {
         strata_cfg: StrataConfig,
         device: &Device,
     ) -> Result<Self> {
+        let t = &oft_cfg.text_config;
+        strata_cfg.check_fits(
+            "OFT's Llama",
+            t.num_hidden_layers,
+            t.hidden_size,
+            strata_cfg.adapter.geometry_dim,
+        )?;
         let mut spec = Oft::used_params(&oft_cfg)?;
         spec.extend(strata_cfg.param_spec()?);
-        let infos = tensors.iter().map(|(k, t)| {
-            (
-                k.as_str(),
-                TensorInfo {
-                    shape: t.dims().to_vec(),
-                    dtype: t.dtype(),
-                },
-            )
-        });
-        check_tensors("OFT training parameters", infos, &spec, "", &[])?;
-        let depth = oft_cfg.text_config.num_hidden_layers;
-        if let Some(&l) = strata_cfg.layers.iter().find(|&&l| l >= depth) {
-            return Err(Error::Config(format!(
-                "adapter layer {l} does not exist (OFT's Llama has {depth} layers)"
-            )));
-        }
-        let vars = tensors
-            .into_iter()
-            .map(|(k, t)| {
-                let t = t.to_dtype(DType::F32)?.to_device(device)?;
-                Ok((k, Var::from_tensor(&t)?))
-            })
-            .collect::<Result<_>>()?;
+        let vars = checked_vars("OFT training parameters", tensors, &spec, device)?;
         Ok(Self {
             vars,
             oft_cfg,

@@ -141,6 +141,33 @@ impl Stage {
     }
 }
 
+/// `tensors` as f32 variables on `device`, after checking the set is exactly `spec` (each
+/// missing, unexpected or mis-shaped tensor named; `what` says whose they are).
+pub(crate) fn checked_vars(
+    what: &str,
+    tensors: HashMap<String, Tensor>,
+    spec: &strata_models::checkpoint::ParamSpec,
+    device: &Device,
+) -> Result<BTreeMap<String, Var>> {
+    let infos = tensors.iter().map(|(k, t)| {
+        (
+            k.as_str(),
+            TensorInfo {
+                shape: t.dims().to_vec(),
+                dtype: t.dtype(),
+            },
+        )
+    });
+    check_tensors(what, infos, spec, "", &[])?;
+    tensors
+        .into_iter()
+        .map(|(k, t)| {
+            let t = t.to_dtype(DType::F32)?.to_device(device)?;
+            Ok((k, Var::from_tensor(&t)?))
+        })
+        .collect()
+}
+
 /// π0 + adapters + router as one stage builds them.
 pub struct StageModel {
     pub pi0: Pi0,
@@ -180,26 +207,7 @@ impl ParamStore {
     ) -> Result<Self> {
         let mut spec = Pi0::used_params(&pi0_cfg)?;
         spec.extend(strata_cfg.param_spec()?);
-        let infos = tensors
-            .iter()
-            .map(|(k, t)| {
-                (
-                    k.as_str(),
-                    TensorInfo {
-                        shape: t.dims().to_vec(),
-                        dtype: t.dtype(),
-                    },
-                )
-            })
-            .collect::<Vec<_>>();
-        check_tensors("training parameters", infos, &spec, "", &[])?;
-        let vars = tensors
-            .into_iter()
-            .map(|(k, t)| {
-                let t = t.to_dtype(DType::F32)?.to_device(device)?;
-                Ok((k, Var::from_tensor(&t)?))
-            })
-            .collect::<Result<_>>()?;
+        let vars = checked_vars("training parameters", tensors, &spec, device)?;
         Ok(Self {
             vars,
             pi0_cfg,

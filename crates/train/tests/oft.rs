@@ -16,16 +16,11 @@ use strata_vla::config::build_modules;
 use strata_vla::random::init_strata_tensors;
 use strata_vla::StrataConfig;
 
-const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
-const GEOMETRY_DIM: usize = 24;
+#[path = "../../../tests/support/oft_folder.rs"]
+mod oft_folder;
+use oft_folder::fixture;
 
-fn fixture() -> (HashMap<String, Tensor>, HashMap<String, Tensor>) {
-    let all =
-        candle_core::safetensors::load(format!("{FIXTURES}/oft_tiny.safetensors"), &Device::Cpu)
-            .unwrap();
-    all.into_iter()
-        .partition(|(k, _)| !k.starts_with("input.") && !k.starts_with("output."))
-}
+const GEOMETRY_DIM: usize = 24;
 
 fn strata_cfg() -> StrataConfig {
     let d = OftConfig::tiny().text_config.hidden_size;

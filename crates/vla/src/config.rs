@@ -86,6 +86,38 @@ impl StrataConfig {
 }
 
 impl StrataConfig {
+    /// Checks this config against its base policy (`base`: its name in errors, with `depth`
+    /// layers of width `width`) and the geometry expert's memory width: every adapter layer
+    /// exists, the adapter and router widths are the base's, the memory width is the expert's,
+    /// and the cache key is valid.
+    pub fn check_fits(
+        &self,
+        base: &str,
+        depth: usize,
+        width: usize,
+        expert_dim: usize,
+    ) -> Result<()> {
+        use strata_models::Error;
+        if let Some(&l) = self.layers.iter().find(|&&l| l >= depth) {
+            return Err(Error::Config(format!(
+                "adapter layer {l} does not exist ({base} has {depth} layers)"
+            )));
+        }
+        if self.adapter.hidden_size != width || self.router.hidden_size != width {
+            return Err(Error::Config(format!(
+                "adapter/router width {}/{} differs from {base}'s {width}",
+                self.adapter.hidden_size, self.router.hidden_size
+            )));
+        }
+        if self.adapter.geometry_dim != expert_dim {
+            return Err(Error::Config(format!(
+                "adapters expect geometry width {}, the expert gives {expert_dim}",
+                self.adapter.geometry_dim
+            )));
+        }
+        self.cache_key.validate()
+    }
+
     /// Checks that `ckpt`'s `geometry_adapters.*` / `geometry_router.*` tensors are exactly
     /// this config's (each missing, unexpected or mis-shaped one named); the rest of the file is
     /// π0's business.

@@ -90,27 +90,12 @@ impl<E: GeometryExpert> StrataOft<E> {
         cfg: StrataConfig,
     ) -> Result<Self> {
         let text = &oft.config().text_config;
-        let depth = text.num_hidden_layers;
-        if let Some(&l) = cfg.layers.iter().find(|&&l| l >= depth) {
-            return Err(Error::Config(format!(
-                "adapter layer {l} does not exist (OFT's Llama has {depth} layers)"
-            )));
-        }
-        if cfg.adapter.hidden_size != text.hidden_size || cfg.router.hidden_size != text.hidden_size
-        {
-            return Err(Error::Config(format!(
-                "adapter/router width {}/{} differs from OFT's Llama width {}",
-                cfg.adapter.hidden_size, cfg.router.hidden_size, text.hidden_size
-            )));
-        }
-        if cfg.adapter.geometry_dim != expert.dim() {
-            return Err(Error::Config(format!(
-                "adapters expect geometry width {}, the expert gives {}",
-                cfg.adapter.geometry_dim,
-                expert.dim()
-            )));
-        }
-        cfg.cache_key.validate()?;
+        cfg.check_fits(
+            "OFT's Llama",
+            text.num_hidden_layers,
+            text.hidden_size,
+            expert.dim(),
+        )?;
         Ok(Self {
             cache: GeometryCache::new(cfg.cache_capacity)
                 .with_hamming_radius(cfg.cache_key.hamming_radius),

@@ -153,30 +153,8 @@ impl<E: GeometryExpert> StrataPolicy<E> {
         expert: E,
         cfg: StrataConfig,
     ) -> Result<Self> {
-        let depth = pi0.config().paligemma.depth;
-        if let Some(&l) = cfg.layers.iter().find(|&&l| l >= depth) {
-            return Err(Error::Config(format!(
-                "adapter layer {l} does not exist (π0 has {depth} layers)"
-            )));
-        }
-        if cfg.adapter.hidden_size != pi0.config().paligemma.width
-            || cfg.router.hidden_size != pi0.config().paligemma.width
-        {
-            return Err(Error::Config(format!(
-                "adapter/router width {}/{} differs from π0's {}",
-                cfg.adapter.hidden_size,
-                cfg.router.hidden_size,
-                pi0.config().paligemma.width
-            )));
-        }
-        if cfg.adapter.geometry_dim != expert.dim() {
-            return Err(Error::Config(format!(
-                "adapters expect geometry width {}, the expert gives {}",
-                cfg.adapter.geometry_dim,
-                expert.dim()
-            )));
-        }
-        cfg.cache_key.validate()?;
+        let p = &pi0.config().paligemma;
+        cfg.check_fits("π0", p.depth, p.width, expert.dim())?;
         Ok(Self {
             cache: GeometryCache::new(cfg.cache_capacity)
                 .with_hamming_radius(cfg.cache_key.hamming_radius),

@@ -12,7 +12,8 @@ use strata_vla::oft_policy::{OftObservation, StrataOft};
 use strata_vla::random::init_strata_tensors;
 use strata_vla::{GeometryEncoder, Route, StrataConfig};
 
-const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
+#[path = "../../../tests/support/oft_folder.rs"]
+mod oft_folder;
 
 #[test]
 fn full_size_adds_about_22m_parameters() {
@@ -39,12 +40,7 @@ struct Setup {
 }
 
 fn setup() -> Setup {
-    let all =
-        candle_core::safetensors::load(format!("{FIXTURES}/oft_tiny.safetensors"), &Device::Cpu)
-            .unwrap();
-    let (oft_weights, io) = all
-        .into_iter()
-        .partition(|(k, _)| !k.starts_with("input.") && !k.starts_with("output."));
+    let (oft_weights, io) = oft_folder::fixture();
     Setup { oft_weights, io }
 }
 

@@ -323,56 +323,41 @@ impl OftConfig {
 
     /// A mid-size OFT for CPU benchmarks (the π0 mid row's scale): DINOv2 and SigLIP 384 wide,
     /// 6 blocks, 6 heads at 224 px (256 patches per image, 2 images), Llama 512 × 6 with 8
-    /// heads, the real vocabulary, LIBERO's action part.
+    /// heads, the real vocabulary, LIBERO's action part. SigLIP's MLP keeps its ratio 3.7362:
+    /// int(384 · 3.7362) = 1434.
     pub fn mid() -> Self {
-        let mut dino =
-            VitConfig::from_timm_id("vit_large_patch14_reg4_dinov2.lvd142m", 224).unwrap();
-        (dino.embed_dim, dino.depth, dino.num_heads, dino.mlp_hidden) = (384, 6, 6, 1536);
-        let mut siglip = VitConfig::from_timm_id("vit_so400m_patch14_siglip_224", 224).unwrap();
-        // SigLIP's mlp_ratio 3.7362: int(384 · 3.7362) = 1434.
-        (
-            siglip.embed_dim,
-            siglip.depth,
-            siglip.num_heads,
-            siglip.mlp_hidden,
-        ) = (384, 6, 6, 1434);
-        let mut text = LlamaConfig::llama2_7b_openvla();
-        text.hidden_size = 512;
-        text.intermediate_size = 1376;
-        text.num_hidden_layers = 6;
-        text.num_attention_heads = 8;
-        text.num_key_value_heads = Some(8);
-        Self {
-            featurizer: dino,
-            fused_featurizer: siglip,
-            text_config: text,
-            action: OftActionConfig::libero(),
-        }
+        Self::reduced(224, [384, 6, 6, 1536], [384, 6, 6, 1434], [512, 1376, 6, 8])
     }
 
     /// The sizes of the `oft_tiny` golden fixture (42 px, DINOv2 32 × 3, SigLIP 48 × 3, Llama
     /// 64 × 2), for tests and demos.
     pub fn tiny() -> Self {
-        let mut dino =
-            VitConfig::from_timm_id("vit_large_patch14_reg4_dinov2.lvd142m", 42).unwrap();
-        (dino.embed_dim, dino.depth, dino.num_heads, dino.mlp_hidden) = (32, 3, 2, 128);
-        let mut siglip = VitConfig::from_timm_id("vit_so400m_patch14_siglip_224", 42).unwrap();
-        (
-            siglip.embed_dim,
-            siglip.depth,
-            siglip.num_heads,
-            siglip.mlp_hidden,
-        ) = (48, 3, 4, 179);
-        let mut text = LlamaConfig::llama2_7b_openvla();
-        text.hidden_size = 64;
-        text.intermediate_size = 172;
-        text.num_hidden_layers = 2;
-        text.num_attention_heads = 4;
-        text.num_key_value_heads = Some(4);
+        Self::reduced(42, [32, 3, 2, 128], [48, 3, 4, 179], [64, 172, 2, 4])
+    }
+
+    /// The released model's kinds of layers at other sizes, as the fixture generator builds
+    /// them: ViTs `[embed_dim, depth, num_heads, mlp_hidden]` at `img_size`, Llama `[hidden,
+    /// intermediate, layers, heads]` (one kv head per head), the real vocabulary.
+    fn reduced(img_size: usize, dino: [usize; 4], siglip: [usize; 4], llm: [usize; 4]) -> Self {
+        let vit = |id: &str, [embed_dim, depth, num_heads, mlp_hidden]: [usize; 4]| VitConfig {
+            embed_dim,
+            depth,
+            num_heads,
+            mlp_hidden,
+            ..VitConfig::from_timm_id(id, img_size).unwrap()
+        };
+        let [hidden_size, intermediate_size, num_hidden_layers, heads] = llm;
         Self {
-            featurizer: dino,
-            fused_featurizer: siglip,
-            text_config: text,
+            featurizer: vit("vit_large_patch14_reg4_dinov2.lvd142m", dino),
+            fused_featurizer: vit("vit_so400m_patch14_siglip_224", siglip),
+            text_config: LlamaConfig {
+                hidden_size,
+                intermediate_size,
+                num_hidden_layers,
+                num_attention_heads: heads,
+                num_key_value_heads: Some(heads),
+                ..LlamaConfig::llama2_7b_openvla()
+            },
             action: OftActionConfig::libero(),
         }
     }
