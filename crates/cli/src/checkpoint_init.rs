@@ -198,46 +198,19 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
 /// the paper's {4, 15, 24} exist only at full depth. Statistics are the identity (q01 = −1,
 /// q99 = 1, the gripper unmasked as in LIBERO's).
 fn init_oft(a: &InitArgs) -> anyhow::Result<()> {
-    use strata_models::oft::{Oft, OftConfig};
-    use strata_vla::StrataConfig;
-    let (cfg, vggt_cfg, layers) = match a.preset {
-        InitPreset::Tiny => (
-            OftConfig::tiny(),
-            strata_models::vggt::AggregatorConfig::tiny(),
-            vec![1],
-        ),
-        InitPreset::Mid => (
-            OftConfig::mid(),
-            strata_models::vggt::AggregatorConfig::mid(),
-            vec![1, 3, 5],
-        ),
-    };
+    let (cfg, vggt_cfg, strata) = oft_sizes(a.preset);
     let vggt_dir = a.dir.join("vggt");
     let made = if a.pi0_only { &a.dir } else { &vggt_dir };
     std::fs::create_dir_all(made).with_context(|| format!("creating {}", made.display()))?;
     println!("generating OFT {} weights (seed {})...", a.preset, a.seed);
-    let cpu = candle_core::Device::Cpu;
-    let f32 = candle_core::DType::F32;
+    let (cpu, f32) = (candle_core::Device::Cpu, candle_core::DType::F32);
     let mut main = strata_models::checkpoint::random_tensors(
-        &Oft::param_spec(&cfg)?,
+        &strata_models::oft::Oft::param_spec(&cfg)?,
         0.02,
         a.seed,
         f32,
         &cpu,
     )?;
-    let d = cfg.text_config.hidden_size;
-    let mut strata =
-        StrataConfig::openvla_oft(d, cfg.text_config.num_hidden_layers, 2 * vggt_cfg.embed_dim);
-    strata.layers = layers;
-    if a.preset == InitPreset::Tiny {
-        strata.adapter.interaction_dim = 64;
-        strata.adapter.num_heads = 4;
-        strata.router.router_hidden = 32;
-    }
-    let write = |path: PathBuf, value: &serde_json::Value| -> anyhow::Result<()> {
-        std::fs::write(&path, serde_json::to_string_pretty(value)?)
-            .with_context(|| format!("writing {}", path.display()))
-    };
     let mut n_vggt = 0;
     if !a.pi0_only {
         main.extend(strata_vla::random::init_strata_tensors(
@@ -253,53 +226,24 @@ fn init_oft(a: &InitArgs) -> anyhow::Result<()> {
             .map(|(k, v)| (format!("aggregator.{k}"), v))
             .collect();
         save(&vggt_dir.join("model.safetensors"), &vggt)?;
-        write(
+        write_json(
             vggt_dir.join(strata_models::vggt::AGGREGATOR_CONFIG_FILE),
             &serde_json::to_value(&vggt_cfg)?,
         )?;
-        write(
+        write_json(
             a.dir.join(STRATA_CONFIG_FILE),
             &serde_json::to_value(&strata)?,
         )?;
     }
     let n_main = main.values().map(|t| t.elem_count()).sum::<usize>();
     save(&a.dir.join("model.safetensors"), &main)?;
-    write(
-        a.dir.join("config.json"),
-        &json!({
-            "model_type": "openvla",
-            "vision_backbone_id": "dinosiglip-vit-so-224px",
-            "llm_backbone_id": "llama2-7b-pure",
-            "arch_specifier": "no-align+fused-gelu-mlp",
-            "use_fused_vision_backbone": true,
-            "image_resize_strategy": "resize-naive",
-            "text_config": cfg.text_config,
-            "pad_token_id": 32000,
-            "pad_to_multiple_of": 64,
-            "image_sizes": [cfg.featurizer.img_size, cfg.fused_featurizer.img_size],
-            "strata_vision": [cfg.featurizer, cfg.fused_featurizer],
-            "strata_action": cfg.action,
-        }),
-    )?;
-    let bounds = |dim: usize, mask: Option<Vec<bool>>| {
-        let mut b = json!({"q01": vec![-1.0; dim], "q99": vec![1.0; dim],
-                           "mean": vec![0.0; dim], "std": vec![1.0; dim]});
-        if let Some(m) = mask {
-            b["mask"] = json!(m);
-        }
-        b
-    };
-    let mut action_mask = vec![true; cfg.action.action_dim];
-    *action_mask.last_mut().unwrap() = false;
-    write(
+    write_json(a.dir.join("config.json"), &oft_config_json(&cfg))?;
+    write_json(
         a.dir.join("dataset_statistics.json"),
-        &json!({"strata_random": {
-            "action": bounds(cfg.action.action_dim, Some(action_mask)),
-            "proprio": bounds(cfg.action.proprio_dim, None),
-        }}),
+        &identity_oft_stats(&cfg.action),
     )?;
     write_tokenizer(&a.dir.join("tokenizer.json"), cfg.text_config.vocab_size)?;
-    write(
+    write_json(
         a.dir.join("checkpoint.json"),
         &json!({
             "what": "random-weight OpenVLA-OFT made by `strata checkpoint init --base oft`; not a trained policy",
@@ -313,4 +257,72 @@ fn init_oft(a: &InitArgs) -> anyhow::Result<()> {
         a.dir.display()
     );
     Ok(())
+}
+
+/// OFT, VGGT and StrataVLA sizes of a preset: adapters after Llama layer 1 (tiny, D_s 64,
+/// 4 heads, router hidden 32) or {1, 3, 5} (mid); the paper's {4, 15, 24} need 25+ layers.
+fn oft_sizes(
+    preset: InitPreset,
+) -> (
+    strata_models::oft::OftConfig,
+    strata_models::vggt::AggregatorConfig,
+    strata_vla::StrataConfig,
+) {
+    use strata_models::oft::OftConfig;
+    use strata_models::vggt::AggregatorConfig;
+    let (cfg, vggt, layers) = match preset {
+        InitPreset::Tiny => (OftConfig::tiny(), AggregatorConfig::tiny(), vec![1]),
+        InitPreset::Mid => (OftConfig::mid(), AggregatorConfig::mid(), vec![1, 3, 5]),
+    };
+    let t = &cfg.text_config;
+    let mut strata = strata_vla::StrataConfig::openvla_oft(
+        t.hidden_size,
+        t.num_hidden_layers,
+        2 * vggt.embed_dim,
+    );
+    strata.layers = layers;
+    if preset == InitPreset::Tiny {
+        strata.adapter.interaction_dim = 64;
+        strata.adapter.num_heads = 4;
+        strata.router.router_hidden = 32;
+    }
+    (cfg, vggt, strata)
+}
+
+/// An OpenVLA `config.json` for `cfg`, with strata's `strata_vision` / `strata_action` for the
+/// sizes no timm id names.
+fn oft_config_json(cfg: &strata_models::oft::OftConfig) -> serde_json::Value {
+    json!({
+        "model_type": "openvla",
+        "vision_backbone_id": "dinosiglip-vit-so-224px",
+        "llm_backbone_id": "llama2-7b-pure",
+        "arch_specifier": "no-align+fused-gelu-mlp",
+        "use_fused_vision_backbone": true,
+        "image_resize_strategy": "resize-naive",
+        "text_config": cfg.text_config,
+        "pad_token_id": 32000,
+        "pad_to_multiple_of": 64,
+        "image_sizes": [cfg.featurizer.img_size, cfg.fused_featurizer.img_size],
+        "strata_vision": [cfg.featurizer, cfg.fused_featurizer],
+        "strata_action": cfg.action,
+    })
+}
+
+/// `dataset_statistics.json` with identity bounds (q01 = −1, q99 = 1), the gripper unmasked as
+/// in LIBERO's.
+fn identity_oft_stats(action: &strata_models::oft::OftActionConfig) -> serde_json::Value {
+    let bounds = |dim: usize| {
+        json!({"q01": vec![-1.0; dim], "q99": vec![1.0; dim],
+               "mean": vec![0.0; dim], "std": vec![1.0; dim]})
+    };
+    let mut mask = vec![true; action.action_dim];
+    *mask.last_mut().unwrap() = false;
+    let mut a = bounds(action.action_dim);
+    a["mask"] = json!(mask);
+    json!({"strata_random": {"action": a, "proprio": bounds(action.proprio_dim)}})
+}
+
+fn write_json(path: PathBuf, value: &serde_json::Value) -> anyhow::Result<()> {
+    std::fs::write(&path, serde_json::to_string_pretty(value)?)
+        .with_context(|| format!("writing {}", path.display()))
 }

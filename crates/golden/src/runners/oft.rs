@@ -109,23 +109,43 @@ fn f32_tensor(values: Vec<f64>, shape: &[usize]) -> anyhow::Result<Tensor> {
     Ok(Tensor::from_vec(v, shape, &candle_core::Device::Cpu)?)
 }
 
+/// The `oft_` runner: the checked model, then `normalize_proprio`, the training forward and
+/// `predict_action`, each adding its outputs.
 pub(super) fn run_oft(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMap<String, Tensor>> {
     let cfg = oft_config(fx.config()?).context("reading the fixture config")?;
     let stats = norm_stats(fx.config()?, &cfg)?;
-    // The whole official key set, including the tensors OFT never reads (`unused_params`).
+    let model = checked_model(fx, opts, &cfg)?;
+    let mut m = BTreeMap::new();
+    let proprio = normalized_proprio(fx, opts, &stats, &mut m)?;
+    let pixel_values = input(fx, opts, "pixel_values")?;
+    training_forward(fx, opts, &model, &stats, &pixel_values, &mut m)?;
+    predict(fx, &model, &stats, &pixel_values, &proprio, &mut m)?;
+    Ok(m)
+}
+
+/// OFT from the fixture weights, after checking they are the whole official key set (the
+/// tensors OFT never reads included, `Oft::unused_params`).
+fn checked_model(fx: &Fixture, opts: &RunOptions, cfg: &OftConfig) -> anyhow::Result<Oft> {
     let infos = fx.weight_infos();
     check_tensors(
         &fx.json_path.display().to_string(),
         infos.iter().map(|(n, i)| (n.as_str(), i.clone())),
-        &Oft::param_spec(&cfg)?,
+        &Oft::param_spec(cfg)?,
         "",
         &[],
     )?;
     let vb = VarBuilder::from_tensors(fx.weights(), opts.dtype, &opts.device);
-    let model = Oft::new(&cfg, vb)?;
-    let mut m = BTreeMap::new();
+    Ok(Oft::new(cfg, vb)?)
+}
 
-    // normalize_proprio on the raw proprio (the inference path's input).
+/// `normalize_proprio` of `input.proprio_raw` (the inference path's input); returns it on the
+/// run's device.
+fn normalized_proprio(
+    fx: &Fixture,
+    opts: &RunOptions,
+    stats: &OftNormStats,
+    m: &mut BTreeMap<String, Tensor>,
+) -> anyhow::Result<Tensor> {
     let raw = fx
         .input("proprio_raw")?
         .to_dtype(DType::F64)?
@@ -134,15 +154,23 @@ pub(super) fn run_oft(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMa
         .iter()
         .map(|row| stats.normalize_proprio(row))
         .collect::<Result<_, _>>()?;
-    let dim = cfg.action.proprio_dim;
-    m.insert(
-        "normalized_proprio".into(),
-        f32_tensor(normalized.concat(), &[raw.len(), dim])?,
-    );
+    let dim = raw.first().map_or(0, Vec::len);
+    let t = f32_tensor(normalized.concat(), &[raw.len(), dim])?;
+    m.insert("normalized_proprio".into(), t.clone());
+    Ok(t.to_device(&opts.device)?.to_dtype(opts.dtype)?)
+}
 
-    // Training forward (run_forward_pass).
+/// finetune.py's `run_forward_pass` on the fixture's training inputs, with every intermediate.
+fn training_forward(
+    fx: &Fixture,
+    opts: &RunOptions,
+    model: &Oft,
+    stats: &OftNormStats,
+    pixel_values: &Tensor,
+    m: &mut BTreeMap<String, Tensor>,
+) -> anyhow::Result<()> {
     let inputs = strata_models::oft::OftInputs {
-        pixel_values: input(fx, opts, "pixel_values")?,
+        pixel_values: pixel_values.clone(),
         input_ids: fx.input("input_ids")?.to_device(&opts.device)?,
         attention_mask: fx.input("attention_mask")?.to_device(&opts.device)?,
         proprio: Some(input(fx, opts, "proprio")?),
@@ -150,37 +178,40 @@ pub(super) fn run_oft(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMa
     let labels = fx.input("labels")?.to_device(&opts.device)?;
     let out = model.forward(&inputs, &labels, None)?;
     let losses = model.l1_losses(&out.normalized_actions, &input(fx, opts, "actions")?)?;
-    m.insert("dino_patches".into(), out.vision.dino.clone());
-    m.insert("siglip_patches".into(), out.vision.siglip.clone());
-    m.insert("vision_backbone_output".into(), out.vision.fused.clone());
-    m.insert(
-        "projector_output".into(),
-        out.embedded.projected_patches.clone(),
-    );
-    if let Some(t) = &out.embedded.proprio_token {
-        m.insert("proprio_projector_output".into(), t.clone());
+    let e = &out.embedded;
+    let mut put = |k: &str, t: &Tensor| m.insert(k.into(), t.clone());
+    put("dino_patches", &out.vision.dino);
+    put("siglip_patches", &out.vision.siglip);
+    put("vision_backbone_output", &out.vision.fused);
+    put("projector_output", &e.projected_patches);
+    if let Some(t) = &e.proprio_token {
+        put("proprio_projector_output", t);
     }
-    m.insert("multimodal_embeddings".into(), out.embedded.embeds.clone());
-    m.insert(
-        "multimodal_attention_mask".into(),
-        out.embedded.attention_mask.clone(),
+    put("multimodal_embeddings", &e.embeds);
+    put("multimodal_attention_mask", &e.attention_mask);
+    put("last_hidden_states", &out.last_hidden);
+    put("action_positions_mask", &out.action_positions);
+    put("actions_hidden_states", &out.actions_hidden);
+    put("predicted_actions", &out.normalized_actions);
+    put("loss", &losses.loss.reshape(1)?);
+    put("curr_action_l1_loss", &losses.curr_action.reshape(1)?);
+    put("next_actions_l1_loss", &losses.next_actions.reshape(1)?);
+    put(
+        "unnormalized_actions",
+        &unnormalize(stats, &out.normalized_actions)?,
     );
-    m.insert("last_hidden_states".into(), out.last_hidden.clone());
-    m.insert("action_positions_mask".into(), out.action_positions.clone());
-    m.insert("actions_hidden_states".into(), out.actions_hidden.clone());
-    m.insert("predicted_actions".into(), out.normalized_actions.clone());
-    m.insert("loss".into(), losses.loss.reshape(1)?);
-    m.insert("curr_action_l1_loss".into(), losses.curr_action.reshape(1)?);
-    m.insert(
-        "next_actions_l1_loss".into(),
-        losses.next_actions.reshape(1)?,
-    );
-    m.insert(
-        "unnormalized_actions".into(),
-        unnormalize(&stats, &out.normalized_actions)?,
-    );
+    Ok(())
+}
 
-    // predict_action, one prompt per element (its own length), proprio from normalize_proprio.
+/// `predict_action`, one prompt per element (its own length), on the normalized proprio.
+fn predict(
+    fx: &Fixture,
+    model: &Oft,
+    stats: &OftNormStats,
+    pixel_values: &Tensor,
+    proprio: &Tensor,
+    m: &mut BTreeMap<String, Tensor>,
+) -> anyhow::Result<()> {
     let ids = fx
         .input("predict_input_ids")?
         .to_dtype(DType::I64)?
@@ -194,10 +225,7 @@ pub(super) fn run_oft(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMa
         .zip(&lens)
         .map(|(row, &n)| row[..n as usize].iter().map(|&t| t as u32).collect())
         .collect();
-    let proprio = f32_tensor(normalized.concat(), &[raw.len(), dim])?
-        .to_device(&opts.device)?
-        .to_dtype(opts.dtype)?;
-    let pred = model.predict_action(&prompts, &inputs.pixel_values, Some(&proprio), None)?;
+    let pred = model.predict_action(&prompts, pixel_values, Some(proprio), None)?;
     m.insert(
         "predict_actions_hidden_states".into(),
         pred.actions_hidden.clone(),
@@ -208,9 +236,9 @@ pub(super) fn run_oft(fx: &Fixture, opts: &RunOptions) -> anyhow::Result<BTreeMa
     );
     m.insert(
         "predict_actions".into(),
-        unnormalize(&stats, &pred.normalized_actions)?,
+        unnormalize(stats, &pred.normalized_actions)?,
     );
-    Ok(m)
+    Ok(())
 }
 
 /// `_unnormalize_actions` of f32 normalized actions `[B, chunk, A]`, in f64, stored as f32.
