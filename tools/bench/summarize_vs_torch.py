@@ -61,13 +61,16 @@ def vggt_flops(views=2, img=518, embed=384, heads=6, dino=4, trunk=4):
 
 
 FLOPS = {"vggt": vggt_flops(), "pi0": pi0_flops(), "train": pi0_flops(batch=4, train=True)}
+# oft: `strata bench oft` counts its own products (matmul_gflop: ViT blocks up to the output block,
+# no lm_head; official_matmul_gflop adds what the official code also computes and drops).
 
 
 def run_ms(r):
     res = r["result"]
     if r["side"] == "pytorch":
         return res["median_ms"]
-    return res[{"vggt": "median_ms", "pi0": "chunk_median_ms", "train": "step_median_ms"}[r["row"]]]
+    return res[{"vggt": "median_ms", "pi0": "chunk_median_ms", "train": "step_median_ms",
+                "oft": "chunk_median_ms"}[r["row"]]]
 
 
 gemm = [json.load(open(p)) for p in sys.argv[4:]]
@@ -89,13 +92,24 @@ for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
     # median of the per-round ratios is the less drift-prone summary on a VM whose speed wanders.
     paired = [by_round["strata"][k] / by_round["pytorch"][k]
               for k in sorted(by_round["pytorch"]) if k in by_round["strata"]]
-    gf = FLOPS[row] / 1e9
+    extra = {}
+    if row == "oft":
+        configs = [x["result"]["config"] for x in runs if x["row"] == "oft"]
+        if any(c != configs[0] for c in configs):
+            sys.exit("summarize_vs_torch.py: the oft runs were not all built at the same config")
+        strata_res = sides["strata"]["details"][0]
+        gf = strata_res["matmul_gflop"]
+        extra = {"config": configs[0], "official_matmul_gflop": strata_res["official_matmul_gflop"],
+                 "numeric_check": next((x["result"]["check_against_official"] for x in runs
+                                        if x["row"] == "oft" and x["side"] == "check"), None)}
+    else:
+        gf = FLOPS[row] / 1e9
     frac = (lambda ms: gf / (ms / 1e3) / roof) if roof else (lambda ms: None)
     rows.append({"row": row, "what": WHAT[row], "pytorch_median_ms": p, "strata_median_ms": s,
                  "ratio": s / p, "paired_ratios": paired, "paired_ratio_median": statistics.median(paired),
                  "pytorch_peak_rss_bytes": sides["pytorch"]["peak_rss_bytes"],
                  "strata_peak_rss_bytes": sides["strata"]["peak_rss_bytes"], "gemm_gflop": gf,
-                 "pytorch_roof_fraction": frac(p), "strata_roof_fraction": frac(s), "sides": sides})
+                 "pytorch_roof_fraction": frac(p), "strata_roof_fraction": frac(s), **extra, "sides": sides})
 print(json.dumps({"benchmark": "cpu_vs_pytorch", "cpu": sys.argv[2], "git": sys.argv[3], "threads": 2,
                   "dtype": "f32", "rounds": max(x["round"] for x in runs),
                   "gemm_roof_gflop_per_s": roof, "gemm_roof_runs": gemm, "rows": rows}, indent=1))

@@ -6,22 +6,40 @@
 #   tools/bench/vs_torch.sh TORCH_DIR [ROUNDS] [OUT]
 #
 # TORCH_DIR is the official code's environment (venv/ with torch, lerobot_src/, vggt_src/), made
-# by the baselines' setup script; BASELINES (required) is the folder of those baseline scripts
-# (pi0_build.py and the inference timing scripts), which are not part of this repository; STRATA (default target/release/strata) is the binary; ROWS picks rows
-# (default "vggt pi0 train"). Each round runs every row once per side, PyTorch first in odd rounds
-# and strata first in even ones. Peak RSS is each process's maximum resident set (GNU time %M).
-# Both sides use 2 threads, f32, random weights.
+# by the baselines' setup script; BASELINES (required for the vggt, pi0 and train rows) is the
+# folder of those baseline scripts (pi0_build.py and the inference timing scripts), which are not
+# part of this repository; STRATA (default target/release/strata) is the binary; ROWS picks rows
+# (default "vggt pi0 train"; also "oft"). Each round runs every row once per side, PyTorch first
+# in odd rounds and strata first in even ones. Peak RSS is each process's maximum resident set
+# (GNU time %M). Both sides use 2 threads, f32, random weights.
+#
+# The oft row (issue 18: one OpenVLA-OFT chunk at OftConfig::mid(), `strata bench oft` beside
+# tools/bench/torch_oft.py) runs in OFT_TORCH_DIR (default TORCH_DIR), the environment made by
+# tools/bench/setup_oft_torch.sh (venv/ with the transformers fork, openvla-oft/); it needs no
+# BASELINES. Both sides build the config `strata bench oft --print-config` writes (torch_oft.py
+# stops if its modules differ from it). Before the rounds, once and untimed, torch_oft.py --save
+# stores its weights, inputs and actions and `strata bench oft --weights` recomputes the actions
+# from them (OFT_CHECK=0 skips this): the row's numeric_check.
+#
+#   ROWS=oft tools/bench/vs_torch.sh OFT_DIR 3 bench/results/oft_cpu_vs_torch.json
 set -euo pipefail
 torch_dir=${1:?usage: vs_torch.sh TORCH_DIR [ROUNDS] [OUT]}
 rounds=${2:-3}
 out=${3:-bench/results/cpu_vs_torch.json}
 here=$(cd "$(dirname "$0")" && pwd)
 repo=$(cd "$here/../.." && pwd)
-baselines=${BASELINES:?set BASELINES to the folder holding the baseline scripts (pi0_build.py, torch_baseline_*.py)}
 strata=${STRATA:-$repo/target/release/strata}
 rows=${ROWS:-vggt pi0 train}
 py="$torch_dir/venv/bin/python"
-for f in "$py" "$baselines/pi0_build.py" "$strata"; do
+need=("$py" "$strata")
+if [[ " $rows " =~ \ (vggt|pi0|train)\  ]]; then
+    baselines=${BASELINES:?set BASELINES to the folder holding the baseline scripts (pi0_build.py, torch_baseline_*.py)}
+    need+=("$baselines/pi0_build.py")
+fi
+oft_dir=${OFT_TORCH_DIR:-$torch_dir}
+oft_py="$oft_dir/venv/bin/python"
+[[ " $rows " == *" oft "* ]] && need+=("$oft_py" "$oft_dir/openvla-oft/prismatic/extern/hf/modeling_prismatic.py")
+for f in "${need[@]}"; do
     [ -e "$f" ] || { echo "vs_torch.sh: missing $f" >&2; exit 2; }
 done
 export LEROBOT_SRC="$torch_dir/lerobot_src" OMP_NUM_THREADS=2 RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=2
@@ -40,7 +58,7 @@ run() {
     /usr/bin/time -f '%M' -o "$work/rss" "$@" > "$work/stdout" 2> "$work/stderr" || {
         echo "vs_torch.sh: $row $side failed:" >&2; tail -20 "$work/stderr" >&2; exit 1; }
     local json
-    if [ "$side" = strata ]; then json=$(cat "$work/strata.json"); else json=$(tail -1 "$work/stdout"); fi
+    if [ "$side" = strata ] || [ "$side" = check ]; then json=$(cat "$work/strata.json"); else json=$(tail -1 "$work/stdout"); fi
     "$py" - "$row" "$side" "$round" "$(cat "$work/rss")" "$json" >> "$runs" <<'PY'
 import json, sys
 row, side, rnd, rss_kib, result = sys.argv[1:6]
@@ -54,6 +72,8 @@ torch_side() {
     vggt) run vggt pytorch "$py" "$baselines/torch_baseline_vggt.py" "$torch_dir/vggt_src" 384 6 4 4 518 2 3 ;;
     pi0) run pi0 pytorch "$py" "$baselines/torch_baseline_pi0.py" "$baselines" "$work/pi0.json" ;;
     train) run train pytorch "$py" "$here/torch_train_pi0.py" "$baselines" "$work/train.json" ;;
+    oft) run oft pytorch "$oft_py" "$here/torch_oft.py" "$oft_dir/openvla-oft" "$work/oft.json" --runs 5 \
+             --warmup 1 ;;
     esac
 }
 strata_side() {
@@ -64,12 +84,25 @@ strata_side() {
              --warmup 1 --out "$work/strata.json" ;;
     train) run train strata "$strata" -q bench pi0 --train --batch-size 4 --cameras 2 --tokens 48 \
                --vocab-size 1024 --runs 5 --warmup 1 --out "$work/strata.json" ;;
+    oft) run oft strata "$strata" -q bench oft --runs 5 --warmup 1 --out "$work/strata.json" ;;
     esac
 }
 
 # The f32 GEMM roof (strata bench gemm) before and after the rounds: every row is also reported
 # as the fraction of it that its matrix products reach.
 roof() { "$strata" -q bench gemm --out "$work/gemm_$1.json" > /dev/null; }
+if [[ " $rows " == *" oft "* ]]; then
+    "$strata" -q bench oft --print-config > "$work/oft.json"
+    if [ "${OFT_CHECK:-1}" != 0 ]; then
+        # Same weights and inputs on both sides, once, untimed: strata's actions against the official ones.
+        round=0
+        run oft check-pytorch "$oft_py" "$here/torch_oft.py" "$oft_dir/openvla-oft" "$work/oft.json" --runs 1 \
+            --warmup 0 --save "$work/oft_check.safetensors"
+        run oft check "$strata" -q bench oft --weights "$work/oft_check.safetensors" --runs 1 --warmup 0 \
+            --out "$work/strata.json"
+        rm -f "$work/oft_check.safetensors"
+    fi
+fi
 roof before
 for round in $(seq 1 "$rounds"); do
     for row in $rows; do

@@ -171,6 +171,104 @@ fn bench_pi0_train_times_full_fine_tuning_steps() {
     assert!((30_000_000..45_000_000).contains(&params), "{params}");
 }
 
+/// `strata bench oft` at the tiny preset: the JSON has every run, the config it prints with
+/// `--print-config` (what tools/bench/torch_oft.py builds) and the FLOP counts.
+#[test]
+fn bench_oft_times_chunks_and_prints_its_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("o.json");
+    let args = [
+        "bench", "oft", "--preset", "tiny", "--runs", "2", "--warmup", "0",
+    ];
+    let v = bench_json(&args, &path);
+    assert_eq!(v["benchmark"], "oft_predict_action");
+    assert_eq!(v["chunk_ms"].as_array().unwrap().len(), 2);
+    // 32 prompt ids + 29871 + 56 action slots + STOP, and 2 × 9 patches + the proprio token.
+    assert_eq!(v["llm_sequence"], 32 + 1 + 56 + 1 + 19);
+    assert!(v["official_matmul_gflop"].as_f64() > v["matmul_gflop"].as_f64());
+    assert!(v["check_against_official"].is_null());
+    let out = strata()
+        .args(["bench", "oft", "--preset", "tiny", "--print-config"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let printed: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(printed, v["config"]);
+    let cfg: strata_models::oft::OftConfig = serde_json::from_value(printed).unwrap();
+    assert_eq!(cfg, strata_models::oft::OftConfig::tiny());
+}
+
+/// `strata bench oft --weights` on a file in torch_oft.py --save's layout, made from the oft_tiny
+/// golden fixture (the official code's weights, prompt, images, proprio and predict_action's
+/// normalized actions): strata's actions are within the fixture's float32 tolerance.
+#[test]
+fn bench_oft_weights_reproduce_the_official_actions() {
+    use candle_core::{DType, Device, Tensor};
+    let repo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/golden");
+    let fixture =
+        candle_core::safetensors::load(format!("{repo}/oft_tiny.safetensors"), &Device::Cpu)
+            .unwrap();
+    let mut file: std::collections::HashMap<String, Tensor> = fixture
+        .iter()
+        .filter(|(k, _)| !k.starts_with("input.") && !k.starts_with("output."))
+        .map(|(k, t)| (k.clone(), t.clone()))
+        .collect();
+    let len = fixture["input.predict_prompt_len"]
+        .to_dtype(DType::F64)
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap()[0] as usize;
+    let prompt = fixture["input.predict_input_ids"]
+        .narrow(1, 0, len)
+        .unwrap();
+    for (key, t) in [
+        ("input.prompt_ids", prompt),
+        ("input.pixel_values", fixture["input.pixel_values"].clone()),
+        ("input.proprio", fixture["input.proprio"].clone()),
+        (
+            "output.normalized_actions",
+            fixture["output.predict_normalized_actions"].clone(),
+        ),
+    ] {
+        file.insert(key.into(), t);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("w.safetensors");
+    candle_core::safetensors::save(&file, &weights).unwrap();
+    let path = dir.path().join("o.json");
+    let args = [
+        "bench",
+        "oft",
+        "--preset",
+        "tiny",
+        "--runs",
+        "1",
+        "--warmup",
+        "0",
+        "--weights",
+        weights.to_str().unwrap(),
+    ];
+    let v = bench_json(&args, &path);
+    let err = v["check_against_official"]["max_rel_err"].as_f64().unwrap();
+    assert!(err < 1e-4, "{err}");
+    assert_eq!(v["prompt_tokens"], len);
+    // The mid preset refuses these weights, naming a mis-shaped tensor.
+    let out = strata()
+        .args([
+            "bench",
+            "oft",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--out",
+        ])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("vision_backbone.featurizer"), "{stderr}");
+}
+
 #[test]
 fn geometry_from_images_and_checkpoint() {
     use candle_core::{DType, Device, Tensor};

@@ -1,12 +1,14 @@
 //! `strata bench …`: timings written as JSON (never timed assertions in tests), one file per
-//! row: [`vggt`], [`pi0`] (inference and `--train`), [`strata`] (the paper's efficiency table),
-//! [`train`] (seconds per update and the synthetic geometry comparison), [`gemm`] (the roof),
-//! [`video`] (AV1 decoding); [`timing`] holds what they share (medians, peak RSS, progress, JSON).
-//! Model sizes come from the named presets (`Pi0Config::mid()`, `RandomStrata::mid()`, …).
+//! row: [`vggt`], [`pi0`] (inference and `--train`), [`oft`] (one OpenVLA-OFT chunk),
+//! [`strata`] (the paper's efficiency table), [`train`] (seconds per update and the synthetic
+//! geometry comparison), [`gemm`] (the roof), [`video`] (AV1 decoding); [`timing`] holds what
+//! they share (medians, peak RSS, progress, JSON). Model sizes come from the named presets
+//! (`Pi0Config::mid()`, `OftConfig::mid()`, `RandomStrata::mid()`, …).
 
 use clap::{Subcommand, ValueEnum};
 
 mod gemm;
+mod oft;
 mod pi0;
 mod strata;
 pub(crate) mod timing;
@@ -21,6 +23,9 @@ pub enum BenchCommand {
     /// Time π0's prefix pass and 10-step denoise, loading weights from a memory-mapped
     /// safetensors file, and report peak RSS relative to the weight bytes.
     Pi0(pi0::Pi0Bench),
+    /// Time one OpenVLA-OFT action chunk (`predict_action`, random weights, mid config) on the
+    /// CPU; `--weights` checks the actions against the official code's (tools/bench/torch_oft.py).
+    Oft(oft::OftBench),
     /// The paper's efficiency table (mid or full size): base π0, π0 + adapters with
     /// precomputed geometry, VGGT, cache miss, cache hit, amortized over an episode.
     Strata(strata::StrataBench),
@@ -58,6 +63,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Vggt(b) => vggt::run(b),
         BenchCommand::Pi0(b) => pi0::run(b),
+        BenchCommand::Oft(b) => oft::run(b),
         BenchCommand::Strata(b) => strata::run(b),
         BenchCommand::Train(b) => train::run_bench(b),
         BenchCommand::Video(b) => video::run(b),
