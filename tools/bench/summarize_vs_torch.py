@@ -13,6 +13,11 @@ WHAT = {
            "prefix + 10 Euler steps (per run: median of 5 after 1 warm-up)",
     "train": "π0 mid full fine-tuning step, batch 4: forward + backward + clip + AdamW "
              "(per run: median of 5 after 1 warm-up)",
+    "oft": "OpenVLA-OFT mid chunk (predict_action, B=1): DINOv2 + SigLIP 384×6, 6 heads, 224 px, 2 images, "
+           "Llama 512×6, 8 heads (mlp 1376, vocab 32064), 32-token prompt + 56 action slots + proprio "
+           "token, L1 head (per run: median of 5 after 1 warm-up)",
+    "oft_trim": "the oft row with PyTorch's side run by torch_oft.py --drop-unused: the official modules "
+                "without each ViT's last block and lm_head (work predict_action drops, which strata skips)",
 }
 
 
@@ -70,7 +75,7 @@ def run_ms(r):
     if r["side"] == "pytorch":
         return res["median_ms"]
     return res[{"vggt": "median_ms", "pi0": "chunk_median_ms", "train": "step_median_ms",
-                "oft": "chunk_median_ms"}[r["row"]]]
+                "oft": "chunk_median_ms", "oft_trim": "chunk_median_ms"}[r["row"]]]
 
 
 gemm = [json.load(open(p)) for p in sys.argv[4:]]
@@ -93,8 +98,8 @@ for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
     paired = [by_round["strata"][k] / by_round["pytorch"][k]
               for k in sorted(by_round["pytorch"]) if k in by_round["strata"]]
     extra = {}
-    if row == "oft":
-        configs = [x["result"]["config"] for x in runs if x["row"] == "oft"]
+    if row.startswith("oft"):
+        configs = [x["result"]["config"] for x in runs if x["row"].startswith("oft")]
         if any(c != configs[0] for c in configs):
             sys.exit("summarize_vs_torch.py: the oft runs were not all built at the same config")
         strata_res = sides["strata"]["details"][0]

@@ -21,7 +21,11 @@
 # stores its weights, inputs and actions and `strata bench oft --weights` recomputes the actions
 # from them (OFT_CHECK=0 skips this): the row's numeric_check.
 #
-#   ROWS=oft tools/bench/vs_torch.sh OFT_DIR 3 bench/results/oft_cpu_vs_torch.json
+# The oft_trim row is the same strata side beside torch_oft.py --drop-unused: the official modules
+# without the work whose results predict_action drops (each ViT's last block, lm_head's logits
+# over every position), which strata never computes; it tells how much of the oft ratio that is.
+#
+#   ROWS="oft oft_trim" tools/bench/vs_torch.sh OFT_DIR 3 bench/results/oft_cpu_vs_torch.json
 set -euo pipefail
 torch_dir=${1:?usage: vs_torch.sh TORCH_DIR [ROUNDS] [OUT]}
 rounds=${2:-3}
@@ -38,7 +42,7 @@ if [[ " $rows " =~ \ (vggt|pi0|train)\  ]]; then
 fi
 oft_dir=${OFT_TORCH_DIR:-$torch_dir}
 oft_py="$oft_dir/venv/bin/python"
-[[ " $rows " == *" oft "* ]] && need+=("$oft_py" "$oft_dir/openvla-oft/prismatic/extern/hf/modeling_prismatic.py")
+[[ " $rows " =~ \ oft(_trim)?\  ]] && need+=("$oft_py" "$oft_dir/openvla-oft/prismatic/extern/hf/modeling_prismatic.py")
 for f in "${need[@]}"; do
     [ -e "$f" ] || { echo "vs_torch.sh: missing $f" >&2; exit 2; }
 done
@@ -74,6 +78,8 @@ torch_side() {
     train) run train pytorch "$py" "$here/torch_train_pi0.py" "$baselines" "$work/train.json" ;;
     oft) run oft pytorch "$oft_py" "$here/torch_oft.py" "$oft_dir/openvla-oft" "$work/oft.json" --runs 5 \
              --warmup 1 ;;
+    oft_trim) run oft_trim pytorch "$oft_py" "$here/torch_oft.py" "$oft_dir/openvla-oft" "$work/oft.json" \
+                  --runs 5 --warmup 1 --drop-unused ;;
     esac
 }
 strata_side() {
@@ -84,14 +90,14 @@ strata_side() {
              --warmup 1 --out "$work/strata.json" ;;
     train) run train strata "$strata" -q bench pi0 --train --batch-size 4 --cameras 2 --tokens 48 \
                --vocab-size 1024 --runs 5 --warmup 1 --out "$work/strata.json" ;;
-    oft) run oft strata "$strata" -q bench oft --runs 5 --warmup 1 --out "$work/strata.json" ;;
+    oft | oft_trim) run "$1" strata "$strata" -q bench oft --runs 5 --warmup 1 --out "$work/strata.json" ;;
     esac
 }
 
 # The f32 GEMM roof (strata bench gemm) before and after the rounds: every row is also reported
 # as the fraction of it that its matrix products reach.
 roof() { "$strata" -q bench gemm --out "$work/gemm_$1.json" > /dev/null; }
-if [[ " $rows " == *" oft "* ]]; then
+if [[ " $rows " =~ \ oft(_trim)?\  ]]; then
     "$strata" -q bench oft --print-config > "$work/oft.json"
     if [ "${OFT_CHECK:-1}" != 0 ]; then
         # Same weights and inputs on both sides, once, untimed: strata's actions against the official ones.
