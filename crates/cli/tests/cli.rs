@@ -37,7 +37,11 @@ fn golden_passes_on_repo_fixtures() {
         "{stdout}"
     );
     assert!(
-        stdout.contains("golden: 33 passed, 0 failed, 0 skipped"),
+        stdout.contains("oft_tiny") && stdout.contains("predict_actions"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("golden: 52 passed, 0 failed, 0 skipped"),
         "{stdout}"
     );
 }
@@ -70,7 +74,7 @@ fn golden_exits_nonzero_on_failure() {
     assert_eq!(out.status.code(), Some(1));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
-        stdout.contains("33 passed") && stdout.contains("FAIL"),
+        stdout.contains("52 passed") && stdout.contains("FAIL"),
         "{stdout}"
     );
 }
@@ -522,7 +526,7 @@ fn golden_runs_in_f16_and_refuses_bf16_on_the_cpu() {
     assert!(out.status.success(), "{stdout}");
     assert!(stdout.contains("dtype f16"), "{stdout}");
     assert!(
-        stdout.contains("golden: 33 passed, 0 failed, 0 skipped"),
+        stdout.contains("golden: 52 passed, 0 failed, 0 skipped"),
         "{stdout}"
     );
     let out = strata()
