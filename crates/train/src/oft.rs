@@ -124,6 +124,31 @@ impl OftParamStore {
         &self.device
     }
 
+    pub fn strata_config(&self) -> &StrataConfig {
+        &self.strata_cfg
+    }
+
+    pub fn oft_config(&self) -> &OftConfig {
+        &self.oft_cfg
+    }
+
+    /// Writes the weights as one `model.safetensors` that `Oft::from_pretrained` /
+    /// `StrataOft::open` read (the heads under `action_head.` / `proprio_projector.` inside it):
+    /// every variable, plus the checkpoint tensors OFT never reads (`Oft::unused_params`) as
+    /// zeros, so the file holds the official key set. The folder's other files (config.json,
+    /// dataset_statistics.json, tokenizer.json, strata_config.json) are the caller's.
+    pub fn save_weights(&self, path: &std::path::Path) -> Result<()> {
+        let mut tensors: HashMap<String, Tensor> = self
+            .vars
+            .iter()
+            .map(|(k, v)| Ok((k.clone(), v.as_tensor().to_device(&Device::Cpu)?)))
+            .collect::<Result<_>>()?;
+        for (name, shape) in Oft::unused_params(&self.oft_cfg) {
+            tensors.insert(name, Tensor::zeros(shape, DType::F32, &Device::Cpu)?);
+        }
+        crate::io::save_safetensors(path, &tensors)
+    }
+
     /// The (name, variable) pairs `stage` trains: those of its groups that can reach the loss
     /// ([`reaches_loss`]).
     pub fn trainable(&self, stage: Stage) -> Vec<(String, Var)> {

@@ -20,11 +20,14 @@ use strata_vla::StrataConfig;
 mod oft_folder;
 use oft_folder::fixture;
 
-const GEOMETRY_DIM: usize = 24;
+/// The memory width of the tiny VGGT (`2 · embed_dim`), so a saved folder can be served.
+fn geometry_dim() -> usize {
+    2 * strata_models::vggt::AggregatorConfig::tiny().embed_dim
+}
 
 fn strata_cfg() -> StrataConfig {
     let d = OftConfig::tiny().text_config.hidden_size;
-    let mut c = StrataConfig::openvla_oft(d, 2, GEOMETRY_DIM);
+    let mut c = StrataConfig::openvla_oft(d, 2, geometry_dim());
     c.layers = vec![0, 1];
     c.adapter.interaction_dim = 16;
     c.adapter.num_heads = 2;
@@ -47,7 +50,7 @@ fn tensors(weights: &HashMap<String, Tensor>, zero_up: bool) -> HashMap<String, 
 
 fn batch(io: &HashMap<String, Tensor>, dtype: DType) -> OftBatch {
     let f = |k: &str| io[k].to_dtype(dtype).unwrap();
-    let memory = Tensor::randn(0f32, 1.0, (1, 12, GEOMETRY_DIM), &Device::Cpu)
+    let memory = Tensor::randn(0f32, 1.0, (1, 12, geometry_dim()), &Device::Cpu)
         .unwrap()
         .to_dtype(dtype)
         .unwrap();
@@ -319,4 +322,137 @@ fn stage_two_lowers_the_l1_loss() {
     let first = first.unwrap();
     println!("L1: {first:.4} -> {last:.4} in 30 updates");
     assert!(last < 0.5 * first, "L1 {first} -> {last}");
+}
+
+/// A trained tiny StrataVLA-on-OFT saved as a folder loads by name (the weights exactly the
+/// store's) and is served: the reply's actions are what training changed.
+#[test]
+fn a_trained_model_is_saved_and_served() {
+    use strata_serve::msgpack::{NdArray, Value};
+    use strata_serve::server::{CheckpointOptions, RobotProfile, Runner};
+    let (w, io) = fixture();
+    let store = OftParamStore::new(
+        tensors(&w, true),
+        OftConfig::tiny(),
+        strata_cfg(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let b = batch(&io, DType::F32);
+    let mut opt = AdamW::new(store.trainable(Stage::Two), AdamWConfig::default()).unwrap();
+    let lr: BTreeMap<Group, f64> = Group::ALL.iter().map(|&g| (g, 1e-3)).collect();
+    // The folder: released-layout statistics and config, strata's weights file, a tokenizer
+    // and a tiny VGGT for the expert.
+    let dir = oft_folder::released_folder(&w);
+    for f in [
+        "action_head--150000_checkpoint.pt",
+        "proprio_projector--150000_checkpoint.pt",
+    ] {
+        std::fs::remove_file(dir.path().join(f)).unwrap();
+    }
+    let tok = strata_vla::random::word_level_tokenizer_json("pick up the bowl", 32_064).unwrap();
+    std::fs::write(dir.path().join("tokenizer.json"), tok).unwrap();
+    let vggt_cfg = strata_models::vggt::AggregatorConfig::tiny();
+    let spec = strata_models::vggt::Aggregator::param_spec(&vggt_cfg).unwrap();
+    let vggt: HashMap<String, Tensor> =
+        strata_models::checkpoint::random_tensors(&spec, 0.02, 1, DType::F32, &Device::Cpu)
+            .unwrap()
+            .into_iter()
+            .map(|(k, v)| (format!("aggregator.{k}"), v))
+            .collect();
+    std::fs::create_dir(dir.path().join("vggt")).unwrap();
+    candle_core::safetensors::save(&vggt, dir.path().join("vggt/model.safetensors")).unwrap();
+    std::fs::write(
+        dir.path()
+            .join("vggt")
+            .join(strata_models::vggt::AGGREGATOR_CONFIG_FILE),
+        serde_json::to_string(&vggt_cfg).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join(strata_vla::config::STRATA_CONFIG_FILE),
+        serde_json::to_string(store.strata_config()).unwrap(),
+    )
+    .unwrap();
+    let weights = dir.path().join("model.safetensors");
+    let obs = Value::Map(vec![
+        (
+            "observation/image".into(),
+            Value::NdArray(NdArray::from_u8(&[42, 42, 3], &vec![90; 42 * 42 * 3]).unwrap()),
+        ),
+        (
+            "observation/wrist_image".into(),
+            Value::NdArray(NdArray::from_u8(&[42, 42, 3], &vec![160; 42 * 42 * 3]).unwrap()),
+        ),
+        (
+            "observation/state".into(),
+            Value::NdArray(NdArray::from_f32(&[8], &[0.1; 8]).unwrap()),
+        ),
+        ("prompt".into(), Value::String("pick up the bowl".into())),
+    ]);
+    let served = |label: &str| -> Vec<f32> {
+        store.save_weights(&weights).unwrap();
+        let mut r = Runner::open(
+            dir.path(),
+            RobotProfile::libero(),
+            &CheckpointOptions::default(),
+        )
+        .unwrap_or_else(|e| panic!("{label}: {e:#}"));
+        assert_eq!(
+            r.metadata().get("policy").and_then(Value::as_str),
+            Some("strata-oft")
+        );
+        let mut cache = r.new_cache();
+        let reply = r.infer(&mut cache, &obs).unwrap();
+        assert!(reply.get("strata").is_some(), "StrataVLA telemetry");
+        reply
+            .get("actions")
+            .and_then(Value::as_ndarray)
+            .unwrap()
+            .to_f32_vec()
+    };
+    let before = served("untrained");
+    for _ in 0..10 {
+        update(&store, &mut opt, Stage::Two, &b, Gate::Router, 0.05, &lr).unwrap();
+    }
+    let after = served("trained");
+    assert_ne!(before, after, "the served actions are the trained model's");
+    // The saved weights are the store's: the loaded model predicts what the store's does, up to
+    // the training ops' float reassociation (the store's variables are tracked, so its forward
+    // takes the differentiable kernels).
+    let (loaded, _) = Oft::from_pretrained_sharing(
+        dir.path(),
+        None,
+        DType::F32,
+        &Device::Cpu,
+        &["geometry_adapters.", "geometry_router."],
+    )
+    .unwrap();
+    let model = store.model(Stage::Two).unwrap();
+    let prompt = {
+        let ids = io["input.predict_input_ids"].to_vec2::<i64>().unwrap();
+        let n = io["input.predict_prompt_len"].to_vec1::<i64>().unwrap()[0] as usize;
+        ids[0][..n].iter().map(|&t| t as u32).collect::<Vec<_>>()
+    };
+    let run = |m: &Oft| {
+        m.predict_action(
+            std::slice::from_ref(&prompt),
+            &b.inputs.pixel_values,
+            b.inputs.proprio.as_ref(),
+            None,
+        )
+        .unwrap()
+        .normalized_actions
+        .to_vec3::<f32>()
+        .unwrap()
+    };
+    let (a, b) = (run(&loaded), run(&model.oft));
+    let diff = a
+        .iter()
+        .flatten()
+        .flatten()
+        .zip(b.iter().flatten().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(diff < 1e-5, "max abs difference {diff}");
 }
