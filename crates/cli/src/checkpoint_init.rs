@@ -18,7 +18,8 @@ use strata_vla::random::RandomStrata;
 
 #[derive(Subcommand)]
 pub enum CheckpointCommand {
-    /// Write a random-weight StrataVLA checkpoint folder (not a trained model).
+    /// Write a random-weight StrataVLA checkpoint folder (not a trained model), on π0 or
+    /// (`--base oft`) OpenVLA-OFT.
     Init(InitArgs),
 }
 

@@ -14,15 +14,18 @@ pub struct ServeArgs {
     /// Checkpoint folder: strata's (from `strata train` or `strata checkpoint init`), openpi's
     /// PyTorch π0 (config.json, model.safetensors, norm_stats.json or assets/*/norm_stats.json)
     /// or lerobot's π0 (config.json, model.safetensors, policy_preprocessor.json +
-    /// policy_postprocessor.json and their normalizer safetensors). StrataVLA when it holds
-    /// strata_config.json, plain π0 otherwise.
+    /// policy_postprocessor.json and their normalizer safetensors), or an OpenVLA-OFT one
+    /// (config.json an OpenVLAConfig, model-*.safetensors, action_head--*_checkpoint.pt,
+    /// proprio_projector--*_checkpoint.pt, dataset_statistics.json, tokenizer.json). StrataVLA
+    /// when it holds strata_config.json, the plain base policy otherwise.
     #[arg(long)]
     checkpoint: PathBuf,
     /// VGGT checkpoint (folder or file) for StrataVLA's geometry; default CHECKPOINT/vggt.
     #[arg(long)]
     vggt: Option<PathBuf>,
-    /// PaliGemma's tokenizer.json, when CHECKPOINT has none (lerobot folders name
-    /// google/paligemma-3b-pt-224 instead of shipping it); default CHECKPOINT/tokenizer.json.
+    /// The tokenizer.json, when CHECKPOINT has none (PaliGemma's for π0: lerobot folders name
+    /// google/paligemma-3b-pt-224 instead of shipping it; Llama-2's for OFT); default
+    /// CHECKPOINT/tokenizer.json.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
     /// Prompt used for observations without one (openpi serve_policy.py --default-prompt);
