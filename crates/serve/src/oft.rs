@@ -20,6 +20,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
+pub use strata_models::oft::{center_crop, policy_image};
 use strata_models::oft::{pixel_values, Oft, OftNormStats, OftPromptTokenizer};
 use strata_vla::depth::DepthView;
 use strata_vla::expert::Expert;
@@ -31,9 +32,6 @@ use crate::error::RequestError;
 use crate::msgpack::{DType as NpType, Value};
 use crate::profile::RobotProfile;
 use crate::server::{depth_view, finite_actions, frame, CacheSpec};
-
-/// `center_crop_image`'s crop: the central 90 % of the area (`crop_scale = 0.9`).
-const CROP_AREA: f64 = 0.9;
 
 /// What is served: StrataVLA on OFT, or plain OFT.
 enum OftServed {
@@ -365,65 +363,6 @@ fn signum0(x: f64) -> f64 {
     } else {
         x.signum()
     }
-}
-
-/// One camera frame (uint8 `[H, W, 3]`) as the OFT backbones take it: resized to `size` with
-/// PIL's bicubic filter when it is not `size × size` (the processor's `resize-naive`), then
-/// [`center_crop`].
-pub fn policy_image(frame: &Tensor, size: usize) -> strata_models::Result<Tensor> {
-    let (h, w, _) = frame.dims3()?;
-    let resized = if (h, w) == (size, size) {
-        frame.clone()
-    } else {
-        use strata_models::image::{resize_u8_grid, to_float_chw, Filter};
-        let chw = resize_u8_grid(&to_float_chw(frame)?, size, size, Filter::Bicubic)?;
-        (chw * 255.0)?
-            .round()?
-            .to_dtype(DType::U8)?
-            .permute((1, 2, 0))?
-            .contiguous()?
-    };
-    center_crop(&resized)
-}
-
-/// `center_crop_image` of OFT's LIBERO evaluation: `tf.image.crop_and_resize` of the central
-/// box of side `sqrt(0.9)` (90 % of the area) back to the same size, bilinear on `[0, 1]`
-/// floats, then `convert_image_dtype` to uint8 (`⌊x · 255.5⌋`, saturated). TF's sample
-/// positions: `y = y1·(H − 1) + i·(y2 − y1)·(H − 1)/(H_out − 1)`.
-pub fn center_crop(frame: &Tensor) -> strata_models::Result<Tensor> {
-    let (h, w, c) = frame.dims3()?;
-    let src = frame.flatten_all()?.to_vec1::<u8>()?;
-    let side = CROP_AREA.sqrt();
-    let (lo, hi) = ((1.0 - side) / 2.0, (1.0 + side) / 2.0);
-    let coords = |n: usize| -> Vec<(usize, usize, f64)> {
-        (0..n)
-            .map(|i| {
-                let step = if n > 1 {
-                    (hi - lo) * (n - 1) as f64 / (n - 1) as f64
-                } else {
-                    0.0
-                };
-                let p = lo * (n - 1) as f64 + i as f64 * step;
-                let p0 = p.floor().clamp(0.0, (n - 1) as f64) as usize;
-                let p1 = (p0 + 1).min(n - 1);
-                (p0, p1, p - p0 as f64)
-            })
-            .collect()
-    };
-    let (ys, xs) = (coords(h), coords(w));
-    let at = |y: usize, x: usize, k: usize| src[(y * w + x) * c + k] as f64 / 255.0;
-    let mut out = Vec::with_capacity(h * w * c);
-    for &(y0, y1, fy) in &ys {
-        for &(x0, x1, fx) in &xs {
-            for k in 0..c {
-                let top = at(y0, x0, k) + (at(y0, x1, k) - at(y0, x0, k)) * fx;
-                let bottom = at(y1, x0, k) + (at(y1, x1, k) - at(y1, x0, k)) * fx;
-                let v = (top + (bottom - top) * fy).clamp(0.0, 1.0);
-                out.push((v * 255.5).floor().min(255.0) as u8);
-            }
-        }
-    }
-    Ok(Tensor::from_vec(out, (h, w, c), frame.device())?)
 }
 
 /// StrataVLA-on-OFT's per-request extras (α, route, per-stage latency, cache counters).

@@ -2,7 +2,8 @@
 //! Weak Supervision"): parameters and stages ([`params`]), AdamW groups and schedules
 //! ([`optim`]), the loss ([`forward`]), weak router labels ([`labels`]) and geometry gains
 //! ([`gain`]), batches from LeRobot datasets ([`data`]), the loop with checkpoints and exact
-//! resume ([`trainer`]), StrataVLA on OpenVLA-OFT with its L1 objective ([`oft`]), crash-safe
+//! resume ([`trainer`]), StrataVLA on OpenVLA-OFT with its L1 objective ([`oft`]) and
+//! its batches from LeRobot datasets ([`oft_data`]), crash-safe
 //! files ([`io`]), and one
 //! error type for all of them ([`Error`]).
 
@@ -15,6 +16,7 @@ pub mod gain;
 pub mod io;
 pub mod labels;
 pub mod oft;
+pub mod oft_data;
 pub mod optim;
 pub mod params;
 pub mod plot;

@@ -456,3 +456,84 @@ fn a_trained_model_is_saved_and_served() {
         .fold(0f32, f32::max);
     assert!(diff < 1e-5, "max abs difference {diff}");
 }
+
+/// Batches from a LeRobot v3.0 dataset (the AV1 fixture, decoded in Rust) in finetune.py's
+/// layout, and a tiny OFT whose L1 loss falls on them.
+#[test]
+fn lerobot_batches_train_a_tiny_oft() {
+    use strata_data::lerobot::LeRobotDataset;
+    use strata_models::oft::{OftNormStats, OftPromptTokenizer};
+    use strata_train::oft_data::{GripperConvention, OftData};
+    let root = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../tests/fixtures/lerobot_av1_v3"
+    );
+    let ds = LeRobotDataset::open(root).unwrap();
+    // OFT tiny with the dataset's 2-D actions and state, random weights.
+    let mut cfg = OftConfig::tiny();
+    cfg.action.action_dim = 2;
+    cfg.action.proprio_dim = 2;
+    let w = strata_models::checkpoint::random_tensors(
+        &Oft::used_params(&cfg).unwrap(),
+        0.05,
+        9,
+        DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let mut t: HashMap<String, Tensor> = w;
+    t.extend(init_strata_tensors(&strata_cfg(), 3, true).unwrap());
+    let store = OftParamStore::new(t, cfg.clone(), strata_cfg(), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let tok_path = dir.path().join("tokenizer.json");
+    let tok = strata_vla::random::word_level_tokenizer_json("pick up the block", 32_064).unwrap();
+    std::fs::write(&tok_path, tok).unwrap();
+    let tokenizer = OftPromptTokenizer::from_file(&tok_path).unwrap();
+    let data = OftData::new(
+        &ds,
+        &cfg,
+        &tokenizer,
+        &["observation.images.image", "observation.images.wrist_image"],
+        GripperConvention::Signed,
+        &[0, 1, 2],
+    )
+    .unwrap();
+    // The statistics round-trip through dataset_statistics.json.
+    let text = data.stats().to_json().to_string();
+    let back = OftNormStats::from_json(&text, None, 2, Some(2)).unwrap();
+    assert_eq!(&back, data.stats());
+
+    let items = [(0, 0), (1, 2), (2, 3)];
+    let b = data.batch(&items, None, geometry_dim()).unwrap();
+    assert_eq!(b.inputs.pixel_values.dims(), [3, 12, 42, 42]);
+    assert_eq!(b.actions.dims(), [3, 8, 2]);
+    let labels = b.labels.to_vec2::<i64>().unwrap();
+    for row in &labels {
+        assert_eq!(row.iter().filter(|&&l| l > 31_743).count(), 16, "{row:?}");
+    }
+    let acts = b.actions.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(acts.iter().all(|a| (-1.0..=1.0).contains(a)));
+    let proprio = b
+        .inputs
+        .proprio
+        .as_ref()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(proprio.iter().all(|p| (-1.0..=1.0).contains(p)));
+
+    let mut opt = AdamW::new(store.trainable(Stage::Two), AdamWConfig::default()).unwrap();
+    let lr: BTreeMap<Group, f64> = Group::ALL.iter().map(|&g| (g, 1e-3)).collect();
+    let mut losses = Vec::new();
+    for _ in 0..20 {
+        let (out, _) = update(&store, &mut opt, Stage::Two, &b, Gate::Off, 0.0, &lr).unwrap();
+        losses.push(out.l1.to_scalar::<f32>().unwrap());
+    }
+    println!(
+        "L1 on the LeRobot batch: {:.4} -> {:.4}",
+        losses[0], losses[19]
+    );
+    assert!(losses[19] < 0.5 * losses[0], "{losses:?}");
+}

@@ -16,6 +16,7 @@
 
 mod config;
 mod heads;
+mod images;
 mod llama;
 mod loading;
 mod prompt;
@@ -27,6 +28,7 @@ use candle_nn::VarBuilder;
 
 pub use config::{tokens, LlamaConfig, OftActionConfig, OftConfig, VitConfig};
 pub use heads::{ActionHead, Projector, ProprioProjector};
+pub use images::{center_crop, policy_image};
 pub use llama::Llama;
 pub use loading::{OftCheckpointFiles, OpenVlaConfig, ACTION_HEAD, PROPRIO_PROJECTOR};
 pub use prompt::OftPromptTokenizer;

@@ -137,6 +137,98 @@ impl OftNormStats {
             .collect())
     }
 
+    /// The training side's action normalization (the RLDS pipeline's BOUNDS_Q99,
+    /// `normalize_action_and_proprio`): `clip(where(mask, 2(a − q01)/(q99 − q01 + 1e-8) − 1, a),
+    /// −1, 1)` per action row.
+    pub fn normalize_actions(&self, actions: &[f64]) -> Result<Vec<f64>> {
+        let a = &self.action;
+        let dim = a.q01.len();
+        if !actions.len().is_multiple_of(dim) {
+            bail_input!("{} action values are not rows of {dim}", actions.len());
+        }
+        if let Some(i) = actions.iter().position(|v| !v.is_finite()) {
+            bail_input!("action value {i} is not finite");
+        }
+        Ok(actions
+            .iter()
+            .enumerate()
+            .map(|(j, &v)| {
+                let i = j % dim;
+                let y = if a.masked(i) {
+                    2.0 * (v - a.q01[i]) / (a.q99[i] - a.q01[i] + RANGE_EPS) - 1.0
+                } else {
+                    v
+                };
+                y.clamp(-1.0, 1.0)
+            })
+            .collect())
+    }
+
+    /// Bounds computed from data rows, as OFT's dataset statistics are (`np.quantile(x, 0.01)`
+    /// and `0.99` per dimension, linear interpolation); `action_mask` as the dataset's (LIBERO:
+    /// every dim but the gripper).
+    pub fn from_rows(
+        unnorm_key: &str,
+        actions: &[&[f32]],
+        action_mask: Option<Vec<bool>>,
+        proprio: Option<&[&[f32]]>,
+    ) -> Result<Self> {
+        let bounds = |rows: &[&[f32]], what: &str| -> Result<Bounds> {
+            let Some(dim) = rows.first().map(|r| r.len()) else {
+                bail_input!("no {what} rows to compute statistics from");
+            };
+            let mut q01 = Vec::with_capacity(dim);
+            let mut q99 = Vec::with_capacity(dim);
+            for d in 0..dim {
+                let mut col: Vec<f64> = rows.iter().map(|r| r[d] as f64).collect();
+                if let Some(i) = col.iter().position(|v| !v.is_finite()) {
+                    bail_input!("{what} row {i} dim {d} is not finite");
+                }
+                col.sort_by(f64::total_cmp);
+                q01.push(quantile(&col, 0.01));
+                q99.push(quantile(&col, 0.99));
+            }
+            Ok(Bounds {
+                q01,
+                q99,
+                mask: None,
+            })
+        };
+        let mut action = bounds(actions, "action")?;
+        if let Some(m) = action_mask {
+            if m.len() != action.q01.len() {
+                bail_input!(
+                    "action mask has {} entries, actions {}",
+                    m.len(),
+                    action.q01.len()
+                );
+            }
+            action.mask = Some(m);
+        }
+        let proprio = proprio.map(|p| bounds(p, "proprio")).transpose()?;
+        Ok(Self {
+            unnorm_key: unnorm_key.to_string(),
+            action,
+            proprio,
+        })
+    }
+
+    /// The `dataset_statistics.json` text of these statistics (one dataset).
+    pub fn to_json(&self) -> serde_json::Value {
+        let b = |b: &Bounds| {
+            let mut v = serde_json::json!({"q01": b.q01, "q99": b.q99});
+            if let Some(m) = &b.mask {
+                v["mask"] = serde_json::json!(m);
+            }
+            v
+        };
+        let mut entry = serde_json::json!({"action": b(&self.action)});
+        if let Some(p) = &self.proprio {
+            entry["proprio"] = b(p);
+        }
+        serde_json::json!({ self.unnorm_key.clone(): entry })
+    }
+
     /// `_unnormalize_actions`: `where(mask, 0.5(a + 1)(q99 − q01 + 1e-8) + q01, a)` per action
     /// row (`actions` row-major `[n, ACTION_DIM]`).
     pub fn unnormalize_actions(&self, actions: &[f64]) -> Result<Vec<f64>> {
@@ -158,4 +250,11 @@ impl OftNormStats {
             })
             .collect())
     }
+}
+
+/// numpy's default (`linear`) quantile of sorted values.
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    let pos = q * (sorted.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
 }

@@ -1,0 +1,292 @@
+//! OFT training batches from a LeRobot dataset: what OFT's RLDS pipeline and finetune.py's
+//! collator make of each sample (moojink/openvla-oft `prismatic/vla/datasets`,
+//! `prismatic/util/data_utils.py`), from the frames, state, action chunk and task strata's
+//! LeRobot reader gives.
+//!
+//! Per sample: the two cameras as the backbones see them at serving (`policy_image`: resize,
+//! then the center crop; OFT trains with random crops of the same area, strata with the center
+//! one, so training and serving see the same frames); the state through `normalize_proprio`;
+//! the next `NUM_ACTIONS_CHUNK` actions (past the episode's end the last one repeats, as OFT's
+//! `chunk_act_obs` clamps), the gripper in OFT's convention, BOUNDS_Q99-normalized; the prompt
+//! and action tokens of `training_tokens`; the geometry memory of the same frames.
+//!
+//! Statistics come from the training episodes (`np.quantile` 0.01 / 0.99, LIBERO's mask: every
+//! action dim but the gripper), and travel with the checkpoint as `dataset_statistics.json`.
+
+use candle_core::{DType, Device, Tensor};
+use strata_data::lerobot::LeRobotDataset;
+use strata_models::oft::{
+    pixel_values, policy_image, tokens, training_tokens, OftConfig, OftInputs, OftNormStats,
+    OftPromptTokenizer,
+};
+use strata_vla::expert::GeometryExpert;
+use strata_vla::policy::views_quality;
+
+use crate::labels::WeakLabeler;
+use crate::oft::OftBatch;
+use crate::{Error, Result};
+
+/// How the dataset stores the gripper action (the last action dim).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GripperConvention {
+    /// The environment's signed command, as openpi's LIBERO LeRobot datasets hold it (−1 open,
+    /// +1 close). OFT's LIBERO data holds 1 = open, 0 = close (what `normalize_gripper_action`
+    /// and `invert_gripper_action` undo at serving), so training maps `g ↦ (1 − g)/2`.
+    Signed,
+    /// Already OFT's `[0, 1]`, 1 = open.
+    OftUnit,
+}
+
+impl GripperConvention {
+    fn to_oft(self, g: f32) -> f32 {
+        match self {
+            GripperConvention::Signed => (1.0 - g) / 2.0,
+            GripperConvention::OftUnit => g,
+        }
+    }
+}
+
+/// One dataset prepared for an OFT model.
+pub struct OftData<'a> {
+    ds: &'a LeRobotDataset,
+    cfg: OftConfig,
+    stats: OftNormStats,
+    tokenizer: &'a OftPromptTokenizer,
+    cameras: Vec<usize>,
+    gripper: GripperConvention,
+    labeler: WeakLabeler,
+}
+
+impl<'a> OftData<'a> {
+    /// `camera_keys`: the dataset features of OFT's images in order (third-person, wrist);
+    /// statistics from `episodes` (the training split).
+    pub fn new(
+        ds: &'a LeRobotDataset,
+        cfg: &OftConfig,
+        tokenizer: &'a OftPromptTokenizer,
+        camera_keys: &[&str],
+        gripper: GripperConvention,
+        episodes: &[usize],
+    ) -> Result<Self> {
+        let a = &cfg.action;
+        if ds.action_dim() != a.action_dim {
+            return Err(Error::Input(format!(
+                "the dataset's actions have {} dims, the OFT model {}",
+                ds.action_dim(),
+                a.action_dim
+            )));
+        }
+        if a.use_proprio && ds.state_dim() != a.proprio_dim {
+            return Err(Error::Input(format!(
+                "the dataset's state has {} dims, the OFT model's proprio {}",
+                ds.state_dim(),
+                a.proprio_dim
+            )));
+        }
+        if camera_keys.len() != a.num_images_in_input {
+            return Err(Error::Input(format!(
+                "{} camera keys for an OFT model that takes {} images",
+                camera_keys.len(),
+                a.num_images_in_input
+            )));
+        }
+        let cameras = camera_keys
+            .iter()
+            .map(|k| {
+                ds.camera_keys().iter().position(|c| c == k).ok_or_else(|| {
+                    Error::Input(format!(
+                        "the dataset has no camera {k:?} (cameras: {:?})",
+                        ds.camera_keys()
+                    ))
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let actions: Vec<Vec<f32>> = ds
+            .action_rows(episodes)
+            .into_iter()
+            .map(|r| oft_action(r, gripper))
+            .collect();
+        let rows: Vec<&[f32]> = actions.iter().map(Vec::as_slice).collect();
+        let mut mask = vec![true; a.action_dim];
+        *mask.last_mut().unwrap() = false;
+        let states = ds.state_rows(episodes);
+        let stats = OftNormStats::from_rows(
+            "strata_lerobot",
+            &rows,
+            Some(mask),
+            a.use_proprio.then_some(states.as_slice()),
+        )?;
+        Ok(Self {
+            ds,
+            cfg: cfg.clone(),
+            stats,
+            tokenizer,
+            cameras,
+            gripper,
+            labeler: WeakLabeler::new(None),
+        })
+    }
+
+    /// The statistics the batches are normalized with (write them beside the checkpoint).
+    pub fn stats(&self) -> &OftNormStats {
+        &self.stats
+    }
+
+    /// The batch of `(episode, frame)` items; `expert` gives the geometry memory of the same
+    /// frames (`None`: a zero memory of width `geometry_dim`, quality 0, so geometry is off).
+    pub fn batch(
+        &self,
+        items: &[(usize, usize)],
+        expert: Option<&dyn GeometryExpert>,
+        geometry_dim: usize,
+    ) -> Result<OftBatch> {
+        if items.is_empty() {
+            return Err(Error::Input("empty batch".into()));
+        }
+        let dev = Device::Cpu;
+        let mut samples = Vec::with_capacity(items.len());
+        for &(ep, t) in items {
+            samples.push(self.sample(ep, t, expert, geometry_dim)?);
+        }
+        let b = samples.len();
+        let l = samples.iter().map(|s| s.ids.len()).max().unwrap();
+        let pad = self.cfg.text_config.pad_token_id.unwrap_or(32_000) as u32;
+        let (mut ids, mut labels, mut mask) = (Vec::new(), Vec::new(), Vec::new());
+        for s in &samples {
+            let fill = l - s.ids.len();
+            ids.extend(s.ids.iter().copied().chain(std::iter::repeat_n(pad, fill)));
+            labels.extend(
+                s.labels
+                    .iter()
+                    .copied()
+                    .chain(std::iter::repeat_n(tokens::IGNORE_INDEX, fill)),
+            );
+            mask.extend(std::iter::repeat_n(1u8, s.ids.len()).chain(std::iter::repeat_n(0, fill)));
+        }
+        let cat = |f: fn(&Sample) -> &Tensor| -> Result<Tensor> {
+            Ok(Tensor::cat(&samples.iter().map(f).collect::<Vec<_>>(), 0)?)
+        };
+        let proprio = if self.cfg.action.use_proprio {
+            Some(cat(|s| &s.proprio)?)
+        } else {
+            None
+        };
+        let (chunk, dim) = (
+            self.cfg.action.num_actions_chunk,
+            self.cfg.action.action_dim,
+        );
+        let actions: Vec<f32> = samples.iter().flat_map(|s| s.actions.clone()).collect();
+        let labels_gate: Vec<f32> = samples.iter().map(|s| s.gate.unwrap_or(0.0)).collect();
+        let labelled: Vec<f32> = samples
+            .iter()
+            .map(|s| f32::from(s.gate.is_some() as u8))
+            .collect();
+        Ok(OftBatch {
+            inputs: OftInputs {
+                pixel_values: cat(|s| &s.pixel_values)?,
+                input_ids: Tensor::from_vec(ids, (b, l), &dev)?,
+                attention_mask: Tensor::from_vec(mask, (b, l), &dev)?,
+                proprio,
+            },
+            labels: Tensor::from_vec(labels, (b, l), &dev)?,
+            actions: Tensor::from_vec(actions, (b, chunk, dim), &dev)?,
+            memory: cat(|s| &s.memory)?,
+            quality: cat(|s| &s.quality)?,
+            gate_label: Tensor::from_vec(labels_gate, b, &dev)?,
+            gate_labelled: Tensor::from_vec(labelled, b, &dev)?,
+        })
+    }
+
+    fn sample(
+        &self,
+        ep: usize,
+        t: usize,
+        expert: Option<&dyn GeometryExpert>,
+        geometry_dim: usize,
+    ) -> Result<Sample> {
+        let dev = Device::Cpu;
+        let size = self.cfg.featurizer.img_size;
+        let images = self.ds.images(ep, t)?;
+        let views = self
+            .cameras
+            .iter()
+            .map(|&i| {
+                let im = &images[i];
+                let f = Tensor::from_slice(&im.data, (im.height, im.width, 3), &dev)?;
+                Ok(policy_image(&f, size)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let pixel_values = pixel_values(&Tensor::stack(&views, 0)?.unsqueeze(0)?)?;
+        let proprio = if self.cfg.action.use_proprio {
+            let raw: Vec<f64> = self.ds.state(ep, t)?.iter().map(|&x| x as f64).collect();
+            let p: Vec<f32> = self
+                .stats
+                .normalize_proprio(&raw)?
+                .into_iter()
+                .map(|x| x as f32)
+                .collect();
+            Tensor::from_vec(p, (1, self.cfg.action.proprio_dim), &dev)?
+        } else {
+            Tensor::zeros((1, 1), DType::F32, &dev)?
+        };
+        let (chunk, _) = self
+            .ds
+            .action_chunk(ep, t, self.cfg.action.num_actions_chunk)?;
+        let raw: Vec<f64> = chunk
+            .iter()
+            .flat_map(|a| oft_action(a, self.gripper))
+            .map(|x| x as f64)
+            .collect();
+        let actions: Vec<f32> = self
+            .stats
+            .normalize_actions(&raw)?
+            .into_iter()
+            .map(|x| x as f32)
+            .collect();
+        let task = self.ds.task(ep, t)?;
+        let prompt = self.tokenizer.ids(task)?;
+        let (ids, labels) = training_tokens(&prompt, &actions);
+        let (memory, quality) = match expert {
+            Some(e) => (
+                e.encode_views(&views)?
+                    .to_dtype(DType::F32)?
+                    .to_device(&dev)?,
+                views_quality(&views)?,
+            ),
+            None => (
+                Tensor::zeros((1, 1, geometry_dim), DType::F32, &dev)?,
+                Tensor::zeros(1, DType::F32, &dev)?,
+            ),
+        };
+        Ok(Sample {
+            pixel_values,
+            proprio,
+            actions,
+            ids,
+            labels,
+            memory,
+            quality,
+            gate: self.labeler.label(task),
+        })
+    }
+}
+
+/// One dataset action row in OFT's convention (the gripper, the last dim, converted).
+fn oft_action(row: &[f32], gripper: GripperConvention) -> Vec<f32> {
+    let mut a = row.to_vec();
+    if let Some(g) = a.last_mut() {
+        *g = gripper.to_oft(*g);
+    }
+    a
+}
+
+struct Sample {
+    pixel_values: Tensor,
+    proprio: Tensor,
+    actions: Vec<f32>,
+    ids: Vec<u32>,
+    labels: Vec<i64>,
+    memory: Tensor,
+    quality: Tensor,
+    gate: Option<f32>,
+}
