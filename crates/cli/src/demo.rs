@@ -121,11 +121,29 @@ pub fn raw_views(frames: &[Tensor; 2]) -> Vec<Tensor> {
 
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let spec = RandomStrata::tiny(args.seed);
+    let mut policy = build(&args, &spec)?;
+    print_sizes();
+    let steps = play(&mut policy, &spec, args.seed)?;
+    let all = print_summary(&steps, &policy);
+    if let Some(path) = &args.out {
+        let st = policy.cache_stats();
+        let v = json!({"seed": args.seed, "device": args.device.device.to_string(),
+            "dtype": args.device.dtype_name(), "instruction": INSTRUCTION, "steps": steps, "cache": st,
+            "hit_rate": st.hit_rate(), "write_rate": st.write_rate(), "skip_rate": st.skip_rate(),
+            "vggt_calls": policy.expert_calls(), "amortized_step_ms": all});
+        std::fs::write(path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The random-weight tiny StrataVLA on the chosen device, with a line saying what it is.
+fn build(args: &DemoArgs, spec: &RandomStrata) -> anyhow::Result<StrataPolicy<GeometryEncoder>> {
     let dev = args.device.open()?;
     let t0 = std::time::Instant::now();
     // Host-drawn weights: the same model on every device and dtype.
-    let mut policy: StrataPolicy<GeometryEncoder> =
-        StrataPolicy::random_on(&spec, WeightSource::Host, args.device.dtype, &dev)?;
+    let policy: StrataPolicy<GeometryEncoder> =
+        StrataPolicy::random_on(spec, WeightSource::Host, args.device.dtype, &dev)?;
     let on = if dev.is_cpu() && args.device.dtype == DType::F32 {
         String::new()
     } else {
@@ -145,6 +163,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         spec.strata.layers,
         t0.elapsed().as_secs_f64() * 1e3
     );
+    Ok(policy)
+}
+
+/// What full-size StrataVLA adds to π0, and the instruction the episode uses.
+fn print_sizes() {
     let full = StrataConfig::new(2048, 18, 2048);
     println!(
         "full-size StrataVLA (adapters after layers {:?}, D_s {}, on π0 + VGGT-1B) adds {} parameters ({} per adapter, {} router)",
@@ -155,6 +178,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         strata_vla::GeometryRouter::num_params(&full.router)
     );
     println!("instruction: \"{INSTRUCTION}\" (word-hash token ids; weights are random, so actions mean nothing)\n");
+}
+
+/// Plays the built-in episode, one printed row per step; returns each step's telemetry.
+fn play(
+    policy: &mut StrataPolicy<GeometryEncoder>,
+    spec: &RandomStrata,
+    seed: u64,
+) -> anyhow::Result<Vec<StepTelemetry>> {
     println!(
         "{:>4}  {:<6} {:>6} {:>7}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}  {:>9}",
         "step",
@@ -170,7 +201,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "inj.ratio"
     );
     let tokens = demo_tokens(spec.pi0.vocab_size);
-    let mut sampler = FlowMatchingSampler::new(args.seed);
+    let mut sampler = FlowMatchingSampler::new(seed);
     let state = Tensor::zeros((1, 8), DType::F32, &Device::Cpu)?;
     policy.reset();
     let mut steps: Vec<StepTelemetry> = Vec::new();
@@ -183,7 +214,6 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let out = policy.step(&inputs, &raw_views(frames), &noise)?;
         let t = &out.telemetry;
         let l = &t.latency_ms;
-        let total = l.vision + l.router + l.geometry + l.prefix + l.denoise;
         let ratio = t
             .injection_ratios
             .first()
@@ -200,31 +230,32 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             l.geometry,
             l.prefix,
             l.denoise,
-            total,
+            step_ms(t),
             ratio
         );
         steps.push(t.clone());
     }
-    let st = policy.cache_stats().clone();
+    Ok(steps)
+}
+
+/// A step's wall time: the sum of its stages.
+fn step_ms(t: &StepTelemetry) -> f64 {
+    let l = &t.latency_ms;
+    l.vision + l.router + l.geometry + l.prefix + l.denoise
+}
+
+/// The per-route table and the cache line; returns the amortized step time.
+fn print_summary(steps: &[StepTelemetry], policy: &StrataPolicy<GeometryEncoder>) -> f64 {
+    let st = policy.cache_stats();
     let mean = |route: Route| -> Option<f64> {
         let xs: Vec<f64> = steps
             .iter()
             .filter(|s| s.route == route)
-            .map(|s| {
-                let l = &s.latency_ms;
-                l.vision + l.router + l.geometry + l.prefix + l.denoise
-            })
+            .map(step_ms)
             .collect();
         (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
     };
-    let all: f64 = steps
-        .iter()
-        .map(|s| {
-            let l = &s.latency_ms;
-            l.vision + l.router + l.geometry + l.prefix + l.denoise
-        })
-        .sum::<f64>()
-        / steps.len() as f64;
+    let all: f64 = steps.iter().map(step_ms).sum::<f64>() / steps.len() as f64;
     println!("\n| route | steps | mean step ms |\n|---|---:|---:|");
     for r in [Route::Miss, Route::Hit, Route::Bypass] {
         let n = steps.iter().filter(|s| s.route == r).count();
@@ -241,13 +272,5 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "\ncache: hit rate {:.0}% and write rate {:.0}% of {} geometry-active steps, skip rate {:.0}% of {} steps, peak entries {}, resident {} KiB; VGGT calls {}",
         100.0 * st.hit_rate(), 100.0 * st.write_rate(), st.active_steps, 100.0 * st.skip_rate(), st.steps, st.peak_entries, st.resident_bytes / 1024, policy.expert_calls()
     );
-    if let Some(path) = &args.out {
-        let v = json!({"seed": args.seed, "device": args.device.device.to_string(),
-            "dtype": args.device.dtype_name(), "instruction": INSTRUCTION, "steps": steps, "cache": st,
-            "hit_rate": st.hit_rate(), "write_rate": st.write_rate(), "skip_rate": st.skip_rate(),
-            "vggt_calls": policy.expert_calls(), "amortized_step_ms": all});
-        std::fs::write(path, serde_json::to_string_pretty(&v)?)
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
+    all
 }
