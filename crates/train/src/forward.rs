@@ -79,6 +79,29 @@ pub enum Gate {
     Off,
 }
 
+impl Gate {
+    /// The α `[B]` the adapters use, on `dev`: the forced value where the views pass the
+    /// quality gate (paper lines 894–897: a frame with q < τ_q has its geometry branch
+    /// "deterministically disabled", also while α is forced), the router's own α, or 0.
+    pub(crate) fn alpha(
+        self,
+        router_alpha: &Tensor,
+        quality: &Tensor,
+        tau_q: f64,
+        dev: &Device,
+    ) -> Result<Tensor> {
+        let b = quality.dim(0)?;
+        Ok(match self {
+            Gate::Forced(a) => {
+                let passes = quality.to_device(dev)?.ge(tau_q)?.to_dtype(DType::F32)?;
+                (Tensor::full(a, b, dev)? * passes)?
+            }
+            Gate::Router => router_alpha.clone(),
+            Gate::Off => Tensor::zeros(b, DType::F32, dev)?,
+        })
+    }
+}
+
 /// The loss terms (scalars) and the α the adapters used.
 #[derive(Debug, Clone)]
 pub struct LossOut {
@@ -152,21 +175,12 @@ pub(crate) fn condition(
         &batch.quality,
         dropout,
     )?;
-    let alpha = match gate {
-        // The quality gate holds while α is forced too (paper lines 894–897: a frame with
-        // q < τ_q has its geometry branch "deterministically disabled").
-        Gate::Forced(a) => {
-            let tau_q = model.router.config().tau_q;
-            let passes = batch
-                .quality
-                .to_device(&dev)?
-                .ge(tau_q)?
-                .to_dtype(DType::F32)?;
-            (Tensor::full(a, b, &dev)? * passes)?
-        }
-        Gate::Router => routed.alpha.clone(),
-        Gate::Off => Tensor::zeros(b, DType::F32, &dev)?,
-    };
+    let alpha = gate.alpha(
+        &routed.alpha,
+        &batch.quality,
+        model.router.config().tau_q,
+        &dev,
+    )?;
     let image_mask = tokens.image_mask(b)?;
     Ok(Conditioning {
         prefix,

@@ -240,18 +240,12 @@ pub fn loss(
         dropout,
     )?;
     let dev = prepared.embedded.embeds.device().clone();
-    let alpha = match gate {
-        Gate::Forced(a) => {
-            let passes = batch
-                .quality
-                .to_device(&dev)?
-                .ge(model.router.config().tau_q)?
-                .to_dtype(DType::F32)?;
-            (Tensor::full(a, b, &dev)? * passes)?
-        }
-        Gate::Router => routed.alpha.clone(),
-        Gate::Off => Tensor::zeros(b, DType::F32, &dev)?,
-    };
+    let alpha = gate.alpha(
+        &routed.alpha,
+        &batch.quality,
+        model.router.config().tau_q,
+        &dev,
+    )?;
     let s = prepared.embedded.embeds.dim(1)?;
     let hook = (gate != Gate::Off).then(|| -> Result<GeometryInjection<'_>> {
         Ok(GeometryInjection::new(

@@ -86,12 +86,7 @@ impl StrataPolicy<Expert> {
         device: &Device,
     ) -> Result<Self> {
         let (pi0, adapters, router, cfg) = load_parts(dir, dtype, device)?;
-        let expert = match &cfg.geometry_expert {
-            ExpertConfig::Vggt => Expert::Vggt(Box::new(GeometryEncoder::new(
-                strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?,
-            ))),
-            ExpertConfig::Depth(d) => Expert::Depth(DepthGeometry::new(d.clone())?),
-        };
+        let expert = open_expert(&cfg.geometry_expert, vggt, dtype, device)?;
         Self::new(pi0, adapters, router, expert, cfg)
     }
 }
@@ -122,12 +117,23 @@ impl StrataOft<Expert> {
         let ckpt = Checkpoint::open(dir)?;
         cfg.check_checkpoint(&ckpt)?;
         let (adapters, router) = build_modules(&cfg, ckpt.var_builder(dtype, device))?;
-        let expert = match &cfg.geometry_expert {
-            ExpertConfig::Vggt => Expert::Vggt(Box::new(GeometryEncoder::new(
-                strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?,
-            ))),
-            ExpertConfig::Depth(d) => Expert::Depth(DepthGeometry::new(d.clone())?),
-        };
+        let expert = open_expert(&cfg.geometry_expert, vggt, dtype, device)?;
         Ok((Self::new(oft, adapters, router, expert, cfg)?, stats))
     }
+}
+
+/// The geometry expert a `strata_config.json` names: VGGT from `vggt` (folder or file), or the
+/// depth expert from its settings (then `vggt` is not read).
+fn open_expert(
+    cfg: &ExpertConfig,
+    vggt: &std::path::Path,
+    dtype: DType,
+    device: &Device,
+) -> Result<Expert> {
+    Ok(match cfg {
+        ExpertConfig::Vggt => Expert::Vggt(Box::new(GeometryEncoder::new(
+            strata_models::vggt::Aggregator::from_pretrained(vggt, dtype, device)?,
+        ))),
+        ExpertConfig::Depth(d) => Expert::Depth(DepthGeometry::new(d.clone())?),
+    })
 }
