@@ -16,7 +16,7 @@
 use candle_core::{DType, Device, Tensor};
 use strata_data::lerobot::LeRobotDataset;
 use strata_models::oft::{
-    pixel_values, policy_image, tokens, training_tokens, OftConfig, OftInputs, OftNormStats,
+    pixel_values, policy_image, right_pad, training_tokens, OftConfig, OftInputs, OftNormStats,
     OftPromptTokenizer,
 };
 use strata_vla::expert::GeometryExpert;
@@ -149,20 +149,11 @@ impl<'a> OftData<'a> {
             samples.push(self.sample(ep, t, expert, geometry_dim)?);
         }
         let b = samples.len();
-        let l = samples.iter().map(|s| s.ids.len()).max().unwrap();
-        let pad = self.cfg.text_config.pad_token_id.unwrap_or(32_000) as u32;
-        let (mut ids, mut labels, mut mask) = (Vec::new(), Vec::new(), Vec::new());
-        for s in &samples {
-            let fill = l - s.ids.len();
-            ids.extend(s.ids.iter().copied().chain(std::iter::repeat_n(pad, fill)));
-            labels.extend(
-                s.labels
-                    .iter()
-                    .copied()
-                    .chain(std::iter::repeat_n(tokens::IGNORE_INDEX, fill)),
-            );
-            mask.extend(std::iter::repeat_n(1u8, s.ids.len()).chain(std::iter::repeat_n(0, fill)));
-        }
+        let rows: Vec<(Vec<u32>, Vec<i64>)> = samples
+            .iter_mut()
+            .map(|s| (std::mem::take(&mut s.ids), std::mem::take(&mut s.labels)))
+            .collect();
+        let (input_ids, attention_mask, labels) = right_pad(&rows, self.cfg.pad_token_id(), &dev)?;
         let cat = |f: fn(&Sample) -> &Tensor| -> Result<Tensor> {
             Ok(Tensor::cat(&samples.iter().map(f).collect::<Vec<_>>(), 0)?)
         };
@@ -184,11 +175,11 @@ impl<'a> OftData<'a> {
         Ok(OftBatch {
             inputs: OftInputs {
                 pixel_values: cat(|s| &s.pixel_values)?,
-                input_ids: Tensor::from_vec(ids, (b, l), &dev)?,
-                attention_mask: Tensor::from_vec(mask, (b, l), &dev)?,
+                input_ids,
+                attention_mask,
                 proprio,
             },
-            labels: Tensor::from_vec(labels, (b, l), &dev)?,
+            labels,
             actions: Tensor::from_vec(actions, (b, chunk, dim), &dev)?,
             memory: cat(|s| &s.memory)?,
             quality: cat(|s| &s.quality)?,

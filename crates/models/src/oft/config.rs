@@ -362,6 +362,11 @@ impl OftConfig {
         }
     }
 
+    /// The Llama's pad token (32000 for OpenVLA when the config names none).
+    pub fn pad_token_id(&self) -> u32 {
+        self.text_config.pad_token_id.unwrap_or(32_000) as u32
+    }
+
     /// The fused patch width (`vision_backbone.embed_dim`: 1024 + 1152 = 2176).
     pub fn vision_dim(&self) -> usize {
         self.featurizer.embed_dim + self.fused_featurizer.embed_dim

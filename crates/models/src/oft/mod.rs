@@ -351,7 +351,7 @@ impl Oft {
         if prompts.is_empty() {
             bail_input!("no prompts");
         }
-        let pad = self.cfg.text_config.pad_token_id.unwrap_or(32_000) as u32;
+        let pad = self.cfg.pad_token_id();
         let vocab = self.cfg.text_config.vocab_size;
         let n_act = self.cfg.action.num_action_tokens();
         let mut rows = Vec::with_capacity(prompts.len());
@@ -362,38 +362,20 @@ impl Oft {
             if let Some(t) = p.iter().find(|&&t| t as usize >= vocab) {
                 bail_input!("prompt {i} holds token id {t}, outside the vocabulary of {vocab}");
             }
-            let mut ids = p.clone();
-            if ids.last() != Some(&EMPTY) {
-                ids.push(EMPTY);
-            }
-            let mut labels = vec![IGNORE_INDEX; ids.len()];
-            ids.extend(std::iter::repeat_n(ACTION_PLACEHOLDER, n_act));
-            labels.extend(std::iter::repeat_n(ACTION_LABEL, n_act));
-            ids.push(STOP);
-            labels.push(STOP as i64);
-            rows.push((ids, labels));
+            rows.push(action_sequence(
+                p,
+                std::iter::repeat_n(ACTION_PLACEHOLDER, n_act).collect(),
+                vec![ACTION_LABEL; n_act],
+            ));
         }
-        let l = rows.iter().map(|(ids, _)| ids.len()).max().unwrap();
-        let b = rows.len();
-        let (mut ids, mut labels, mut mask) = (Vec::new(), Vec::new(), Vec::new());
-        for (i, lab) in &rows {
-            let fill = l - i.len();
-            ids.extend(i.iter().copied().chain(std::iter::repeat_n(pad, fill)));
-            labels.extend(
-                lab.iter()
-                    .copied()
-                    .chain(std::iter::repeat_n(IGNORE_INDEX, fill)),
-            );
-            mask.extend(std::iter::repeat_n(1u8, i.len()).chain(std::iter::repeat_n(0, fill)));
-        }
-        let dev = self.device();
+        let (input_ids, attention_mask, labels) = right_pad(&rows, pad, self.device())?;
         let inputs = OftInputs {
             pixel_values: pixel_values.clone(),
-            input_ids: Tensor::from_vec(ids, (b, l), dev)?,
-            attention_mask: Tensor::from_vec(mask, (b, l), dev)?,
+            input_ids,
+            attention_mask,
             proprio: proprio.cloned(),
         };
-        Ok((inputs, Tensor::from_vec(labels, (b, l), dev)?))
+        Ok((inputs, labels))
     }
 
     /// finetune.py's L1 losses against ground-truth normalized actions `[B, chunk, ACTION_DIM]`.
@@ -485,18 +467,57 @@ impl Oft {
 /// tokens of the normalized actions (step-major; [`action_token_ids`]) and STOP; labels are
 /// `IGNORE_INDEX` on the prompt and the empty token, the action ids on the slots, STOP on STOP.
 pub fn training_tokens(prompt: &[u32], normalized_actions: &[f32]) -> (Vec<u32>, Vec<i64>) {
+    let actions = action_token_ids(normalized_actions);
+    let labels = actions.iter().map(|&t| t as i64).collect();
+    action_sequence(prompt, actions, labels)
+}
+
+/// OFT's sequence around the action slots: the prompt, the empty token 29871 (unless the
+/// prompt ends with it), the slots' ids and labels, STOP; labels `IGNORE_INDEX` before the
+/// slots and STOP on STOP.
+fn action_sequence(prompt: &[u32], slots: Vec<u32>, slot_labels: Vec<i64>) -> (Vec<u32>, Vec<i64>) {
     use config::tokens::*;
     let mut ids = prompt.to_vec();
     if ids.last() != Some(&EMPTY) {
         ids.push(EMPTY);
     }
     let mut labels = vec![IGNORE_INDEX; ids.len()];
-    let actions = action_token_ids(normalized_actions);
-    labels.extend(actions.iter().map(|&t| t as i64));
-    ids.extend(actions);
+    ids.extend(slots);
+    labels.extend(slot_labels);
     ids.push(STOP);
     labels.push(STOP as i64);
     (ids, labels)
+}
+
+/// Rows of `(ids, labels)` right padded to one length, as finetune.py's collator does: ids with
+/// `pad`, labels with `IGNORE_INDEX`, attention mask 0 on padding. Returns `input_ids` `[B, L]`
+/// u32, `attention_mask` `[B, L]` u8 and `labels` `[B, L]` i64.
+pub fn right_pad(
+    rows: &[(Vec<u32>, Vec<i64>)],
+    pad: u32,
+    dev: &Device,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    use config::tokens::IGNORE_INDEX;
+    let Some(l) = rows.iter().map(|(ids, _)| ids.len()).max() else {
+        bail_input!("no sequences to pad");
+    };
+    let b = rows.len();
+    let (mut ids, mut labels, mut mask) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, lab) in rows {
+        let fill = l - i.len();
+        ids.extend(i.iter().copied().chain(std::iter::repeat_n(pad, fill)));
+        labels.extend(
+            lab.iter()
+                .copied()
+                .chain(std::iter::repeat_n(IGNORE_INDEX, fill)),
+        );
+        mask.extend(std::iter::repeat_n(1u8, i.len()).chain(std::iter::repeat_n(0, fill)));
+    }
+    Ok((
+        Tensor::from_vec(ids, (b, l), dev)?,
+        Tensor::from_vec(mask, (b, l), dev)?,
+        Tensor::from_vec(labels, (b, l), dev)?,
+    ))
 }
 
 /// `ActionTokenizer.__call__` (`prismatic/vla/action_tokenizer.py`, 256 bins): the token of
