@@ -44,6 +44,28 @@ impl Bounds {
         Ok(())
     }
 
+    /// BOUNDS_Q99 of rows of this dimension: `clip(where(mask, 2(x − q01)/(q99 − q01 + 1e-8) −
+    /// 1, x), −1, 1)` (`what` names the values in errors).
+    fn normalize(&self, values: &[f64], what: &str) -> Result<Vec<f64>> {
+        let dim = self.q01.len();
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            bail_input!("{what} value {i} is not finite");
+        }
+        Ok(values
+            .iter()
+            .enumerate()
+            .map(|(j, &x)| {
+                let i = j % dim;
+                let y = if self.masked(i) {
+                    2.0 * (x - self.q01[i]) / (self.q99[i] - self.q01[i] + RANGE_EPS) - 1.0
+                } else {
+                    x
+                };
+                y.clamp(-1.0, 1.0)
+            })
+            .collect())
+    }
+
     fn masked(&self, i: usize) -> bool {
         self.mask.as_ref().is_none_or(|m| m[i])
     }
@@ -120,21 +142,7 @@ impl OftNormStats {
                 p.q01.len()
             );
         }
-        if let Some(i) = proprio.iter().position(|v| !v.is_finite()) {
-            bail_input!("proprio value {i} is not finite");
-        }
-        Ok(proprio
-            .iter()
-            .enumerate()
-            .map(|(i, &x)| {
-                let y = if p.masked(i) {
-                    2.0 * (x - p.q01[i]) / (p.q99[i] - p.q01[i] + RANGE_EPS) - 1.0
-                } else {
-                    x
-                };
-                y.clamp(-1.0, 1.0)
-            })
-            .collect())
+        p.normalize(proprio, "proprio")
     }
 
     /// The training side's action normalization (the RLDS pipeline's BOUNDS_Q99,
@@ -146,22 +154,7 @@ impl OftNormStats {
         if !actions.len().is_multiple_of(dim) {
             bail_input!("{} action values are not rows of {dim}", actions.len());
         }
-        if let Some(i) = actions.iter().position(|v| !v.is_finite()) {
-            bail_input!("action value {i} is not finite");
-        }
-        Ok(actions
-            .iter()
-            .enumerate()
-            .map(|(j, &v)| {
-                let i = j % dim;
-                let y = if a.masked(i) {
-                    2.0 * (v - a.q01[i]) / (a.q99[i] - a.q01[i] + RANGE_EPS) - 1.0
-                } else {
-                    v
-                };
-                y.clamp(-1.0, 1.0)
-            })
-            .collect())
+        a.normalize(actions, "action")
     }
 
     /// Bounds computed from data rows, as OFT's dataset statistics are (`np.quantile(x, 0.01)`
