@@ -37,7 +37,7 @@ fn full_config_matches_official_manifest() {
     assert_eq!(num_params(&got), 7_709_173_191);
     // What cannot change the outputs is exactly what the manifest says.
     assert_eq!(
-        num_params(&Oft::unused_params(&cfg)) as u64,
+        num_params(&Oft::unused_params(&cfg).unwrap()) as u64,
         m["numel_not_affecting_oft_l1_outputs"].as_u64().unwrap()
     );
     let heads: usize = got

@@ -320,7 +320,6 @@ impl OftRunner {
                 Ok((out.actions, Some(out.telemetry)))
             }
             OftServed::Oft(p) => {
-                cache.record_bypass();
                 let out = p.predict_action(&[prompt.to_vec()], &px, proprio, None)?;
                 Ok((out.normalized_actions, None))
             }

@@ -20,7 +20,7 @@ use strata_models::oft::{Oft, OftConfig, OftInputs};
 use strata_models::pi0::PrefixHook;
 use strata_vla::adapter::{GeometryAdapter, GeometryInjection};
 use strata_vla::config::{build_modules, StrataConfig};
-use strata_vla::oft_policy::router_alpha_t;
+use strata_vla::oft_policy::router_alpha;
 use strata_vla::router::{GeometryRouter, HeadDropout};
 
 use crate::config::{GroupLrs, StageConfig};
@@ -143,7 +143,7 @@ impl OftParamStore {
             .iter()
             .map(|(k, v)| Ok((k.clone(), v.as_tensor().to_device(&Device::Cpu)?)))
             .collect::<Result<_>>()?;
-        for (name, shape) in Oft::unused_params(&self.oft_cfg) {
+        for (name, shape) in Oft::unused_params(&self.oft_cfg)? {
             tensors.insert(name, Tensor::zeros(shape, DType::F32, &Device::Cpu)?);
         }
         crate::io::save_safetensors(path, &tensors)
@@ -230,7 +230,7 @@ pub fn loss(
         return Err(Error::Input("empty batch".into()));
     }
     let prepared = oft.prepare(&batch.inputs, &batch.labels)?;
-    let routed = router_alpha_t(
+    let routed = router_alpha(
         oft,
         &model.router,
         &batch.inputs,

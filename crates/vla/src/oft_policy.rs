@@ -176,6 +176,7 @@ impl<E: GeometryExpert> StrataOft<E> {
             &labels,
             &prepared.embedded.projected_patches,
             &quality,
+            None,
         )?
         .alpha_inference;
         let alpha_value = alpha.to_dtype(DType::F32)?.to_vec1::<f32>()?[0];
@@ -243,20 +244,9 @@ pub fn prompt_mask(inputs: &OftInputs, labels: &Tensor) -> Result<Tensor> {
 }
 
 /// The router on an OFT batch: text head on the prompt's input embeddings ([`prompt_mask`]),
-/// visual head on the projected image patches `[B, N, D]` (all real), `quality` `[B]`.
+/// visual head on the projected image patches `[B, N, D]` (all real), `quality` `[B]`;
+/// `dropout` is the heads' in training (`None` at inference).
 pub fn router_alpha(
-    oft: &Oft,
-    router: &GeometryRouter,
-    inputs: &OftInputs,
-    labels: &Tensor,
-    patches: &Tensor,
-    quality: &Tensor,
-) -> Result<RouterOutput> {
-    router_alpha_t(oft, router, inputs, labels, patches, quality, None)
-}
-
-/// [`router_alpha`] with the heads' training dropout.
-pub fn router_alpha_t(
     oft: &Oft,
     router: &GeometryRouter,
     inputs: &OftInputs,

@@ -248,7 +248,7 @@ impl Oft {
     /// — including those that cannot change OFT's outputs ([`Self::unused_params`]).
     pub fn param_spec(cfg: &OftConfig) -> Result<ParamSpec> {
         let mut spec = Self::used_params(cfg)?;
-        spec.extend(Self::unused_params(cfg));
+        spec.extend(Self::unused_params(cfg)?);
         Ok(spec)
     }
 
@@ -260,15 +260,15 @@ impl Oft {
 
     /// The tensors a checkpoint holds that OFT never reads: the ViT blocks after the output
     /// block, the ViT final norms, SigLIP's `attn_pool` and `lm_head`.
-    pub fn unused_params(cfg: &OftConfig) -> ParamSpec {
-        let mut spec = Vit::unused_params(&cfg.featurizer, "vision_backbone.featurizer.");
+    pub fn unused_params(cfg: &OftConfig) -> Result<ParamSpec> {
+        let mut spec = Vit::unused_params(&cfg.featurizer, "vision_backbone.featurizer.")?;
         spec.extend(Vit::unused_params(
             &cfg.fused_featurizer,
             "vision_backbone.fused_featurizer.",
-        ));
+        )?);
         let t = &cfg.text_config;
         spec.insert(LM_HEAD.into(), vec![t.vocab_size, t.hidden_size]);
-        spec
+        Ok(spec)
     }
 
     /// Loads OFT from a VLA checkpoint and the heads (inside it, or `heads` read from the

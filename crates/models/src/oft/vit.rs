@@ -120,38 +120,22 @@ impl Vit {
     }
 
     /// The checkpoint tensors that cannot change the output block's result: the blocks after
-    /// it, the final `norm` and SigLIP's `attn_pool` (`prefix` ends with a dot).
-    pub fn unused_params(cfg: &VitConfig, prefix: &str) -> ParamSpec {
+    /// it, the final `norm` and SigLIP's `attn_pool` (`prefix` ends with a dot; the pooling head
+    /// is listed by hand, as strata has no module for it).
+    pub fn unused_params(cfg: &VitConfig, prefix: &str) -> crate::Result<ParamSpec> {
         let (d, h) = (cfg.embed_dim, cfg.mlp_hidden);
-        let mut spec = ParamSpec::new();
+        // The blocks after the output block and the final norm: the modules OFT does not run,
+        // recorded as they would load.
+        let mut spec = crate::checkpoint::record_params(|vb| {
+            let vb = vb.pp(prefix.trim_end_matches('.'));
+            for i in cfg.output_block() + 1..cfg.depth {
+                Block::load(cfg, vb.pp(format!("blocks.{i}")))?;
+            }
+            LayerNorm::load(d, cfg.layer_norm_eps, vb.pp("norm"))
+        })?;
         let mut put = |name: String, shape: Vec<usize>| {
             spec.insert(format!("{prefix}{name}"), shape);
         };
-        for i in cfg.output_block() + 1..cfg.depth {
-            let b = format!("blocks.{i}.");
-            for (n, s) in [
-                ("norm1.weight", vec![d]),
-                ("norm1.bias", vec![d]),
-                ("attn.qkv.weight", vec![3 * d, d]),
-                ("attn.qkv.bias", vec![3 * d]),
-                ("attn.proj.weight", vec![d, d]),
-                ("attn.proj.bias", vec![d]),
-                ("norm2.weight", vec![d]),
-                ("norm2.bias", vec![d]),
-                ("mlp.fc1.weight", vec![h, d]),
-                ("mlp.fc1.bias", vec![h]),
-                ("mlp.fc2.weight", vec![d, h]),
-                ("mlp.fc2.bias", vec![d]),
-            ] {
-                put(format!("{b}{n}"), s);
-            }
-            if cfg.layer_scale {
-                put(format!("{b}ls1.scale_factor"), vec![d]);
-                put(format!("{b}ls2.scale_factor"), vec![d]);
-            }
-        }
-        put("norm.weight".into(), vec![d]);
-        put("norm.bias".into(), vec![d]);
         if cfg.attn_pool {
             for (n, s) in [
                 ("latent", vec![1, 1, d]),
@@ -171,7 +155,7 @@ impl Vit {
                 put(format!("attn_pool.{n}"), s);
             }
         }
-        spec
+        Ok(spec)
     }
 
     /// `pixels` `[N, 3, H, W]` (normalised for this backbone) → the output block's patch
