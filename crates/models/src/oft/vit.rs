@@ -85,8 +85,10 @@ pub struct Vit {
     /// `[1, num_patches, D]`, added to the patch tokens only (DINOv2 reg4 has
     /// `no_embed_class=True`; SigLIP has no prefix tokens).
     pos_embed: Tensor,
-    /// `[cls?, reg…]` `[1, P, D]` prepended after the position embedding, or none.
-    prefix_tokens: Option<Tensor>,
+    /// `cls_token` `[1, 1, D]` and / or `reg_token` `[1, R, D]`, prepended after the position
+    /// embedding. Kept as loaded (joined per forward): a join at load would be a copy that
+    /// training's in-place updates of the variables never reach.
+    prefix_tokens: Vec<Tensor>,
     blocks: Vec<Block>,
     num_prefix: usize,
 }
@@ -102,10 +104,6 @@ impl Vit {
         if cfg.reg_tokens > 0 {
             prefix.push(vb.get((1, cfg.reg_tokens, d), "reg_token")?);
         }
-        let prefix_tokens = match prefix.len() {
-            0 => None,
-            _ => Some(Tensor::cat(&prefix, 1)?),
-        };
         let blocks = (0..=cfg.output_block())
             .map(|i| Block::load(cfg, vb.pp(format!("blocks.{i}"))))
             .collect::<candle_core::Result<Vec<_>>>()?;
@@ -113,7 +111,7 @@ impl Vit {
             patch_weight: vb.get((d, 3, p, p), "patch_embed.proj.weight")?,
             patch_bias: vb.get(d, "patch_embed.proj.bias")?,
             pos_embed: vb.get((1, cfg.num_patches(), d), "pos_embed")?,
-            prefix_tokens,
+            prefix_tokens: prefix,
             blocks,
             num_prefix: usize::from(cfg.class_token) + cfg.reg_tokens,
         })
@@ -164,12 +162,16 @@ impl Vit {
         let x = patch_embed(pixels, &self.patch_weight, &self.patch_bias)?;
         let x = x.broadcast_add(&self.pos_embed)?;
         let n = x.dim(0)?;
-        let mut x = match &self.prefix_tokens {
-            Some(t) => {
+        let mut x = if self.prefix_tokens.is_empty() {
+            x
+        } else {
+            let mut parts = Vec::with_capacity(self.prefix_tokens.len() + 1);
+            for t in &self.prefix_tokens {
                 let (_, p, d) = t.dims3()?;
-                Tensor::cat(&[&t.broadcast_as((n, p, d))?, &x], 1)?
+                parts.push(t.broadcast_as((n, p, d))?);
             }
-            None => x,
+            parts.push(x);
+            Tensor::cat(&parts, 1)?
         };
         for block in &self.blocks {
             x = block.forward(&x)?;
