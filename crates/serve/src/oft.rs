@@ -58,18 +58,7 @@ pub(crate) struct OftRunner {
     geometry_cache: bool,
 }
 
-/// Whether `dir` holds an OpenVLA-OFT checkpoint: its `config.json` is an `OpenVLAConfig`
-/// (`model_type: "openvla"` or a `vision_backbone_id`).
-pub(crate) fn is_oft_folder(dir: &Path) -> bool {
-    let Ok(text) = std::fs::read_to_string(dir.join("config.json")) else {
-        return false;
-    };
-    let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {
-        return false;
-    };
-    v.get("model_type").and_then(|m| m.as_str()) == Some("openvla")
-        || v.get("vision_backbone_id").is_some()
-}
+pub(crate) use strata_models::oft::is_oft_folder;
 
 impl OftRunner {
     pub(crate) fn open(

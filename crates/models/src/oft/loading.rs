@@ -283,34 +283,7 @@ impl Oft {
         device: &Device,
         others: &[&str],
     ) -> Result<Self> {
-        let spec = Self::param_spec(cfg)?;
-        let mut infos: Vec<(String, TensorInfo)> = ckpt
-            .infos()
-            .iter()
-            .map(|(k, i)| (k.clone(), i.clone()))
-            .collect();
-        for (k, t) in &heads {
-            if ckpt.infos().contains_key(k) {
-                bail_config!(
-                    "{k} is both in {} and in a separate head file",
-                    ckpt.path().display()
-                );
-            }
-            infos.push((
-                k.clone(),
-                TensorInfo {
-                    dtype: t.dtype(),
-                    shape: t.dims().to_vec(),
-                },
-            ));
-        }
-        check_tensors(
-            &ckpt.path().display().to_string(),
-            infos.iter().map(|(k, i)| (k.as_str(), i.clone())),
-            &spec,
-            "",
-            others,
-        )?;
+        check_vla_tensors(cfg, ckpt, &heads, others)?;
         let vla = ckpt.var_builder(dtype, device);
         if heads.is_empty() {
             return Self::new(cfg, vla);
@@ -341,14 +314,121 @@ impl Oft {
         device: &Device,
         others: &[&str],
     ) -> Result<(Self, OftNormStats)> {
-        let files = OftCheckpointFiles::find(dir)?;
+        let OftFolder {
+            files,
+            vla_cfg,
+            cfg,
+            ckpt,
+            heads,
+        } = OftFolder::open(dir.as_ref())?;
+        let model = Self::from_checkpoint(&cfg, &ckpt, heads, dtype, device, others)?;
         let read = |p: &Path| {
             std::fs::read_to_string(p).map_err(|source| Error::Io {
                 path: p.display().to_string(),
                 source,
             })
         };
-        let vla_cfg = OpenVlaConfig::from_json(&read(&files.config)?)?;
+        let proprio_dim = cfg.action.use_proprio.then_some(cfg.action.proprio_dim);
+        let stats_text = match (&files.dataset_statistics, &vla_cfg.norm_stats) {
+            (Some(p), _) => read(p)?,
+            (None, Some(v)) => v.to_string(),
+            (None, None) => bail_config!(
+                "{}: no dataset_statistics.json and no norm_stats in config.json",
+                files.dir.display()
+            ),
+        };
+        let stats =
+            OftNormStats::from_json(&stats_text, unnorm_key, cfg.action.action_dim, proprio_dim)?;
+        Ok((model, stats))
+    }
+
+    /// The tensors of a checkpoint folder that OFT reads ([`Self::used_params`]) in f32 on
+    /// `device`, under their official names (the heads under `action_head.` /
+    /// `proprio_projector.` wherever they are stored), after the same checks as
+    /// [`Self::from_pretrained_sharing`]; with the folder's config and `config.json` text. What
+    /// training starts from (`strata train --init` an OFT folder).
+    pub fn used_tensors(
+        dir: impl AsRef<Path>,
+        device: &Device,
+        others: &[&str],
+    ) -> Result<(OftConfig, String, HashMap<String, Tensor>)> {
+        let folder = OftFolder::open(dir.as_ref())?;
+        check_vla_tensors(&folder.cfg, &folder.ckpt, &folder.heads, others)?;
+        let vb = folder.ckpt.var_builder(DType::F32, device);
+        let mut tensors = HashMap::new();
+        for (name, shape) in Self::used_params(&folder.cfg)? {
+            let t = match folder.heads.get(&name) {
+                Some(t) => t.to_dtype(DType::F32)?.to_device(device)?,
+                None => vb.get(shape.as_slice(), &name)?,
+            };
+            tensors.insert(name, t);
+        }
+        let text = std::fs::read_to_string(&folder.files.config).map_err(|source| Error::Io {
+            path: folder.files.config.display().to_string(),
+            source,
+        })?;
+        Ok((folder.cfg, text, tensors))
+    }
+}
+
+/// Checks a VLA checkpoint plus separately read heads against [`Oft::param_spec`]: every
+/// missing, unexpected or mis-shaped tensor, and a head stored twice, is named; tensors under
+/// `others` prefixes are skipped.
+fn check_vla_tensors(
+    cfg: &OftConfig,
+    ckpt: &Checkpoint,
+    heads: &HashMap<String, Tensor>,
+    others: &[&str],
+) -> Result<()> {
+    let spec = Oft::param_spec(cfg)?;
+    let mut infos: Vec<(String, TensorInfo)> = ckpt
+        .infos()
+        .iter()
+        .map(|(k, i)| (k.clone(), i.clone()))
+        .collect();
+    for (k, t) in heads {
+        if ckpt.infos().contains_key(k) {
+            bail_config!(
+                "{k} is both in {} and in a separate head file",
+                ckpt.path().display()
+            );
+        }
+        infos.push((
+            k.clone(),
+            TensorInfo {
+                dtype: t.dtype(),
+                shape: t.dims().to_vec(),
+            },
+        ));
+    }
+    check_tensors(
+        &ckpt.path().display().to_string(),
+        infos.iter().map(|(k, i)| (k.as_str(), i.clone())),
+        &spec,
+        "",
+        others,
+    )?;
+    Ok(())
+}
+
+/// An opened checkpoint folder: its files, config, VLA safetensors and the heads read from
+/// their `.pt` files (empty when the safetensors hold them).
+struct OftFolder {
+    files: OftCheckpointFiles,
+    vla_cfg: OpenVlaConfig,
+    cfg: OftConfig,
+    ckpt: Checkpoint,
+    heads: HashMap<String, Tensor>,
+}
+
+impl OftFolder {
+    fn open(dir: &Path) -> Result<Self> {
+        let files = OftCheckpointFiles::find(dir)?;
+        let text = std::fs::read_to_string(&files.config).map_err(|source| Error::Io {
+            path: files.config.display().to_string(),
+            source,
+        })?;
+        let vla_cfg = OpenVlaConfig::from_json(&text)?;
         let cfg = vla_cfg.oft_config()?;
         let ckpt = Checkpoint::open(&files.dir)?;
         let mut heads = HashMap::new();
@@ -371,18 +451,25 @@ impl Oft {
                 );
             }
         }
-        let model = Self::from_checkpoint(&cfg, &ckpt, heads, dtype, device, others)?;
-        let proprio_dim = cfg.action.use_proprio.then_some(cfg.action.proprio_dim);
-        let stats_text = match (&files.dataset_statistics, &vla_cfg.norm_stats) {
-            (Some(p), _) => read(p)?,
-            (None, Some(v)) => v.to_string(),
-            (None, None) => bail_config!(
-                "{}: no dataset_statistics.json and no norm_stats in config.json",
-                files.dir.display()
-            ),
-        };
-        let stats =
-            OftNormStats::from_json(&stats_text, unnorm_key, cfg.action.action_dim, proprio_dim)?;
-        Ok((model, stats))
+        Ok(Self {
+            files,
+            vla_cfg,
+            cfg,
+            ckpt,
+            heads,
+        })
     }
+}
+
+/// Whether `dir` holds an OpenVLA-OFT checkpoint: its `config.json` is an `OpenVLAConfig`
+/// (`model_type: "openvla"` or a `vision_backbone_id`), not π0's.
+pub fn is_oft_folder(dir: &Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(dir.join("config.json")) else {
+        return false;
+    };
+    let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {
+        return false;
+    };
+    v.get("model_type").and_then(|m| m.as_str()) == Some("openvla")
+        || v.get("vision_backbone_id").is_some()
 }

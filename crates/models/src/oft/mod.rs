@@ -30,7 +30,9 @@ pub use config::{tokens, LlamaConfig, OftActionConfig, OftConfig, VitConfig};
 pub use heads::{ActionHead, Projector, ProprioProjector};
 pub use images::{center_crop, policy_image};
 pub use llama::Llama;
-pub use loading::{OftCheckpointFiles, OpenVlaConfig, ACTION_HEAD, PROPRIO_PROJECTOR};
+pub use loading::{
+    is_oft_folder, OftCheckpointFiles, OpenVlaConfig, ACTION_HEAD, PROPRIO_PROJECTOR,
+};
 pub use prompt::OftPromptTokenizer;
 pub use stats::{Bounds, OftNormStats};
 pub use vit::Vit;
