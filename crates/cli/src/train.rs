@@ -8,8 +8,11 @@ use clap::{Args, ValueEnum};
 use strata_train::config::TrainConfig;
 use strata_train::data::{NoGeometry, TrainData};
 use strata_train::labels::{GainTable, WeakLabeler};
+use strata_train::learner::{CheckpointFiles, Pi0Learner};
+use strata_train::oft::{OftLearner, OftParamStore};
+use strata_train::oft_data::{GripperConvention, OftData};
 use strata_train::params::ParamStore;
-use strata_train::trainer::{train, CheckpointFiles, RunOptions};
+use strata_train::trainer::{train_with, RunOptions, Summary};
 use strata_vla::depth::{DepthGeometry, DepthGeometryConfig};
 use strata_vla::expert::{Expert, ExpertConfig};
 use strata_vla::geometry::GeometryEncoder;
@@ -42,12 +45,39 @@ impl TrainPreset {
     }
 }
 
+/// The base policy a run trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TrainBase {
+    /// π0: flow matching, π0 checkpoint folders.
+    Pi0,
+    /// OpenVLA-OFT: L1 regression, OFT checkpoint folders (`config.json` is OpenVLA's).
+    Oft,
+}
+
+/// How the dataset stores the gripper action, for OFT (π0 trains on it as stored).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum GripperArg {
+    /// The environment's signed command (−1 open, +1 close), as openpi's LIBERO datasets and
+    /// `strata demo record` store it.
+    Signed,
+    /// OFT's own [0, 1], 1 = open.
+    OftUnit,
+}
+
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Checkpoint to start from: π0 (adapters and router are added, zero-initialised) or a
-    /// StrataVLA checkpoint. Needs `config.json`, the weights and `tokenizer.json`.
+    /// Checkpoint to start from: π0 or OpenVLA-OFT (adapters and router are added,
+    /// zero-initialised), or a StrataVLA checkpoint of either. Needs `config.json`, the
+    /// weights and `tokenizer.json`; OFT folders also load released `.pt` heads.
     #[arg(long, required_unless_present = "print_config")]
     init: Option<PathBuf>,
+    /// The base policy; default: what `--init`'s config.json is (π0 without `--init`). Picks
+    /// the preset's row (`libero` for OFT is the paper's OFT row).
+    #[arg(long, value_enum)]
+    base: Option<TrainBase>,
+    /// OFT only: how the dataset stores the gripper action (OFT trains on 1 = open, 0 = close).
+    #[arg(long, value_enum, default_value_t = GripperArg::Signed)]
+    gripper: GripperArg,
     /// LeRobot dataset (v3.0 or v2.1) folder.
     #[arg(long, required_unless_present = "print_config")]
     dataset: Option<PathBuf>,
@@ -223,8 +253,37 @@ fn vggt_expert(
     Ok((GeometryEncoder::new(agg), path))
 }
 
-pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
-    let mut cfg = load_config(a.preset, a.config.as_deref())?;
+/// The base a run trains: `--base`, which must agree with `--init`'s folder, else the folder's.
+fn train_base(a: &TrainArgs) -> anyhow::Result<TrainBase> {
+    let found = a.init.as_deref().map(|init| {
+        if strata_models::oft::is_oft_folder(init) {
+            TrainBase::Oft
+        } else {
+            TrainBase::Pi0
+        }
+    });
+    match (a.base, found) {
+        (Some(b), Some(f)) if b != f => bail!(
+            "--base {b:?} but {} is {} checkpoint",
+            a.init.as_deref().unwrap_or(Path::new("")).display(),
+            if f == TrainBase::Oft {
+                "an OpenVLA-OFT"
+            } else {
+                "a π0"
+            }
+        ),
+        (Some(b), _) => Ok(b),
+        (None, Some(f)) => Ok(f),
+        (None, None) => Ok(TrainBase::Pi0),
+    }
+}
+
+/// The run's TrainConfig: the base's preset or `--config`, with this command's overrides.
+fn resolve_config(a: &TrainArgs, base: TrainBase) -> anyhow::Result<TrainConfig> {
+    let mut cfg = match (&a.config, base) {
+        (Some(_), _) | (None, TrainBase::Pi0) => load_config(a.preset, a.config.as_deref())?,
+        (None, TrainBase::Oft) => TrainConfig::oft_preset(a.preset.name())?,
+    };
     if let Some(n) = a.stage1_steps {
         cfg.stage1.steps = n;
     }
@@ -248,6 +307,49 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         cfg.data.delta_action_dims = strata_serve::server::RobotProfile::load(p)?.delta_action_dims;
     }
     cfg.validate()?;
+    Ok(cfg)
+}
+
+/// The run's geometry expert, what its checkpoints record and the VGGT folder they link; the
+/// baseline (geometry disabled) needs no VGGT (a `--pi0-only` / `--base-only` folder has none).
+struct RunExpert {
+    expert: Box<dyn GeometryExpert>,
+    config: ExpertConfig,
+    vggt: Option<PathBuf>,
+}
+
+fn run_expert(
+    a: &TrainArgs,
+    init: &Path,
+    cfg: &TrainConfig,
+    dev: &Device,
+) -> anyhow::Result<RunExpert> {
+    if !cfg.geometry {
+        return Ok(RunExpert {
+            expert: Box::new(NoGeometry {
+                dim: adapter_geometry_dim(init)?,
+            }),
+            config: ExpertConfig::Vggt,
+            vggt: None,
+        });
+    }
+    let (e, config, vggt) = geometry_expert(
+        init,
+        a.geometry_expert,
+        a.vggt.as_deref(),
+        cfg.precision.geometry_expert.dtype(),
+        dev,
+    )?;
+    Ok(RunExpert {
+        expert: Box::new(e),
+        config,
+        vggt,
+    })
+}
+
+pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
+    let base = train_base(&a)?;
+    let mut cfg = resolve_config(&a, base)?;
     if a.print_config {
         println!("{}", serde_json::to_string_pretty(&cfg)?);
         return Ok(());
@@ -262,69 +364,102 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     }
     // The run folder's config.json records what runs.
     cfg.precision = precision;
-    // The baseline needs no VGGT (a `--pi0-only` checkpoint has none) and writes plain π0
-    // checkpoints.
-    let (trained, no_geometry);
-    let (expert, expert_cfg, vggt_path): (&dyn GeometryExpert, _, _) = if cfg.geometry {
-        let (e, ecfg, path) = geometry_expert(
-            init,
-            a.geometry_expert,
-            a.vggt.as_deref(),
-            cfg.precision.geometry_expert.dtype(),
-            &dev,
-        )?;
-        trained = e;
-        (&trained, ecfg, path)
-    } else {
-        no_geometry = NoGeometry {
-            dim: adapter_geometry_dim(init)?,
-        };
-        (&no_geometry, ExpertConfig::Vggt, None)
-    };
-    let (mut store, pi0_config) =
-        ParamStore::from_checkpoint_on(init, expert.dim(), cfg.seed, &dev)?;
-    store.set_geometry_expert(expert_cfg);
+    let expert = run_expert(&a, init, &cfg, &dev)?;
     let gains = a.gains.as_deref().map(GainTable::load).transpose()?;
+    let labeler = WeakLabeler::new(gains).with_lexicon(cfg.prior_lexicon.clone());
     let tokenizer = init.join("tokenizer.json");
-    let data = TrainData::new(
-        dataset,
-        &cfg.data,
-        store.pi0_config(),
-        store.strata_config(),
-        &tokenizer,
-        expert,
-        WeakLabeler::new(gains).with_lexicon(cfg.prior_lexicon.clone()),
-    )?;
+    let opts = RunOptions {
+        out: out.clone(),
+        resume: a.resume,
+        // The bar is an info-level display: `-q` hides it.
+        progress: tracing::enabled!(tracing::Level::INFO),
+        stop_after: None,
+        keep_last: a.keep_last,
+    };
+    let summary = match base {
+        TrainBase::Pi0 => {
+            let (mut store, config_json) =
+                ParamStore::from_checkpoint_on(init, expert.expert.dim(), cfg.seed, &dev)?;
+            store.set_geometry_expert(expert.config.clone());
+            let data = TrainData::new(
+                dataset,
+                &cfg.data,
+                store.pi0_config(),
+                store.strata_config(),
+                &tokenizer,
+                expert.expert.as_ref(),
+                labeler,
+            )?;
+            log_run(&a, &cfg, "π0", data.episodes().dataset(), data.episodes().sampler());
+            let files = CheckpointFiles {
+                config_json,
+                tokenizer,
+                vggt: expert.vggt.clone(),
+            };
+            let learner = Pi0Learner {
+                store: &store,
+                data: &data,
+                files: Some(&files),
+            };
+            train_with(&cfg, &learner, &opts)?
+        }
+        TrainBase::Oft => {
+            let (mut store, config_json) =
+                OftParamStore::from_checkpoint(init, expert.expert.dim(), cfg.seed, &dev)?;
+            store.set_geometry_expert(expert.config.clone());
+            let gripper = match a.gripper {
+                GripperArg::Signed => GripperConvention::Signed,
+                GripperArg::OftUnit => GripperConvention::OftUnit,
+            };
+            let data = OftData::new(
+                dataset,
+                &cfg.data,
+                store.oft_config(),
+                store.strata_config(),
+                &tokenizer,
+                expert.expert.as_ref(),
+                labeler,
+                gripper,
+            )?;
+            log_run(&a, &cfg, "OpenVLA-OFT", data.episodes().dataset(), data.episodes().sampler());
+            let files = CheckpointFiles {
+                config_json,
+                tokenizer,
+                vggt: expert.vggt.clone(),
+            };
+            let learner = OftLearner {
+                store: &store,
+                data: &data,
+                files: Some(&files),
+            };
+            train_with(&cfg, &learner, &opts)?
+        }
+    };
+    print_summary(&summary, out)
+}
+
+fn log_run(
+    a: &TrainArgs,
+    cfg: &TrainConfig,
+    base: &str,
+    ds: &strata_data::LeRobotDataset,
+    sampler: &strata_data::sampler::Sampler,
+) {
     tracing::info!(
-        "training on {} ({} episodes, {} frames; {} train / {} dev episodes), {} + {} updates on {}",
-        dataset.display(),
-        data.dataset().num_episodes(),
-        data.dataset().num_frames(),
-        data.sampler().train_episodes().len(),
-        data.sampler().dev_episodes().len(),
+        "training {base} on {} ({} episodes, {} frames; {} train / {} dev episodes), {} + {} updates on {}",
+        ds.root().display(),
+        ds.num_episodes(),
+        ds.num_frames(),
+        sampler.train_episodes().len(),
+        sampler.dev_episodes().len(),
         cfg.stage1.steps,
         cfg.stage2.steps,
         a.device.device
     );
-    let summary = train(
-        &cfg,
-        &store,
-        &data,
-        &CheckpointFiles {
-            pi0_config,
-            tokenizer,
-            vggt: vggt_path,
-        },
-        &RunOptions {
-            out: out.clone(),
-            resume: a.resume,
-            // The bar is an info-level display: `-q` hides it.
-            progress: tracing::enabled!(tracing::Level::INFO),
-            stop_after: None,
-            keep_last: a.keep_last,
-        },
-    )?;
-    println!("{}", serde_json::to_string_pretty(&summary)?);
+}
+
+fn print_summary(summary: &Summary, out: &Path) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string_pretty(summary)?);
     println!(
         "run folder {}: metrics.jsonl, loss.svg, latest checkpoint in latest.json{}",
         out.display(),
@@ -353,7 +488,7 @@ pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
     )?;
     tracing::info!(
         "measuring g_k on {} dev samples of {} on {}",
-        data.dev_items()?.len(),
+        data.episodes().dev_items()?.len(),
         a.dataset.display(),
         a.device.device
     );

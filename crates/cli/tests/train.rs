@@ -450,3 +450,184 @@ fn the_baseline_trains_from_a_pi0_only_checkpoint_and_serves_as_pi0() {
         .unwrap();
     assert!(!err.contains("vggt"), "{err}");
 }
+
+/// `strata train` on an OpenVLA-OFT folder (`strata checkpoint init --base oft`): the paper's
+/// two stages with OFT's L1 objective on a LIBERO-like LeRobot dataset, an extension by
+/// `--resume`, and checkpoints that `strata serve` opens as StrataVLA-on-OFT; with
+/// `--no-geometry` on a `--base-only` folder, plain OFT checkpoints.
+#[test]
+fn oft_folders_train_resume_and_serve() {
+    use strata_serve::msgpack::{NdArray, Value};
+    use strata_serve::server::{CheckpointOptions, RobotProfile, Runner};
+    let dir = tempfile::tempdir().unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let (oft, plain, data) = (
+        dir.path().join("oft"),
+        dir.path().join("oft_plain"),
+        dir.path().join("data"),
+    );
+    strata(&["checkpoint", "init", "--base", "oft", &s(&oft)]);
+    strata(&[
+        "checkpoint",
+        "init",
+        "--base",
+        "oft",
+        "--base-only",
+        &s(&plain),
+    ]);
+    write_dataset(&data);
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+
+    // The OFT rows of the presets.
+    let out = strata(&[
+        "train",
+        "--print-config",
+        "--base",
+        "oft",
+        "--preset",
+        "libero",
+    ]);
+    let printed: strata_train::config::TrainConfig = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        printed,
+        strata_train::config::TrainConfig::oft_preset("libero").unwrap()
+    );
+    assert_eq!(printed.stage2.lr.backbone, 1.0e-5);
+    let err = run::strata_fails(&[
+        "train",
+        "--print-config",
+        "--base",
+        "oft",
+        "--preset",
+        "simplerenv",
+    ]);
+    assert!(err.contains("only for LIBERO"), "{err}");
+    let err = run::strata_fails(&[
+        "train",
+        "--base",
+        "pi0",
+        "--init",
+        &s(&oft),
+        "--dataset",
+        &s(&data),
+        "--out",
+        &s(&dir.path().join("x")),
+    ]);
+    assert!(err.contains("OpenVLA-OFT checkpoint"), "{err}");
+
+    let run = dir.path().join("run");
+    let train = |stage2: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train".to_string(),
+            "--init".into(),
+            s(&oft),
+            "--dataset".into(),
+            s(&data),
+            "--out".into(),
+            s(&run),
+            "--preset".into(),
+            "tiny".into(),
+            "--stage1-steps".into(),
+            "3".into(),
+            "--stage2-steps".into(),
+            stage2.into(),
+        ];
+        args.extend(extra.iter().map(|v| v.to_string()));
+        strata(&args.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    train("3", &[]);
+    assert_eq!(read(&run.join("config.json"))["preset"], "tiny_oft");
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let train_lines: Vec<&str> = lines
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"train\""))
+        .collect();
+    assert_eq!(train_lines.len(), 6, "{lines}");
+    assert!(train_lines.iter().all(|l| l.contains("\"l1\":")), "{lines}");
+    assert!(lines.contains("\"stage\":\"I\"") && lines.contains("\"stage\":\"II\""));
+    // Extended by --resume: 3 more Stage II updates.
+    let out = train("6", &["--resume"]);
+    let summary: serde_json::Value = serde_json::from_slice(
+        &out.stdout[..out
+            .stdout
+            .iter()
+            .rposition(|&b| b == b'}')
+            .map(|i| i + 1)
+            .unwrap()],
+    )
+    .unwrap();
+    assert_eq!(summary["steps"], 9, "{summary}");
+    assert_eq!(summary["objective"], "l1", "{summary}");
+
+    let latest = read(&run.join("latest.json"));
+    let ckpt = run.join(latest["path"].as_str().unwrap());
+    let sc = read(&ckpt.join("strata_config.json"));
+    assert_eq!(sc["layers"], serde_json::json!([1]), "{sc}");
+    assert!(ckpt.join("vggt").exists(), "the VGGT link");
+    let stats = read(&ckpt.join("dataset_statistics.json"));
+    assert!(
+        stats.get("data").is_some(),
+        "keyed by the dataset's name: {stats}"
+    );
+    let obs = Value::Map(vec![
+        (
+            "observation/image".into(),
+            Value::NdArray(NdArray::from_u8(&[64, 64, 3], &vec![90; 64 * 64 * 3]).unwrap()),
+        ),
+        (
+            "observation/wrist_image".into(),
+            Value::NdArray(NdArray::from_u8(&[64, 64, 3], &vec![160; 64 * 64 * 3]).unwrap()),
+        ),
+        (
+            "observation/state".into(),
+            Value::NdArray(NdArray::from_f32(&[8], &[0.1; 8]).unwrap()),
+        ),
+        ("prompt".into(), Value::String("pick up the bowl".into())),
+    ]);
+    let serve = |ckpt: &Path| -> (String, Vec<f32>) {
+        let mut r = Runner::open(ckpt, RobotProfile::libero(), &CheckpointOptions::default())
+            .unwrap_or_else(|e| panic!("{}: {e:#}", ckpt.display()));
+        let policy = r
+            .metadata()
+            .get("policy")
+            .and_then(Value::as_str)
+            .unwrap()
+            .to_string();
+        let mut cache = r.new_cache();
+        let reply = r.infer(&mut cache, &obs).unwrap();
+        let actions = reply
+            .get("actions")
+            .and_then(Value::as_ndarray)
+            .unwrap()
+            .to_f32_vec();
+        (policy, actions)
+    };
+    let (policy, actions) = serve(&ckpt);
+    assert_eq!(policy, "strata-oft");
+    assert_eq!(actions.len(), 8 * 7);
+    assert!(actions.iter().all(|a| a.is_finite()));
+
+    // The baseline: geometry disabled on a base-only folder, plain OFT checkpoints.
+    let base_run = dir.path().join("base_run");
+    strata(&[
+        "train",
+        "--init",
+        &s(&plain),
+        "--dataset",
+        &s(&data),
+        "--out",
+        &s(&base_run),
+        "--preset",
+        "tiny",
+        "--no-geometry",
+    ]);
+    let latest = read(&base_run.join("latest.json"));
+    let ckpt = base_run.join(latest["path"].as_str().unwrap());
+    assert!(!ckpt.join("strata_config.json").exists());
+    assert!(!ckpt.join("vggt").exists());
+    let (policy, actions) = serve(&ckpt);
+    assert_eq!(policy, "openvla-oft");
+    assert_eq!(actions.len(), 8 * 7);
+}

@@ -320,6 +320,34 @@ impl TrainConfig {
         })
     }
 
+    /// The preset `name` for OpenVLA-OFT: `libero` is the paper's OFT row
+    /// ([`crate::oft::paper_stages`], batch 128), `tiny` as for π0. Both train in f32 without
+    /// gradient checkpointing (OFT's layers are not checkpointed here, and its model builds from
+    /// f32 variables; the official finetune.py trains in bf16), and the geometry expert sees the
+    /// policy's images, so `data.geometry_resize` is unset. The paper gives no OFT row for
+    /// SimplerEnv or the real world.
+    pub fn oft_preset(name: &str) -> Result<Self> {
+        let mut c = Self::preset(name)?;
+        match name {
+            "libero" => {
+                (c.stage1, c.stage2) = crate::oft::paper_stages();
+                c.batch_size = crate::oft::PAPER_BATCH;
+            }
+            "tiny" => {}
+            other => {
+                return Err(Error::Config(format!(
+                    "training preset {other:?}: the paper gives OpenVLA-OFT's optimization only \
+                     for LIBERO (presets for OFT: libero, tiny)"
+                )))
+            }
+        }
+        c.preset = format!("{name}_oft");
+        c.gradient_checkpointing = false;
+        c.precision = Precision::F32;
+        c.data.geometry_resize = None;
+        Ok(c)
+    }
+
     pub fn total_steps(&self) -> u64 {
         self.stage1.steps + self.stage2.steps
     }

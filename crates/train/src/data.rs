@@ -3,14 +3,11 @@
 //! to the state first when configured), the geometry memory of the same frames (no gradient,
 //! memoised per frame), their quality score and the weak gate label of their instruction.
 
-use std::cell::RefCell;
-use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
-use strata_data::lerobot::depth_key_of;
-use strata_data::sampler::{EpisodeDesc, Sampler, SamplerConfig, Split, TemperatureConfig};
+use strata_data::sampler::{SamplerConfig, TemperatureConfig};
 use strata_data::stats::ClipNorm;
 use strata_data::LeRobotDataset;
 use strata_models::pi0::{Pi0Config, Pi0Inputs};
@@ -19,17 +16,21 @@ use strata_models::processing::{
     ProcessingRecord, PromptTokenizer, DEFAULT_MAX_TOKEN_LEN,
 };
 use strata_vla::config::StrataConfig;
-use strata_vla::depth::DepthView;
 use strata_vla::expert::GeometryExpert;
-use strata_vla::policy::views_quality;
 
+use crate::episodes::Episodes;
 use crate::forward::Batch;
 use crate::labels::WeakLabeler;
+use crate::memory::FrameMemories;
 use crate::{Error, Result};
 
 /// Sizes the dataset's decoded-segment LRU to `budget_mib` of frames (one frame decoded to
 /// learn their size), never below the dataset's own default of 4 segments per camera.
-fn size_frame_cache(ds: &LeRobotDataset, train: &[usize], budget_mib: usize) -> Result<()> {
+pub(crate) fn size_frame_cache(
+    ds: &LeRobotDataset,
+    train: &[usize],
+    budget_mib: usize,
+) -> Result<()> {
     let cameras = ds.camera_keys().len();
     let (Some(&first), true) = (train.first(), cameras > 0) else {
         return Ok(());
@@ -95,37 +96,16 @@ impl Default for DataConfig {
     }
 }
 
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct EpisodeExtra {
-    suite: Option<String>,
-    category: Option<String>,
-    scene: Option<String>,
-}
-
 /// A dataset prepared for one model.
 pub struct TrainData<'a> {
-    ds: LeRobotDataset,
-    sampler: Sampler,
+    episodes: Episodes,
     pub state_norm: ClipNorm,
     pub action_norm: ClipNorm,
     tokenizer: PromptTokenizer,
     /// Dataset camera index per π0 slot.
     slots: [Option<usize>; 3],
     geometry_slots: Vec<usize>,
-    /// Per geometry slot, its camera's depth feature and intrinsics (only for an expert that
-    /// reads depth).
-    depth_features: Vec<(String, [[f64; 3]; 3])>,
-    expert: &'a dyn GeometryExpert,
-    /// Replaced at the start of Stage II when g_k is measured after Stage I.
-    labeler: RefCell<WeakLabeler>,
-    /// (geometry memory, image quality q) per frame: both depend only on the frame.
-    memories: RefCell<HashMap<(usize, usize), (Tensor, Tensor)>>,
-    max_memories: usize,
-    /// τ_q: frames below it get no geometry (and VGGT does not run on them).
-    tau_q: f64,
-    /// Zeros shaped (and placed) like the memories computed so far: gated frames' memory.
-    zero_memory: RefCell<Option<Tensor>>,
+    memories: FrameMemories<'a>,
     resolution: usize,
     max_state_dim: usize,
     horizon: usize,
@@ -177,31 +157,6 @@ impl GeometryExpert for NoGeometry {
     }
 }
 
-/// The depth feature recorded for camera `key` ([`depth_key_of`]) and its intrinsics, for the
-/// depth geometry expert.
-fn camera_depth_feature(
-    ds: &LeRobotDataset,
-    key: &str,
-    dataset: &Path,
-) -> Result<(String, [[f64; 3]; 3])> {
-    let depth_key = depth_key_of(key);
-    if !ds.depth_keys().contains(&depth_key) {
-        return Err(Error::Config(format!(
-            "{}: the depth geometry expert needs the depth of camera {key:?} as {depth_key:?}, \
-             but the dataset has depth features {:?} (record with --depth)",
-            dataset.display(),
-            ds.depth_keys()
-        )));
-    }
-    let k = ds.depth_intrinsics(&depth_key)?.ok_or_else(|| {
-        Error::Config(format!(
-            "{}: depth feature {depth_key:?} has no info.depth.intrinsics",
-            dataset.display()
-        ))
-    })?;
-    Ok((depth_key, k))
-}
-
 impl<'a> TrainData<'a> {
     pub fn new(
         dataset: &Path,
@@ -212,7 +167,8 @@ impl<'a> TrainData<'a> {
         expert: &'a dyn GeometryExpert,
         labeler: WeakLabeler,
     ) -> Result<Self> {
-        let ds = LeRobotDataset::open(dataset)?;
+        let episodes = Episodes::open(dataset, cfg, labeler)?;
+        let ds = episodes.dataset();
         if ds.state_dim() > pi0.max_state_dim || ds.action_dim() > pi0.max_action_dim {
             return Err(Error::Config(format!(
                 "{}: state {} / action {} dims exceed the model's max {} / {}",
@@ -261,39 +217,16 @@ impl<'a> TrainData<'a> {
                 "geometry camera slot {bad} has no dataset camera (slots: {keys:?})"
             )));
         }
-        let depth_features = if expert.reads_depth() {
-            geometry_slots
-                .iter()
-                .map(|&slot| camera_depth_feature(&ds, &keys[slot], dataset))
-                .collect::<Result<_>>()?
-        } else {
-            Vec::new()
-        };
-        let extra: BTreeMap<String, EpisodeExtra> = match &cfg.episode_meta {
-            Some(p) => crate::io::read_json(p)?,
-            None => BTreeMap::new(),
-        };
-        let descs: Vec<EpisodeDesc> = ds
-            .episodes()
-            .iter()
-            .enumerate()
-            .map(|(pos, e)| {
-                let mut d =
-                    EpisodeDesc::new(pos, e.length, e.tasks.first().cloned().unwrap_or_default());
-                if let Some(x) = extra.get(&e.index.to_string()) {
-                    d.suite = x.suite.clone();
-                    d.category = x.category.clone();
-                    d.scene = x.scene.clone();
-                }
-                // LeRobot LIBERO datasets name the instruction, not the suite.
-                if d.suite.is_none() {
-                    d.suite = strata_data::libero_tasks::suite_of(&d.task).map(str::to_string);
-                }
-                d
-            })
-            .collect();
-        let sampler = cfg.sampler.build(&descs)?;
-        let train = sampler.train_episodes().to_vec();
+        let geometry_keys: Vec<String> = geometry_slots.iter().map(|&s| keys[s].clone()).collect();
+        let memories = FrameMemories::new(
+            ds,
+            dataset,
+            expert,
+            &geometry_keys,
+            cfg.memory_cache_entries,
+            strata.router.tau_q,
+        )?;
+        let train = episodes.train_episodes().to_vec();
         let state_norm = ClipNorm::fit(&ds.state_rows(&train))?;
         let delta = match cfg.delta_action_dims {
             0 => None,
@@ -309,27 +242,20 @@ impl<'a> TrainData<'a> {
         let action_norm = match &delta {
             None => ClipNorm::fit(&ds.action_rows(&train)),
             Some(d) => {
-                let rows = delta_action_rows(&ds, &train, pi0.chunk_size, d)?;
+                let rows = delta_action_rows(ds, &train, pi0.chunk_size, d)?;
                 ClipNorm::fit(&rows.chunks(ds.action_dim()).collect::<Vec<_>>())
             }
         }?;
         let tokenizer = PromptTokenizer::from_file(tokenizer, cfg.max_token_len)?;
-        size_frame_cache(&ds, &train, cfg.frame_cache_mib)?;
+        size_frame_cache(ds, &train, cfg.frame_cache_mib)?;
         Ok(Self {
-            ds,
-            sampler,
+            episodes,
             state_norm,
             action_norm,
             tokenizer,
             slots,
             geometry_slots,
-            depth_features,
-            expert,
-            labeler: RefCell::new(labeler),
-            memories: RefCell::new(HashMap::new()),
-            max_memories: cfg.memory_cache_entries,
-            tau_q: strata.router.tau_q,
-            zero_memory: RefCell::new(None),
+            memories,
             resolution: pi0.vision.image_size,
             max_state_dim: pi0.max_state_dim,
             horizon: pi0.chunk_size,
@@ -352,9 +278,9 @@ impl<'a> TrainData<'a> {
     /// (height, width) shared by the cameras π0's slots read (from `meta/info.json`'s feature
     /// shapes, `[height, width, channels]` or ordered by their `names`), None when they differ.
     fn camera_resolution(&self) -> Option<[usize; 2]> {
-        let info = self.ds.info();
+        let info = self.episodes.dataset().info();
         let mut sizes = self.slots.iter().flatten().map(|&i| {
-            let f = &info["features"][&self.ds.camera_keys()[i]];
+            let f = &info["features"][&self.episodes.dataset().camera_keys()[i]];
             let dims: Vec<usize> = f["shape"]
                 .as_array()?
                 .iter()
@@ -373,105 +299,13 @@ impl<'a> TrainData<'a> {
         sizes.all(|s| s == Some(first)).then_some(first)
     }
 
-    pub fn dataset(&self) -> &LeRobotDataset {
-        &self.ds
-    }
-
-    /// The weak labeler batches take y_gate from.
-    pub fn labeler(&self) -> WeakLabeler {
-        self.labeler.borrow().clone()
-    }
-
-    /// Labels from now on come from `gains` (and the instruction prior).
-    pub fn set_gains(&self, gains: crate::labels::GainTable) {
-        let mut l = self.labeler.borrow_mut();
-        *l = l.clone().with_gains(gains);
-    }
-
-    pub fn sampler(&self) -> &Sampler {
-        &self.sampler
+    /// The dataset, its sampler and split, and the weak labels.
+    pub fn episodes(&self) -> &Episodes {
+        &self.episodes
     }
 
     pub fn action_dim(&self) -> usize {
-        self.ds.action_dim()
-    }
-
-    /// The dev anchors evaluated for dev loss (deterministic).
-    pub fn dev_items(&self) -> Result<Vec<(usize, usize)>> {
-        Ok(self
-            .sampler
-            .anchors(Split::Dev, self.cfg.dev_stride.max(1))?
-            .take(self.cfg.max_dev_samples)
-            .collect())
-    }
-
-    /// Instruction of episode position `ep` at frame `t`.
-    pub fn task(&self, ep: usize, t: usize) -> Result<String> {
-        Ok(self.ds.task(ep, t)?.to_string())
-    }
-
-    /// The frame's geometry memory and quality score, computed once per frame while the
-    /// memo has room (the views are only prepared on a miss).
-    fn memory(
-        &self,
-        key: (usize, usize),
-        views: impl FnOnce() -> strata_models::Result<Vec<Tensor>>,
-    ) -> Result<(Tensor, Tensor)> {
-        let (ep, t) = key;
-        if let Some(m) = self.memories.borrow().get(&key) {
-            return Ok(m.clone());
-        }
-        let views = &views()?;
-        // Paper lines 922–923: "VGGT is evaluated for all frames that pass the image-quality
-        // constraint"; a frame below τ_q has its geometry branch disabled (α = 0, also while α is
-        // forced to 1, see `forward`), so its memory is zeros and VGGT does not run — except once,
-        // when no memory has been computed yet, to learn the memory's shape.
-        let quality = views_quality(views)?;
-        let passes = quality.to_vec1::<f32>()?.first().copied().unwrap_or(0.0) as f64 >= self.tau_q;
-        let known = self.zero_memory.borrow().clone();
-        let memory = match known {
-            Some(zeros) if !passes => zeros,
-            _ => {
-                // Kept in f32 on the host whatever the expert's precision; the adapters cast
-                // it to theirs.
-                let m = if self.expert.reads_depth() {
-                    self.expert.encode_depth(&self.depth_views(ep, t)?)?
-                } else {
-                    self.expert.encode_views(views)?
-                };
-                let m = m.to_dtype(candle_core::DType::F32)?.detach();
-                let zeros = m.zeros_like()?;
-                *self.zero_memory.borrow_mut() = Some(zeros.clone());
-                if passes {
-                    m
-                } else {
-                    zeros
-                }
-            }
-        };
-        let m = (memory, quality);
-        let mut cache = self.memories.borrow_mut();
-        if cache.len() < self.max_memories {
-            cache.insert(key, m.clone());
-        }
-        Ok(m)
-    }
-
-    /// Frame `t`'s metric depth of the geometry cameras, as recorded (the evaluation client
-    /// sends the render unchanged too, so both ends see the same depth).
-    fn depth_views(&self, ep: usize, t: usize) -> Result<Vec<DepthView>> {
-        self.depth_features
-            .iter()
-            .map(|(key, intrinsics)| {
-                let d = self.ds.depth(ep, key, t)?;
-                Ok(DepthView {
-                    depth: d.metres,
-                    height: d.height,
-                    width: d.width,
-                    intrinsics: *intrinsics,
-                })
-            })
-            .collect()
+        self.episodes.dataset().action_dim()
     }
 
     /// The batch of `items` (episode position, anchor frame).
@@ -484,7 +318,7 @@ impl<'a> TrainData<'a> {
         if b == 0 {
             return Err(Error::Input("empty batch".into()));
         }
-        let ad = self.ds.action_dim();
+        let ad = self.episodes.dataset().action_dim();
         let mut slot_images: [Vec<Tensor>; 3] = Default::default();
         let mut slot_masks: [Vec<u8>; 3] = Default::default();
         let (mut tokens, mut tmasks) = (Vec::new(), Vec::new());
@@ -492,7 +326,7 @@ impl<'a> TrainData<'a> {
         let (mut memories, mut qualities) = (Vec::new(), Vec::new());
         let (mut labels, mut labelled) = (Vec::new(), Vec::new());
         for &(ep, t) in items {
-            let images = self.ds.images(ep, t)?;
+            let images = self.episodes.dataset().images(ep, t)?;
             let frame = |slot: usize| -> Result<Option<Tensor>> {
                 self.slots[slot]
                     .map(|i| {
@@ -527,14 +361,14 @@ impl<'a> TrainData<'a> {
                 slot_images[s].push(pre.images.narrow(0, s, 1)?);
                 slot_masks[s].push(pre.masks[s] as u8);
             }
-            let task = self.ds.task(ep, t)?.to_string();
+            let task = self.episodes.dataset().task(ep, t)?.to_string();
             let tok = self.tokenizer.tokenize(&task)?;
             tokens.extend(tok.tokens.iter().copied());
             tmasks.extend(tok.mask.iter().map(|&m| m as u8));
-            let raw_state = self.ds.state(ep, t)?;
+            let raw_state = self.episodes.dataset().state(ep, t)?;
             let state = self.state_norm.apply(raw_state)?;
             states.extend(pad_to_dim(&state, self.max_state_dim)?);
-            let (chunk, pad) = self.ds.action_chunk(ep, t, self.horizon)?;
+            let (chunk, pad) = self.episodes.dataset().action_chunk(ep, t, self.horizon)?;
             for mut a in chunk {
                 // openpi's order: DeltaActions on the raw values, then Normalize.
                 if let Some(d) = &self.delta {
@@ -543,10 +377,10 @@ impl<'a> TrainData<'a> {
                 actions.extend(self.action_norm.apply(&a)?);
             }
             pads.extend(pad.iter().map(|&p| p as u8 as f32));
-            let (memory, quality) = self.memory((ep, t), views)?;
+            let (memory, quality) = self.memories.get(self.episodes.dataset(), (ep, t), views)?;
             memories.push(memory);
             qualities.push(quality);
-            let y = self.labeler.borrow().label(&task);
+            let y = self.episodes.label(&task);
             labels.push(y.unwrap_or(0.0));
             labelled.push(y.is_some() as u8 as f32);
         }

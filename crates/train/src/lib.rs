@@ -10,11 +10,14 @@
 pub mod checkpointing;
 pub mod config;
 pub mod data;
+pub mod episodes;
 pub mod error;
 pub mod forward;
 pub mod gain;
 pub mod io;
 pub mod labels;
+pub mod learner;
+mod memory;
 pub mod oft;
 pub mod oft_data;
 pub mod optim;

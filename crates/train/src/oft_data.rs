@@ -13,6 +13,8 @@
 //! Statistics come from the training episodes (`np.quantile` 0.01 / 0.99, LIBERO's mask: every
 //! action dim but the gripper), and travel with the checkpoint as `dataset_statistics.json`.
 
+use std::path::Path;
+
 use candle_core::{DType, Device, Tensor};
 use strata_data::lerobot::LeRobotDataset;
 use strata_models::oft::{
@@ -20,9 +22,13 @@ use strata_models::oft::{
     OftPromptTokenizer,
 };
 use strata_vla::expert::GeometryExpert;
-use strata_vla::policy::views_quality;
+use strata_vla::policy::choose_cameras;
+use strata_vla::StrataConfig;
 
+use crate::data::{size_frame_cache, DataConfig};
+use crate::episodes::Episodes;
 use crate::labels::WeakLabeler;
+use crate::memory::FrameMemories;
 use crate::oft::OftBatch;
 use crate::{Error, Result};
 
@@ -48,83 +54,99 @@ impl GripperConvention {
 
 /// One dataset prepared for an OFT model.
 pub struct OftData<'a> {
-    ds: &'a LeRobotDataset,
+    episodes: Episodes,
     cfg: OftConfig,
     stats: OftNormStats,
-    tokenizer: &'a OftPromptTokenizer,
+    tokenizer: OftPromptTokenizer,
+    /// Dataset camera index per OFT image (third-person, wrist).
     cameras: Vec<usize>,
+    /// The OFT images the geometry expert reads (`StrataConfig::geometry_cameras`).
+    geometry_images: Vec<usize>,
+    memories: FrameMemories<'a>,
     gripper: GripperConvention,
-    labeler: WeakLabeler,
 }
 
 impl<'a> OftData<'a> {
-    /// `camera_keys`: the dataset features of OFT's images in order (third-person, wrist);
-    /// statistics from `episodes` (the training split).
+    /// `cfg.cameras`: the dataset features of OFT's images in order (third-person, wrist;
+    /// default the dataset's cameras in `info.json` order); the sampler and its train / dev
+    /// split from `cfg.sampler`, statistics from the training episodes; `expert` gives the
+    /// geometry memory of the policy's images (`NoGeometry` with geometry disabled).
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
-        ds: &'a LeRobotDataset,
-        cfg: &OftConfig,
-        tokenizer: &'a OftPromptTokenizer,
-        camera_keys: &[&str],
+        dataset: &Path,
+        cfg: &DataConfig,
+        oft: &OftConfig,
+        strata: &StrataConfig,
+        tokenizer: &Path,
+        expert: &'a dyn GeometryExpert,
+        labeler: WeakLabeler,
         gripper: GripperConvention,
-        episodes: &[usize],
     ) -> Result<Self> {
-        let a = &cfg.action;
+        check_data_config(cfg)?;
+        let episodes = Episodes::open(dataset, cfg, labeler)?;
+        let ds = episodes.dataset();
+        let a = &oft.action;
+        let named = |what: String| Error::Input(format!("{}: {what}", dataset.display()));
         if ds.action_dim() != a.action_dim {
-            return Err(Error::Input(format!(
+            return Err(named(format!(
                 "the dataset's actions have {} dims, the OFT model {}",
                 ds.action_dim(),
                 a.action_dim
             )));
         }
         if a.use_proprio && ds.state_dim() != a.proprio_dim {
-            return Err(Error::Input(format!(
+            return Err(named(format!(
                 "the dataset's state has {} dims, the OFT model's proprio {}",
                 ds.state_dim(),
                 a.proprio_dim
             )));
         }
-        if camera_keys.len() != a.num_images_in_input {
-            return Err(Error::Input(format!(
-                "{} camera keys for an OFT model that takes {} images",
-                camera_keys.len(),
+        let keys = cfg
+            .cameras
+            .clone()
+            .unwrap_or_else(|| ds.camera_keys().to_vec());
+        if keys.len() != a.num_images_in_input {
+            return Err(named(format!(
+                "cameras {keys:?}: the OFT model takes {} images (set data.cameras)",
                 a.num_images_in_input
             )));
         }
-        let cameras = camera_keys
+        let cameras = keys
             .iter()
             .map(|k| {
                 ds.camera_keys().iter().position(|c| c == k).ok_or_else(|| {
-                    Error::Input(format!(
-                        "the dataset has no camera {k:?} (cameras: {:?})",
-                        ds.camera_keys()
-                    ))
+                    named(format!("no camera {k:?} (cameras: {:?})", ds.camera_keys()))
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        let actions: Vec<Vec<f32>> = ds
-            .action_rows(episodes)
-            .into_iter()
-            .map(|r| oft_action(r, gripper))
-            .collect();
-        let rows: Vec<&[f32]> = actions.iter().map(Vec::as_slice).collect();
-        let mut mask = vec![true; a.action_dim];
-        *mask.last_mut().unwrap() = false;
-        let states = ds.state_rows(episodes);
-        let stats = OftNormStats::from_rows(
-            "strata_lerobot",
-            &rows,
-            Some(mask),
-            a.use_proprio.then_some(states.as_slice()),
-        )?;
-        Ok(Self {
+        let geometry_images = choose_cameras(strata, &vec![true; keys.len()])?;
+        let geometry_keys: Vec<String> = geometry_images.iter().map(|&i| keys[i].clone()).collect();
+        let memories = FrameMemories::new(
             ds,
-            cfg: cfg.clone(),
+            dataset,
+            expert,
+            &geometry_keys,
+            cfg.memory_cache_entries,
+            strata.router.tau_q,
+        )?;
+        let train = episodes.train_episodes().to_vec();
+        let stats = fit_stats(ds, oft, gripper, &train, &dataset_key(dataset))?;
+        size_frame_cache(ds, &train, cfg.frame_cache_mib)?;
+        Ok(Self {
+            tokenizer: OftPromptTokenizer::from_file(tokenizer)?,
+            episodes,
+            cfg: oft.clone(),
             stats,
-            tokenizer,
             cameras,
+            geometry_images,
+            memories,
             gripper,
-            labeler: WeakLabeler::new(None),
         })
+    }
+
+    /// The dataset, its sampler and split, and the weak labels.
+    pub fn episodes(&self) -> &Episodes {
+        &self.episodes
     }
 
     /// The statistics the batches are normalized with (write them beside the checkpoint).
@@ -132,21 +154,15 @@ impl<'a> OftData<'a> {
         &self.stats
     }
 
-    /// The batch of `(episode, frame)` items; `expert` gives the geometry memory of the same
-    /// frames (`None`: a zero memory of width `geometry_dim`, quality 0, so geometry is off).
-    pub fn batch(
-        &self,
-        items: &[(usize, usize)],
-        expert: Option<&dyn GeometryExpert>,
-        geometry_dim: usize,
-    ) -> Result<OftBatch> {
+    /// The batch of `(episode, frame)` items, assembled on the host.
+    pub fn batch(&self, items: &[(usize, usize)]) -> Result<OftBatch> {
         if items.is_empty() {
             return Err(Error::Input("empty batch".into()));
         }
         let dev = Device::Cpu;
         let mut samples = Vec::with_capacity(items.len());
         for &(ep, t) in items {
-            samples.push(self.sample(ep, t, expert, geometry_dim)?);
+            samples.push(self.sample(ep, t)?);
         }
         let b = samples.len();
         let rows: Vec<(Vec<u32>, Vec<i64>)> = samples
@@ -188,16 +204,10 @@ impl<'a> OftData<'a> {
         })
     }
 
-    fn sample(
-        &self,
-        ep: usize,
-        t: usize,
-        expert: Option<&dyn GeometryExpert>,
-        geometry_dim: usize,
-    ) -> Result<Sample> {
+    fn sample(&self, ep: usize, t: usize) -> Result<Sample> {
         let dev = Device::Cpu;
         let size = self.cfg.featurizer.img_size;
-        let images = self.ds.images(ep, t)?;
+        let images = self.episodes.dataset().images(ep, t)?;
         let views = self
             .cameras
             .iter()
@@ -209,7 +219,13 @@ impl<'a> OftData<'a> {
             .collect::<Result<Vec<_>>>()?;
         let pixel_values = pixel_values(&Tensor::stack(&views, 0)?.unsqueeze(0)?)?;
         let proprio = if self.cfg.action.use_proprio {
-            let raw: Vec<f64> = self.ds.state(ep, t)?.iter().map(|&x| x as f64).collect();
+            let raw: Vec<f64> = self
+                .episodes
+                .dataset()
+                .state(ep, t)?
+                .iter()
+                .map(|&x| x as f64)
+                .collect();
             let p: Vec<f32> = self
                 .stats
                 .normalize_proprio(&raw)?
@@ -220,9 +236,10 @@ impl<'a> OftData<'a> {
         } else {
             Tensor::zeros((1, 1), DType::F32, &dev)?
         };
-        let (chunk, _) = self
-            .ds
-            .action_chunk(ep, t, self.cfg.action.num_actions_chunk)?;
+        let (chunk, _) =
+            self.episodes
+                .dataset()
+                .action_chunk(ep, t, self.cfg.action.num_actions_chunk)?;
         let raw: Vec<f64> = chunk
             .iter()
             .flat_map(|a| oft_action(a, self.gripper))
@@ -234,21 +251,17 @@ impl<'a> OftData<'a> {
             .into_iter()
             .map(|x| x as f32)
             .collect();
-        let task = self.ds.task(ep, t)?;
+        let task = self.episodes.dataset().task(ep, t)?;
         let prompt = self.tokenizer.ids(task)?;
         let (ids, labels) = training_tokens(&prompt, &actions);
-        let (memory, quality) = match expert {
-            Some(e) => (
-                e.encode_views(&views)?
-                    .to_dtype(DType::F32)?
-                    .to_device(&dev)?,
-                views_quality(&views)?,
-            ),
-            None => (
-                Tensor::zeros((1, 1, geometry_dim), DType::F32, &dev)?,
-                Tensor::zeros(1, DType::F32, &dev)?,
-            ),
-        };
+        // The expert sees the policy's images, as `StrataOft` does at serving.
+        let (memory, quality) = self.memories.get(self.episodes.dataset(), (ep, t), || {
+            Ok(self
+                .geometry_images
+                .iter()
+                .map(|&i| views[i].clone())
+                .collect())
+        })?;
         Ok(Sample {
             pixel_values,
             proprio,
@@ -257,9 +270,65 @@ impl<'a> OftData<'a> {
             labels,
             memory,
             quality,
-            gate: self.labeler.label(task),
+            gate: self.episodes.label(task),
         })
     }
+}
+
+/// Refuses the π0 data settings OFT's pipeline has no counterpart for.
+fn check_data_config(cfg: &DataConfig) -> Result<()> {
+    if cfg.delta_action_dims != 0 {
+        return Err(Error::Config(format!(
+            "data.delta_action_dims {}: OFT trains absolute actions (delta actions are openpi's \
+             π0 convention; leave --profile out for OFT)",
+            cfg.delta_action_dims
+        )));
+    }
+    if let Some(n) = cfg.geometry_resize {
+        return Err(Error::Config(format!(
+            "data.geometry_resize {n}: OFT's geometry expert sees the policy's images (resized \
+             and center-cropped, as at serving); the setting is π0's"
+        )));
+    }
+    Ok(())
+}
+
+/// BOUNDS_Q99 statistics of the training episodes, under `key` in dataset_statistics.json
+/// (LIBERO's mask: every action dim but the gripper).
+fn fit_stats(
+    ds: &LeRobotDataset,
+    cfg: &OftConfig,
+    gripper: GripperConvention,
+    episodes: &[usize],
+    key: &str,
+) -> Result<OftNormStats> {
+    let a = &cfg.action;
+    let actions: Vec<Vec<f32>> = ds
+        .action_rows(episodes)
+        .into_iter()
+        .map(|r| oft_action(r, gripper))
+        .collect();
+    let rows: Vec<&[f32]> = actions.iter().map(Vec::as_slice).collect();
+    let mut mask = vec![true; a.action_dim];
+    if let Some(g) = mask.last_mut() {
+        *g = false;
+    }
+    let states = ds.state_rows(episodes);
+    Ok(OftNormStats::from_rows(
+        key,
+        &rows,
+        Some(mask),
+        a.use_proprio.then_some(states.as_slice()),
+    )?)
+}
+
+/// The dataset's name in dataset_statistics.json (OFT's `unnorm_key`): its folder name.
+fn dataset_key(dataset: &Path) -> String {
+    dataset
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .filter(|n| !n.is_empty())
+        .unwrap_or_else(|| "strata_lerobot".into())
 }
 
 /// One dataset action row in OFT's convention (the gripper, the last dim, converted).

@@ -248,31 +248,9 @@ impl ParamStore {
             let t = vb.get(shape.as_slice(), &name)?;
             tensors.insert(name, t);
         }
-        let strata_path = dir.join(strata_vla::config::STRATA_CONFIG_FILE);
-        let strata_cfg: StrataConfig = if strata_path.is_file() {
-            let cfg: StrataConfig =
-                serde_json::from_str(&read(strata_vla::config::STRATA_CONFIG_FILE)?)
-                    .map_err(|e| Error::json(&strata_path, e))?;
-            cfg.check_checkpoint(&ckpt)?;
-            let vb = ckpt.var_builder(DType::F32, device);
-            for (name, shape) in cfg.param_spec()? {
-                let t = vb.get(shape.as_slice(), &name)?;
-                tensors.insert(name, t);
-            }
-            cfg
-        } else {
-            let p = &pi0_cfg.paligemma;
-            let cfg = StrataConfig::new(p.width, p.depth, geometry_dim);
-            tensors.extend(strata_vla::random::init_strata_tensors(&cfg, seed, true)?);
-            cfg
-        };
-        if strata_cfg.adapter.geometry_dim != geometry_dim {
-            return Err(Error::Config(format!(
-                "{}: adapters expect geometry width {}, the geometry expert gives {geometry_dim}",
-                strata_path.display(),
-                strata_cfg.adapter.geometry_dim
-            )));
-        }
+        let p = &pi0_cfg.paligemma;
+        let fresh = || StrataConfig::new(p.width, p.depth, geometry_dim);
+        let strata_cfg = strata_modules(dir, fresh, geometry_dim, seed, device, &mut tensors)?;
         Ok((
             Self::new_on(tensors, pi0_cfg, strata_cfg, device)?,
             cfg_text,
@@ -379,7 +357,7 @@ impl ParamStore {
     /// Only π0's tensors (a plain π0 checkpoint, from a run with geometry disabled); the
     /// adapters and the router keep their values.
     pub fn assign_pi0(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        self.assign_where(tensors, is_pi0_tensor)
+        self.assign_where(tensors, is_base_tensor)
     }
 
     fn assign_where(
@@ -387,32 +365,13 @@ impl ParamStore {
         tensors: &HashMap<String, Tensor>,
         wanted: impl Fn(&str) -> bool,
     ) -> Result<()> {
-        for (k, v) in self.vars.iter().filter(|(k, _)| wanted(k)) {
-            let Some(t) = tensors.get(k) else {
-                return Err(Error::Input(format!("missing tensor {k}")));
-            };
-            if t.dims() != v.dims() {
-                return Err(Error::Input(format!(
-                    "tensor {k}: shape {:?}, expected {:?}",
-                    t.dims(),
-                    v.dims()
-                )));
-            }
-            v.set(&t.to_dtype(DType::F32)?.to_device(&self.device)?)?;
-        }
-        if let Some(extra) = tensors
-            .keys()
-            .find(|k| !(wanted(k) && self.vars.contains_key(*k)))
-        {
-            return Err(Error::Input(format!("unexpected tensor {extra}")));
-        }
-        Ok(())
+        assign_vars(&self.vars, tensors, wanted, &self.device)
     }
 
     /// Saves π0's tensors only: a plain π0 checkpoint (what a run with geometry disabled is).
     pub fn save_pi0(&self, path: &Path) -> Result<()> {
         let mut t = self.tensors();
-        t.retain(|k, _| is_pi0_tensor(k));
+        t.retain(|k, _| is_base_tensor(k));
         crate::io::save_safetensors(path, &t)
     }
 
@@ -422,7 +381,76 @@ impl ParamStore {
     }
 }
 
-/// Whether `name` is one of π0's tensors (not an adapter's or the router's).
-fn is_pi0_tensor(name: &str) -> bool {
+/// The StrataVLA modules training starts from, their tensors added to `tensors`: those of
+/// checkpoint folder `dir` when it has a `strata_config.json` (checked against its weights), else
+/// `fresh()`'s, initialised as the paper does (W_up = 0, so the start is exactly the base
+/// policy). Their memory width must be the geometry expert's `geometry_dim`.
+pub(crate) fn strata_modules(
+    dir: &Path,
+    fresh: impl FnOnce() -> StrataConfig,
+    geometry_dim: usize,
+    seed: u64,
+    device: &Device,
+    tensors: &mut HashMap<String, Tensor>,
+) -> Result<StrataConfig> {
+    use strata_models::checkpoint::Checkpoint;
+    let path = dir.join(strata_vla::config::STRATA_CONFIG_FILE);
+    let cfg = if path.is_file() {
+        let cfg: StrataConfig = crate::io::read_json(&path)?;
+        let ckpt = Checkpoint::open(dir)?;
+        cfg.check_checkpoint(&ckpt)?;
+        let vb = ckpt.var_builder(DType::F32, device);
+        for (name, shape) in cfg.param_spec()? {
+            let t = vb.get(shape.as_slice(), &name)?;
+            tensors.insert(name, t);
+        }
+        cfg
+    } else {
+        let cfg = fresh();
+        tensors.extend(strata_vla::random::init_strata_tensors(&cfg, seed, true)?);
+        cfg
+    };
+    if cfg.adapter.geometry_dim != geometry_dim {
+        return Err(Error::Config(format!(
+            "{}: adapters expect geometry width {}, the geometry expert gives {geometry_dim}",
+            path.display(),
+            cfg.adapter.geometry_dim
+        )));
+    }
+    Ok(cfg)
+}
+
+/// Overwrites the `wanted` variables from `tensors`, which must hold exactly those (same names
+/// and shapes, any device and dtype): each missing, mis-shaped or unexpected tensor is named.
+pub(crate) fn assign_vars(
+    vars: &BTreeMap<String, Var>,
+    tensors: &HashMap<String, Tensor>,
+    wanted: impl Fn(&str) -> bool,
+    device: &Device,
+) -> Result<()> {
+    for (k, v) in vars.iter().filter(|(k, _)| wanted(k)) {
+        let Some(t) = tensors.get(k) else {
+            return Err(Error::Input(format!("missing tensor {k}")));
+        };
+        if t.dims() != v.dims() {
+            return Err(Error::Input(format!(
+                "tensor {k}: shape {:?}, expected {:?}",
+                t.dims(),
+                v.dims()
+            )));
+        }
+        v.set(&t.to_dtype(DType::F32)?.to_device(device)?)?;
+    }
+    if let Some(extra) = tensors
+        .keys()
+        .find(|k| !(wanted(k) && vars.contains_key(*k)))
+    {
+        return Err(Error::Input(format!("unexpected tensor {extra}")));
+    }
+    Ok(())
+}
+
+/// Whether `name` is a base policy's tensor (not an adapter's or the router's).
+pub(crate) fn is_base_tensor(name: &str) -> bool {
     !matches!(Group::of(name), Group::Adapter | Group::Router)
 }

@@ -1,4 +1,5 @@
-//! The two-stage training loop, its checkpoints and exact resume.
+//! The two-stage training loop, its checkpoints and exact resume, for any base policy
+//! ([`Learner`]: π0's flow matching, OpenVLA-OFT's L1 regression).
 //!
 //! Run folder:
 //! ```text
@@ -10,38 +11,40 @@
 //! RUN/latest.json            the newest complete checkpoint
 //! RUN/checkpoints/step_N/    model.safetensors (checkpoint names), optimizer.safetensors
 //!                            (AdamW moments), trainer_state.json (stage, steps, RNG states,
-//!                            best), config.json, strata_config.json, norm_stats.json,
-//!                            strata_processing.json (delta actions, prompt limit),
-//!                            tokenizer.json, vggt → the geometry checkpoint
+//!                            best), config.json, strata_config.json, tokenizer.json,
+//!                            vggt → the geometry checkpoint, and the base's statistics:
+//!                            π0: norm_stats.json, strata_processing.json (delta actions,
+//!                            prompt limit); OFT: dataset_statistics.json
 //! RUN/best/                  the best dev-loss checkpoint within the final window
 //! ```
 //! Every file is written atomically and a checkpoint folder appears by one rename, so a
 //! stopped run resumes from its last complete checkpoint; `--resume` then reproduces the
 //! uninterrupted run's losses bit for bit on CPU (same thread count), because everything random
-//! (sampling, flow noise and time) comes from saved generator states.
+//! (sampling, flow noise and time, dropout masks) comes from saved generator states or the
+//! seed and the update.
 
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 use strata_models::pi0::FlowMatchingSampler;
 use strata_models::rng::SplitMix64;
 use strata_vla::router::HeadDropout;
 
-use crate::checkpointing::loss_and_grads;
-use crate::config::{FlowTime, StageConfig, TrainConfig};
+use crate::config::{StageConfig, TrainConfig};
 use crate::data::TrainData;
-use crate::forward::{per_sample_flow, Gate, LossOut};
-use crate::gain::compute_gains;
+use crate::forward::Gate;
+use crate::gain::measure_gains;
 use crate::io::{
     load_safetensors, read_json, save_safetensors, sync_dir, write_atomic, write_json_atomic,
 };
 use crate::labels::GainTable;
+pub use crate::learner::CheckpointFiles;
+use crate::learner::{ActionLoss, Learner, Objective, Pi0Learner, StepContext, StepLosses};
 use crate::optim::{AdamW, Schedule, UpdateStats};
-use crate::params::{Group, ParamStore, Stage, StageModel};
+use crate::params::{Group, ParamStore, Stage};
 use crate::{Error, Result};
 
 /// Where the loop's state stands after `global_step` updates.
@@ -64,16 +67,6 @@ pub struct BestCheckpoint {
     pub dev_loss: f64,
 }
 
-/// Files every checkpoint carries besides the weights, so that `strata serve` loads it.
-#[derive(Debug, Clone)]
-pub struct CheckpointFiles {
-    /// π0's `config.json` text.
-    pub pi0_config: String,
-    pub tokenizer: PathBuf,
-    /// The geometry checkpoint (VGGT folder) linked as `vggt`, if any.
-    pub vggt: Option<PathBuf>,
-}
-
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
     pub out: PathBuf,
@@ -88,8 +81,11 @@ pub struct RunOptions {
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
     pub steps: u64,
-    pub first_flow_losses: Vec<f64>,
-    pub last_flow_losses: Vec<f64>,
+    /// The base policy's objective, which the action losses below are.
+    pub objective: Objective,
+    /// The first and last (up to) 10 action losses of the run.
+    pub first_losses: Vec<f64>,
+    pub last_losses: Vec<f64>,
     pub dev_losses: Vec<(u64, f64)>,
     pub best: Option<BestCheckpoint>,
     pub seconds_per_update: f64,
@@ -104,7 +100,9 @@ pub enum Record {
         stage: Stage,
         stage_step: u64,
         loss: f64,
-        flow: f64,
+        /// The native action loss, as `"flow"` (π0) or `"l1"` (OFT).
+        #[serde(flatten)]
+        action: ActionLoss,
         gate: Option<f64>,
         labelled: usize,
         gate_mode: String,
@@ -158,42 +156,38 @@ impl Record {
 /// measured after its Stage I (RUN/gains.json, so a resumed Stage II reuses it), or — when
 /// Stage II starts now — measured on the dev split with the Stage I weights and written there.
 /// No Stage I or no dev split: labels stay prior-only, with a warning.
-fn stage_two_gains(
+fn stage_two_gains<L: Learner>(
     cfg: &TrainConfig,
-    store: &ParamStore,
-    data: &TrainData,
+    learner: &L,
     out: &Path,
 ) -> Result<Option<(GainsSource, usize)>> {
     let path = out.join("gains.json");
-    if let Some(user) = data.labeler().gains() {
+    let episodes = learner.episodes();
+    if let Some(user) = episodes.labeler().gains() {
         write_json_atomic(&path, user)?;
         return Ok(Some((GainsSource::User, user.tasks.len())));
     }
     if path.is_file() {
         let table = GainTable::load(&path)?;
         let n = table.tasks.len();
-        data.set_gains(table);
+        episodes.set_gains(table);
         return Ok(Some((GainsSource::StageOne, n)));
     }
     if cfg.stage1.steps == 0 {
         tracing::warn!("no Stage I: Stage II labels come from the instruction prior alone");
         return Ok(None);
     }
-    if data.dev_items()?.is_empty() {
+    if learner.episodes().dev_items()?.is_empty() {
         tracing::warn!(
             "the dev split is empty: g_k cannot be measured after Stage I; Stage II labels come from the instruction prior alone"
         );
         return Ok(None);
     }
-    let table = compute_gains(store, data, cfg.batch_size, cfg.seed)?;
+    let table = measure_gains(learner, cfg.batch_size, cfg.seed)?;
     write_json_atomic(&path, &table)?;
     let n = table.tasks.len();
-    data.set_gains(table);
+    episodes.set_gains(table);
     Ok(Some((GainsSource::StageOne, n)))
-}
-
-fn mean(t: &Tensor) -> Result<f64> {
-    Ok(t.to_dtype(DType::F32)?.mean_all()?.to_scalar::<f32>()? as f64)
 }
 
 fn stage_cfg(cfg: &TrainConfig, stage: Stage) -> &StageConfig {
@@ -217,7 +211,7 @@ fn gate_for(cfg: &TrainConfig, global_step: u64) -> Gate {
 /// `RUN/split.json`: which dataset episodes the run trains on and which it holds out (`dev`).
 pub const SPLIT_FILE: &str = "split.json";
 
-/// Trains `store` on `data` per `cfg`, writing the run folder `opts.out`.
+/// Trains π0 `store` on `data` per `cfg`, writing the run folder `opts.out` ([`train_with`]).
 pub fn train(
     cfg: &TrainConfig,
     store: &ParamStore,
@@ -225,24 +219,38 @@ pub fn train(
     files: &CheckpointFiles,
     opts: &RunOptions,
 ) -> Result<Summary> {
+    let learner = Pi0Learner {
+        store,
+        data,
+        files: Some(files),
+    };
+    train_with(cfg, &learner, opts)
+}
+
+/// Trains `learner`'s base policy and StrataVLA modules per `cfg`, writing the run folder
+/// `opts.out`.
+pub fn train_with<L: Learner>(
+    cfg: &TrainConfig,
+    learner: &L,
+    opts: &RunOptions,
+) -> Result<Summary> {
     check_config(cfg)?;
+    learner.check(cfg)?;
     let out = &opts.out;
     std::fs::create_dir_all(out.join("checkpoints")).map_err(|e| Error::io(out, e))?;
     let metrics_path = out.join("metrics.jsonl");
-    let (mut st, extended) = open_state(cfg, store, out, &metrics_path, opts.resume)?;
-    write_run_files(cfg, data, out)?;
+    let (mut st, extended) = open_state(cfg, learner, out, &metrics_path, opts.resume)?;
+    write_run_files(cfg, learner, out)?;
     let log = MetricsLog::open(metrics_path)?;
     let total = cfg.total_steps();
     let mut run = Run {
         cfg,
-        store,
-        data,
-        files,
+        learner,
         opts,
         log,
         total,
         window_start: total.saturating_sub(cfg.best_window),
-        dev_items: data.dev_items()?,
+        dev_items: learner.episodes().dev_items()?,
         bar: progress_bar(opts.progress, total, st.global_step),
     };
     let started = Instant::now();
@@ -275,15 +283,15 @@ fn check_config(cfg: &TrainConfig) -> Result<()> {
 
 /// The state the run starts from — a resumed run's newest checkpoint (its later metric lines
 /// dropped) or a fresh state in an empty folder — and whether a finished run is being extended.
-fn open_state(
+fn open_state<L: Learner>(
     cfg: &TrainConfig,
-    store: &ParamStore,
+    learner: &L,
     out: &Path,
     metrics_path: &Path,
     resume: bool,
 ) -> Result<(TrainerState, bool)> {
     if resume {
-        let mut st = resume_state(out, store, cfg.geometry)?;
+        let mut st = resume_state(out, learner, cfg.geometry)?;
         truncate_metrics(metrics_path, st.global_step)?;
         // A finished run resumed with more updates continues: its stage's cosine schedule is
         // spread over the new length from where the run stands, and AdamW starts with fresh
@@ -320,14 +328,14 @@ fn fresh_state(cfg: &TrainConfig) -> TrainerState {
 }
 
 /// Writes RUN/config.json and RUN/split.json.
-fn write_run_files(cfg: &TrainConfig, data: &TrainData, out: &Path) -> Result<()> {
+fn write_run_files<L: Learner>(cfg: &TrainConfig, learner: &L, out: &Path) -> Result<()> {
     write_json_atomic(&out.join("config.json"), cfg)?;
     write_json_atomic(
         &out.join(SPLIT_FILE),
         &serde_json::json!({
-            "dataset": data.dataset().root().display().to_string(),
-            "train": data.sampler().train_episodes(),
-            "dev": data.sampler().dev_episodes(),
+            "dataset": learner.episodes().dataset().root().display().to_string(),
+            "train": learner.episodes().sampler().train_episodes(),
+            "dev": learner.episodes().sampler().dev_episodes(),
         }),
     )
 }
@@ -372,11 +380,9 @@ impl MetricsLog {
 }
 
 /// What every step of one run reads: its inputs, the metrics log, the dev items and the bar.
-struct Run<'a, 'd> {
+struct Run<'a, L: Learner> {
     cfg: &'a TrainConfig,
-    store: &'a ParamStore,
-    data: &'a TrainData<'d>,
-    files: &'a CheckpointFiles,
+    learner: &'a L,
     opts: &'a RunOptions,
     log: MetricsLog,
     total: u64,
@@ -387,13 +393,13 @@ struct Run<'a, 'd> {
 }
 
 /// One stage's model, optimizer, schedule and generators, as the updates advance them.
-struct StageLoop {
+struct StageLoop<M> {
     stage: Stage,
     sc: StageConfig,
     /// In f32 the model's tensors are the variables themselves, so one build sees every
     /// update; a half-precision build holds cast copies, so it is rebuilt every update
     /// (autocast casts the weights once per forward too).
-    model: StageModel,
+    model: M,
     model_is_current: bool,
     opt: AdamW,
     schedule: Schedule,
@@ -405,11 +411,11 @@ struct StageLoop {
 struct Update {
     gate: Gate,
     lrs: BTreeMap<Group, f64>,
-    loss: LossOut,
+    loss: StepLosses,
     stats: UpdateStats,
 }
 
-impl Run<'_, '_> {
+impl<L: Learner> Run<'_, L> {
     /// Runs `stage`'s remaining updates from `st`, with dev evaluations and checkpoints on their
     /// cadence; returns whether `opts.stop_after` stopped the run.
     fn run_stage(&mut self, st: &mut TrainerState, stage: Stage, extended: bool) -> Result<bool> {
@@ -423,10 +429,11 @@ impl Run<'_, '_> {
         while st.stage_step < steps {
             let t0 = Instant::now();
             let u = self.update(&mut lp, st)?;
-            let flow_loss = u.loss.flow.to_scalar::<f32>()? as f64;
-            self.log.write(&u.record(stage, st, flow_loss, t0)?)?;
+            let action = self.learner.objective().value(u.loss.action);
+            self.log.write(&u.record(stage, st, action, t0))?;
             self.bar.set_position(st.global_step);
-            self.bar.set_message(format!("flow {flow_loss:.4}"));
+            self.bar
+                .set_message(format!("{} {:.4}", action.key(), u.loss.action));
 
             let stage_done = st.stage_step == steps;
             let run_done = st.global_step == self.total;
@@ -458,8 +465,7 @@ impl Run<'_, '_> {
     /// Measures or loads Stage II's gain table ([`stage_two_gains`]) and logs it once per run
     /// (a resumed Stage II has the line already).
     fn log_stage_two_gains(&mut self, step: u64) -> Result<()> {
-        let Some((source, tasks)) = stage_two_gains(self.cfg, self.store, self.data, self.out())?
-        else {
+        let Some((source, tasks)) = stage_two_gains(self.cfg, self.learner, self.out())? else {
             return Ok(());
         };
         let logged = read_metrics(&self.log.path)?
@@ -478,11 +484,16 @@ impl Run<'_, '_> {
     /// Builds `stage`'s model and its AdamW over the trainable tensors (moments restored from
     /// the latest checkpoint mid-stage, unless a finished run is being extended), its schedule,
     /// and the generators at `st`'s saved states.
-    fn stage_loop(&self, stage: Stage, st: &TrainerState, extended: bool) -> Result<StageLoop> {
-        let (cfg, store) = (self.cfg, self.store);
+    fn stage_loop(
+        &self,
+        stage: Stage,
+        st: &TrainerState,
+        extended: bool,
+    ) -> Result<StageLoop<L::Model>> {
+        let (cfg, learner) = (self.cfg, self.learner);
         let sc = *stage_cfg(cfg, stage);
-        let model = store.build_in(stage, cfg.precision)?;
-        let trainable: Vec<_> = store
+        let model = learner.build(stage, cfg.precision)?;
+        let trainable: Vec<_> = learner
             .trainable(stage)
             .into_iter()
             .filter(|(k, _)| {
@@ -516,27 +527,12 @@ impl Run<'_, '_> {
 
     /// One update: samples the batch, draws flow noise and time, takes AdamW's step at the
     /// scheduled learning rates and advances `st` (steps and generator states).
-    fn update(&self, lp: &mut StageLoop, st: &mut TrainerState) -> Result<Update> {
-        let (cfg, store, data) = (self.cfg, self.store, self.data);
+    fn update(&self, lp: &mut StageLoop<L::Model>, st: &mut TrainerState) -> Result<Update> {
+        let (cfg, learner) = (self.cfg, self.learner);
         let items: Vec<(usize, usize)> = (0..cfg.batch_size)
-            .map(|_| data.sampler().sample(&mut lp.rng))
+            .map(|_| learner.episodes().sampler().sample(&mut lp.rng))
             .collect();
-        let batch = data.batch(&items)?.to_device(store.device())?;
         let gate = gate_for(cfg, st.global_step);
-        let horizon = batch.actions.dim(1)?;
-        let noise = lp.flow.noise(
-            &[cfg.batch_size, horizon, data.action_dim()],
-            store.device(),
-        )?;
-        let time = match cfg.flow_time {
-            FlowTime::Beta => lp.flow.time(cfg.batch_size, store.device())?,
-            FlowTime::Uniform => lp.flow.uniform_time(cfg.batch_size, store.device())?,
-        };
-        let gate_weight = if cfg.geometry {
-            cfg.gate_loss_weight
-        } else {
-            0.0
-        };
         // Fresh masks every update, a function of the run seed and the update so a resumed
         // run draws the same ones.
         let dropout = HeadDropout {
@@ -544,19 +540,22 @@ impl Run<'_, '_> {
             seed: cfg.seed ^ st.global_step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD809,
         };
         if !lp.model_is_current {
-            lp.model = store.build_in(lp.stage, cfg.precision)?;
+            lp.model = learner.build(lp.stage, cfg.precision)?;
         }
         lp.model_is_current = cfg.precision.is_f32();
-        let (loss, grads) = loss_and_grads(
-            &lp.model,
-            &batch,
+        let ctx = StepContext {
             gate,
-            &noise,
-            &time,
-            gate_weight,
-            Some(dropout),
-            cfg.gradient_checkpointing,
-        )?;
+            gate_weight: if cfg.geometry {
+                cfg.gate_loss_weight
+            } else {
+                0.0
+            },
+            dropout: Some(dropout),
+            flow: &mut lp.flow,
+            flow_time: cfg.flow_time,
+            gradient_checkpointing: cfg.gradient_checkpointing,
+        };
+        let (loss, grads) = learner.step(&lp.model, &items, ctx)?;
         let lrs = lp.sc.lr.scaled(lp.schedule.factor(st.stage_step));
         let stats = lp.opt.step(&grads, &lrs)?;
         st.stage_step += 1;
@@ -574,13 +573,7 @@ impl Run<'_, '_> {
     /// The dev loss after `st.global_step` updates, logged; inside the final window a new best
     /// is recorded in `st` and saved to RUN/best/.
     fn evaluate(&mut self, st: &mut TrainerState) -> Result<()> {
-        let dev = dev_loss(
-            self.store,
-            self.data,
-            &self.dev_items,
-            self.cfg,
-            st.global_step,
-        )?;
+        let dev = dev_loss(self.learner, &self.dev_items, self.cfg, st.global_step)?;
         let in_window = st.global_step > self.window_start;
         let mut is_best = false;
         if let (Some(dev), true) = (dev, in_window) {
@@ -624,17 +617,9 @@ impl Run<'_, '_> {
         plot_losses(&self.log.path, &out.join("loss.svg"))
     }
 
-    /// [`save_checkpoint`] with this run's store, files and data.
+    /// [`save_checkpoint`] with this run's learner.
     fn save(&self, dir: &Path, opt: Option<&AdamW>, st: &TrainerState) -> Result<()> {
-        save_checkpoint(
-            dir,
-            self.store,
-            opt,
-            st,
-            self.files,
-            self.data,
-            self.cfg.geometry,
-        )
+        save_checkpoint(dir, self.learner, opt, st, self.cfg.geometry)
     }
 
     /// Redraws loss.svg and writes RUN/summary.json from the whole of metrics.jsonl (`done`:
@@ -649,18 +634,19 @@ impl Run<'_, '_> {
         let out = self.out();
         plot_losses(&self.log.path, &out.join("loss.svg"))?;
         let records = read_metrics(&self.log.path)?;
-        let flows: Vec<f64> = records
+        let losses: Vec<f64> = records
             .iter()
             .filter_map(|r| match r {
-                Record::Train { flow, .. } => Some(*flow),
+                Record::Train { action, .. } => Some(action.value()),
                 _ => None,
             })
             .collect();
-        let k = flows.len().min(10);
+        let k = losses.len().min(10);
         let summary = Summary {
             steps: st.global_step,
-            first_flow_losses: flows[..k].to_vec(),
-            last_flow_losses: flows[flows.len() - k..].to_vec(),
+            objective: self.learner.objective(),
+            first_losses: losses[..k].to_vec(),
+            last_losses: losses[losses.len() - k..].to_vec(),
             dev_losses: records
                 .iter()
                 .filter_map(|r| match r {
@@ -684,19 +670,15 @@ impl Run<'_, '_> {
 
 impl Update {
     /// The update's `train` line for metrics.jsonl (`st` already advanced past it).
-    fn record(&self, stage: Stage, st: &TrainerState, flow: f64, t0: Instant) -> Result<Record> {
+    fn record(&self, stage: Stage, st: &TrainerState, action: ActionLoss, t0: Instant) -> Record {
         let l = &self.loss;
-        Ok(Record::Train {
+        Record::Train {
             step: st.global_step,
             stage,
             stage_step: st.stage_step,
-            loss: l.total.to_scalar::<f32>()? as f64,
-            flow,
-            gate: l
-                .gate
-                .as_ref()
-                .map(|g| g.to_scalar::<f32>().map(f64::from))
-                .transpose()?,
+            loss: l.total,
+            action,
+            gate: l.gate,
             labelled: l.labelled,
             gate_mode: match self.gate {
                 Gate::Forced(_) => "forced",
@@ -704,8 +686,8 @@ impl Update {
                 Gate::Off => "off",
             }
             .into(),
-            alpha_mean: mean(&l.alpha)?,
-            router_alpha_mean: mean(&l.router_alpha)?,
+            alpha_mean: l.alpha_mean,
+            router_alpha_mean: l.router_alpha_mean,
             lr: self
                 .lrs
                 .iter()
@@ -715,15 +697,14 @@ impl Update {
             clipped: self.stats.clipped,
             without_grad: self.stats.without_grad,
             seconds: t0.elapsed().as_secs_f64(),
-        })
+        }
     }
 }
 
-/// Mean per-sample dev flow loss with fixed noise and times (the same draws at every
-/// evaluation), through a frozen copy of the model (no graph).
-pub fn dev_loss(
-    store: &ParamStore,
-    data: &TrainData,
+/// Mean per-sample dev loss of the native objective (π0: with fixed noise and times, the same
+/// draws at every evaluation), through a frozen copy of the model (no graph).
+pub fn dev_loss<L: Learner>(
+    learner: &L,
     items: &[(usize, usize)],
     cfg: &TrainConfig,
     global_step: u64,
@@ -731,19 +712,13 @@ pub fn dev_loss(
     if items.is_empty() {
         return Ok(None);
     }
-    let model = store.build_frozen_in(cfg.precision)?;
+    let model = learner.build_frozen(cfg.precision)?;
     let gate = gate_for(cfg, global_step.saturating_sub(1));
     let mut flow = FlowMatchingSampler::new(cfg.seed ^ 0xDE7_0000);
     let mut sum = 0.0;
     for chunk in items.chunks(cfg.batch_size.max(1)) {
-        let batch = data.batch(chunk)?.to_device(store.device())?;
-        let b = chunk.len();
-        let noise = flow.noise(
-            &[b, batch.actions.dim(1)?, data.action_dim()],
-            store.device(),
-        )?;
-        let time = flow.time(b, store.device())?;
-        sum += per_sample_flow(&model, &batch, gate, &noise, &time)?
+        sum += learner
+            .per_sample_losses(&model, chunk, gate, &mut flow)?
             .iter()
             .sum::<f64>();
     }
@@ -834,16 +809,12 @@ fn recover_latest(out: &Path) -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// Restores weights and returns the trainer state of the run's newest checkpoint (a plain π0
+/// Restores weights and returns the trainer state of the run's newest checkpoint (a base-only
 /// one when geometry is disabled).
-fn resume_state(out: &Path, store: &ParamStore, geometry: bool) -> Result<TrainerState> {
+fn resume_state<L: Learner>(out: &Path, learner: &L, geometry: bool) -> Result<TrainerState> {
     let dir = recover_latest(out)?;
     let weights = load_safetensors(&dir.join("model.safetensors"))?;
-    if geometry {
-        store.assign(&weights)?;
-    } else {
-        store.assign_pi0(&weights)?;
-    }
+    learner.restore(&weights, geometry)?;
     read_json(&dir.join("trainer_state.json"))
 }
 
@@ -900,15 +871,13 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
 
 /// Writes one checkpoint folder atomically: everything into a temporary sibling, fsync, then
 /// one rename (an existing folder of that name is replaced). With geometry disabled it is a
-/// plain π0 checkpoint (no adapters, router, `strata_config.json` or `vggt`): what the run
-/// trained, served as the base policy.
-fn save_checkpoint(
+/// plain base-policy checkpoint (no adapters, router, `strata_config.json` or `vggt`): what the
+/// run trained, served as the base policy.
+fn save_checkpoint<L: Learner>(
     dir: &Path,
-    store: &ParamStore,
+    learner: &L,
     opt: Option<&AdamW>,
     st: &TrainerState,
-    files: &CheckpointFiles,
-    data: &TrainData,
     geometry: bool,
 ) -> Result<()> {
     let parent = dir.parent().unwrap_or(Path::new("."));
@@ -921,36 +890,11 @@ fn save_checkpoint(
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     }
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    if geometry {
-        store.save(&tmp.join("model.safetensors"))?;
-    } else {
-        store.save_pi0(&tmp.join("model.safetensors"))?;
-    }
+    learner.write_checkpoint(&tmp, geometry)?;
     if let Some(opt) = opt {
         save_safetensors(&tmp.join("optimizer.safetensors"), &opt.state_tensors()?)?;
     }
     write_json_atomic(&tmp.join("trainer_state.json"), st)?;
-    write_atomic(&tmp.join("config.json"), files.pi0_config.as_bytes())?;
-    if geometry {
-        write_json_atomic(
-            &tmp.join(strata_vla::config::STRATA_CONFIG_FILE),
-            store.strata_config(),
-        )?;
-    }
-    strata_data::stats::write_openpi_norm_stats(
-        tmp.join("norm_stats.json"),
-        &data.state_norm,
-        &data.action_norm,
-    )?;
-    // Delta actions and the prompt limit, so that `strata serve` undoes what training did.
-    data.processing_record().write(&tmp)?;
-    let tok = tmp.join("tokenizer.json");
-    std::fs::copy(&files.tokenizer, &tok).map_err(|e| Error::io(&files.tokenizer, e))?;
-    if let Some(vggt) = files.vggt.as_ref().filter(|_| geometry) {
-        let target = std::fs::canonicalize(vggt).map_err(|e| Error::io(vggt, e))?;
-        #[cfg(unix)]
-        std::os::unix::fs::symlink(&target, tmp.join("vggt")).map_err(|e| Error::io(&target, e))?;
-    }
     sync_dir(&tmp)?;
     let old = parent.join(format!(".{name}.old"));
     if dir.exists() {
@@ -987,16 +931,23 @@ fn prune_checkpoints(out: &Path, keep: usize) -> Result<()> {
     Ok(())
 }
 
-/// Train (flow) and dev loss against updates, as an SVG line chart.
+/// Train and dev action loss against updates, as an SVG line chart.
 pub fn plot_losses(metrics: &Path, svg: &Path) -> Result<()> {
     let records = read_metrics(metrics)?;
     let train: Vec<(f64, f64)> = records
         .iter()
         .filter_map(|r| match r {
-            Record::Train { step, flow, .. } => Some((*step as f64, *flow)),
+            Record::Train { step, action, .. } => Some((*step as f64, action.value())),
             _ => None,
         })
         .collect();
+    let objective = records
+        .iter()
+        .find_map(|r| match r {
+            Record::Train { action, .. } => Some(action.objective()),
+            _ => None,
+        })
+        .unwrap_or(Objective::Flow);
     let dev: Vec<(f64, f64)> = records
         .iter()
         .filter_map(|r| match r {
@@ -1007,7 +958,7 @@ pub fn plot_losses(metrics: &Path, svg: &Path) -> Result<()> {
     let text = crate::plot::line_chart(
         "StrataVLA training",
         "update",
-        "flow-matching loss",
+        objective.label(),
         &[("train", "#1f77b4", &train), ("dev", "#d62728", &dev)],
     );
     write_atomic(svg, text.as_bytes())

@@ -51,10 +51,10 @@ fn delta_targets_stats_and_record() {
     );
 
     // The stats: every real chunk entry of the train episodes, relative to its anchor's state.
-    let ds = rel.dataset();
+    let ds = rel.episodes().dataset();
     let h = pi0.chunk_size;
     let mut rows: Vec<Vec<f32>> = Vec::new();
-    for &ep in rel.sampler().train_episodes() {
+    for &ep in rel.episodes().sampler().train_episodes() {
         let len = ds.episodes()[ep].length;
         for t in 0..len {
             let s = ds.state(ep, t).unwrap();
@@ -72,7 +72,7 @@ fn delta_targets_stats_and_record() {
     assert_eq!(rel.state_norm, abs.state_norm, "the state is not touched");
 
     // The targets: delta first, then the (delta) normalization; padding repeats the last action.
-    let ep = rel.sampler().train_episodes()[0];
+    let ep = rel.episodes().sampler().train_episodes()[0];
     let t = 3;
     let batch = rel.batch(&[(ep, t)]).unwrap();
     let got: Vec<Vec<f32>> = batch.actions.squeeze(0).unwrap().to_vec2().unwrap();

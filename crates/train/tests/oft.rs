@@ -391,7 +391,7 @@ fn a_trained_model_is_saved_and_served() {
         ("prompt".into(), Value::String("pick up the bowl".into())),
     ]);
     let served = |label: &str| -> Vec<f32> {
-        store.save_weights(&weights).unwrap();
+        store.save_weights(&weights, true).unwrap();
         let mut r = Runner::open(
             dir.path(),
             RobotProfile::libero(),
@@ -457,54 +457,89 @@ fn a_trained_model_is_saved_and_served() {
     assert!(diff < 1e-5, "max abs difference {diff}");
 }
 
-/// Batches from a LeRobot v3.0 dataset (the AV1 fixture, decoded in Rust) in finetune.py's
-/// layout, and a tiny OFT whose L1 loss falls on them.
-#[test]
-fn lerobot_batches_train_a_tiny_oft() {
-    use strata_data::lerobot::LeRobotDataset;
-    use strata_models::oft::{OftNormStats, OftPromptTokenizer};
-    use strata_train::oft_data::{GripperConvention, OftData};
-    let root = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../tests/fixtures/lerobot_av1_v3"
-    );
-    let ds = LeRobotDataset::open(root).unwrap();
-    // OFT tiny with the dataset's 2-D actions and state, random weights.
+const AV1_FIXTURE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../tests/fixtures/lerobot_av1_v3"
+);
+
+/// OFT tiny with the AV1 fixture's 2-D actions and state.
+fn av1_oft_config() -> OftConfig {
     let mut cfg = OftConfig::tiny();
     cfg.action.action_dim = 2;
     cfg.action.proprio_dim = 2;
-    let w = strata_models::checkpoint::random_tensors(
+    cfg
+}
+
+/// A random-weight tiny OFT for the AV1 fixture, with fresh adapters and router.
+fn av1_store(seed: u64) -> OftParamStore {
+    let cfg = av1_oft_config();
+    let mut t = strata_models::checkpoint::random_tensors(
         &Oft::used_params(&cfg).unwrap(),
         0.05,
-        9,
+        seed,
         DType::F32,
         &Device::Cpu,
     )
     .unwrap();
-    let mut t: HashMap<String, Tensor> = w;
     t.extend(init_strata_tensors(&strata_cfg(), 3, true).unwrap());
-    let store = OftParamStore::new(t, cfg.clone(), strata_cfg(), &Device::Cpu).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let tok_path = dir.path().join("tokenizer.json");
-    let tok = strata_vla::random::word_level_tokenizer_json("pick up the block", 32_064).unwrap();
-    std::fs::write(&tok_path, tok).unwrap();
-    let tokenizer = OftPromptTokenizer::from_file(&tok_path).unwrap();
-    let data = OftData::new(
-        &ds,
-        &cfg,
-        &tokenizer,
-        &["observation.images.image", "observation.images.wrist_image"],
+    OftParamStore::new(t, cfg, strata_cfg(), &Device::Cpu).unwrap()
+}
+
+/// The AV1 fixture as OFT batches (both cameras, the signed gripper), no geometry expert.
+fn av1_data<'a>(
+    store: &OftParamStore,
+    data_cfg: &strata_train::data::DataConfig,
+    tokenizer: &std::path::Path,
+    expert: &'a strata_train::data::NoGeometry,
+) -> strata_train::oft_data::OftData<'a> {
+    use strata_train::oft_data::{GripperConvention, OftData};
+    OftData::new(
+        std::path::Path::new(AV1_FIXTURE),
+        data_cfg,
+        store.oft_config(),
+        store.strata_config(),
+        tokenizer,
+        expert,
+        strata_train::labels::WeakLabeler::new(None),
         GripperConvention::Signed,
-        &[0, 1, 2],
     )
-    .unwrap();
-    // The statistics round-trip through dataset_statistics.json.
-    let text = data.stats().to_json().to_string();
-    let back = OftNormStats::from_json(&text, None, 2, Some(2)).unwrap();
+    .unwrap()
+}
+
+fn write_tokenizer(dir: &std::path::Path) -> std::path::PathBuf {
+    let path = dir.join("tokenizer.json");
+    let tok = strata_vla::random::word_level_tokenizer_json("pick up the block", 32_064).unwrap();
+    std::fs::write(&path, tok).unwrap();
+    path
+}
+
+/// Batches from a LeRobot v3.0 dataset (the AV1 fixture, decoded in Rust) in finetune.py's
+/// layout, and a tiny OFT whose L1 loss falls on them.
+#[test]
+fn lerobot_batches_train_a_tiny_oft() {
+    use strata_models::oft::OftNormStats;
+    let store = av1_store(9);
+    let dir = tempfile::tempdir().unwrap();
+    let tok_path = write_tokenizer(dir.path());
+    let data_cfg = strata_train::data::DataConfig {
+        cameras: Some(vec![
+            "observation.images.image".into(),
+            "observation.images.wrist_image".into(),
+        ]),
+        ..Default::default()
+    };
+    let expert = strata_train::data::NoGeometry {
+        dim: geometry_dim(),
+    };
+    let data = av1_data(&store, &data_cfg, &tok_path, &expert);
+    // The statistics round-trip through dataset_statistics.json, under the dataset's name.
+    let json = data.stats().to_json();
+    assert!(json.get("lerobot_av1_v3").is_some(), "{json}");
+    let back = OftNormStats::from_json(&json.to_string(), None, 2, Some(2)).unwrap();
     assert_eq!(&back, data.stats());
 
     let items = [(0, 0), (1, 2), (2, 3)];
-    let b = data.batch(&items, None, geometry_dim()).unwrap();
+    let b = data.batch(&items).unwrap();
     assert_eq!(b.inputs.pixel_values.dims(), [3, 12, 42, 42]);
     assert_eq!(b.actions.dims(), [3, 8, 2]);
     let labels = b.labels.to_vec2::<i64>().unwrap();
@@ -536,4 +571,207 @@ fn lerobot_batches_train_a_tiny_oft() {
         losses[0], losses[19]
     );
     assert!(losses[19] < 0.5 * losses[0], "{losses:?}");
+
+    // π0-only data settings are refused by name.
+    for (bad, word) in [
+        (
+            strata_train::data::DataConfig {
+                delta_action_dims: 6,
+                ..data_cfg.clone()
+            },
+            "delta_action_dims",
+        ),
+        (
+            strata_train::data::DataConfig {
+                geometry_resize: Some(224),
+                ..data_cfg.clone()
+            },
+            "geometry_resize",
+        ),
+        (
+            strata_train::data::DataConfig {
+                cameras: Some(vec!["observation.images.image".into()]),
+                ..data_cfg.clone()
+            },
+            "takes 2 images",
+        ),
+    ] {
+        use strata_train::oft_data::{GripperConvention, OftData};
+        let err = OftData::new(
+            std::path::Path::new(AV1_FIXTURE),
+            &bad,
+            store.oft_config(),
+            store.strata_config(),
+            &tok_path,
+            &expert,
+            strata_train::labels::WeakLabeler::new(None),
+            GripperConvention::Signed,
+        )
+        .err()
+        .expect("refused")
+        .to_string();
+        assert!(err.contains(word), "{err}");
+    }
+}
+
+/// The shared two-stage loop on OFT (`train_with` + `OftLearner`): L1 lines in metrics.jsonl,
+/// a run stopped inside Stage I and inside Stage II resumes to the uninterrupted run's losses
+/// bit for bit, and every checkpoint is an OFT folder that `Oft::from_pretrained_sharing` and
+/// `StrataOft`'s config read, holding the store's weights.
+#[test]
+fn the_training_loop_runs_oft_and_resumes_exactly() {
+    use strata_train::config::TrainConfig;
+    use strata_train::learner::CheckpointFiles;
+    use strata_train::oft::OftLearner;
+    use strata_train::trainer::{train_with, Record, RunOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let tok_path = write_tokenizer(dir.path());
+    let mut cfg = TrainConfig::oft_preset("tiny").unwrap();
+    cfg.data.sampler =
+        strata_data::sampler::SamplerConfig::Uniform(strata_data::sampler::UniformConfig {
+            dev_fraction: 0.34,
+            split_seed: 1,
+        });
+    cfg.data.dev_stride = 2;
+    cfg.save_every = 1;
+    let expert = strata_train::data::NoGeometry {
+        dim: geometry_dim(),
+    };
+    let cfg_json = serde_json::json!({
+        "vision_backbone_id": "dinosiglip-vit-so-224px",
+        "llm_backbone_id": "llama2-7b-pure",
+        "arch_specifier": "no-align+fused-gelu-mlp",
+        "text_config": av1_oft_config().text_config,
+        "pad_token_id": 32000,
+        "strata_vision": [av1_oft_config().featurizer, av1_oft_config().fused_featurizer],
+        "strata_action": av1_oft_config().action,
+    })
+    .to_string();
+    let files = CheckpointFiles {
+        config_json: cfg_json,
+        tokenizer: tok_path.clone(),
+        vggt: None,
+    };
+    let run = |name: &str, resume: bool, stop_after: Option<u64>, seed: u64| {
+        let store = av1_store(seed);
+        let data = av1_data(&store, &cfg.data, &tok_path, &expert);
+        let learner = OftLearner {
+            store: &store,
+            data: &data,
+            files: Some(&files),
+        };
+        let opts = RunOptions {
+            out: dir.path().join(name),
+            resume,
+            progress: false,
+            stop_after,
+            keep_last: 2,
+        };
+        train_with(&cfg, &learner, &opts).unwrap()
+    };
+    let records = |name: &str| -> Vec<Record> {
+        std::fs::read_to_string(dir.path().join(name).join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let losses = |name: &str| -> Vec<(u64, u64, u64)> {
+        records(name)
+            .iter()
+            .filter_map(|r| match r {
+                Record::Train {
+                    step, loss, action, ..
+                } => Some((*step, loss.to_bits(), action.value().to_bits())),
+                _ => None,
+            })
+            .collect()
+    };
+    let summary = run("full", false, None, 9);
+    assert_eq!(
+        summary.objective,
+        strata_train::learner::Objective::L1,
+        "{summary:?}"
+    );
+    let full = losses("full");
+    assert_eq!(full.len() as u64, cfg.total_steps());
+    let text = std::fs::read_to_string(dir.path().join("full/metrics.jsonl")).unwrap();
+    assert!(
+        text.contains("\"l1\":") && !text.contains("\"flow\":"),
+        "{text}"
+    );
+    assert!(
+        records("full")
+            .iter()
+            .any(|r| matches!(r, Record::Dev { .. })),
+        "dev L1 evaluated"
+    );
+    let svg = std::fs::read_to_string(dir.path().join("full/loss.svg")).unwrap();
+    assert!(svg.contains("L1 action loss"), "loss.svg's axis");
+    // Stage II's model is built once and sees every update in place: a module that copied a
+    // variable at build (the ViT's prefix tokens once did) makes a resume inside Stage II
+    // differ from the uninterrupted run.
+    for stop in [3u64, 8] {
+        let name = format!("stopped_{stop}");
+        run(&name, false, Some(stop), 9);
+        assert_eq!(losses(&name).len() as u64, stop);
+        // A fresh process: other random weights, restored from the checkpoint.
+        run(&name, true, None, 999);
+        assert_eq!(losses(&name), full, "stop at {stop}: resumed losses differ");
+    }
+
+    // The final checkpoint is an OFT folder holding the store's trained weights.
+    let latest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("full/latest.json")).unwrap(),
+    )
+    .unwrap();
+    let ckpt = dir
+        .path()
+        .join("full")
+        .join(latest["path"].as_str().unwrap());
+    for f in [
+        "model.safetensors",
+        "config.json",
+        "dataset_statistics.json",
+        "tokenizer.json",
+        "strata_config.json",
+        "trainer_state.json",
+    ] {
+        assert!(ckpt.join(f).is_file(), "{f} missing in {}", ckpt.display());
+    }
+    let (loaded, stats) = Oft::from_pretrained_sharing(
+        &ckpt,
+        None,
+        DType::F32,
+        &Device::Cpu,
+        &["geometry_adapters.", "geometry_router."],
+    )
+    .unwrap();
+    assert_eq!(loaded.config().action.action_dim, 2);
+    let store = av1_store(999);
+    let data = av1_data(&store, &cfg.data, &tok_path, &expert);
+    assert_eq!(&stats, data.stats(), "dataset_statistics.json");
+    let weights = strata_train::io::load_safetensors(&ckpt.join("model.safetensors")).unwrap();
+    store.assign(&weights, true).unwrap();
+    let b = data.batch(&[(0, 1)]).unwrap();
+    let ids = b.inputs.input_ids.to_vec2::<u32>().unwrap();
+    let labels = b.labels.to_vec2::<i64>().unwrap();
+    let n = labels[0].iter().position(|&l| l != -100).unwrap();
+    let prompt: Vec<u32> = ids[0][..n].to_vec();
+    let predict = |m: &Oft| {
+        m.predict_action(
+            std::slice::from_ref(&prompt),
+            &b.inputs.pixel_values,
+            b.inputs.proprio.as_ref(),
+            None,
+        )
+        .unwrap()
+        .normalized_actions
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+    };
+    let frozen = store.model_frozen().unwrap();
+    assert_eq!(predict(&loaded), predict(&frozen.oft), "the saved weights");
 }

@@ -69,7 +69,7 @@ impl Fixture {
 
     fn files(&self, store: &ParamStore) -> CheckpointFiles {
         CheckpointFiles {
-            pi0_config: serde_json::to_string(store.pi0_config()).unwrap(),
+            config_json: serde_json::to_string(store.pi0_config()).unwrap(),
             tokenizer: self.dir.path().join("tokenizer.json"),
             vggt: None,
         }
@@ -259,7 +259,7 @@ fn stage_two_labels_come_from_gains_measured_after_stage_one() {
     let cfg = config();
     let s = store(4);
     let data = fx.data(&cfg, &s);
-    assert!(data.labeler().gains().is_none());
+    assert!(data.episodes().labeler().gains().is_none());
     let out = fx.dir.path().join("gk");
     let opts = RunOptions {
         out: out.clone(),
@@ -284,7 +284,7 @@ fn stage_two_labels_come_from_gains_measured_after_stage_one() {
         strata_train::gain::compute_gains(&after_one, &data, cfg.batch_size, cfg.seed).unwrap();
     assert_eq!(again, table, "gains.json is not the Stage I model's g_k");
     // Stage II's batches are labelled from it.
-    assert_eq!(data.labeler().gains(), Some(&table));
+    assert_eq!(data.episodes().labeler().gains(), Some(&table));
     let gains_lines: Vec<Record> = train_records(&out)
         .into_iter()
         .filter(|r| matches!(r, Record::Gains { .. }))
@@ -304,7 +304,7 @@ fn stage_two_labels_come_from_gains_measured_after_stage_one() {
         t.gain = 0.5;
     }
     let data = fx.data(&cfg, &s);
-    data.set_gains(user.clone());
+    data.episodes().set_gains(user.clone());
     let out = fx.dir.path().join("user_gk");
     let opts = RunOptions {
         out: out.clone(),
@@ -426,10 +426,7 @@ fn loss_falls_on_the_synthetic_task() {
     )
     .unwrap();
     let avg = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (first, last) = (
-        avg(&summary.first_flow_losses),
-        avg(&summary.last_flow_losses),
-    );
+    let (first, last) = (avg(&summary.first_losses), avg(&summary.last_losses));
     println!(
         "flow loss: first 10 updates {first:.4}, last 10 {last:.4}; dev {:?}",
         summary.dev_losses
@@ -496,10 +493,7 @@ fn bf16_autocast_learns_the_synthetic_task() {
         let summary = train(&cfg, &s, &data, &fx.files(&s), &opts).unwrap();
         assert!(s.vars().values().all(|v| v.dtype() == DType::F32));
         let avg = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-        flow.push((
-            avg(&summary.first_flow_losses),
-            avg(&summary.last_flow_losses),
-        ));
+        flow.push((avg(&summary.first_losses), avg(&summary.last_losses)));
     }
     println!(
         "flow loss (first 10, last 10): f32 {:?}, bf16 {:?}",

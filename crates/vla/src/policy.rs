@@ -340,7 +340,7 @@ impl<E: GeometryExpert> StrataPolicy<E> {
 
 /// The cameras the geometry expert reads among those whose `valid` flags are given:
 /// [`StrataConfig::geometry_cameras`], else the valid ones.
-pub(crate) fn choose_cameras(cfg: &StrataConfig, valid: &[bool]) -> Result<Vec<usize>> {
+pub fn choose_cameras(cfg: &StrataConfig, valid: &[bool]) -> Result<Vec<usize>> {
     match &cfg.geometry_cameras {
         Some(list) => {
             if let Some(&bad) = list.iter().find(|&&i| i >= valid.len()) {

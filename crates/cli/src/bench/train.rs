@@ -240,7 +240,7 @@ fn synthetic_comparison(
                 &store,
                 &data,
                 &CheckpointFiles {
-                    pi0_config: serde_json::to_string(store.pi0_config())?,
+                    config_json: serde_json::to_string(store.pi0_config())?,
                     tokenizer: root.join("tokenizer.json"),
                     vggt: None,
                 },
