@@ -27,9 +27,10 @@ record() {  # record OUT TASKS
   fi
 }
 
-# Training configs: the tiny preset, from-scratch rates for the backbone and the expert.
+# Training configs: the tiny preset (of base policy BASE, π0 by default), from-scratch rates for
+# the backbone and the expert.
 config() {  # config OUT STAGE1_STEPS STAGE2_STEPS
-  "$STRATA" train --print-config --preset tiny --stage1-steps "$2" --stage2-steps "$3" --batch-size "$BATCH" \
+  "$STRATA" train --print-config --base "${BASE:-pi0}" --preset tiny --stage1-steps "$2" --stage2-steps "$3" --batch-size "$BATCH" \
     | LR="$LR" "$PY" -c '
 import json, os, sys
 c = json.load(sys.stdin)

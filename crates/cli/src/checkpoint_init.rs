@@ -29,6 +29,9 @@ pub enum CheckpointCommand {
 pub enum InitPreset {
     /// The demo's sizes (~2 MB).
     Tiny,
+    /// OpenVLA-OFT only: the size of the CPU learning runs in LIBERO (`OftConfig::small`, 112
+    /// px; π0's `tiny` is its counterpart).
+    Small,
     /// The benchmarks' mid configs (~0.8 GB).
     Mid,
 }
@@ -37,6 +40,7 @@ impl std::fmt::Display for InitPreset {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
             InitPreset::Tiny => "tiny",
+            InitPreset::Small => "small",
             InitPreset::Mid => "mid",
         })
     }
@@ -92,6 +96,9 @@ pub fn run(cmd: CheckpointCommand) -> anyhow::Result<()> {
 fn spec_for(preset: InitPreset, seed: u64) -> anyhow::Result<RandomStrata> {
     let mut spec = match preset {
         InitPreset::Tiny => RandomStrata::tiny(seed),
+        InitPreset::Small => bail!(
+            "--preset small is OpenVLA-OFT's (--base oft); π0's tiny is already the CPU learning runs' size"
+        ),
         InitPreset::Mid => RandomStrata::mid(),
     };
     spec.seed = seed;
@@ -273,6 +280,7 @@ fn oft_sizes(
     use strata_models::vggt::AggregatorConfig;
     let (cfg, vggt, layers) = match preset {
         InitPreset::Tiny => (OftConfig::tiny(), AggregatorConfig::tiny(), vec![1]),
+        InitPreset::Small => (OftConfig::small(), AggregatorConfig::tiny(), vec![2]),
         InitPreset::Mid => (OftConfig::mid(), AggregatorConfig::mid(), vec![1, 3, 5]),
     };
     let t = &cfg.text_config;
@@ -282,7 +290,7 @@ fn oft_sizes(
         2 * vggt.embed_dim,
     );
     strata.layers = layers;
-    if preset == InitPreset::Tiny {
+    if matches!(preset, InitPreset::Tiny | InitPreset::Small) {
         strata.adapter.interaction_dim = 64;
         strata.adapter.num_heads = 4;
         strata.router.router_hidden = 32;

@@ -141,7 +141,8 @@ pub struct TrainArgs {
 
 #[derive(Args)]
 pub struct GainArgs {
-    /// The model to measure (StrataVLA checkpoint, or π0: adapters then start at zero).
+    /// The model to measure (a StrataVLA checkpoint, or π0 / OpenVLA-OFT: adapters then start
+    /// at zero).
     #[arg(long)]
     checkpoint: PathBuf,
     /// LeRobot dataset (v3.0 or v2.1) folder; g_k is measured on its dev episodes.
@@ -390,7 +391,13 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
                 expert.expert.as_ref(),
                 labeler,
             )?;
-            log_run(&a, &cfg, "π0", data.episodes().dataset(), data.episodes().sampler());
+            log_run(
+                &a,
+                &cfg,
+                "π0",
+                data.episodes().dataset(),
+                data.episodes().sampler(),
+            );
             let files = CheckpointFiles {
                 config_json,
                 tokenizer,
@@ -421,7 +428,13 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
                 labeler,
                 gripper,
             )?;
-            log_run(&a, &cfg, "OpenVLA-OFT", data.episodes().dataset(), data.episodes().sampler());
+            log_run(
+                &a,
+                &cfg,
+                "OpenVLA-OFT",
+                data.episodes().dataset(),
+                data.episodes().sampler(),
+            );
             let files = CheckpointFiles {
                 config_json,
                 tokenizer,
@@ -474,25 +487,52 @@ fn print_summary(summary: &Summary, out: &Path) -> anyhow::Result<()> {
 
 pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
     let dev = a.device.open_for_training("strata gain")?;
-    let cfg = load_config(a.preset, a.config.as_deref())?;
+    let oft = strata_models::oft::is_oft_folder(&a.checkpoint);
+    let cfg = match (&a.config, oft) {
+        (None, true) => TrainConfig::oft_preset(a.preset.name())?,
+        _ => load_config(a.preset, a.config.as_deref())?,
+    };
     let (expert, _, _) = geometry_expert(&a.checkpoint, None, a.vggt.as_deref(), DType::F32, &dev)?;
-    let (store, _) = ParamStore::from_checkpoint_on(&a.checkpoint, expert.dim(), cfg.seed, &dev)?;
-    let data = TrainData::new(
-        &a.dataset,
-        &cfg.data,
-        store.pi0_config(),
-        store.strata_config(),
-        &a.checkpoint.join("tokenizer.json"),
-        &expert,
-        WeakLabeler::new(None),
-    )?;
-    tracing::info!(
-        "measuring g_k on {} dev samples of {} on {}",
-        data.episodes().dev_items()?.len(),
-        a.dataset.display(),
-        a.device.device
-    );
-    let table = strata_train::gain::compute_gains(&store, &data, a.batch_size, cfg.seed)?;
+    let tokenizer = a.checkpoint.join("tokenizer.json");
+    let labeler = WeakLabeler::new(None);
+    let table = if oft {
+        let (store, _) =
+            OftParamStore::from_checkpoint(&a.checkpoint, expert.dim(), cfg.seed, &dev)?;
+        let data = OftData::new(
+            &a.dataset,
+            &cfg.data,
+            store.oft_config(),
+            store.strata_config(),
+            &tokenizer,
+            &expert,
+            labeler,
+            GripperConvention::Signed,
+        )?;
+        let learner = OftLearner {
+            store: &store,
+            data: &data,
+            files: None,
+        };
+        gains_of(&a, &learner, cfg.seed)?
+    } else {
+        let (store, _) =
+            ParamStore::from_checkpoint_on(&a.checkpoint, expert.dim(), cfg.seed, &dev)?;
+        let data = TrainData::new(
+            &a.dataset,
+            &cfg.data,
+            store.pi0_config(),
+            store.strata_config(),
+            &tokenizer,
+            &expert,
+            labeler,
+        )?;
+        let learner = Pi0Learner {
+            store: &store,
+            data: &data,
+            files: None,
+        };
+        gains_of(&a, &learner, cfg.seed)?
+    };
     strata_train::io::write_json_atomic(&a.out, &table)?;
     println!("| task | L_base | L_geo | g_k | samples |\n|---|---:|---:|---:|---:|");
     for (task, g) in &table.tasks {
@@ -503,4 +543,23 @@ pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
     }
     println!("wrote {}", a.out.display());
     Ok(())
+}
+
+/// g_k of `learner` on its dev split, logged.
+fn gains_of<L: strata_train::learner::Learner>(
+    a: &GainArgs,
+    learner: &L,
+    seed: u64,
+) -> anyhow::Result<GainTable> {
+    tracing::info!(
+        "measuring g_k on {} dev samples of {} on {}",
+        learner.episodes().dev_items()?.len(),
+        a.dataset.display(),
+        a.device.device
+    );
+    Ok(strata_train::gain::measure_gains(
+        learner,
+        a.batch_size,
+        seed,
+    )?)
 }

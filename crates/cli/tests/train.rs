@@ -517,6 +517,42 @@ fn oft_folders_train_resume_and_serve() {
     ]);
     assert!(err.contains("OpenVLA-OFT checkpoint"), "{err}");
 
+    // g_k on OFT's L1 (`strata gain`): fresh adapters (W_up = 0) cannot change the loss yet.
+    let mut cfg: serde_json::Value =
+        serde_json::to_value(strata_train::config::TrainConfig::oft_preset("tiny").unwrap())
+            .unwrap();
+    cfg["data"]["sampler"] =
+        serde_json::json!({"kind": "instruction_temperature", "dev_fraction": 0.34});
+    let cfg_path = dir.path().join("oft_train.json");
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let gains = dir.path().join("gains.json");
+    strata(&[
+        "gain",
+        "--checkpoint",
+        &s(&oft),
+        "--dataset",
+        &s(&data),
+        "--config",
+        &s(&cfg_path),
+        "--out",
+        &s(&gains),
+    ]);
+    let table: strata_train::labels::GainTable =
+        serde_json::from_str(&std::fs::read_to_string(&gains).unwrap()).unwrap();
+    assert!(!table.tasks.is_empty());
+    for g in table.tasks.values() {
+        assert_eq!((g.l_base, g.gain), (g.l_geo, 0.0), "{g:?}");
+    }
+    // `--preset small` is OFT's.
+    let err = run::strata_fails(&[
+        "checkpoint",
+        "init",
+        "--preset",
+        "small",
+        &s(&dir.path().join("p")),
+    ]);
+    assert!(err.contains("OpenVLA-OFT's"), "{err}");
+
     let run = dir.path().join("run");
     let train = |stage2: &str, extra: &[&str]| {
         let mut args = vec![

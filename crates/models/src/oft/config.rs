@@ -329,6 +329,12 @@ impl OftConfig {
         Self::reduced(224, [384, 6, 6, 1536], [384, 6, 6, 1434], [512, 1376, 6, 8])
     }
 
+    /// A size for learning runs in LIBERO on a CPU, π0 `tiny`'s counterpart: 112 px images (8 × 8
+    /// patches each), DINOv2 and SigLIP 64 × 3 (blocks 0–1 run), Llama 128 × 4.
+    pub fn small() -> Self {
+        Self::reduced(112, [64, 3, 2, 256], [64, 3, 2, 256], [128, 344, 4, 4])
+    }
+
     /// The sizes of the `oft_tiny` golden fixture (42 px, DINOv2 32 × 3, SigLIP 48 × 3, Llama
     /// 64 × 2), for tests and demos.
     pub fn tiny() -> Self {
