@@ -611,22 +611,76 @@ fn a_depth_expert_strata_trains_on_recorded_depth_and_acts_in_libero() {
     }
 }
 
-/// OpenVLA-OFT in the loop (issue 18): random tiny OFT folders — plain and StrataVLA — served
-/// by `strata serve` and driven by the same openpi LIBERO client for a few steps.
+/// OpenVLA-OFT in the loop (issue 18): tiny OFT folders — plain and StrataVLA — trained by
+/// `strata train` on a recorded LIBERO demonstration (the StrataVLA one through both stages with
+/// the depth expert on the recorded depth), their L1 falling, then served by `strata serve` and
+/// driven by the same openpi LIBERO client for a few steps.
 #[test]
-fn oft_checkpoints_act_in_libero() {
+fn trained_oft_checkpoints_act_in_libero() {
+    let (ds, _) = depth_demo();
     let py = python();
     let dir = tempfile::tempdir().unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();
     for base_only in [true, false] {
-        let ckpt = dir.path().join(format!("oft-{base_only}"));
+        let init_dir = dir.path().join(format!("init-{base_only}"));
         let mut init = vec!["checkpoint", "init", "--base", "oft"];
         if base_only {
             init.push("--base-only");
         }
-        let c = s(&ckpt);
+        let c = s(&init_dir);
         init.push(&c);
         strata(&init);
+        let run = dir.path().join(format!("run-{base_only}"));
+        let mut train = vec![
+            "train".to_string(),
+            "--init".into(),
+            c.clone(),
+            "--dataset".into(),
+            s(ds),
+            "--out".into(),
+            s(&run),
+            "--preset".into(),
+            "tiny".into(),
+            "--stage1-steps".into(),
+            if base_only { "0" } else { "3" }.into(),
+            "--stage2-steps".into(),
+            "12".into(),
+            "--batch-size".into(),
+            "4".into(),
+        ];
+        train.extend(
+            if base_only {
+                &["--no-geometry"][..]
+            } else {
+                &["--geometry-expert", "depth"][..]
+            }
+            .iter()
+            .map(|v| v.to_string()),
+        );
+        strata(&train.iter().map(String::as_str).collect::<Vec<_>>());
+        let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        let l1: Vec<f64> = text
+            .lines()
+            .map(|l| serde_json::from_str::<Value>(l).unwrap())
+            .filter(|r| r["kind"] == "train" && r["stage"] == "II")
+            .map(|r| r["l1"].as_f64().unwrap())
+            .collect();
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        assert!(
+            mean(&l1[l1.len() - 3..]) < mean(&l1[..3]),
+            "Stage II L1 should fall: {l1:?}"
+        );
+        let latest = read_json(&run.join("latest.json"));
+        let ckpt = run.join(latest["path"].as_str().unwrap());
+        if !base_only {
+            let sc = read_json(&ckpt.join("strata_config.json"));
+            assert_eq!(sc["geometry_expert"]["kind"], "depth", "{sc}");
+            // The router always on, so that every query runs the expert on the client's depth.
+            let mut sc = sc;
+            sc["router"]["tau_route"] = 0.0.into();
+            std::fs::write(ckpt.join("strata_config.json"), sc.to_string()).unwrap();
+        }
+        let c = s(&ckpt);
         let res = dir.path().join(format!("oft-{base_only}.json"));
         let (r, p) = (s(&res), s(&py));
         strata(&[
@@ -664,6 +718,8 @@ fn oft_checkpoints_act_in_libero() {
         } else {
             assert_eq!(routed, queries, "{ep}");
             assert_eq!(ep["cache"]["steps"].as_u64().unwrap(), queries);
+            // The depth expert ran on the depth the client rendered.
+            assert!(ep["routes"]["miss"].as_u64().unwrap() >= 1, "{ep}");
         }
     }
 }
