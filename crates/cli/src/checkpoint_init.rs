@@ -201,8 +201,9 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A random-weight OpenVLA-OFT folder (`--base oft`): [`OftConfig::tiny`] (42 px) or
-/// [`OftConfig::mid`]; with StrataVLA, adapters after Llama layer 1 (tiny) or {1, 3, 5} (mid):
+/// A random-weight OpenVLA-OFT folder (`--base oft`): [`strata_models::oft::OftConfig::tiny`]
+/// (42 px), `small` (112 px) or `mid`; with StrataVLA, adapters after Llama layer 1 (tiny), 2
+/// (small) or {1, 3, 5} (mid):
 /// the paper's {4, 15, 24} exist only at full depth. Statistics are the identity (q01 = −1,
 /// q99 = 1, the gripper unmasked as in LIBERO's).
 fn init_oft(a: &InitArgs) -> anyhow::Result<()> {

@@ -2,11 +2,11 @@
 //!
 //! Decoding ([`probe`], [`decode_frames`], [`decode_all`]): AV1 in mp4 — LeRobot's default
 //! camera codec (libsvtav1, yuv420p) — decodes in pure Rust in every build: our ISO-BMFF
-//! reader ([`mp4`]) feeds rav1d, the Rust port of dav1d ([`av1`]), and frames are converted to RGB
-//! as lerobot's decoders (torchcodec, pyav) get them from FFmpeg's swscale ([`yuv`]: BT.601 for
+//! reader (`video/mp4.rs`) feeds rav1d, the Rust port of dav1d (`video/av1.rs`), and frames are converted to RGB
+//! as lerobot's decoders (torchcodec, pyav) get them from FFmpeg's swscale (`video/yuv.rs`: BT.601 for
 //! untagged streams, BT.709 when tagged, limited range, chroma replicated over 2×2). Every other
 //! codec (H.264, HEVC, MPEG-4 part 2, VP9, ...), other pixel formats (10-bit AV1, 4:4:4) and
-//! other containers go through FFmpeg's libraries (ffmpeg-next, [`av`]) behind the optional
+//! other containers go through FFmpeg's libraries (ffmpeg-next, `video/av.rs`) behind the optional
 //! `ffmpeg` feature; without it such a file is an error naming the file, the codec and the
 //! feature. With the feature on, AV1 4:2:0 8-bit still takes the native path, so a dataset
 //! decodes to the same pixels in every build ([`decode_all_with`] picks a decoder explicitly,

@@ -15,7 +15,7 @@
 //! keeps its own geometry cache, reset when the connection opens, on an explicit
 //! `{"reset": true}` message and when the observation's `episode_id` changes. Limits on
 //! connections, buffered bytes, queued requests and time are [`ServeOptions`]; how they are
-//! enforced is [`crate::transport`], [`crate::limits`] and [`crate::session`].
+//! enforced is [`crate::transport`], [`crate::limits`] and `session.rs`.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -91,7 +91,7 @@ impl Runner {
     }
 
     /// A checkpoint folder: OpenVLA-OFT when its `config.json` is an `OpenVLAConfig`
-    /// ([`crate::oft`]), else π0 as strata, openpi or lerobot writes it ([`Pi0Runner::open`]);
+    /// ([`crate::oft`]), else π0 as strata, openpi or lerobot writes it (`Pi0Runner::open`);
     /// either with StrataVLA when the folder holds `strata_config.json`.
     pub fn open(
         dir: &Path,

@@ -350,7 +350,8 @@ fn pass(
     })
 }
 
-/// Forward + loss of `batch`: [`pass`], the L1 head loss and λ·BCE.
+/// Forward + loss of `batch`: the pass (router, adapters inside the Llama), the L1 head loss
+/// and λ·BCE.
 pub fn loss(
     model: &OftStageModel,
     batch: &OftBatch,

@@ -69,7 +69,7 @@ impl GeometryExpert for GeometryEncoder {
 }
 
 /// The geometry expert a checkpoint loads: VGGT from its own checkpoint, or the privileged
-/// depth expert its `strata_config.json` describes (see [`StrataPolicy::open`]).
+/// depth expert its `strata_config.json` describes (see [`crate::policy::StrataPolicy::open`]).
 #[derive(Debug, Clone)]
 pub enum Expert {
     Vggt(Box<GeometryEncoder>),

@@ -3,13 +3,13 @@
 //! `run_forward_pass` and `predict_action` run it for LIBERO). The policy in one reading:
 //!
 //! 1. [`Oft::vision_features`]: each image's 6 channels go DINOv2 (0..3) and SigLIP (3..6)
-//!    ([`vit`]); their patch tokens are concatenated channel-wise, images on the token axis.
+//!    (`vit.rs`); their patch tokens are concatenated channel-wise, images on the token axis.
 //! 2. [`Oft::embed`]: `[embed(BOS), projector(patches), proprio token, embed(ids[1:])]`, with
-//!    the action slots' embeddings multiplied by 0 ([`heads`]).
-//! 3. The bidirectional Llama ([`llama`]) over that sequence, one pass for the whole chunk
+//!    the action slots' embeddings multiplied by 0 (`heads.rs`).
+//! 3. The bidirectional Llama (`llama.rs`) over that sequence, one pass for the whole chunk
 //!    (parallel decoding).
 //! 4. The hidden states one position before each action slot → the L1 action head →
-//!    normalized actions `[B, chunk, ACTION_DIM]`; [`stats`] un-normalizes them.
+//!    normalized actions `[B, chunk, ACTION_DIM]`; `stats.rs` un-normalizes them.
 //!
 //! StrataVLA's Geometry Adapters enter through the Llama's layer hook (decoder layers
 //! {4, 15, 24} in the paper), with the image-patch rows ([`Oft::image_token_mask`]) as queries.

@@ -437,7 +437,7 @@ impl StateActionProcessor {
     }
 
     /// Clips the raw state to `[low, high]` per dim before normalizing (a checkpoint whose
-    /// [`ProcessingRecord::state_clip`] says training did).
+    /// [`super::ProcessingRecord::state_clip`] says training did).
     pub fn with_state_clip(mut self, low: Vec<f32>, high: Vec<f32>) -> Result<Self> {
         if low.len() != high.len()
             || low
