@@ -180,7 +180,7 @@ impl OftRunner {
             return Err(RequestError::NotAMap(obs.type_name()));
         }
         let t0 = Instant::now();
-        let views = self.views(obs)?;
+        let frames = self.frames(obs)?;
         let proprio = self.proprio(obs)?;
         let prompt = self.prompt_ids(obs)?;
         let depth = match &self.policy {
@@ -188,7 +188,7 @@ impl OftRunner {
             _ => Vec::new(),
         };
         let (normalized, telemetry) = self
-            .step(cache, &views, proprio.as_ref(), &prompt, &depth)
+            .step(cache, &frames, proprio.as_ref(), &prompt, &depth)
             .map_err(RequestError::policy)?;
         let actions = self.robot_actions(&normalized)?;
         let mut reply = vec![
@@ -207,17 +207,12 @@ impl OftRunner {
         Ok(Value::Map(reply))
     }
 
-    /// The profile's images in order (third-person, then wrist), as the backbones see them:
-    /// resized to their size if needed, then center cropped.
-    fn views(&self, obs: &Value) -> Result<Vec<Tensor>, RequestError> {
-        let size = self.policy.oft().config().featurizer.img_size;
+    /// The profile's images in order (third-person, then wrist), as received (uint8 HWC).
+    fn frames(&self, obs: &Value) -> Result<Vec<Tensor>, RequestError> {
         self.profile
             .images
             .iter()
-            .map(|(key, _)| {
-                let f = frame(obs, key)?;
-                policy_image(&f, size).map_err(RequestError::policy)
-            })
+            .map(|(key, _)| frame(obs, key))
             .collect()
     }
 
@@ -286,15 +281,23 @@ impl OftRunner {
             .collect()
     }
 
+    /// One step on the received `frames`: the backbones see them resized to their size if
+    /// needed, then center cropped; the geometry expert sees the frames themselves (paper line
+    /// 284: "the same frames are independently resized to the 3D expert's input resolution").
     fn step(
         &self,
         cache: &mut GeometryCache,
-        views: &[Tensor],
+        frames: &[Tensor],
         proprio: Option<&Tensor>,
         prompt: &[u32],
         depth: &[Option<DepthView>],
     ) -> strata_models::Result<(Tensor, Option<OftStepTelemetry>)> {
-        let images = Tensor::stack(views, 0)?.unsqueeze(0)?;
+        let size = self.policy.oft().config().featurizer.img_size;
+        let views = frames
+            .iter()
+            .map(|f| policy_image(f, size))
+            .collect::<strata_models::Result<Vec<_>>>()?;
+        let images = Tensor::stack(&views, 0)?.unsqueeze(0)?;
         let px = pixel_values(&images)?;
         match &self.policy {
             OftServed::Strata(p) => {
@@ -302,7 +305,7 @@ impl OftRunner {
                     prompt,
                     pixel_values: &px,
                     proprio,
-                    views,
+                    views: frames,
                     depth,
                 };
                 let out = p.step_with(cache, &obs)?;

@@ -323,8 +323,7 @@ impl TrainConfig {
     /// The preset `name` for OpenVLA-OFT: `libero` is the paper's OFT row
     /// ([`crate::oft::paper_stages`], batch 128), `tiny` as for π0. Both train in f32 without
     /// gradient checkpointing (OFT's layers are not checkpointed here, and its model builds from
-    /// f32 variables; the official finetune.py trains in bf16), and the geometry expert sees the
-    /// policy's images, so `data.geometry_resize` is unset. The paper gives no OFT row for
+    /// f32 variables; the official finetune.py trains in bf16). The paper gives no OFT row for
     /// SimplerEnv or the real world.
     pub fn oft_preset(name: &str) -> Result<Self> {
         let mut c = Self::preset(name)?;
@@ -344,7 +343,6 @@ impl TrainConfig {
         c.preset = format!("{name}_oft");
         c.gradient_checkpointing = false;
         c.precision = Precision::F32;
-        c.data.geometry_resize = None;
         Ok(c)
     }
 

@@ -21,6 +21,7 @@ use strata_models::oft::{
     pixel_values, policy_image, right_pad, training_tokens, OftConfig, OftInputs, OftNormStats,
     OftPromptTokenizer,
 };
+use strata_models::processing::resize_with_pad_u8;
 use strata_vla::expert::GeometryExpert;
 use strata_vla::policy::choose_cameras;
 use strata_vla::StrataConfig;
@@ -64,6 +65,8 @@ pub struct OftData<'a> {
     geometry_images: Vec<usize>,
     memories: FrameMemories<'a>,
     gripper: GripperConvention,
+    /// `DataConfig::geometry_resize`.
+    geometry_resize: Option<usize>,
 }
 
 impl<'a> OftData<'a> {
@@ -141,6 +144,7 @@ impl<'a> OftData<'a> {
             geometry_images,
             memories,
             gripper,
+            geometry_resize: cfg.geometry_resize,
         })
     }
 
@@ -208,14 +212,21 @@ impl<'a> OftData<'a> {
         let dev = Device::Cpu;
         let size = self.cfg.featurizer.img_size;
         let images = self.episodes.dataset().images(ep, t)?;
-        let views = self
+        let frames = self
             .cameras
             .iter()
             .map(|&i| {
                 let im = &images[i];
-                let f = Tensor::from_slice(&im.data, (im.height, im.width, 3), &dev)?;
-                Ok(policy_image(&f, size)?)
+                Ok(Tensor::from_slice(
+                    &im.data,
+                    (im.height, im.width, 3),
+                    &dev,
+                )?)
             })
+            .collect::<Result<Vec<_>>>()?;
+        let views = frames
+            .iter()
+            .map(|f| Ok(policy_image(f, size)?))
             .collect::<Result<Vec<_>>>()?;
         let pixel_values = pixel_values(&Tensor::stack(&views, 0)?.unsqueeze(0)?)?;
         let proprio = if self.cfg.action.use_proprio {
@@ -254,13 +265,18 @@ impl<'a> OftData<'a> {
         let task = self.episodes.dataset().task(ep, t)?;
         let prompt = self.tokenizer.ids(task)?;
         let (ids, labels) = training_tokens(&prompt, &actions);
-        // The expert sees the policy's images, as `StrataOft` does at serving.
+        // Paper line 284: "the same frames are independently resized to the 3D expert's input
+        // resolution" — the expert sees the frames, not the policy's cropped images; as the
+        // client sends them when `geometry_resize` says so (openpi's resize_with_pad), since
+        // `StrataOft` at serving gets the frames as received.
         let (memory, quality) = self.memories.get(self.episodes.dataset(), (ep, t), || {
-            Ok(self
-                .geometry_images
+            self.geometry_images
                 .iter()
-                .map(|&i| views[i].clone())
-                .collect())
+                .map(|&i| match self.geometry_resize {
+                    Some(n) => resize_with_pad_u8(&frames[i], n),
+                    None => Ok(frames[i].clone()),
+                })
+                .collect()
         })?;
         Ok(Sample {
             pixel_values,
@@ -275,19 +291,13 @@ impl<'a> OftData<'a> {
     }
 }
 
-/// Refuses the π0 data settings OFT's pipeline has no counterpart for.
+/// Refuses the π0 data setting OFT's pipeline has no counterpart for.
 fn check_data_config(cfg: &DataConfig) -> Result<()> {
     if cfg.delta_action_dims != 0 {
         return Err(Error::Config(format!(
             "data.delta_action_dims {}: OFT trains absolute actions (delta actions are openpi's \
              π0 convention; leave --profile out for OFT)",
             cfg.delta_action_dims
-        )));
-    }
-    if let Some(n) = cfg.geometry_resize {
-        return Err(Error::Config(format!(
-            "data.geometry_resize {n}: OFT's geometry expert sees the policy's images (resized \
-             and center-cropped, as at serving); the setting is π0's"
         )));
     }
     Ok(())

@@ -548,6 +548,21 @@ fn lerobot_batches_train_a_tiny_oft() {
     }
     let acts = b.actions.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(acts.iter().all(|a| (-1.0..=1.0).contains(a)));
+    // The geometry views are the frames themselves (paper line 284), not the policy's crops:
+    // their quality score is the recorded frames'.
+    let ds = data.episodes().dataset();
+    let frames: Vec<Tensor> = ["observation.images.image", "observation.images.wrist_image"]
+        .iter()
+        .map(|k| {
+            let im = ds.image(1, k, 2).unwrap();
+            Tensor::from_vec(im.data, (im.height, im.width, 3), &Device::Cpu).unwrap()
+        })
+        .collect();
+    let q = strata_vla::policy::views_quality(&frames)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(b.quality.to_vec1::<f32>().unwrap()[1], q[0]);
     let proprio = b
         .inputs
         .proprio
@@ -580,13 +595,6 @@ fn lerobot_batches_train_a_tiny_oft() {
                 ..data_cfg.clone()
             },
             "delta_action_dims",
-        ),
-        (
-            strata_train::data::DataConfig {
-                geometry_resize: Some(224),
-                ..data_cfg.clone()
-            },
-            "geometry_resize",
         ),
         (
             strata_train::data::DataConfig {
