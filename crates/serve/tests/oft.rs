@@ -48,6 +48,45 @@ fn observation(state: &[f32], prompt: &str) -> Value {
 
 const STATE: [f32; 8] = [0.1, -0.2, 0.3, 0.0, 0.5, -0.4, 0.02, -0.02];
 
+/// The test request by hand: its frames, the backbones' images and pixel values, the
+/// normalized proprio and the prompt ids, in OFT's order.
+struct ByHand {
+    frames: Vec<Tensor>,
+    views: Vec<Tensor>,
+    px: Tensor,
+    proprio: Tensor,
+    ids: Vec<u32>,
+}
+
+fn by_hand(dir: &std::path::Path, stats: &strata_models::oft::OftNormStats) -> ByHand {
+    let frames: Vec<Tensor> = [1u8, 2]
+        .iter()
+        .map(|&s| Tensor::from_vec(frame(64, 64, s), (64, 64, 3), &Device::Cpu).unwrap())
+        .collect();
+    let views: Vec<Tensor> = frames
+        .iter()
+        .map(|f| policy_image(f, 42).unwrap())
+        .collect();
+    let px = pixel_values(&Tensor::stack(&views, 0).unwrap().unsqueeze(0).unwrap()).unwrap();
+    let raw: Vec<f64> = STATE.iter().map(|&x| x as f64).collect();
+    let proprio: Vec<f32> = stats
+        .normalize_proprio(&raw)
+        .unwrap()
+        .into_iter()
+        .map(|x| x as f32)
+        .collect();
+    let proprio = Tensor::from_vec(proprio, (1, 8), &Device::Cpu).unwrap();
+    let tok = OftPromptTokenizer::from_file(&dir.join("tokenizer.json")).unwrap();
+    let ids = tok.ids("Pick up the black bowl").unwrap();
+    ByHand {
+        frames,
+        views,
+        px,
+        proprio,
+        ids,
+    }
+}
+
 #[test]
 fn an_oft_folder_answers_as_the_libero_eval_would() {
     let dir = folder();
@@ -76,24 +115,9 @@ fn an_oft_folder_answers_as_the_libero_eval_would() {
 
     // The same request by hand: the library's steps in OFT's order.
     let (oft, stats) = Oft::from_pretrained(dir.path(), None, DType::F32, &Device::Cpu).unwrap();
-    let views: Vec<Tensor> = [1u8, 2]
-        .iter()
-        .map(|&s| {
-            let f = Tensor::from_vec(frame(64, 64, s), (64, 64, 3), &Device::Cpu).unwrap();
-            policy_image(&f, 42).unwrap()
-        })
-        .collect();
-    let px = pixel_values(&Tensor::stack(&views, 0).unwrap().unsqueeze(0).unwrap()).unwrap();
-    let raw: Vec<f64> = STATE.iter().map(|&x| x as f64).collect();
-    let proprio: Vec<f32> = stats
-        .normalize_proprio(&raw)
-        .unwrap()
-        .into_iter()
-        .map(|x| x as f32)
-        .collect();
-    let proprio = Tensor::from_vec(proprio, (1, 8), &Device::Cpu).unwrap();
-    let tok = OftPromptTokenizer::from_file(&dir.path().join("tokenizer.json")).unwrap();
-    let ids = tok.ids("Pick up the black bowl").unwrap();
+    let ByHand {
+        px, proprio, ids, ..
+    } = by_hand(dir.path(), &stats);
     assert_eq!(ids[0], 1, "BOS first");
     let norm = oft
         .predict_action(&[ids], &px, Some(&proprio), None)
@@ -202,4 +226,125 @@ fn center_crop_is_tf_crop_and_resize_of_the_central_90_percent() {
         .to_vec1::<u8>()
         .unwrap();
     assert!(c.iter().all(|&v| v == 77));
+}
+
+/// A StrataVLA-on-OFT folder served: the reply is `StrataOft`'s step on the same request, with
+/// the geometry expert given the frames as received (paper line 284) while the backbones see
+/// their resized, center-cropped images.
+#[test]
+fn a_strata_oft_folder_gives_its_expert_the_received_frames() {
+    use strata_models::vggt::{Aggregator, AggregatorConfig, AGGREGATOR_CONFIG_FILE};
+    use strata_vla::oft_policy::{OftObservation, StrataOft};
+    let dir = folder();
+    // Adapters after Llama layer 0 with random up-projections (geometry moves the actions), the
+    // router always on, a tiny random VGGT.
+    let vggt_cfg = AggregatorConfig::tiny();
+    let mut strata = strata_vla::StrataConfig::openvla_oft(64, 2, 2 * vggt_cfg.embed_dim);
+    strata.layers = vec![0];
+    strata.adapter.interaction_dim = 16;
+    strata.adapter.num_heads = 2;
+    strata.router.router_hidden = 8;
+    strata.router.tau_route = 0.0;
+    let weights = dir.path().join("model.safetensors");
+    let mut tensors = candle_core::safetensors::load(&weights, &Device::Cpu).unwrap();
+    tensors.extend(strata_vla::random::init_strata_tensors(&strata, 5, false).unwrap());
+    candle_core::safetensors::save(&tensors, &weights).unwrap();
+    std::fs::write(
+        dir.path().join(strata_vla::config::STRATA_CONFIG_FILE),
+        serde_json::to_string(&strata).unwrap(),
+    )
+    .unwrap();
+    let spec = Aggregator::param_spec(&vggt_cfg).unwrap();
+    let vggt: std::collections::HashMap<String, Tensor> =
+        strata_models::checkpoint::random_tensors(&spec, 0.02, 1, DType::F32, &Device::Cpu)
+            .unwrap()
+            .into_iter()
+            .map(|(k, v)| (format!("aggregator.{k}"), v))
+            .collect();
+    let vggt_dir = dir.path().join("vggt");
+    std::fs::create_dir(&vggt_dir).unwrap();
+    candle_core::safetensors::save(&vggt, vggt_dir.join("model.safetensors")).unwrap();
+    std::fs::write(
+        vggt_dir.join(AGGREGATOR_CONFIG_FILE),
+        serde_json::to_string(&vggt_cfg).unwrap(),
+    )
+    .unwrap();
+
+    let mut runner = Runner::open(
+        dir.path(),
+        RobotProfile::libero(),
+        &CheckpointOptions::default(),
+    )
+    .unwrap();
+    let mut cache = runner.new_cache();
+    let reply = runner
+        .infer(&mut cache, &observation(&STATE, "Pick up the black bowl"))
+        .unwrap();
+    let served = reply
+        .get("actions")
+        .and_then(Value::as_ndarray)
+        .unwrap()
+        .to_f32_vec();
+    let alpha = reply
+        .get("strata")
+        .and_then(|t| t.get("alpha"))
+        .and_then(Value::as_f64)
+        .unwrap();
+
+    let (mut policy, stats) =
+        StrataOft::open(dir.path(), &vggt_dir, None, DType::F32, &Device::Cpu).unwrap();
+    let ByHand {
+        frames,
+        views,
+        px,
+        proprio,
+        ids,
+    } = by_hand(dir.path(), &stats);
+    let out = policy
+        .step(&OftObservation {
+            prompt: &ids,
+            pixel_values: &px,
+            proprio: Some(&proprio),
+            views: &frames,
+            depth: &[],
+        })
+        .unwrap();
+    assert_eq!(out.telemetry.alpha as f64, alpha);
+    let norm: Vec<f64> = out
+        .actions
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|&x| x as f64)
+        .collect();
+    let want = stats.unnormalize_actions(&norm).unwrap();
+    for (i, (g, w)) in served.iter().zip(&want).enumerate() {
+        if i % 7 != 6 {
+            assert!((*g as f64 - w).abs() < 1e-6, "action {i}: {g} vs {w}");
+        }
+    }
+    // Given the policy's crops instead, the expert's memory (and the actions) would differ.
+    let mut policy2 = StrataOft::open(dir.path(), &vggt_dir, None, DType::F32, &Device::Cpu)
+        .unwrap()
+        .0;
+    let cropped = policy2
+        .step(&OftObservation {
+            prompt: &ids,
+            pixel_values: &px,
+            proprio: Some(&proprio),
+            views: &views,
+            depth: &[],
+        })
+        .unwrap();
+    assert_ne!(
+        cropped
+            .actions
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+        out.actions.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    );
 }
