@@ -88,7 +88,9 @@ pub struct Summary {
     pub last_losses: Vec<f64>,
     pub dev_losses: Vec<(u64, f64)>,
     pub best: Option<BestCheckpoint>,
-    pub seconds_per_update: f64,
+    /// Wall seconds per update of this invocation (dev evaluations and checkpoints included);
+    /// `None` when it took none (a resumed finished run).
+    pub seconds_per_update: Option<f64>,
     pub stopped_early: bool,
 }
 
@@ -655,7 +657,7 @@ impl<L: Learner> Run<'_, L> {
                 })
                 .collect(),
             best: st.best.clone(),
-            seconds_per_update: started.elapsed().as_secs_f64() / done.max(1) as f64,
+            seconds_per_update: (done > 0).then(|| started.elapsed().as_secs_f64() / done as f64),
             stopped_early,
         };
         write_json_atomic(&out.join("summary.json"), &summary)?;
