@@ -11,7 +11,7 @@ use strata_train::labels::{GainTable, WeakLabeler};
 use strata_train::learner::{CheckpointFiles, Pi0Learner};
 use strata_train::oft::{OftLearner, OftParamStore};
 use strata_train::oft_data::{GripperConvention, OftData};
-use strata_train::params::ParamStore;
+use strata_train::params::{FreshModules, ParamStore};
 use strata_train::trainer::{train_with, RunOptions, Summary};
 use strata_vla::depth::{DepthGeometry, DepthGeometryConfig};
 use strata_vla::expert::{Expert, ExpertConfig};
@@ -108,6 +108,11 @@ pub struct TrainArgs {
     /// what INIT's strata_config.json names, else vggt.
     #[arg(long, value_enum)]
     geometry_expert: Option<ExpertKind>,
+    /// Backbone layers (zero-based) the fresh Geometry Adapters follow, comma-separated,
+    /// instead of the paper's (π0 {2, 8, 13}, OFT {4, 15, 24}, those that exist): for reduced
+    /// models that lack them. Only for an INIT without strata_config.json.
+    #[arg(long, value_delimiter = ',')]
+    adapter_layers: Option<Vec<usize>>,
     /// Stage I updates (adapters + router), instead of the config's.
     #[arg(long)]
     stage1_steps: Option<u64>,
@@ -348,6 +353,15 @@ fn run_expert(
     })
 }
 
+/// How the run makes fresh adapters and router (for an INIT without them).
+fn fresh_modules<'a>(a: &'a TrainArgs, cfg: &TrainConfig, expert: &RunExpert) -> FreshModules<'a> {
+    FreshModules {
+        geometry_dim: expert.expert.dim(),
+        seed: cfg.seed,
+        layers: a.adapter_layers.as_deref(),
+    }
+}
+
 pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     let base = train_base(&a)?;
     let mut cfg = resolve_config(&a, base)?;
@@ -380,7 +394,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     let summary = match base {
         TrainBase::Pi0 => {
             let (mut store, config_json) =
-                ParamStore::from_checkpoint_on(init, expert.expert.dim(), cfg.seed, &dev)?;
+                ParamStore::from_checkpoint_fresh(init, fresh_modules(&a, &cfg, &expert), &dev)?;
             store.set_geometry_expert(expert.config.clone());
             let data = TrainData::new(
                 dataset,
@@ -412,7 +426,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         }
         TrainBase::Oft => {
             let (mut store, config_json) =
-                OftParamStore::from_checkpoint(init, expert.expert.dim(), cfg.seed, &dev)?;
+                OftParamStore::from_checkpoint_fresh(init, fresh_modules(&a, &cfg, &expert), &dev)?;
             store.set_geometry_expert(expert.config.clone());
             let gripper = match a.gripper {
                 GripperArg::Signed => GripperConvention::Signed,

@@ -666,4 +666,46 @@ fn oft_folders_train_resume_and_serve() {
     let (policy, actions) = serve(&ckpt);
     assert_eq!(policy, "openvla-oft");
     assert_eq!(actions.len(), 8 * 7);
+
+    // StrataVLA from the trained baseline: the tiny Llama has none of the paper's layers, so
+    // the fresh adapters' layers are named; a folder with adapters keeps its own.
+    let args = |init: &Path, out: &str, layers: &str| {
+        vec![
+            "train".to_string(),
+            "--init".into(),
+            s(init),
+            "--dataset".into(),
+            s(&data),
+            "--out".into(),
+            s(&dir.path().join(out)),
+            "--preset".into(),
+            "tiny".into(),
+            "--stage1-steps".into(),
+            "2".into(),
+            "--stage2-steps".into(),
+            "2".into(),
+            "--geometry-expert".into(),
+            "vggt".into(),
+            "--vggt".into(),
+            s(&oft.join("vggt")),
+            "--adapter-layers".into(),
+            layers.into(),
+        ]
+    };
+    let a = args(&ckpt, "branch", "0");
+    let err = run::strata_fails(&a.iter().map(String::as_str).collect::<Vec<_>>()[..17]);
+    assert!(err.contains("none of the paper's adapter layers"), "{err}");
+    strata(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let latest = read(&dir.path().join("branch/latest.json"));
+    let branch = dir
+        .path()
+        .join("branch")
+        .join(latest["path"].as_str().unwrap());
+    assert_eq!(
+        read(&branch.join("strata_config.json"))["layers"],
+        serde_json::json!([0])
+    );
+    let a = args(&oft, "fixed", "0");
+    let err = run::strata_fails(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(err.contains("fixes [1]"), "{err}");
 }

@@ -31,7 +31,9 @@ use crate::forward::{gate_bce, Gate};
 use crate::learner::{CheckpointFiles, Learner, Objective, StepContext, StepLosses};
 use crate::oft_data::OftData;
 use crate::optim::{AdamW, UpdateStats};
-use crate::params::{assign_vars, checked_vars, is_base_tensor, strata_modules, Group, Stage};
+use crate::params::{
+    assign_vars, checked_vars, is_base_tensor, strata_modules, FreshModules, Group, Stage,
+};
 use crate::{Error, Result};
 
 /// Table `tab:optimization_details`, row "LIBERO / OpenVLA-OFT" (paper lines 667–685), batch
@@ -133,13 +135,28 @@ impl OftParamStore {
         seed: u64,
         device: &Device,
     ) -> Result<(Self, String)> {
+        let fresh = FreshModules {
+            geometry_dim,
+            seed,
+            layers: None,
+        };
+        Self::from_checkpoint_fresh(dir, fresh, device)
+    }
+
+    /// [`Self::from_checkpoint`] with fresh modules made as `fresh` says.
+    pub fn from_checkpoint_fresh(
+        dir: &Path,
+        fresh: FreshModules<'_>,
+        device: &Device,
+    ) -> Result<(Self, String)> {
         use strata_vla::config::{ADAPTERS_PREFIX, ROUTER_PREFIX};
         let ours = [format!("{ADAPTERS_PREFIX}."), format!("{ROUTER_PREFIX}.")];
         let (oft_cfg, config_json, mut tensors) =
             Oft::used_tensors(dir, device, &[&ours[0], &ours[1]])?;
         let t = &oft_cfg.text_config;
-        let fresh = || StrataConfig::openvla_oft(t.hidden_size, t.num_hidden_layers, geometry_dim);
-        let strata_cfg = strata_modules(dir, fresh, geometry_dim, seed, device, &mut tensors)?;
+        let default =
+            || StrataConfig::openvla_oft(t.hidden_size, t.num_hidden_layers, fresh.geometry_dim);
+        let strata_cfg = strata_modules(dir, default, fresh, device, &mut tensors)?;
         Ok((
             Self::new(tensors, oft_cfg, strata_cfg, device)?,
             config_json,

@@ -232,6 +232,20 @@ impl ParamStore {
         seed: u64,
         device: &Device,
     ) -> Result<(Self, String)> {
+        let fresh = FreshModules {
+            geometry_dim,
+            seed,
+            layers: None,
+        };
+        Self::from_checkpoint_fresh(dir, fresh, device)
+    }
+
+    /// [`Self::from_checkpoint_on`] with fresh modules made as `fresh` says.
+    pub fn from_checkpoint_fresh(
+        dir: &Path,
+        fresh: FreshModules<'_>,
+        device: &Device,
+    ) -> Result<(Self, String)> {
         use strata_models::checkpoint::Checkpoint;
         let read = |name: &str| -> Result<String> {
             let p = dir.join(name);
@@ -249,8 +263,8 @@ impl ParamStore {
             tensors.insert(name, t);
         }
         let p = &pi0_cfg.paligemma;
-        let fresh = || StrataConfig::new(p.width, p.depth, geometry_dim);
-        let strata_cfg = strata_modules(dir, fresh, geometry_dim, seed, device, &mut tensors)?;
+        let default = || StrataConfig::new(p.width, p.depth, fresh.geometry_dim);
+        let strata_cfg = strata_modules(dir, default, fresh, device, &mut tensors)?;
         Ok((
             Self::new_on(tensors, pi0_cfg, strata_cfg, device)?,
             cfg_text,
@@ -381,22 +395,45 @@ impl ParamStore {
     }
 }
 
+/// How fresh StrataVLA modules are made: the geometry memory's width, the seed of their
+/// weights, and the layers they follow (`None`: the base's default, the paper's layers that
+/// exist).
+#[derive(Debug, Clone, Copy)]
+pub struct FreshModules<'a> {
+    pub geometry_dim: usize,
+    pub seed: u64,
+    pub layers: Option<&'a [usize]>,
+}
+
 /// The StrataVLA modules training starts from, their tensors added to `tensors`: those of
 /// checkpoint folder `dir` when it has a `strata_config.json` (checked against its weights), else
 /// `fresh()`'s, initialised as the paper does (W_up = 0, so the start is exactly the base
-/// policy). Their memory width must be the geometry expert's `geometry_dim`.
+/// policy), after `layers` instead of its default layers when given (an error with a
+/// `strata_config.json`, whose layers are fixed). Their memory width must be the geometry
+/// expert's `geometry_dim`.
 pub(crate) fn strata_modules(
     dir: &Path,
-    fresh: impl FnOnce() -> StrataConfig,
-    geometry_dim: usize,
-    seed: u64,
+    default: impl FnOnce() -> StrataConfig,
+    fresh: FreshModules<'_>,
     device: &Device,
     tensors: &mut HashMap<String, Tensor>,
 ) -> Result<StrataConfig> {
     use strata_models::checkpoint::Checkpoint;
     let path = dir.join(strata_vla::config::STRATA_CONFIG_FILE);
+    let FreshModules {
+        geometry_dim,
+        seed,
+        layers,
+    } = fresh;
     let cfg = if path.is_file() {
         let cfg: StrataConfig = crate::io::read_json(&path)?;
+        if let Some(l) = layers.filter(|l| *l != cfg.layers.as_slice()) {
+            return Err(Error::Config(format!(
+                "adapter layers {l:?} were asked for, but {} fixes {:?} (they apply to fresh adapters only)",
+                path.display(),
+                cfg.layers
+            )));
+        }
         let ckpt = Checkpoint::open(dir)?;
         cfg.check_checkpoint(&ckpt)?;
         let vb = ckpt.var_builder(DType::F32, device);
@@ -406,7 +443,10 @@ pub(crate) fn strata_modules(
         }
         cfg
     } else {
-        let cfg = fresh();
+        let mut cfg = default();
+        if let Some(l) = layers {
+            cfg.layers = l.to_vec();
+        }
         tensors.extend(strata_vla::random::init_strata_tensors(&cfg, seed, true)?);
         cfg
     };
