@@ -25,6 +25,7 @@ record "$WORK/demos_task0" 0
   "$STRATA" checkpoint init --base oft --preset small --base-only --seed 0 "$WORK/oft"
 BASE=oft train oft-single-task "$WORK/oft" "$WORK/demos_task0" 0 "$UPDATES" --no-geometry
 VIDEO_TASKS=0 evaluate oft-single-task 0
+open_loop oft-single-task "$WORK/demos_task0"
 step "report"
 "$PY" - "$WORK" <<'PY'
 import json, math, shutil, sys
@@ -57,6 +58,9 @@ for e in ev["episodes"]:
         m = e["progress"]["furthest"]
         stopped[m] = stopped.get(m, 0) + 1
 out["failures_furthest_milestone"] = stopped
+# Open loop on the demonstration the run held out (`strata eval open-loop --dev-of`).
+ol = json.load(open(f"{work}/eval/oft-single-task/open_loop.json"))["overall"]
+out["open_loop"] = {k: ol[k] for k in ("first_action_mae", "chunk_mae", "queries")}
 json.dump(out, open("bench/results/libero_oft_task0.json", "w"), indent=1)
 shutil.copy(f"{work}/oft-single-task/loss.svg", "bench/results/libero_oft_task0_loss.svg")
 # One success and one failure beside the numbers.

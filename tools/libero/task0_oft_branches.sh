@@ -34,9 +34,10 @@ wait "$continued" || { echo "oft-single-task-continued failed: see $WORK/oft-sin
 wait "$depth" || { echo "oft-single-task-depth failed: see $WORK/oft-single-task-depth.log" >&2; exit 1; }
 
 for model in oft-single-task-continued oft-single-task-depth; do
-  (VIDEO_TASKS=0 evaluate "$model" 0) >> "$WORK/$model.log" 2>&1 &
+  (VIDEO_TASKS=0 evaluate "$model" 0 && open_loop "$model" "$WORK/demos_task0") >> "$WORK/$model.log" 2>&1 &
 done
 wait
+open_loop oft-single-task "$WORK/demos_task0"
 
 step "report"
 "$PY" - "$WORK" <<'PY'
@@ -68,6 +69,8 @@ for model in ("oft-single-task", "oft-single-task-continued", "oft-single-task-d
         "mean_steps": s["mean_steps"], "server_infer_ms_per_step": s["server_infer_ms_per_step"],
         "last_dev_l1": dev[-1]["dev_loss"] if dev else None,
         "failures_furthest_milestone": stopped, "routes": routes,
+        "open_loop_first_action_mae": json.load(
+            open(f"{work}/eval/{model}/open_loop.json"))["overall"]["first_action_mae"],
     }
 json.dump(out, open("bench/results/libero_oft_task0_branches.json", "w"), indent=1)
 print(json.dumps(out, indent=1))
