@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 use strata_train::config::TrainConfig;
 use strata_train::data::{NoGeometry, TrainData};
 use strata_train::labels::{GainTable, WeakLabeler};
-use strata_train::learner::{CheckpointFiles, Pi0Learner};
+use strata_train::learner::{CheckpointFiles, Learner, Pi0Learner};
 use strata_train::oft::{OftLearner, OftParamStore};
 use strata_train::oft_data::{GripperConvention, OftData};
 use strata_train::params::{FreshModules, ParamStore};
@@ -391,10 +391,15 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         stop_after: None,
         keep_last: a.keep_last,
     };
+    let fresh = fresh_modules(&a, &cfg, &expert);
+    let files = |config_json| CheckpointFiles {
+        config_json,
+        tokenizer: tokenizer.clone(),
+        vggt: expert.vggt.clone(),
+    };
     let summary = match base {
         TrainBase::Pi0 => {
-            let (mut store, config_json) =
-                ParamStore::from_checkpoint_fresh(init, fresh_modules(&a, &cfg, &expert), &dev)?;
+            let (mut store, config_json) = ParamStore::from_checkpoint_fresh(init, fresh, &dev)?;
             store.set_geometry_expert(expert.config.clone());
             let data = TrainData::new(
                 dataset,
@@ -405,28 +410,16 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
                 expert.expert.as_ref(),
                 labeler,
             )?;
-            log_run(
-                &a,
-                &cfg,
-                "π0",
-                data.episodes().dataset(),
-                data.episodes().sampler(),
-            );
-            let files = CheckpointFiles {
-                config_json,
-                tokenizer,
-                vggt: expert.vggt.clone(),
-            };
+            let files = files(config_json);
             let learner = Pi0Learner {
                 store: &store,
                 data: &data,
                 files: Some(&files),
             };
-            train_with(&cfg, &learner, &opts)?
+            train_logged(&a, &cfg, "π0", &learner, &opts)?
         }
         TrainBase::Oft => {
-            let (mut store, config_json) =
-                OftParamStore::from_checkpoint_fresh(init, fresh_modules(&a, &cfg, &expert), &dev)?;
+            let (mut store, config_json) = OftParamStore::from_checkpoint(init, fresh, &dev)?;
             store.set_geometry_expert(expert.config.clone());
             let gripper = match a.gripper {
                 GripperArg::Signed => GripperConvention::Signed,
@@ -442,36 +435,28 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
                 labeler,
                 gripper,
             )?;
-            log_run(
-                &a,
-                &cfg,
-                "OpenVLA-OFT",
-                data.episodes().dataset(),
-                data.episodes().sampler(),
-            );
-            let files = CheckpointFiles {
-                config_json,
-                tokenizer,
-                vggt: expert.vggt.clone(),
-            };
+            let files = files(config_json);
             let learner = OftLearner {
                 store: &store,
                 data: &data,
                 files: Some(&files),
             };
-            train_with(&cfg, &learner, &opts)?
+            train_logged(&a, &cfg, "OpenVLA-OFT", &learner, &opts)?
         }
     };
     print_summary(&summary, out)
 }
 
-fn log_run(
+/// Logs what the run trains on, then trains it.
+fn train_logged<L: Learner>(
     a: &TrainArgs,
     cfg: &TrainConfig,
     base: &str,
-    ds: &strata_data::LeRobotDataset,
-    sampler: &strata_data::sampler::Sampler,
-) {
+    learner: &L,
+    opts: &RunOptions,
+) -> anyhow::Result<Summary> {
+    let ep = learner.episodes();
+    let (ds, sampler) = (ep.dataset(), ep.sampler());
     tracing::info!(
         "training {base} on {} ({} episodes, {} frames; {} train / {} dev episodes), {} + {} updates on {}",
         ds.root().display(),
@@ -483,6 +468,7 @@ fn log_run(
         cfg.stage2.steps,
         a.device.device
     );
+    Ok(train_with(cfg, learner, opts)?)
 }
 
 fn print_summary(summary: &Summary, out: &Path) -> anyhow::Result<()> {
@@ -509,9 +495,13 @@ pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
     let (expert, _, _) = geometry_expert(&a.checkpoint, None, a.vggt.as_deref(), DType::F32, &dev)?;
     let tokenizer = a.checkpoint.join("tokenizer.json");
     let labeler = WeakLabeler::new(None);
+    let fresh = FreshModules {
+        geometry_dim: expert.dim(),
+        seed: cfg.seed,
+        layers: None,
+    };
     let table = if oft {
-        let (store, _) =
-            OftParamStore::from_checkpoint(&a.checkpoint, expert.dim(), cfg.seed, &dev)?;
+        let (store, _) = OftParamStore::from_checkpoint(&a.checkpoint, fresh, &dev)?;
         let data = OftData::new(
             &a.dataset,
             &cfg.data,
@@ -529,8 +519,7 @@ pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
         };
         gains_of(&a, &learner, cfg.seed)?
     } else {
-        let (store, _) =
-            ParamStore::from_checkpoint_on(&a.checkpoint, expert.dim(), cfg.seed, &dev)?;
+        let (store, _) = ParamStore::from_checkpoint_fresh(&a.checkpoint, fresh, &dev)?;
         let data = TrainData::new(
             &a.dataset,
             &cfg.data,
@@ -560,11 +549,7 @@ pub fn run_gain(a: GainArgs) -> anyhow::Result<()> {
 }
 
 /// g_k of `learner` on its dev split, logged.
-fn gains_of<L: strata_train::learner::Learner>(
-    a: &GainArgs,
-    learner: &L,
-    seed: u64,
-) -> anyhow::Result<GainTable> {
+fn gains_of<L: Learner>(a: &GainArgs, learner: &L, seed: u64) -> anyhow::Result<GainTable> {
     tracing::info!(
         "measuring g_k on {} dev samples of {} on {}",
         learner.episodes().dev_items()?.len(),

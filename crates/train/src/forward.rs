@@ -106,7 +106,8 @@ impl Gate {
 #[derive(Debug, Clone)]
 pub struct LossOut {
     pub total: Tensor,
-    pub flow: Tensor,
+    /// The base policy's native action loss: π0's flow-matching MSE, OFT's L1 over the chunk.
+    pub action: Tensor,
     /// Mean BCE over the labelled samples (`None` when the batch has none).
     pub gate: Option<Tensor>,
     pub alpha: Tensor,
@@ -260,7 +261,7 @@ pub(crate) fn objective(
     };
     Ok(LossOut {
         total,
-        flow,
+        action: flow,
         gate: gate_loss,
         alpha: p.alpha,
         router_alpha: p.router_alpha,

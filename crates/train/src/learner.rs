@@ -19,7 +19,7 @@ use crate::checkpointing::loss_and_grads;
 use crate::config::{FlowTime, Precision, TrainConfig};
 use crate::data::TrainData;
 use crate::episodes::Episodes;
-use crate::forward::{per_sample_flow, Gate};
+use crate::forward::{per_sample_flow, Gate, LossOut};
 use crate::io::{write_atomic, write_json_atomic};
 use crate::params::{ParamStore, Stage, StageModel};
 use crate::{Error, Result};
@@ -205,23 +205,18 @@ fn mean(t: &Tensor) -> Result<f64> {
 
 impl StepLosses {
     /// The scalars of a π0 or OFT loss.
-    pub(crate) fn of(
-        total: &Tensor,
-        action: &Tensor,
-        gate: Option<&Tensor>,
-        labelled: usize,
-        alpha: &Tensor,
-        router_alpha: &Tensor,
-    ) -> Result<Self> {
+    pub(crate) fn of(l: &LossOut) -> Result<Self> {
         Ok(Self {
-            total: total.to_scalar::<f32>()? as f64,
-            action: action.to_scalar::<f32>()? as f64,
-            gate: gate
+            total: l.total.to_scalar::<f32>()? as f64,
+            action: l.action.to_scalar::<f32>()? as f64,
+            gate: l
+                .gate
+                .as_ref()
                 .map(|g| g.to_scalar::<f32>().map(f64::from))
                 .transpose()?,
-            labelled,
-            alpha_mean: mean(alpha)?,
-            router_alpha_mean: mean(router_alpha)?,
+            labelled: l.labelled,
+            alpha_mean: mean(&l.alpha)?,
+            router_alpha_mean: mean(&l.router_alpha)?,
         })
     }
 }
@@ -282,15 +277,7 @@ impl Learner for Pi0Learner<'_, '_> {
             ctx.dropout,
             ctx.gradient_checkpointing,
         )?;
-        let losses = StepLosses::of(
-            &l.total,
-            &l.flow,
-            l.gate.as_ref(),
-            l.labelled,
-            &l.alpha,
-            &l.router_alpha,
-        )?;
-        Ok((losses, grads))
+        Ok((StepLosses::of(&l)?, grads))
     }
 
     fn per_sample_losses(

@@ -27,7 +27,7 @@ use strata_vla::router::{GeometryRouter, HeadDropout};
 
 use crate::config::{GroupLrs, Precision, StageConfig, TrainConfig};
 use crate::episodes::Episodes;
-use crate::forward::{gate_bce, Gate};
+use crate::forward::{gate_bce, Gate, LossOut};
 use crate::learner::{CheckpointFiles, Learner, Objective, StepContext, StepLosses};
 use crate::oft_data::OftData;
 use crate::optim::{AdamW, UpdateStats};
@@ -126,25 +126,10 @@ impl OftParamStore {
     /// From an OFT checkpoint folder (`Oft::used_tensors`: released `.pt` heads or strata's
     /// single safetensors). A StrataVLA folder (`strata_config.json` beside it) brings its
     /// adapters and router; a plain OFT one gets fresh ones as the paper initialises them
-    /// (W_up = 0, so training starts from exactly OFT) after Llama layers {4, 15, 24}, for a
-    /// geometry memory of width `geometry_dim`. Returns the store and the folder's
-    /// `config.json` text.
+    /// (W_up = 0, so training starts from exactly OFT) as `fresh` says: by default after the
+    /// Llama layers of {4, 15, 24} that exist. Returns the store and the folder's `config.json`
+    /// text.
     pub fn from_checkpoint(
-        dir: &Path,
-        geometry_dim: usize,
-        seed: u64,
-        device: &Device,
-    ) -> Result<(Self, String)> {
-        let fresh = FreshModules {
-            geometry_dim,
-            seed,
-            layers: None,
-        };
-        Self::from_checkpoint_fresh(dir, fresh, device)
-    }
-
-    /// [`Self::from_checkpoint`] with fresh modules made as `fresh` says.
-    pub fn from_checkpoint_fresh(
         dir: &Path,
         fresh: FreshModules<'_>,
         device: &Device,
@@ -299,18 +284,6 @@ impl OftBatch {
     }
 }
 
-/// The loss terms (scalars) and the α the adapters used.
-#[derive(Debug, Clone)]
-pub struct OftLossOut {
-    pub total: Tensor,
-    /// finetune.py's L1 loss over the whole chunk.
-    pub l1: Tensor,
-    pub gate: Option<Tensor>,
-    pub alpha: Tensor,
-    pub router_alpha: Tensor,
-    pub labelled: usize,
-}
-
 /// The model's pass over a batch: the normalized chunk it predicts, the router's α and the
 /// α the adapters used.
 struct OftPass {
@@ -375,7 +348,7 @@ pub fn loss(
     gate: Gate,
     gate_weight: f64,
     dropout: Option<HeadDropout>,
-) -> Result<OftLossOut> {
+) -> Result<LossOut> {
     let p = pass(model, batch, gate, dropout)?;
     let l1 = model.oft.l1_losses(&p.predicted, &batch.actions)?.loss;
     let (gate_loss, labelled) = gate_bce(
@@ -389,9 +362,9 @@ pub fn loss(
         Some(bce) => (&l1 + (bce.to_dtype(l1.dtype())? * gate_weight)?)?,
         None => l1.clone(),
     };
-    Ok(OftLossOut {
+    Ok(LossOut {
         total,
-        l1,
+        action: l1,
         gate: gate_loss,
         alpha: p.alpha,
         router_alpha: p.router_alpha,
@@ -417,7 +390,7 @@ pub fn update(
     gate: Gate,
     gate_weight: f64,
     lrs: &BTreeMap<Group, f64>,
-) -> Result<(OftLossOut, UpdateStats)> {
+) -> Result<(LossOut, UpdateStats)> {
     let model = store.model(stage)?;
     let out = loss(&model, batch, gate, gate_weight, None)?;
     let grads = out.total.backward()?;
@@ -496,15 +469,7 @@ impl Learner for OftLearner<'_, '_> {
         let batch = self.data.batch(items)?.to_device(self.store.device())?;
         let l = loss(model, &batch, ctx.gate, ctx.gate_weight, ctx.dropout)?;
         let grads = l.total.backward()?;
-        let losses = StepLosses::of(
-            &l.total,
-            &l.l1,
-            l.gate.as_ref(),
-            l.labelled,
-            &l.alpha,
-            &l.router_alpha,
-        )?;
-        Ok((losses, grads))
+        Ok((StepLosses::of(&l)?, grads))
     }
 
     fn per_sample_losses(

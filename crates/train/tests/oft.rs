@@ -316,7 +316,7 @@ fn stage_two_lowers_the_l1_loss() {
     let mut last = 0.0;
     for _ in 0..30 {
         let (out, _) = update(&store, &mut opt, Stage::Two, &b, Gate::Router, 0.05, &lr).unwrap();
-        last = out.l1.to_scalar::<f32>().unwrap();
+        last = out.action.to_scalar::<f32>().unwrap();
         first.get_or_insert(last);
     }
     let first = first.unwrap();
@@ -579,7 +579,7 @@ fn lerobot_batches_train_a_tiny_oft() {
     let mut losses = Vec::new();
     for _ in 0..20 {
         let (out, _) = update(&store, &mut opt, Stage::Two, &b, Gate::Off, 0.0, &lr).unwrap();
-        losses.push(out.l1.to_scalar::<f32>().unwrap());
+        losses.push(out.action.to_scalar::<f32>().unwrap());
     }
     println!(
         "L1 on the LeRobot batch: {:.4} -> {:.4}",
