@@ -42,7 +42,8 @@ def rate(successes: int, n: int) -> dict[str, Any]:
 
 
 def curve(run: pathlib.Path) -> dict[str, list]:
-    """Training flow loss (every logged update) and dev loss (every evaluation) of one run."""
+    """Training action loss (every logged update: π0's flow loss, OFT's L1) and dev loss (every
+    evaluation) of one run."""
     train, dev = [], []
     path = run / "metrics.jsonl"
     if not path.exists():
@@ -50,7 +51,7 @@ def curve(run: pathlib.Path) -> dict[str, list]:
     for line in path.read_text().splitlines():
         r = json.loads(line)
         if r.get("kind") == "train":
-            train.append([r["step"], r["flow"]])
+            train.append([r["step"], r["flow"] if "flow" in r else r["l1"]])
         elif r.get("kind") == "dev":
             dev.append([r["step"], r["dev_loss"]])
     return {"train": train, "dev": dev}

@@ -28,47 +28,30 @@ VIDEO_TASKS=0 evaluate oft-single-task 0
 open_loop oft-single-task "$WORK/demos_task0"
 step "report"
 "$PY" - "$WORK" <<'PY'
-import json, math, shutil, sys
-work = sys.argv[1]
-ev = json.load(open(f"{work}/eval/oft-single-task/task0.json"))
-summary = json.load(open(f"{work}/oft-single-task/summary.json"))
-cfg = json.load(open(f"{work}/oft-single-task.config.json"))
-lines = [json.loads(l) for l in open(f"{work}/oft-single-task/metrics.jsonl")]
+import json, pathlib, shutil, sys
+sys.path.insert(0, "tools/libero")
+from spatial_report import model_result  # success with Wilson interval, milestones, open loop
+work = pathlib.Path(sys.argv[1])
+model = "oft-single-task"
+cfg = json.loads((work / f"{model}.config.json").read_text())
+lines = [json.loads(l) for l in (work / model / "metrics.jsonl").read_text().splitlines()]
 train = [r for r in lines if r["kind"] == "train"]
 out = {
     "what": "OpenVLA-OFT small (random init) trained by strata on 20 oracle demonstrations of "
             "LIBERO-Spatial task 0, evaluated from held-out init states (tools/libero/task0_oft.sh)",
-    "train": {"updates": summary["steps"], "batch_size": cfg["batch_size"],
-              "objective": summary["objective"], "first_losses": summary["first_losses"],
-              "last_losses": summary["last_losses"], "dev_losses": summary["dev_losses"],
-              # Compute time per update from the run's own lines (summary.json times only
-              # the last invocation).
-              "seconds_per_update": sum(r["seconds"] for r in train) / len(train)},
-    "eval": ev,
+    "batch_size": cfg["batch_size"],
+    # Compute time per update from the run's own lines (summary.json times one invocation).
+    "seconds_per_update": sum(r["seconds"] for r in train) / len(train),
+    **model_result(work, model),
 }
-k, n, z = ev["suite_summary"]["successes"], ev["suite_summary"]["trials"], 1.959964
-p = k / n
-centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-out["success_wilson_95"] = [round(centre - half, 3), round(centre + half, 3)]
-# Where the failures stopped (tools/libero/progress.py's milestones).
-stopped = {}
-for e in ev["episodes"]:
-    if not e["success"]:
-        m = e["progress"]["furthest"]
-        stopped[m] = stopped.get(m, 0) + 1
-out["failures_furthest_milestone"] = stopped
-# Open loop on the demonstration the run held out (`strata eval open-loop --dev-of`).
-ol = json.load(open(f"{work}/eval/oft-single-task/open_loop.json"))["overall"]
-out["open_loop"] = {k: ol[k] for k in ("first_action_mae", "chunk_mae", "queries")}
 json.dump(out, open("bench/results/libero_oft_task0.json", "w"), indent=1)
-shutil.copy(f"{work}/oft-single-task/loss.svg", "bench/results/libero_oft_task0_loss.svg")
+shutil.copy(work / model / "loss.svg", "bench/results/libero_oft_task0_loss.svg")
 # One success and one failure beside the numbers.
-eps = ev["episodes"]
+eps = json.loads((work / "eval" / model / "task0.json").read_text())["episodes"]
 for want, tag in ((True, "success"), (False, "failure")):
     e = next((e for e in eps if bool(e.get("success")) == want), None)
     if e is not None:
-        src = f"{work}/videos/oft-single-task/libero_spatial_task00_trial{e['trial']:03d}.mp4"
+        src = work / "videos" / model / f"libero_spatial_task00_trial{e['trial']:03d}.mp4"
         shutil.copy(src, f"bench/results/videos/libero_oft_task0_{tag}_trial{e['trial']:03d}.mp4")
-print(json.dumps({k: v for k, v in ev.items() if k != "episodes"}, indent=1)[:2000])
+print(json.dumps(out["overall"], indent=1))
 PY

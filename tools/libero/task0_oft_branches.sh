@@ -41,37 +41,14 @@ open_loop oft-single-task "$WORK/demos_task0"
 
 step "report"
 "$PY" - "$WORK" <<'PY'
-import json, math, sys
-work = sys.argv[1]
-def wilson(k, n, z=1.959964):
-    p = k / n
-    c = (p + z * z / (2 * n)) / (1 + z * z / n)
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return [round(c - h, 3), round(c + h, 3)]
-out = {"what": "the small OFT single-task model branched (tools/libero/task0_oft_branches.sh)", "models": {}}
-for model in ("oft-single-task", "oft-single-task-continued", "oft-single-task-depth"):
-    ev = json.load(open(f"{work}/eval/{model}/task0.json"))
-    lines = [json.loads(l) for l in open(f"{work}/{model}/metrics.jsonl")]
-    dev = [r for r in lines if r["kind"] == "dev"]
-    s = ev["suite_summary"]
-    stopped = {}
-    for e in ev["episodes"]:
-        if not e["success"]:
-            m = e["progress"]["furthest"]
-            stopped[m] = stopped.get(m, 0) + 1
-    routes = {}
-    for e in ev["episodes"]:
-        for k, v in (e.get("routes") or {}).items():
-            routes[k] = routes.get(k, 0) + v
-    out["models"][model] = {
-        "successes": s["successes"], "trials": s["trials"],
-        "success_wilson_95": wilson(s["successes"], s["trials"]),
-        "mean_steps": s["mean_steps"], "server_infer_ms_per_step": s["server_infer_ms_per_step"],
-        "last_dev_l1": dev[-1]["dev_loss"] if dev else None,
-        "failures_furthest_milestone": stopped, "routes": routes,
-        "open_loop_first_action_mae": json.load(
-            open(f"{work}/eval/{model}/open_loop.json"))["overall"]["first_action_mae"],
-    }
+import json, pathlib, sys
+sys.path.insert(0, "tools/libero")
+from spatial_report import model_result  # success with Wilson interval, milestones, open loop
+work = pathlib.Path(sys.argv[1])
+models = ("oft-single-task", "oft-single-task-continued", "oft-single-task-depth")
+out = {"what": "the small OFT single-task model branched (tools/libero/task0_oft_branches.sh)",
+       "models": {m: model_result(work, m) for m in models}}
 json.dump(out, open("bench/results/libero_oft_task0_branches.json", "w"), indent=1)
-print(json.dumps(out, indent=1))
+for m, r in out["models"].items():
+    print(m, json.dumps(r["overall"]), r["failures_furthest_milestone"], r["routes"])
 PY
