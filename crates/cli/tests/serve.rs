@@ -230,6 +230,9 @@ async fn openpi_protocol_errors_and_episodes() {
     // This test's first connection is still open; the three clients' may still be closing.
     let open = samples["strata_connections_open"];
     assert!((1.0..=4.0).contains(&open), "{open}");
+    // TCP slots: that websocket and this scrape at least, the closing clients' at most.
+    let tcp = samples["strata_tcp_connections"];
+    assert!((2.0..=5.0).contains(&tcp), "{tcp}");
     let route = |r: &str| samples[&format!("strata_geometry_routes_total{{route=\"{r}\"}}")];
     assert_eq!(
         route("bypass") + route("hit") + route("miss"),
@@ -245,6 +248,7 @@ async fn openpi_protocol_errors_and_episodes() {
     for (name, kind) in [
         ("strata_requests_total", "counter"),
         ("strata_connections_open", "gauge"),
+        ("strata_tcp_connections", "gauge"),
         ("strata_request_duration_seconds", "summary"),
     ] {
         assert!(text.contains(&format!("# TYPE {name} {kind}\n")), "{text}");

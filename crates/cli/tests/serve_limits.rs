@@ -283,6 +283,20 @@ async fn stalled_frames_share_one_budget_and_connections_are_limited() {
     }
     let m = metrics(port);
     assert!(m["timed_out"].as_u64().unwrap() >= 12, "{m}");
+    // A stalled frame's slot comes back when its session has ended, a moment after the client
+    // sees the close: wait for it (CI once opened the silent connections below while some were
+    // still held, so some of those were refused and the limit was never reached).
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        // The websocket above and this scrape.
+        let m = metrics(port);
+        if m["tcp_connections"].as_u64() == Some(2) {
+            break;
+        }
+        assert!(Instant::now() < deadline, "stalled slots not returned: {m}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let refused_before = metrics(port)["refused_connections"].as_u64().unwrap();
 
     // The connection limit: 16 open (15 silent + the websocket above), the 17th gets 503.
     let silent: Vec<TcpStream> = (0..15)
@@ -298,7 +312,7 @@ async fn stalled_frames_share_one_budget_and_connections_are_limited() {
         }
         std::thread::sleep(Duration::from_millis(100));
     };
-    assert_eq!(code, 503, "{body}");
+    assert_eq!(code, 503, "{body} {}", metrics(port));
     assert!(body.contains("--max-connections"), "{body}");
     drop(silent);
     drop(ws);
@@ -307,7 +321,7 @@ async fn stalled_frames_share_one_budget_and_connections_are_limited() {
         assert!(Instant::now() < deadline, "slots not returned");
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert!(metrics(port)["refused_connections"].as_u64().unwrap() >= 1);
+    assert!(metrics(port)["refused_connections"].as_u64().unwrap() > refused_before);
 }
 
 /// Slowloris headers, silent TCP connections and silent websockets are closed after their

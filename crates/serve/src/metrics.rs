@@ -65,6 +65,7 @@ impl Metrics {
             "timed_out": self.timed_out,
             "queued_requests": gauges.queued_requests,
             "buffered_bytes": gauges.buffered_bytes,
+            "tcp_connections": gauges.tcp_connections,
             "limits": {
                 "max_connections": gauges.max_connections,
                 "max_buffered_bytes": gauges.max_buffered_bytes,
@@ -149,6 +150,12 @@ impl Metrics {
             "Request bytes read from clients and not yet answered.",
             &one(gauges.buffered_bytes as f64),
         );
+        family(
+            "strata_tcp_connections",
+            "gauge",
+            "TCP connections holding a --max-connections slot now (this scrape's included).",
+            &one(gauges.tcp_connections as f64),
+        );
         let routes = Route::ALL
             .iter()
             .map(|&r| {
@@ -220,6 +227,9 @@ pub(crate) fn wants_prometheus(uri: &Uri, headers: &HeaderMap) -> Result<bool, S
 pub(crate) struct Gauges {
     pub queued_requests: usize,
     pub buffered_bytes: usize,
+    /// TCP connections holding a `--max-connections` slot (websockets, HTTP requests being
+    /// answered, the scrape itself, connections still sending their request head).
+    pub tcp_connections: usize,
     pub max_connections: usize,
     pub max_buffered_bytes: usize,
     pub max_queued_requests: usize,

@@ -31,6 +31,8 @@ pub(crate) struct AppState {
     pub options: ServeOptions,
     pub metrics: Mutex<Metrics>,
     pub budget: Arc<BufferBudget>,
+    /// The `--max-connections` slots; each TCP connection holds one until it closes.
+    pub slots: Arc<tokio::sync::Semaphore>,
     /// Turns true on the first shutdown signal.
     pub draining: watch::Receiver<bool>,
 }
@@ -44,6 +46,7 @@ impl AppState {
         Gauges {
             queued_requests: self.inference.waiting(),
             buffered_bytes: self.budget.held(),
+            tcp_connections: self.options.max_connections - self.slots.available_permits(),
             max_connections: self.options.max_connections,
             max_buffered_bytes: self.budget.limit(),
             max_queued_requests: self.options.max_queued_requests,

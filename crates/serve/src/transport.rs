@@ -61,6 +61,7 @@ pub async fn serve(
         options: options.clone(),
         metrics: Mutex::default(),
         budget: budget.clone(),
+        slots: slots.clone(),
         draining: draining.clone(),
     });
     let router = app(state.clone());
