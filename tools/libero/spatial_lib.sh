@@ -59,7 +59,8 @@ train() {  # train NAME INIT DATASET STAGE1 STAGE2 FLAGS...
     "$@" "${resume[@]}"
 }
 
-# Evaluation, one file per model and task, so a stopped evaluation resumes.
+# Evaluation, one file per model and task, so a stopped evaluation resumes. EVAL_FLAGS: more
+# `strata eval libero` flags (e.g. --no-cache).
 evaluate() {  # evaluate MODEL TASKS...
   local model=$1
   shift
@@ -72,6 +73,7 @@ evaluate() {  # evaluate MODEL TASKS...
     local extra=()
     [[ ",$VIDEO_TASKS," == *",$t,"* ]] && extra+=(--video-dir "$WORK/videos/$model")
     [ -n "$MAX_STEPS" ] && extra+=(--max-steps "$MAX_STEPS")
+    [ -n "${EVAL_FLAGS:-}" ] && read -ra more <<< "$EVAL_FLAGS" && extra+=("${more[@]}")
     step "evaluating $model on task $t ($TRIALS trials)"
     "$STRATA" eval libero --checkpoint "$ckpt" --suite libero_spatial --tasks "$t" --trials "$TRIALS" \
       --render-size "$RENDER" "${extra[@]}" --out "$out.tmp"
