@@ -105,11 +105,16 @@ pub enum Record {
         /// The native action loss, as `"flow"` (π0) or `"l1"` (OFT).
         #[serde(flatten)]
         action: ActionLoss,
+        /// The router's BCE and its labelled samples; `null` and 0 with geometry disabled (λ = 0:
+        /// the router is not trained).
         gate: Option<f64>,
         labelled: usize,
         gate_mode: String,
         alpha_mean: f64,
-        router_alpha_mean: f64,
+        /// Absent with geometry disabled.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        router_alpha_mean: Option<f64>,
+        /// Per group the optimizer updates (with geometry disabled: backbone and action expert).
         lr: std::collections::BTreeMap<String, f64>,
         grad_norm: f64,
         clipped: bool,
@@ -208,6 +213,12 @@ fn gate_for(cfg: &TrainConfig, global_step: u64) -> Gate {
     } else {
         Gate::Router
     }
+}
+
+/// Whether the optimizer updates `group`: with geometry disabled the adapters and the router
+/// reach no loss and are not saved, so they are left out.
+fn optimized(group: Group, geometry: bool) -> bool {
+    geometry || !matches!(group, Group::Adapter | Group::Router)
 }
 
 /// `RUN/split.json`: which dataset episodes the run trains on and which it holds out (`dev`).
@@ -432,7 +443,8 @@ impl<L: Learner> Run<'_, L> {
             let t0 = Instant::now();
             let u = self.update(&mut lp, st)?;
             let action = self.learner.objective().value(u.loss.action);
-            self.log.write(&u.record(stage, st, action, t0))?;
+            self.log
+                .write(&u.record(stage, st, action, self.cfg.geometry, t0))?;
             self.bar.set_position(st.global_step);
             self.bar
                 .set_message(format!("{} {:.4}", action.key(), u.loss.action));
@@ -498,9 +510,7 @@ impl<L: Learner> Run<'_, L> {
         let trainable: Vec<_> = learner
             .trainable(stage)
             .into_iter()
-            .filter(|(k, _)| {
-                cfg.geometry || !matches!(Group::of(k), Group::Adapter | Group::Router)
-            })
+            .filter(|(k, _)| optimized(Group::of(k), cfg.geometry))
             .collect();
         let mut opt = AdamW::new(trainable, cfg.adamw.clone())?;
         if st.stage_step > 0 && !extended {
@@ -671,8 +681,16 @@ impl<L: Learner> Run<'_, L> {
 }
 
 impl Update {
-    /// The update's `train` line for metrics.jsonl (`st` already advanced past it).
-    fn record(&self, stage: Stage, st: &TrainerState, action: ActionLoss, t0: Instant) -> Record {
+    /// The update's `train` line for metrics.jsonl (`st` already advanced past it); without
+    /// `geometry`, nothing of the untrained router or adapters.
+    fn record(
+        &self,
+        stage: Stage,
+        st: &TrainerState,
+        action: ActionLoss,
+        geometry: bool,
+        t0: Instant,
+    ) -> Record {
         let l = &self.loss;
         Record::Train {
             step: st.global_step,
@@ -680,8 +698,8 @@ impl Update {
             stage_step: st.stage_step,
             loss: l.total,
             action,
-            gate: l.gate,
-            labelled: l.labelled,
+            gate: l.gate.filter(|_| geometry),
+            labelled: if geometry { l.labelled } else { 0 },
             gate_mode: match self.gate {
                 Gate::Forced(_) => "forced",
                 Gate::Router => "router",
@@ -689,10 +707,11 @@ impl Update {
             }
             .into(),
             alpha_mean: l.alpha_mean,
-            router_alpha_mean: l.router_alpha_mean,
+            router_alpha_mean: geometry.then_some(l.router_alpha_mean),
             lr: self
                 .lrs
                 .iter()
+                .filter(|(&g, _)| optimized(g, geometry))
                 .map(|(g, v)| (g.name().to_string(), *v))
                 .collect(),
             grad_norm: self.stats.grad_norm,

@@ -326,7 +326,28 @@ fn geometry_disabled_runs_write_plain_pi0_checkpoints_and_resume() {
     cfg.geometry = false;
     cfg.stage1.steps = 0;
     fx.run(&cfg, "base_full", false, None, &store(1));
-    let full = losses(&train_records(&fx.dir.path().join("base_full")));
+    let records = train_records(&fx.dir.path().join("base_full"));
+    // The metric lines say nothing of the untrained router and adapters.
+    let mut lines = 0;
+    for r in &records {
+        if let Record::Train {
+            gate,
+            labelled,
+            router_alpha_mean,
+            lr,
+            ..
+        } = r
+        {
+            lines += 1;
+            assert_eq!((*gate, *labelled, *router_alpha_mean), (None, 0, None));
+            assert_eq!(
+                lr.keys().map(String::as_str).collect::<Vec<_>>(),
+                ["action_expert", "backbone"]
+            );
+        }
+    }
+    assert!(lines > 0);
+    let full = losses(&records);
     fx.run(&cfg, "base_stop", false, Some(4), &store(1));
     fx.run(&cfg, "base_stop", true, None, &store(999));
     assert_eq!(
