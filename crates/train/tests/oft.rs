@@ -109,16 +109,28 @@ fn paper_row_is_the_oft_row() {
     );
 }
 
-#[test]
-fn stage_one_trains_adapters_and_router_only() {
-    let (w, io) = fixture();
-    let store = OftParamStore::new(
-        tensors(&w, true),
+/// The fixture's tiny OFT with its adapters and router (`zero_up`: the paper's zero
+/// up-projections).
+fn fixture_store(w: &HashMap<String, Tensor>, zero_up: bool) -> OftParamStore {
+    OftParamStore::new(
+        tensors(w, zero_up),
         OftConfig::tiny(),
         strata_cfg(),
         &Device::Cpu,
     )
-    .unwrap();
+    .unwrap()
+}
+
+/// AdamW over Stage II's tensors, every group at 1e-3.
+fn stage_two_optimizer(store: &OftParamStore) -> (AdamW, BTreeMap<Group, f64>) {
+    let opt = AdamW::new(store.trainable(Stage::Two), AdamWConfig::default()).unwrap();
+    (opt, Group::ALL.iter().map(|&g| (g, 1e-3)).collect())
+}
+
+#[test]
+fn stage_one_trains_adapters_and_router_only() {
+    let (w, io) = fixture();
+    let store = fixture_store(&w, true);
     let before: HashMap<String, Vec<f32>> = store
         .vars()
         .iter()
@@ -173,13 +185,7 @@ fn stage_one_trains_adapters_and_router_only() {
 #[test]
 fn stage_two_every_parameter_gets_a_gradient() {
     let (w, io) = fixture();
-    let store = OftParamStore::new(
-        tensors(&w, false),
-        OftConfig::tiny(),
-        strata_cfg(),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let store = fixture_store(&w, false);
     let model = store.model(Stage::Two).unwrap();
     let out = loss(&model, &batch(&io, DType::F32), Gate::Router, 0.05, None).unwrap();
     let grads = out.total.backward().unwrap();
@@ -302,16 +308,9 @@ fn gradients_match_finite_differences() {
 #[test]
 fn stage_two_lowers_the_l1_loss() {
     let (w, io) = fixture();
-    let store = OftParamStore::new(
-        tensors(&w, true),
-        OftConfig::tiny(),
-        strata_cfg(),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let store = fixture_store(&w, true);
     let b = batch(&io, DType::F32);
-    let mut opt = AdamW::new(store.trainable(Stage::Two), AdamWConfig::default()).unwrap();
-    let lr: BTreeMap<Group, f64> = Group::ALL.iter().map(|&g| (g, 1e-3)).collect();
+    let (mut opt, lr) = stage_two_optimizer(&store);
     let mut first = None;
     let mut last = 0.0;
     for _ in 0..30 {
@@ -331,16 +330,9 @@ fn a_trained_model_is_saved_and_served() {
     use strata_serve::msgpack::{NdArray, Value};
     use strata_serve::server::{CheckpointOptions, RobotProfile, Runner};
     let (w, io) = fixture();
-    let store = OftParamStore::new(
-        tensors(&w, true),
-        OftConfig::tiny(),
-        strata_cfg(),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let store = fixture_store(&w, true);
     let b = batch(&io, DType::F32);
-    let mut opt = AdamW::new(store.trainable(Stage::Two), AdamWConfig::default()).unwrap();
-    let lr: BTreeMap<Group, f64> = Group::ALL.iter().map(|&g| (g, 1e-3)).collect();
+    let (mut opt, lr) = stage_two_optimizer(&store);
     // The folder: released-layout statistics and config, strata's weights file, a tokenizer
     // and a tiny VGGT for the expert.
     let dir = oft_folder::released_folder(&w);
@@ -574,8 +566,7 @@ fn lerobot_batches_train_a_tiny_oft() {
         .unwrap();
     assert!(proprio.iter().all(|p| (-1.0..=1.0).contains(p)));
 
-    let mut opt = AdamW::new(store.trainable(Stage::Two), AdamWConfig::default()).unwrap();
-    let lr: BTreeMap<Group, f64> = Group::ALL.iter().map(|&g| (g, 1e-3)).collect();
+    let (mut opt, lr) = stage_two_optimizer(&store);
     let mut losses = Vec::new();
     for _ in 0..20 {
         let (out, _) = update(&store, &mut opt, Stage::Two, &b, Gate::Off, 0.0, &lr).unwrap();
