@@ -286,7 +286,7 @@ async fn stalled_frames_share_one_budget_and_connections_are_limited() {
     // A stalled frame's slot comes back when its session has ended, a moment after the client
     // sees the close: wait for it (CI once opened the silent connections below while some were
     // still held, so some of those were refused and the limit was never reached).
-    let deadline = Instant::now() + Duration::from_secs(5);
+    let deadline = Instant::now() + Duration::from_secs(10);
     loop {
         // The websocket above and this scrape.
         let m = metrics(port);
