@@ -18,7 +18,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}
-MORE=${MORE:-2} STAGE1=${STAGE1:-1} # unused here; spatial_lib.sh checks them
 MODELS=${MODELS:-oft-single-task-depth single-task-depth}
 VARIANTS=${VARIANTS:-no-cache exact-all fixed-r0 fixed-r4 fixed-r8}
 VIDEO_TASKS=${VIDEO_TASKS:-none} # no videos unless asked for
@@ -110,7 +109,8 @@ path.write_text(json.dumps(out, indent=1) + "\n")
 for model, rows in out["models"].items():
     print(model)
     for v, r in rows.items():
-        print(f"  {v:10s} {r['successes']}/{r['trials']} hit {r['hit_rate']:.3f} calls -{r['expert_call_reduction']:.3f} "
-              f"peak {r['peak_entries']} ms/query {r['policy_ms_per_query']:.0f}")
+        print(f"  {v:10s} {r['successes']}/{r['trials']}  hits {100 * r['hit_rate']:.1f} %  expert calls "
+              f"{r['expert_calls']} (-{100 * r['expert_call_reduction']:.1f} %)  peak entries {r['peak_entries']}  "
+              f"{r['policy_ms_per_query']:.0f} ms/query")
 print(path)
 PY

@@ -1,5 +1,6 @@
 # The stages of tools/libero/spatial.sh as functions, shared with tools/libero/task0_branches.sh.
-# Sourced, not run, from the repository root, after the caller has set WORK, MORE and STAGE1: the
+# Sourced, not run, from the repository root, after the caller has set WORK (and, if it trains
+# branches, MORE and STAGE1, checked here before anything runs): the
 # settings both scripts share get their defaults here (spatial.sh documents them).
 EPISODES=${EPISODES:-20}
 NOISE=${NOISE:-0.1}
@@ -14,7 +15,7 @@ STRATA=${STRATA:-target/release/strata}
 PY=${PY:-target/libero-venv/bin/python}
 [ -x "$STRATA" ] || { echo "no strata binary at $STRATA (cargo build --release -p strata-cli)" >&2; exit 1; }
 [ -x "$PY" ] || { echo "no LIBERO venv at $PY (tools/libero/make_venv.sh target/libero-venv)" >&2; exit 1; }
-[ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
+[ -z "${MORE:-}" ] || [ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
 root=$(pwd)
 step() { echo "== $(date +%T) $*" >&2; }
 
