@@ -298,21 +298,35 @@ async fn stalled_frames_share_one_budget_and_connections_are_limited() {
     }
     let refused_before = metrics(port)["refused_connections"].as_u64().unwrap();
 
-    // The connection limit: 16 open (15 silent + the websocket above), the 17th gets 503.
-    let silent: Vec<TcpStream> = (0..15)
-        .map(|_| TcpStream::connect(("127.0.0.1", port)).unwrap())
-        .collect();
-    // Until the server has accepted all 16 (under load that takes a moment), a check gets in;
-    // then the 17th is refused. The header timeout (10 s) keeps the silent ones open meanwhile.
-    let deadline = Instant::now() + Duration::from_secs(5);
+    // The connection limit: 16 open (15 silent + the websocket above), the 17th gets 503. A
+    // slot comes back a moment after its client has read the end of the answer, so a silent
+    // connection opened right after a scrape can itself be refused (CI failed so once; with a
+    // scrape just before the last one, 2 runs in 11 failed here): each such refusal, seen in
+    // the counters of a scrape that got in, is replaced by a new silent connection after a
+    // pause.
+    // The header timeout (10 s) keeps the silent ones open meanwhile.
+    let connect = || TcpStream::connect(("127.0.0.1", port)).unwrap();
+    let mut silent: Vec<TcpStream> = (0..15).map(|_| connect()).collect();
+    let mut refused_seen = refused_before;
+    let deadline = Instant::now() + Duration::from_secs(10);
     let (code, body) = loop {
-        let (code, body, _) = http_get(port, "/healthz");
-        if code == 503 || Instant::now() > deadline {
+        let (code, body, _) = http_get(port, "/metrics");
+        if code != 200 || Instant::now() > deadline {
             break (code, body);
         }
+        let m: serde_json::Value = serde_json::from_str(&body).unwrap();
+        let refused = m["refused_connections"].as_u64().unwrap();
         std::thread::sleep(Duration::from_millis(100));
+        silent.extend((refused_seen..refused).map(|_| connect()));
+        refused_seen = refused;
     };
-    assert_eq!(code, 503, "{body} {}", metrics(port));
+    assert_eq!(code, 503, "{body}");
+    eprintln!(
+        "silent connections refused and replaced: {}",
+        refused_seen - refused_before
+    );
+    // Exactly 15 silent connections were held when the 17th was refused.
+    assert_eq!(silent.len() as u64 - (refused_seen - refused_before), 15);
     assert!(body.contains("--max-connections"), "{body}");
     drop(silent);
     drop(ws);
