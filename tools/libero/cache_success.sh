@@ -34,7 +34,7 @@ key_of() {  # key_of VARIANT -> the cache_key JSON (empty: the default key)
 variant_run() {  # variant_run MODEL VARIANT -> a run folder whose latest checkpoint is the variant
   local model=$1 variant=$2 src rel run
   src=$(latest "$WORK/$model")
-  rel=$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["path"])' "$WORK/$model/latest.json")
+  rel=${src#"$WORK/$model/"}
   run="$WORK/cache/$model/$variant"
   mkdir -p "$run/$rel"
   for f in "$src"/*; do
@@ -85,19 +85,16 @@ for model in os.environ["MODELS"].split():
         r = model_result(work, f"cache/{model}/{variant}")
         if r is None:
             continue
-        episodes = json.loads((work / "eval" / "cache" / model / variant / "task0.json").read_text())["episodes"]
-        queries = sum(e["queries"] for e in episodes)
-        c, routes = r["cache"], r["routes"]
+        c, routes, queries = r["cache"], r["routes"], r["overall"]["queries"]
         # Expert calls: every query routed to geometry that the cache did not answer.
         active = queries - routes.get("bypass", 0)
         calls = routes.get("miss", 0)
         rows[variant] = {
             **r["overall"],
-            "queries": queries,
             "hit_rate": c["hits"] / queries if queries else None,
             "write_rate": c["writes"] / queries if queries else None,
             "skip_rate": c["router_skips"] / queries if queries else None,
-            "peak_entries": max(((e.get("cache") or {}).get("peak_entries", 0) for e in episodes), default=0),
+            "peak_entries": c["peak_entries"],
             "expert_calls": calls,
             "expert_call_reduction": 1 - calls / active if active else None,
             "failures_furthest_milestone": r["failures_furthest_milestone"],

@@ -75,6 +75,7 @@ def model_result(work: pathlib.Path, model: str) -> dict[str, Any] | None:
         for k, v in (e.get("routes") or {}).items():
             routes[k] = routes.get(k, 0) + v
     cache = {k: sum((e.get("cache") or {}).get(k, 0) for e in episodes) for k in ("hits", "writes", "router_skips")}
+    cache["peak_entries"] = max(((e.get("cache") or {}).get("peak_entries", 0) for e in episodes), default=0)
     queries = sum(e["queries"] for e in episodes)
     policy_ms = sum(e["policy_ms"] for e in episodes)
     # Where the failures stopped: the furthest milestone of each failed episode (progress.py).
@@ -87,6 +88,7 @@ def model_result(work: pathlib.Path, model: str) -> dict[str, Any] | None:
         "model": model,
         "overall": {**rate(sum(e["success"] for e in episodes), len(episodes)),
                     "mean_steps": sum(e["steps"] for e in episodes) / len(episodes),
+                    "queries": queries,
                     "policy_ms_per_query": policy_ms / queries if queries else None,
                     "errors": sum(e["error"] is not None for e in episodes)},
         "tasks": tasks,
