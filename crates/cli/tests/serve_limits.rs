@@ -321,15 +321,30 @@ async fn stalled_frames_share_one_budget_and_connections_are_limited() {
         refused_seen = refused;
     };
     assert_eq!(code, 503, "{body}");
-    eprintln!(
-        "silent connections refused and replaced: {}",
-        refused_seen - refused_before
-    );
-    // Exactly 15 silent connections were held when the 17th was refused.
-    assert_eq!(silent.len() as u64 - (refused_seen - refused_before), 15);
     assert!(body.contains("--max-connections"), "{body}");
-    drop(silent);
+    // How many silent connections were refused in all: the websocket's slot freed, the
+    // counters read (every refusal since `refused_before` is a silent connection or a probe).
+    let mut probes_refused = 1;
     drop(ws);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let m = loop {
+        let (code, body, _) = http_get(port, "/metrics");
+        if code == 200 {
+            break serde_json::from_str::<serde_json::Value>(&body).unwrap();
+        }
+        probes_refused += 1;
+        assert!(
+            Instant::now() < deadline,
+            "no slot came back: {code} {body}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let silent_refused =
+        m["refused_connections"].as_u64().unwrap() - refused_before - probes_refused;
+    eprintln!("silent connections refused and replaced: {silent_refused}");
+    // Exactly 15 silent connections were held when the 17th was refused.
+    assert_eq!(silent.len() as u64 - silent_refused, 15, "{m}");
+    drop(silent);
     let deadline = Instant::now() + Duration::from_secs(5);
     while http_get(port, "/healthz").0 != 200 {
         assert!(Instant::now() < deadline, "slots not returned");
