@@ -1,13 +1,17 @@
 //! The models' dense projections, each one 2-D GEMM: [`Linear`] (`y = x·Wᵀ + b`, with an f32
 //! CPU custom op, `LinearCpu`, that writes the bias and product in one pass and has its own
-//! backward) and [`patch_embed`] (a stride-p `Conv2d` as a GEMM over the patches).
+//! backward), its bf16 form for inference (`LinearBf16`, [`super::bf16_gemm`]) and
+//! [`patch_embed`] (a stride-p `Conv2d` as a GEMM over the patches).
+
+use std::sync::Arc;
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::bf16_gemm::PackedBf16;
 use super::gemm::{gemm_into, Mat};
 use super::kernels::f32_slice;
-use super::{fused_norms, is_cpu_f32, tracked};
+use super::{cpu_bf16_products, fused_norms, is_cpu_f32, tracked};
 
 /// `y = x·Wᵀ + b` as one 2-D GEMM over all leading dims (candle's `Linear` would run one GEMM per
 /// batch entry against a broadcast weight).
@@ -15,14 +19,21 @@ use super::{fused_norms, is_cpu_f32, tracked};
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
+    /// The weight and bias packed for bf16 products ([`Linear::with_bf16_products`]).
+    bf16: Option<Arc<PackedBf16>>,
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+        Self {
+            weight,
+            bias,
+            bf16: None,
+        }
     }
 
-    /// Loads `weight` `[out, in]` and, if `bias`, `bias` `[out]` (PyTorch `nn.Linear` names).
+    /// Loads `weight` `[out, in]` and, if `bias`, `bias` `[out]` (PyTorch `nn.Linear` names);
+    /// packed for bf16 products when [`super::set_cpu_bf16_products`] is on.
     pub fn load(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get((out_dim, in_dim), "weight")?;
         let bias = if bias {
@@ -30,7 +41,28 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self::new(weight, bias))
+        let linear = Self::new(weight, bias);
+        if cpu_bf16_products() {
+            linear.with_bf16_products()
+        } else {
+            Ok(linear)
+        }
+    }
+
+    /// This layer with its weight rounded to bf16 and packed once, so that inference on f32 CPU
+    /// inputs multiplies in bf16 with f32 sums (`LinearBf16`). Unchanged where that cannot apply:
+    /// a trained weight (a variable: it changes every update), one off the CPU or not f32, or a
+    /// CPU without AVX512-BF16. Inputs that take part in a backward pass still run in f32.
+    pub fn with_bf16_products(mut self) -> Result<Self> {
+        let constant_f32 = |t: &Tensor| !t.track_op() && is_cpu_f32(t);
+        if !constant_f32(&self.weight) || !self.bias.as_ref().is_none_or(constant_f32) {
+            return Ok(self);
+        }
+        let (n, k) = self.weight.dims2()?;
+        let w = self.weight.flatten_all()?.to_vec1::<f32>()?;
+        let b = self.bias.as_ref().map(Tensor::to_vec1::<f32>).transpose()?;
+        self.bf16 = PackedBf16::pack(&w, n, k, b.as_deref()).map(Arc::new);
+        Ok(self)
     }
 }
 
@@ -40,7 +72,14 @@ impl Module for Linear {
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
-        let y = if self.cpu_f32(x) {
+        let bf16 = self
+            .bf16
+            .as_ref()
+            .filter(|_| is_cpu_f32(x) && !x.track_op());
+        let y = if let Some(packed) = bf16 {
+            x2.contiguous()?
+                .apply_op1_no_bwd(&LinearBf16(Arc::clone(packed)))?
+        } else if self.cpu_f32(x) {
             let train =
                 tracked(&[x, &self.weight]) || self.bias.as_ref().is_some_and(|b| b.track_op());
             match (&self.bias, train) {
@@ -144,6 +183,34 @@ impl LinearCpu {
             None
         };
         Ok((dx, dw))
+    }
+}
+
+/// `x[M, K] · W[N, K]ᵀ (+ b[N])` on the CPU with bf16 products and f32 sums, W and b packed
+/// at load ([`PackedBf16`]); inference only (no backward).
+struct LinearBf16(Arc<PackedBf16>);
+
+impl candle_core::CustomOp1 for LinearBf16 {
+    fn name(&self) -> &'static str {
+        "linear-bf16"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = f32_slice(s, l, self.name())?;
+        let (m, k) = l.shape().dims2()?;
+        if k != self.0.k() {
+            candle_core::bail!(
+                "linear-bf16: input [{m}, {k}] against weight [{}, {}]",
+                self.0.n(),
+                self.0.k()
+            );
+        }
+        let y = self.0.matmul(x, m);
+        Ok((candle_core::CpuStorage::F32(y), (m, self.0.n()).into()))
     }
 }
 
@@ -318,6 +385,37 @@ mod tests {
     use super::*;
     use crate::nn::tests::max_abs;
     use candle_core::{DType, Device};
+
+    /// The packed bf16 form against the f32 layer on a 3-D, strided input: within bf16
+    /// rounding, and not the f32 result itself; variables (training) keep the f32 path.
+    #[test]
+    fn bf16_products_stay_within_bf16_rounding() {
+        if !crate::nn::bf16_gemm::available() {
+            eprintln!("skipped: this CPU has no AVX512-BF16");
+            return;
+        }
+        let dev = &Device::Cpu;
+        let (k, n) = (300, 45);
+        let w = Tensor::randn(0f32, 1.0, (n, k), dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, n, dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, k, 13), dev)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap();
+        let f32_layer = Linear::new(w.clone(), Some(b.clone()));
+        let want = f32_layer.forward(&x).unwrap();
+        let bf16_layer = f32_layer.with_bf16_products().unwrap();
+        assert!(bf16_layer.bf16.is_some());
+        let got = bf16_layer.forward(&x).unwrap();
+        assert_eq!(got.dims(), [2, 13, n]);
+        let rel = max_abs(&got, &want) / (k as f64).sqrt();
+        assert!(rel < 2e-2 && rel > 1e-6, "bf16 against f32: {rel}");
+        let var = candle_core::Var::from_tensor(&w).unwrap();
+        let trained = Linear::new(var.as_tensor().clone(), Some(b))
+            .with_bf16_products()
+            .unwrap();
+        assert!(trained.bf16.is_none(), "a variable's weight must stay f32");
+    }
 
     #[test]
     fn fused_inference_linear_matches_the_matmul() {

@@ -11,6 +11,8 @@
 //! One job per file:
 //! - `linear`: [`Linear`] (one GEMM over all leading dims, with an f32 CPU op and its backward)
 //!   and [`patch_embed`];
+//! - `bf16_gemm`: bf16 products with f32 sums on AVX512-BF16 CPUs (`Linear`'s inference form
+//!   under [`set_cpu_bf16_products`]);
 //! - `gemm`: checked wrappers over the `gemm` crate for strided f32 operands (`Linear`,
 //!   attention);
 //! - `norms`: [`LayerNorm`], [`layer_norm`], [`rms_norm`]; `fused_norms`: their f32 CPU
@@ -31,6 +33,7 @@ use candle_core::{DType, Tensor};
 
 mod activations;
 mod attention;
+pub mod bf16_gemm;
 mod fused_norms;
 mod gemm;
 mod kernels;
@@ -46,6 +49,31 @@ pub use linear::{patch_embed, Linear};
 pub use norms::{layer_norm, rms_norm, LayerNorm};
 pub use rope::rope;
 pub use softmax::{masked_softmax, softmax_last_dim, softmax_last_dim_inplace};
+
+/// Whether [`Linear::load`] packs weights for bf16 products ([`set_cpu_bf16_products`]).
+static CPU_BF16_PRODUCTS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Makes every [`Linear`] loaded from now on multiply in bf16 (f32 sums) on the CPU
+/// ([`Linear::with_bf16_products`]): the CPU's `--dtype bf16` (issue 16 §2), where the model keeps
+/// f32 activations, norms, softmax, RoPE and attention, and only the dense layers' products round
+/// their operands to bf16. A process-wide setting, like the thread count: the commands set it
+/// once, before loading. Refused (naming why) on a CPU without AVX512-BF16.
+pub fn set_cpu_bf16_products(on: bool) -> std::result::Result<(), String> {
+    if on && !bf16_gemm::available() {
+        return Err(
+            "bf16 products on the CPU need AVX-512F with AVX512-BF16, which this CPU lacks \
+             (candle's CPU matmul has no bf16 kernel); use f32 or f16"
+                .into(),
+        );
+    }
+    CPU_BF16_PRODUCTS.store(on, std::sync::atomic::Ordering::Relaxed);
+    Ok(())
+}
+
+/// Whether [`set_cpu_bf16_products`] is on.
+pub fn cpu_bf16_products() -> bool {
+    CPU_BF16_PRODUCTS.load(std::sync::atomic::Ordering::Relaxed)
+}
 
 /// Whether any of `ts` takes part in a backward pass.
 pub(crate) fn tracked(ts: &[&Tensor]) -> bool {
