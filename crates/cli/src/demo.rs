@@ -143,7 +143,7 @@ fn build(args: &DemoArgs, spec: &RandomStrata) -> anyhow::Result<StrataPolicy<Ge
     let t0 = std::time::Instant::now();
     // Host-drawn weights: the same model on every device and dtype.
     let policy: StrataPolicy<GeometryEncoder> =
-        StrataPolicy::random_on(spec, WeightSource::Host, args.device.dtype, &dev)?;
+        StrataPolicy::random_on(spec, WeightSource::Host, args.device.model_dtype(), &dev)?;
     let on = if dev.is_cpu() && args.device.dtype == DType::F32 {
         String::new()
     } else {

@@ -34,7 +34,7 @@ pub struct GeometryArgs {
 
 pub fn run(args: GeometryArgs) -> anyhow::Result<()> {
     let dev = args.device.open()?;
-    let dtype = args.device.dtype;
+    let dtype = args.device.model_dtype();
     let t0 = Instant::now();
     let aggregator = match &args.aggregator_config {
         Some(path) => {

@@ -209,9 +209,17 @@ fn golden(
     device: device::DeviceArgs,
     tolerance: Option<f64>,
 ) -> anyhow::Result<ExitCode> {
+    // bf16 on the CPU loads f32 tensors and rounds the dense layers' products to bf16: held
+    // to bf16's low-precision tolerance, which a f32 model dtype would not raise to.
+    let cpu_bf16 = device.model_dtype() != device.dtype;
+    let bf16_default = cpu_bf16 && tolerance.is_none();
+    let tolerance = match tolerance {
+        None if cpu_bf16 => strata_golden::low_precision_tolerance(device.dtype),
+        t => t,
+    };
     let opts = strata_golden::RunOptions {
         device: device.open()?,
-        dtype: device.dtype,
+        dtype: device.model_dtype(),
         tolerance,
     };
     let env_dirs = strata_golden::env_fixture_dirs();
@@ -229,7 +237,7 @@ fn golden(
         dirs
     };
     dirs.extend(env_dirs);
-    if opts.device.is_cuda() || opts.dtype != candle_core::DType::F32 || tolerance.is_some() {
+    if opts.device.is_cuda() || device.dtype != candle_core::DType::F32 || tolerance.is_some() {
         println!(
             "# device {}, dtype {}, float tolerance {}",
             device.device,
@@ -238,6 +246,10 @@ fn golden(
                 tolerance,
                 strata_golden::low_precision_tolerance(opts.dtype)
             ) {
+                (Some(t), _) if bf16_default => format!(
+                    "{t:.2e} = {} unit roundoffs of bf16 (bf16 products, f32 tensors)",
+                    strata_golden::LOW_PRECISION_ROUNDINGS
+                ),
                 (Some(t), _) => format!("{t:.1e} (--tolerance)"),
                 (None, Some(t)) => format!(
                     "max(fixture, {t:.2e} = {} unit roundoffs)",

@@ -139,7 +139,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
             tokenizer: a.tokenizer.clone(),
             default_prompt: a.default_prompt.clone(),
             unnorm_key: a.unnorm_key.clone(),
-            dtype: a.device.dtype,
+            dtype: a.device.model_dtype(),
             device: dev,
         },
     )?;

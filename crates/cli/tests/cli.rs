@@ -515,9 +515,11 @@ fn cuda_device_needs_the_cuda_feature() {
 }
 
 /// The half-precision path (f32 norms, softmax, RoPE and mask; f32 action heads) on the CPU in
-/// f16, held to the low-precision tolerance; bf16, which candle's CPU matmul lacks, is refused.
+/// f16, held to the low-precision tolerance; bf16 on the CPU (bf16 products in every Linear,
+/// f32 tensors) passes under bf16's tolerance where the CPU has AVX512-BF16, and is refused,
+/// naming the missing instructions, where it has not.
 #[test]
-fn golden_runs_in_f16_and_refuses_bf16_on_the_cpu() {
+fn golden_runs_in_f16_and_bf16_on_the_cpu() {
     let out = strata()
         .args(["golden", "--dtype", "f16"])
         .output()
@@ -533,8 +535,24 @@ fn golden_runs_in_f16_and_refuses_bf16_on_the_cpu() {
         .args(["golden", "--dtype", "bf16"])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("bf16 runs on CUDA only"));
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    if strata_models::nn::bf16_gemm::available() {
+        assert!(out.status.success(), "{stdout}{stderr}");
+        assert!(
+            stdout.contains("dtype bf16") && stdout.contains("bf16 products"),
+            "{stdout}"
+        );
+        assert!(
+            stdout.contains("golden: 52 passed, 0 failed, 0 skipped"),
+            "{stdout}"
+        );
+    } else {
+        assert_eq!(out.status.code(), Some(1));
+        assert!(stderr.contains("AVX512-BF16"), "{stderr}");
+    }
     // An explicit tolerance overrides every float tolerance (here: impossibly tight for f16).
     let out = strata()
         .args(["golden", "--dtype", "f16", "--tolerance", "1e-9"])

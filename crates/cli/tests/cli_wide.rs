@@ -268,7 +268,8 @@ fn works_outside_the_repository() {
 }
 
 /// `strata geometry --dtype f16` runs VGGT in f16 (on the CPU) and saves the memory in f16,
-/// within half-precision rounding of the f32 memory; bf16 on the CPU is refused.
+/// within half-precision rounding of the f32 memory; bf16 on the CPU (bf16 products, f32
+/// tensors) saves an f32 memory within bf16 rounding, or is refused without AVX512-BF16.
 #[test]
 fn geometry_takes_the_dtype() {
     use candle_core::{DType, Device};
@@ -330,19 +331,23 @@ fn geometry_takes_the_dtype() {
     // Not bit-equal (it really ran in f16), and within the golden f16 tolerance (16 u).
     assert!(err > 0.0 && err < 7.8e-3, "relative error {err}");
 
-    let out = strata_in(
-        dir.path(),
-        &[
-            "geometry", "--vggt", "x", "--out", "y", "--dtype", "bf16", "z.png",
-        ],
-    )
-    .output()
-    .unwrap();
-    assert!(
-        text(&out).1.contains("bf16 runs on CUDA only"),
-        "{}",
-        text(&out).1
-    );
+    if strata_models::nn::bf16_gemm::available() {
+        let bf16 = memory("bf16");
+        assert_eq!(bf16.dtype(), DType::F32);
+        let err = max(&(&bf16 - &full).unwrap()) / max(&full);
+        // Rounded products (not f32), within the golden bf16 tolerance (16 u = 6.25e-2).
+        assert!(err > 1e-5 && err < 6.25e-2, "bf16 relative error {err}");
+    } else {
+        let out = strata_in(
+            dir.path(),
+            &[
+                "geometry", "--vggt", "x", "--out", "y", "--dtype", "bf16", "z.png",
+            ],
+        )
+        .output()
+        .unwrap();
+        assert!(text(&out).1.contains("AVX512-BF16"), "{}", text(&out).1);
+    }
 }
 
 /// Output into a pipe whose reader is gone (`strata train --print-config | head -0`) ends the

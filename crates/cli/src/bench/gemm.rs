@@ -1,5 +1,7 @@
 //! `strata bench gemm`: the f32 matrix-multiply roof of this machine as candle reaches it, on the
-//! shapes the π0 and VGGT rows multiply (issue 16 reports every row as a fraction of it).
+//! shapes the π0 and VGGT rows multiply (issue 16 reports every row as a fraction of it), and
+//! beside it the bf16 roof of strata's own kernel where the CPU has AVX512-BF16
+//! (`strata_models::nn::bf16_gemm`: bf16 products, f32 sums, the weight packed once).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -7,6 +9,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use clap::Args;
 use serde_json::json;
+use strata_models::nn::bf16_gemm::PackedBf16;
 
 #[derive(Args)]
 pub struct GemmBench {
@@ -56,6 +59,35 @@ pub(super) fn matmul_median_ms(
     Ok(super::timing::median(&ms))
 }
 
+/// [`matmul_median_ms`] through the packed bf16 kernel (the weight packed once, untimed; each
+/// call rounds the activation to bf16, as `Linear` does); `None` without AVX512-BF16.
+pub(super) fn bf16_median_ms(
+    m: usize,
+    k: usize,
+    n: usize,
+    warmup: usize,
+    runs: usize,
+) -> anyhow::Result<Option<f64>> {
+    let a = Tensor::randn(0f32, 1f32, (m, k), &Device::Cpu)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let w = Tensor::randn(0f32, 1f32, (n, k), &Device::Cpu)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let Some(packed) = PackedBf16::pack(&w, n, k, None) else {
+        return Ok(None);
+    };
+    let mut ms = Vec::with_capacity(runs);
+    for i in 0..warmup + runs {
+        let t = Instant::now();
+        std::hint::black_box(packed.matmul(&a, m));
+        if i >= warmup {
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(Some(super::timing::median(&ms)))
+}
+
 fn parse_shape(s: &str) -> anyhow::Result<(usize, usize, usize)> {
     let dims: Vec<usize> = s
         .split('x')
@@ -78,15 +110,28 @@ pub fn run(b: GemmBench) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for s in &shapes {
         let (m, k, n) = parse_shape(s)?;
+        let flop = 2.0 * (m * k * n) as f64;
         let median = matmul_median_ms(m, k, n, 3, b.runs.max(1), &dev)?;
-        let gflops = 2.0 * (m * k * n) as f64 / (median * 1e-3) / 1e9;
-        println!("{m}x{k}x{n}: {median:.3} ms, {gflops:.0} GFLOP/s");
-        rows.push(json!({"m": m, "k": k, "n": n, "median_ms": median, "gflop_per_s": gflops}));
+        let gflops = flop / (median * 1e-3) / 1e9;
+        let mut row = json!({"m": m, "k": k, "n": n, "median_ms": median, "gflop_per_s": gflops});
+        let bf16 = bf16_median_ms(m, k, n, 3, b.runs.max(1))?;
+        let bf16_line = match bf16 {
+            Some(ms) => {
+                let g = flop / (ms * 1e-3) / 1e9;
+                row["bf16_median_ms"] = json!(ms);
+                row["bf16_gflop_per_s"] = json!(g);
+                format!("; bf16 {ms:.3} ms, {g:.0} GFLOP/s")
+            }
+            None => String::new(),
+        };
+        println!("{m}x{k}x{n}: f32 {median:.3} ms, {gflops:.0} GFLOP/s{bf16_line}");
+        rows.push(row);
     }
     let result = json!({
         "benchmark": "gemm_f32",
         "cpu": super::timing::cpu_model(),
         "threads": candle_core::utils::get_num_threads(),
+        "bf16_kernel": strata_models::nn::bf16_gemm::available(),
         "runs": b.runs,
         "shapes": rows,
     });

@@ -221,7 +221,7 @@ pub(super) fn run(b: OftBench) -> anyhow::Result<()> {
                 &cfg,
                 &ckpt,
                 Default::default(),
-                b.device.dtype,
+                b.device.model_dtype(),
                 &dev,
                 &["input.", "output."],
             )?;
@@ -236,7 +236,7 @@ pub(super) fn run(b: OftBench) -> anyhow::Result<()> {
             let weights = random_tensors(&spec, 0.02, 0, DType::F32, &Device::Cpu)?;
             let model = Oft::new(
                 &cfg,
-                VarBuilder::from_tensors(weights, b.device.dtype, &dev),
+                VarBuilder::from_tensors(weights, b.device.model_dtype(), &dev),
             )?;
             let inputs = random_inputs(&cfg, b.prompt_tokens, &dev)?;
             (model, inputs, None, None)

@@ -96,7 +96,7 @@ pub(super) fn run(b: Pi0Bench) -> anyhow::Result<()> {
         .values()
         .map(|i| (i.shape.iter().product::<usize>() * i.dtype.size_in_bytes()) as u64)
         .sum();
-    let model = Pi0::from_checkpoint(&cfg, &ckpt, b.device.dtype, &dev)?;
+    let model = Pi0::from_checkpoint(&cfg, &ckpt, b.device.model_dtype(), &dev)?;
     drop(ckpt);
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let peak_after_load = peak_rss_bytes();
@@ -180,10 +180,10 @@ pub(super) fn run(b: Pi0Bench) -> anyhow::Result<()> {
 }
 
 /// The matrix products of one π0 denoising step against a prefix of `prefix_len` tokens, as
-/// `(m, k, n, count)`: `[m, k] · [k, n]`, `count` times (`PI0Pytorch.denoise_step`: the suffix
-/// embedding, every expert layer's projections, MLP and attention over prefix + suffix keys,
-/// `action_out_proj`).
-fn denoise_products(cfg: &Pi0Config, prefix_len: usize) -> Vec<(usize, usize, usize, usize)> {
+/// `(m, k, n, count, linear)`: `[m, k] · [k, n]`, `count` times, `linear` for a `Linear`'s
+/// product rather than attention's (`PI0Pytorch.denoise_step`: the suffix embedding, every
+/// expert layer's projections, MLP and attention over prefix + suffix keys, `action_out_proj`).
+fn denoise_products(cfg: &Pi0Config, prefix_len: usize) -> Vec<(usize, usize, usize, usize, bool)> {
     let e = &cfg.action_expert;
     let (chunk, ls) = (cfg.chunk_size, cfg.chunk_size + 1);
     let (q, kv) = (e.num_heads * e.head_dim, e.num_kv_heads * e.head_dim);
@@ -191,33 +191,44 @@ fn denoise_products(cfg: &Pi0Config, prefix_len: usize) -> Vec<(usize, usize, us
     let lk = prefix_len + ls;
     let layers = e.depth;
     vec![
-        (1, cfg.max_state_dim, e.width, 1),
-        (chunk, cfg.max_action_dim, e.width, 1),
-        (chunk, 2 * e.width, e.width, 1),
-        (chunk, e.width, e.width, 1),
-        (ls, e.width, q, layers),
-        (ls, e.width, kv, 2 * layers),
-        (g * ls, e.head_dim, lk, e.num_kv_heads * layers),
-        (g * ls, lk, e.head_dim, e.num_kv_heads * layers),
-        (ls, q, e.width, layers),
-        (ls, e.width, e.mlp_dim, 2 * layers),
-        (ls, e.mlp_dim, e.width, layers),
-        (chunk, e.width, cfg.max_action_dim, 1),
+        (1, cfg.max_state_dim, e.width, 1, true),
+        (chunk, cfg.max_action_dim, e.width, 1, true),
+        (chunk, 2 * e.width, e.width, 1, true),
+        (chunk, e.width, e.width, 1, true),
+        (ls, e.width, q, layers, true),
+        (ls, e.width, kv, 2 * layers, true),
+        (g * ls, e.head_dim, lk, e.num_kv_heads * layers, false),
+        (g * ls, lk, e.head_dim, e.num_kv_heads * layers, false),
+        (ls, q, e.width, layers, true),
+        (ls, e.width, e.mlp_dim, 2 * layers, true),
+        (ls, e.mlp_dim, e.width, layers, true),
+        (chunk, e.width, cfg.max_action_dim, 1, true),
     ]
 }
 
 /// Milliseconds the products of [`denoise_products`] take through candle's matmul on their own
 /// (random operands, each the median of 7 calls after 2), summed over `steps` steps: the
-/// denominator of issue 16's "denoise loop ≤ 2× its matrix products".
+/// denominator of issue 16's "denoise loop ≤ 2× its matrix products". With bf16 products on
+/// the CPU the `Linear` ones are timed through the packed bf16 kernel, as the loop runs them.
 fn denoise_products_ms(
     cfg: &Pi0Config,
     prefix_len: usize,
     steps: usize,
     dev: &Device,
 ) -> anyhow::Result<f64> {
+    let bf16 = dev.is_cpu() && strata_models::nn::cpu_bf16_products();
     let mut total = 0.0;
-    for (m, k, n, count) in denoise_products(cfg, prefix_len) {
-        total += super::gemm::matmul_median_ms(m, k, n, 2, 7, dev)? * count as f64;
+    for (m, k, n, count, linear) in denoise_products(cfg, prefix_len) {
+        let packed = if bf16 && linear {
+            super::gemm::bf16_median_ms(m, k, n, 2, 7)?
+        } else {
+            None
+        };
+        let ms = match packed {
+            Some(ms) => ms,
+            None => super::gemm::matmul_median_ms(m, k, n, 2, 7, dev)?,
+        };
+        total += ms * count as f64;
     }
     Ok(total * steps as f64)
 }

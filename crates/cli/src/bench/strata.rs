@@ -193,7 +193,7 @@ fn build(
     } else {
         WeightSource::Host
     };
-    let policy = StrataPolicy::random_on(&spec, source, b.device.dtype, dev)?;
+    let policy = StrataPolicy::random_on(&spec, source, b.device.model_dtype(), dev)?;
     dev.synchronize()?;
     let build_ms = t0.elapsed().as_secs_f64() * 1e3;
     let build_peak = MemoryLog::peak(dev);

@@ -65,7 +65,7 @@ pub(super) fn run(b: VggtBench) -> anyhow::Result<()> {
     let weights = random_tensors(&spec, 0.02, 0, DType::F32, &Device::Cpu)?;
     let model = Aggregator::new(
         &cfg,
-        VarBuilder::from_tensors(weights, b.device.dtype, &dev),
+        VarBuilder::from_tensors(weights, b.device.model_dtype(), &dev),
     )?;
     let images = Tensor::rand(
         0f32,

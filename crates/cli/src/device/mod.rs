@@ -10,9 +10,11 @@ pub struct DeviceArgs {
     /// `cpu`, or `cuda` / `cuda:N` (needs a build with the `cuda` feature).
     #[arg(long, default_value = "cpu", value_parser = parse_device)]
     pub device: DeviceSpec,
-    /// Weights and activations (norms, softmax and RoPE run in f32 whatever is chosen). bf16
-    /// needs CUDA: candle's CPU matmul has no bf16 kernel. Training and `strata gain` take f32
-    /// only (training's per-module precision is its config's `precision`).
+    /// Weights and activations (norms, softmax and RoPE run in f32 whatever is chosen). bf16 on
+    /// the CPU (AVX512-BF16 needed) keeps f32 tensors and rounds only the dense layers' products
+    /// to bf16, summed in f32 (candle's CPU matmul has no bf16 kernel; strata's own does it).
+    /// Training and `strata gain` take f32 only (training's per-module precision is its config's
+    /// `precision`).
     #[arg(long, default_value = "f32", value_parser = dtype_parser())]
     pub dtype: DType,
 }
@@ -79,11 +81,21 @@ impl DeviceArgs {
             DeviceSpec::Cuda(n) => open_cuda(n)?,
         };
         if dev.is_cpu() && self.dtype == DType::BF16 {
-            anyhow::bail!(
-                "--dtype bf16 runs on CUDA only (candle's CPU matmul has no bf16 kernel); use f32 or f16 on the CPU"
-            );
+            strata_models::nn::set_cpu_bf16_products(true)
+                .map_err(|e| anyhow::anyhow!("--dtype bf16 on the CPU: {e}"))?;
         }
         Ok(dev)
+    }
+
+    /// The dtype the models' tensors are loaded in: `--dtype`, except bf16 on the CPU, which
+    /// keeps f32 tensors and multiplies in bf16 ([`strata_models::nn::set_cpu_bf16_products`],
+    /// switched on by [`Self::open`]).
+    pub fn model_dtype(&self) -> DType {
+        if self.device == DeviceSpec::Cpu && self.dtype == DType::BF16 {
+            DType::F32
+        } else {
+            self.dtype
+        }
     }
 
     pub fn dtype_name(&self) -> &'static str {

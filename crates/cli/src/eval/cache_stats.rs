@@ -264,7 +264,7 @@ fn open_runner(a: &CacheStatsArgs) -> anyhow::Result<Option<Runner>> {
             dir,
             a.vggt.as_deref(),
             RobotProfile::libero(),
-            a.device.dtype,
+            a.device.model_dtype(),
             &a.device.open()?,
         )?),
         None => None,
@@ -284,10 +284,12 @@ fn open_expert(a: &CacheStatsArgs) -> anyhow::Result<Option<Box<dyn GeometryExpe
     Ok(match (&a.expert, a.depth_expert) {
         (Some(path), _) => {
             let dev = a.device.open()?;
-            let agg = strata_models::vggt::Aggregator::from_pretrained(path, a.device.dtype, &dev)
-                .with_context(|| {
-                    format!("loading the --expert VGGT checkpoint {}", path.display())
-                })?;
+            let agg = strata_models::vggt::Aggregator::from_pretrained(
+                path,
+                a.device.model_dtype(),
+                &dev,
+            )
+            .with_context(|| format!("loading the --expert VGGT checkpoint {}", path.display()))?;
             Some(Box::new(strata_vla::GeometryEncoder::new(agg)))
         }
         (None, true) => Some(Box::new(strata_vla::depth::DepthGeometry::new(
