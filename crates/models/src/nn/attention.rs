@@ -6,6 +6,7 @@
 
 use candle_core::{DType, Result, Tensor};
 
+use super::bf16_gemm::PackedBf16;
 use super::gemm::{gemm_f32, Mat};
 use super::kernels::f32_slice;
 use super::softmax::{
@@ -101,7 +102,20 @@ pub struct CpuMask<'a> {
 /// views wrote 16 MiB chunks that left the cache between the products). The same products and
 /// softmax as the composed path, reassociated in two places: the GEMM's blocking (its summation
 /// order) and the normalisation applied after the sum `Σⱼ eⱼ·vⱼ` rather than to each `eⱼ`.
+///
+/// Under [`super::set_cpu_bf16_products`] both products round their operands to bf16 (f32 sums).
 pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) -> Result<Tensor> {
+    attention_cpu_in(q, k, v, mask, super::cpu_bf16_products())
+}
+
+/// [`attention_cpu`] with its products in bf16 or f32 as `bf16` says.
+fn attention_cpu_in(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<CpuMask>,
+    bf16: bool,
+) -> Result<Tensor> {
     use rayon::prelude::*;
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     let (b, h, nq, d) = q.dims4()?;
@@ -161,27 +175,40 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
                 let qh = &qd[head * nq * d..][..nq * d];
                 let kh = &kd[head * nk * d..][..nk * d];
                 let vh = &vd[head * nk * dv..][..nk * dv];
+                let packed = if bf16 {
+                    head_bf16(kh, vh, nk, d, dv)
+                } else {
+                    None
+                };
                 out_head
                     .par_chunks_mut(rows * dv)
                     .enumerate()
                     .for_each_init(
-                        || (vec![0f32; rows * nk], vec![0f32; rows]),
-                        |(scores, inv), (blk, out_blk)| {
+                        || (vec![0f32; rows * nk], vec![0f32; rows], Vec::new()),
+                        |(scores, inv, scratch), (blk, out_blk)| {
                             let m = out_blk.len() / dv;
                             let r0 = blk * rows;
                             let s = &mut scores[..m * nk];
                             // S[m, nk] = q[r0.., d] · khᵀ (k's rows as columns).
-                            let q_blk = Mat {
-                                data: &qh[r0 * d..][..m * d],
-                                rs: d,
-                                cs: 1,
-                            };
-                            let k_t = Mat {
-                                data: kh,
-                                rs: 1,
-                                cs: d,
-                            };
-                            gemm_f32(m, nk, d, s, nk, q_blk, k_t);
+                            let q_rows = &qh[r0 * d..][..m * d];
+                            match &packed {
+                                Some((k_bf16, _)) => {
+                                    k_bf16.matmul_serial_into(q_rows, m, s, scratch)
+                                }
+                                None => {
+                                    let q_blk = Mat {
+                                        data: q_rows,
+                                        rs: d,
+                                        cs: 1,
+                                    };
+                                    let k_t = Mat {
+                                        data: kh,
+                                        rs: 1,
+                                        cs: d,
+                                    };
+                                    gemm_f32(m, nk, d, s, nk, q_blk, k_t);
+                                }
+                            }
                             // exp(S - max) in place and 1/Σ per row, applied to the output
                             // rows (dv wide) instead of the score rows (nk wide).
                             let inv = &mut inv[..m];
@@ -205,17 +232,24 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
                                 }
                             }
                             // out[m, dv] = exp(S)[m, nk] · vh[nk, dv], then row i × inv[i].
-                            let p = Mat {
-                                data: s,
-                                rs: nk,
-                                cs: 1,
-                            };
-                            let v_blk = Mat {
-                                data: vh,
-                                rs: dv,
-                                cs: 1,
-                            };
-                            gemm_f32(m, dv, nk, out_blk, dv, p, v_blk);
+                            match &packed {
+                                Some((_, vt_bf16)) => {
+                                    vt_bf16.matmul_serial_into(s, m, out_blk, scratch)
+                                }
+                                None => {
+                                    let p = Mat {
+                                        data: s,
+                                        rs: nk,
+                                        cs: 1,
+                                    };
+                                    let v_blk = Mat {
+                                        data: vh,
+                                        rs: dv,
+                                        cs: 1,
+                                    };
+                                    gemm_f32(m, dv, nk, out_blk, dv, p, v_blk);
+                                }
+                            }
                             for (row, &inv) in out_blk.chunks_exact_mut(dv).zip(inv.iter()) {
                                 normalize_row(row, inv);
                             }
@@ -226,11 +260,68 @@ pub fn attention_cpu(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<CpuMask>) 
     Tensor::from_vec(out, (b, h, nq, dv), q.device())
 }
 
+/// One head's k `[nk, d]` and vᵀ `[dv, nk]` packed for bf16 products (the CPU's `--dtype
+/// bf16`, [`super::set_cpu_bf16_products`]: attention's two products round their operands to
+/// bf16 as `torch.autocast` does for SDPA; the scores, softmax and normalisation stay f32).
+/// Once per head, for all its blocks; `None` without AVX512-BF16.
+fn head_bf16(
+    kh: &[f32],
+    vh: &[f32],
+    nk: usize,
+    d: usize,
+    dv: usize,
+) -> Option<(PackedBf16, PackedBf16)> {
+    let mut vt = vec![0f32; dv * nk];
+    for (j, row) in vh.chunks_exact(dv).enumerate() {
+        for (c, &x) in row.iter().enumerate() {
+            vt[c * nk + j] = x;
+        }
+    }
+    Some((
+        PackedBf16::pack(kh, nk, d, None)?,
+        PackedBf16::pack(&vt, dv, nk, None)?,
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::nn::tests::max_abs;
     use candle_core::Device;
+
+    /// The bf16 products (k and vᵀ packed per head) against the f32 composed products, unmasked
+    /// over several blocks and grouped with a mask: within bf16 rounding, and really rounded.
+    #[test]
+    fn bf16_cpu_attention_stays_within_bf16_rounding() {
+        if !crate::nn::bf16_gemm::available() {
+            eprintln!("skipped: this CPU has no AVX512-BF16");
+            return;
+        }
+        let dev = Device::Cpu;
+        let q = (Tensor::randn(0f32, 1f32, (1, 2, 300, 16), &dev).unwrap() * 0.25).unwrap();
+        let k = Tensor::randn(0f32, 1f32, (1, 2, 9000, 16), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1f32, (1, 2, 9000, 24), &dev).unwrap();
+        let want = attention_cpu_in(&q, &k, &v, None, false).unwrap();
+        let err = max_abs(&attention_cpu_in(&q, &k, &v, None, true).unwrap(), &want);
+        assert!(err > 1e-6 && err < 2e-2, "unmasked: {err}");
+        let q = Tensor::randn(0f32, 1f32, (2, 2, 15, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1f32, (2, 2, 7, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1f32, (2, 2, 7, 8), &dev).unwrap();
+        let allowed = Tensor::randn(0f32, 1f32, (2, 1, 5, 7), &dev)
+            .unwrap()
+            .ge(-0.5)
+            .unwrap();
+        let mask = crate::pi0::additive_mask(&allowed.to_dtype(DType::F32).unwrap()).unwrap();
+        let run = |bf16| {
+            let m = CpuMask {
+                mask: &mask,
+                scale: 0.35,
+            };
+            attention_cpu_in(&q, &k, &v, Some(m), bf16).unwrap()
+        };
+        let err = max_abs(&run(true), &run(false));
+        assert!(err > 1e-6 && err < 5e-2, "masked: {err}");
+    }
 
     #[test]
     fn blocked_cpu_attention_matches_the_composed_products() {

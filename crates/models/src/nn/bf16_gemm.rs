@@ -94,24 +94,63 @@ impl PackedBf16 {
 
     /// `y [m, n] = x [m, k] · Wᵀ (+ b)`, x row-major f32, over the machine's threads.
     pub fn matmul(&self, x: &[f32], m: usize) -> Vec<f32> {
-        assert_eq!(x.len(), m * self.k, "PackedBf16::matmul: input is not m·k");
-        let (n, kp) = (self.n, self.kp);
-        if m == 0 || n == 0 {
-            return Vec::new();
+        let mut a = Vec::new();
+        self.round_input(x, m, &mut a, true);
+        let mut y: Vec<f32> = Vec::with_capacity(m * self.n);
+        // SAFETY: y has m·n elements of capacity, which the tiles write, each once.
+        unsafe {
+            self.tiles(&a, m, y.as_mut_ptr(), true);
+            y.set_len(m * self.n);
         }
-        let mut a = vec![0u32; m * kp];
-        if kp > 0 {
+        y
+    }
+
+    /// [`Self::matmul`] into `dst [m, n]` on this thread (a caller that is already one of many
+    /// parallel tasks: attention's blocks), rounding `x` into the caller's `scratch`.
+    pub fn matmul_serial_into(&self, x: &[f32], m: usize, dst: &mut [f32], scratch: &mut Vec<u32>) {
+        assert_eq!(
+            dst.len(),
+            m * self.n,
+            "PackedBf16::matmul_serial_into: output is not m·n"
+        );
+        self.round_input(x, m, scratch, false);
+        // SAFETY: dst holds the m·n elements the tiles write.
+        unsafe { self.tiles(scratch, m, dst.as_mut_ptr(), false) }
+    }
+
+    /// `a` ← the rows of `x [m, k]` as bf16 pairs (`kp` per row).
+    fn round_input(&self, x: &[f32], m: usize, a: &mut Vec<u32>, parallel: bool) {
+        assert_eq!(x.len(), m * self.k, "PackedBf16: input is not m·k");
+        let kp = self.kp;
+        a.clear();
+        a.resize(m * kp, 0);
+        if kp == 0 {
+            return;
+        }
+        if parallel {
             a.par_chunks_mut(kp)
                 .zip(x.par_chunks(self.k))
                 .with_min_len(16)
                 .for_each(|(dst, src)| to_bf16_pairs(src, dst));
+        } else {
+            for (dst, src) in a.chunks_mut(kp).zip(x.chunks(self.k)) {
+                to_bf16_pairs(src, dst);
+            }
         }
-        let mut y: Vec<f32> = Vec::with_capacity(m * n);
-        let out = SendPtr(y.as_mut_ptr());
+    }
+
+    /// `out [m, n]` ← `a · Wᵀ (+ b)` by `MT × NR` tiles, over rayon's threads if `parallel`.
+    ///
+    /// # Safety
+    /// `out` is valid for m·n elements; `a` holds m rows of `kp` pairs.
+    unsafe fn tiles(&self, a: &[u32], m: usize, out: *mut f32, parallel: bool) {
+        let (n, kp) = (self.n, self.kp);
+        if m == 0 || n == 0 {
+            return;
+        }
+        let out = SendPtr(out);
         let (npanels, mtiles) = (n.div_ceil(NR), m.div_ceil(MT));
-        // Panel-major tile order: rayon hands each thread a contiguous range, so consecutive
-        // tiles of one thread share their panel.
-        (0..npanels * mtiles).into_par_iter().for_each(|t| {
+        let tile = |t: usize| {
             let (p, mt) = (t / mtiles, t % mtiles);
             let cols = NR.min(n - p * NR);
             let panel = &self.panels[p * kp * NR..(p + 1) * kp * NR];
@@ -120,13 +159,12 @@ impl PackedBf16 {
             let mut r0 = rows.start;
             while r0 < rows.end {
                 let r = MR.min(rows.end - r0);
-                let a_rows = &a[r0 * kp..(r0 + r) * kp];
-                // SAFETY: tiles write disjoint blocks (rows × this panel's columns) of y's m·n
-                // capacity, every element once; available() held when the weight was packed.
+                // SAFETY: tiles write disjoint blocks (rows × this panel's columns) of out's
+                // m·n elements, every element once; available() held when the weight was packed.
                 unsafe {
                     let tile = Tile {
                         kp,
-                        a: a_rows,
+                        a: &a[r0 * kp..(r0 + r) * kp],
                         panel,
                         bias,
                         dst: out.get().add(r0 * n + p * NR),
@@ -137,10 +175,14 @@ impl PackedBf16 {
                 }
                 r0 += r;
             }
-        });
-        // SAFETY: the tiles cover every row and column of y once.
-        unsafe { y.set_len(m * n) };
-        y
+        };
+        // Panel-major tile order: rayon hands each thread a contiguous range, so consecutive
+        // tiles of one thread share their panel.
+        if parallel {
+            (0..npanels * mtiles).into_par_iter().for_each(tile);
+        } else {
+            (0..npanels * mtiles).for_each(tile);
+        }
     }
 }
 
