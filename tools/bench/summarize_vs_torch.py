@@ -1,7 +1,7 @@
 """Summarizes vs_torch.sh's runs (JSONL) into one JSON: per row, each side's per-run times, the
 median over rounds, peak RSS, the ratio strata / PyTorch (< 1: strata is faster) of the medians
 and the median of the per-round ratios, the row's matrix-product FLOPs and the fraction of the
-machine's f32 GEMM roof each side reaches.
+machine's GEMM roof each side reaches (f32; the *_bf16 rows: strata's bf16 kernel's).
 Usage: python summarize_vs_torch.py RUNS_JSONL CPU_MODEL GIT_REV [GEMM_JSON...] > OUT.json"""
 import json, statistics, sys
 
@@ -18,6 +18,10 @@ WHAT = {
            "token, L1 head (per run: median of 5 after 1 warm-up)",
     "oft_trim": "the oft row with PyTorch's side run by torch_oft.py --drop-unused: the official modules "
                 "without each ViT's last block and lm_head (work predict_action drops, which strata skips)",
+    "vggt_bf16": "the vggt row in bf16: PyTorch under torch.autocast('cpu', torch.bfloat16), strata "
+                 "--dtype bf16 (bf16 products with f32 sums in every Linear, f32 elsewhere)",
+    "pi0_bf16": "the pi0 row in bf16: PyTorch under torch.autocast('cpu', torch.bfloat16), strata "
+                "--dtype bf16 (bf16 products with f32 sums in every Linear, f32 elsewhere)",
 }
 
 
@@ -75,11 +79,19 @@ def run_ms(r):
     if r["side"] == "pytorch":
         return res["median_ms"]
     return res[{"vggt": "median_ms", "pi0": "chunk_median_ms", "train": "step_median_ms",
-                "oft": "chunk_median_ms", "oft_trim": "chunk_median_ms"}[r["row"]]]
+                "oft": "chunk_median_ms", "oft_trim": "chunk_median_ms"}[base_row(r["row"])]]
+
+
+def base_row(row):
+    """The row a bf16 row repeats (same work and FLOPs, another precision)."""
+    return row.removesuffix("_bf16")
 
 
 gemm = [json.load(open(p)) for p in sys.argv[4:]]
 roof = max((s["gflop_per_s"] for g in gemm for s in g["shapes"]), default=None)
+# strata's bf16 kernel on the same shapes, where the CPU has AVX512-BF16: the bf16 rows' roof.
+roof_bf16 = max((s["bf16_gflop_per_s"] for g in gemm for s in g["shapes"] if "bf16_gflop_per_s" in s),
+                default=None)
 rows = []
 for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
     sides, by_round = {}, {}
@@ -108,13 +120,17 @@ for row in [r for r in WHAT if any(x["row"] == r for x in runs)]:
                  "numeric_check": next((x["result"]["check_against_official"] for x in runs
                                         if x["row"] == "oft" and x["side"] == "check"), None)}
     else:
-        gf = FLOPS[row] / 1e9
-    frac = (lambda ms: gf / (ms / 1e3) / roof) if roof else (lambda ms: None)
-    rows.append({"row": row, "what": WHAT[row], "pytorch_median_ms": p, "strata_median_ms": s,
+        gf = FLOPS[base_row(row)] / 1e9
+    bf16 = row.endswith("_bf16")
+    row_roof = roof_bf16 if bf16 else roof
+    frac = (lambda ms: gf / (ms / 1e3) / row_roof) if row_roof else (lambda ms: None)
+    rows.append({"row": row, "what": WHAT[row], "dtype": "bf16" if bf16 else "f32",
+                 "roof_gflop_per_s": row_roof, "pytorch_median_ms": p, "strata_median_ms": s,
                  "ratio": s / p, "paired_ratios": paired, "paired_ratio_median": statistics.median(paired),
                  "pytorch_peak_rss_bytes": sides["pytorch"]["peak_rss_bytes"],
                  "strata_peak_rss_bytes": sides["strata"]["peak_rss_bytes"], "gemm_gflop": gf,
                  "pytorch_roof_fraction": frac(p), "strata_roof_fraction": frac(s), **extra, "sides": sides})
 print(json.dumps({"benchmark": "cpu_vs_pytorch", "cpu": sys.argv[2], "git": sys.argv[3], "threads": 2,
-                  "dtype": "f32", "rounds": max(x["round"] for x in runs),
-                  "gemm_roof_gflop_per_s": roof, "gemm_roof_runs": gemm, "rows": rows}, indent=1))
+                  "dtype": "f32, and bf16 in the *_bf16 rows", "rounds": max(x["round"] for x in runs),
+                  "gemm_roof_gflop_per_s": roof, "bf16_gemm_roof_gflop_per_s": roof_bf16,
+                  "gemm_roof_runs": gemm, "rows": rows}, indent=1))

@@ -9,7 +9,8 @@
 # by the baselines' setup script; BASELINES (required for the vggt, pi0 and train rows) is the
 # folder of those baseline scripts (pi0_build.py and the inference timing scripts), which are not
 # part of this repository; STRATA (default target/release/strata) is the binary; ROWS picks rows
-# (default "vggt pi0 train"; also "oft"). Each round runs every row once per side, PyTorch first
+# (default "vggt pi0 train"; also "oft", and "vggt_bf16 pi0_bf16": PyTorch under
+# torch_autocast.py's bf16 autocast beside `strata bench … --dtype bf16`). Each round runs every row once per side, PyTorch first
 # in odd rounds and strata first in even ones. Peak RSS is each process's maximum resident set
 # (GNU time %M). Both sides use 2 threads, f32, random weights.
 #
@@ -36,7 +37,7 @@ strata=${STRATA:-$repo/target/release/strata}
 rows=${ROWS:-vggt pi0 train}
 py="$torch_dir/venv/bin/python"
 need=("$py" "$strata")
-if [[ " $rows " =~ \ (vggt|pi0|train)\  ]]; then
+if [[ " $rows " =~ \ (vggt|pi0|train)(_bf16)?\  ]]; then
     baselines=${BASELINES:?set BASELINES to the folder holding the baseline scripts (pi0_build.py, torch_baseline_*.py)}
     need+=("$baselines/pi0_build.py")
 fi
@@ -78,6 +79,10 @@ torch_side() {
     train) run train pytorch "$py" "$here/torch_train_pi0.py" "$baselines" "$work/train.json" ;;
     oft) run oft pytorch "$oft_py" "$here/torch_oft.py" "$oft_dir/openvla-oft" "$work/oft.json" --runs 5 \
              --warmup 1 ;;
+    vggt_bf16) run vggt_bf16 pytorch "$py" "$here/torch_autocast.py" "$baselines/torch_baseline_vggt.py" \
+                   "$torch_dir/vggt_src" 384 6 4 4 518 2 3 ;;
+    pi0_bf16) run pi0_bf16 pytorch "$py" "$here/torch_autocast.py" "$baselines/torch_baseline_pi0.py" \
+                  "$baselines" "$work/pi0.json" ;;
     oft_trim) run oft_trim pytorch "$oft_py" "$here/torch_oft.py" "$oft_dir/openvla-oft" "$work/oft.json" \
                   --runs 5 --warmup 1 --drop-unused ;;
     esac
@@ -90,6 +95,10 @@ strata_side() {
              --warmup 1 --out "$work/strata.json" ;;
     train) run train strata "$strata" -q bench pi0 --train --batch-size 4 --cameras 2 --tokens 48 \
                --vocab-size 1024 --runs 5 --warmup 1 --out "$work/strata.json" ;;
+    vggt_bf16) run vggt_bf16 strata "$strata" -q bench vggt --dtype bf16 --embed-dim 384 --heads 6 \
+                   --dino-depth 4 --depth 4 --img-size 518 --views 2 --runs 3 --warmup 1 --out "$work/strata.json" ;;
+    pi0_bf16) run pi0_bf16 strata "$strata" -q bench pi0 --dtype bf16 --cameras 2 --tokens 48 --vocab-size 1024 \
+                  --runs 5 --warmup 1 --out "$work/strata.json" ;;
     oft | oft_trim) run "$1" strata "$strata" -q bench oft --runs 5 --warmup 1 --out "$work/strata.json" ;;
     esac
 }
