@@ -5,6 +5,8 @@ import json, re, sys
 # First match wins; patterns are searched in the symbol name.
 CLASSES = [
     ("GEMM micro-kernels", r"gemm_f32::microkernel|gemm_f32::gemm"),
+    ("bf16 GEMM micro-kernel (strata)", r"bf16_gemm::x86::kernel|bf16_gemm::micro_kernel"),
+    ("bf16 rounding and packing (strata)", r"bf16_gemm"),
     ("GEMM packing and dispatch", r"gemm_common"),
     ("softmax", r"softmax"),
     ("exp, tanh, erf (GELU, softmax)", r"gelu|tanhf|expm1f|erff|__expf|floorf"),
