@@ -35,6 +35,8 @@
 #   ONLY_SINGLE_TASK (0; 1: only the single-task model: its 20 demos, training, evaluation and
 #   report fit one ~3 h session on one core at SINGLE_UPDATES=6000; tools/libero/task0_branches.sh
 #   then branches it as the 10-task base is branched)
+#   SINGLE_TASK (1; 0: no single-task model, e.g. when its result is already committed and
+#   the cores are wanted for the 10-task models)
 #   STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
 # Wall time on the 2-core development VM (one thread per job, ~1.2 s per update at batch 8):
 # recording ~60 s per kept demo (~3.3 h for 200), training ~7 h for the base and ~1.7 h for each
@@ -50,6 +52,7 @@ STAGE1=${STAGE1:-1000}
 TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}
 SINGLE_UPDATES=${SINGLE_UPDATES:-$((BASE_UPDATES + MORE))}
 ONLY_SINGLE_TASK=${ONLY_SINGLE_TASK:-0}
+SINGLE_TASK=${SINGLE_TASK:-1}
 mkdir -p "$WORK"
 . tools/libero/spatial_lib.sh
 
@@ -58,10 +61,13 @@ record "$WORK/demos_task0" 0
 
 # 2-4. Models; the single-task one in the background from here on.
 [ -f "$WORK/pi0/model.safetensors" ] || "$STRATA" checkpoint init --preset tiny --pi0-only --seed 0 "$WORK/pi0"
-step "single-task training in the background (log: $WORK/single-task.log)"
-train single-task "$WORK/pi0" "$WORK/demos_task0" 0 "$SINGLE_UPDATES" --no-geometry \
-  >> "$WORK/single-task.log" 2>&1 &
-single=$!
+single=
+if [ "$SINGLE_TASK" = 1 ]; then
+  step "single-task training in the background (log: $WORK/single-task.log)"
+  train single-task "$WORK/pi0" "$WORK/demos_task0" 0 "$SINGLE_UPDATES" --no-geometry \
+    >> "$WORK/single-task.log" 2>&1 &
+  single=$!
+fi
 TEN_TASK_MODELS=(base base-continued strata-depth)
 if [ "$ONLY_SINGLE_TASK" = 1 ]; then
   TEN_TASK_MODELS=()
@@ -73,15 +79,19 @@ else
   train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry
   train strata-depth "$base" "$WORK/demos" "$STAGE1" $((MORE - STAGE1)) --geometry-expert depth
 fi
-wait "$single" || { echo "single-task training failed: see $WORK/single-task.log" >&2; exit 1; }
+if [ -n "$single" ]; then
+  wait "$single" || { echo "single-task training failed: see $WORK/single-task.log" >&2; exit 1; }
+fi
 
 # 5. Evaluation.
 for model in "${TEN_TASK_MODELS[@]}"; do
   evaluate "$model" ${TASKS//,/ }
   open_loop "$model" "$WORK/demos"
 done
-evaluate single-task 0
-open_loop single-task "$WORK/demos_task0"
+if [ "$SINGLE_TASK" = 1 ]; then
+  evaluate single-task 0
+  open_loop single-task "$WORK/demos_task0"
+fi
 
 # 6. Report.
 step "report"
