@@ -175,11 +175,7 @@ fn attention_cpu_in(
                 let qh = &qd[head * nq * d..][..nq * d];
                 let kh = &kd[head * nk * d..][..nk * d];
                 let vh = &vd[head * nk * dv..][..nk * dv];
-                let packed = if bf16 {
-                    head_bf16(kh, vh, nk, d, dv)
-                } else {
-                    None
-                };
+                let products = HeadProducts::new(kh, vh, (nk, d, dv), bf16);
                 out_head
                     .par_chunks_mut(rows * dv)
                     .enumerate()
@@ -189,26 +185,7 @@ fn attention_cpu_in(
                             let m = out_blk.len() / dv;
                             let r0 = blk * rows;
                             let s = &mut scores[..m * nk];
-                            // S[m, nk] = q[r0.., d] · khᵀ (k's rows as columns).
-                            let q_rows = &qh[r0 * d..][..m * d];
-                            match &packed {
-                                Some((k_bf16, _)) => {
-                                    k_bf16.matmul_serial_into(q_rows, m, s, scratch)
-                                }
-                                None => {
-                                    let q_blk = Mat {
-                                        data: q_rows,
-                                        rs: d,
-                                        cs: 1,
-                                    };
-                                    let k_t = Mat {
-                                        data: kh,
-                                        rs: 1,
-                                        cs: d,
-                                    };
-                                    gemm_f32(m, nk, d, s, nk, q_blk, k_t);
-                                }
-                            }
+                            products.scores(&qh[r0 * d..][..m * d], m, s, scratch);
                             // exp(S - max) in place and 1/Σ per row, applied to the output
                             // rows (dv wide) instead of the score rows (nk wide).
                             let inv = &mut inv[..m];
@@ -232,24 +209,7 @@ fn attention_cpu_in(
                                 }
                             }
                             // out[m, dv] = exp(S)[m, nk] · vh[nk, dv], then row i × inv[i].
-                            match &packed {
-                                Some((_, vt_bf16)) => {
-                                    vt_bf16.matmul_serial_into(s, m, out_blk, scratch)
-                                }
-                                None => {
-                                    let p = Mat {
-                                        data: s,
-                                        rs: nk,
-                                        cs: 1,
-                                    };
-                                    let v_blk = Mat {
-                                        data: vh,
-                                        rs: dv,
-                                        cs: 1,
-                                    };
-                                    gemm_f32(m, dv, nk, out_blk, dv, p, v_blk);
-                                }
-                            }
+                            products.values(s, m, out_blk, scratch);
                             for (row, &inv) in out_blk.chunks_exact_mut(dv).zip(inv.iter()) {
                                 normalize_row(row, inv);
                             }
@@ -260,27 +220,73 @@ fn attention_cpu_in(
     Tensor::from_vec(out, (b, h, nq, dv), q.device())
 }
 
-/// One head's k `[nk, d]` and vᵀ `[dv, nk]` packed for bf16 products (the CPU's `--dtype
-/// bf16`, [`super::set_cpu_bf16_products`]: attention's two products round their operands to
-/// bf16 as `torch.autocast` does for SDPA; the scores, softmax and normalisation stay f32).
-/// Once per head, for all its blocks; `None` without AVX512-BF16.
-fn head_bf16(
-    kh: &[f32],
-    vh: &[f32],
-    nk: usize,
-    d: usize,
-    dv: usize,
-) -> Option<(PackedBf16, PackedBf16)> {
-    let mut vt = vec![0f32; dv * nk];
-    for (j, row) in vh.chunks_exact(dv).enumerate() {
-        for (c, &x) in row.iter().enumerate() {
-            vt[c * nk + j] = x;
+/// One head's operands of [`attention_cpu`]'s two products: k `[nk, d]` and v `[nk, dv]` as
+/// they are (f32 GEMMs), or packed for bf16 products ([`super::set_cpu_bf16_products`]: k and
+/// vᵀ rounded to bf16 once per head, for all its blocks, as `torch.autocast` rounds SDPA's
+/// operands; the scores, softmax and normalisation stay f32).
+enum HeadProducts<'a> {
+    F32 {
+        kh: &'a [f32],
+        vh: &'a [f32],
+        dims: (usize, usize, usize),
+    },
+    Bf16 {
+        k: PackedBf16,
+        vt: PackedBf16,
+    },
+}
+
+impl<'a> HeadProducts<'a> {
+    /// bf16 where asked and the CPU has the kernel, else f32; `dims` = (nk, d, dv).
+    fn new(kh: &'a [f32], vh: &'a [f32], dims: (usize, usize, usize), bf16: bool) -> Self {
+        let (nk, d, dv) = dims;
+        if bf16 {
+            let mut vt = vec![0f32; dv * nk];
+            for (j, row) in vh.chunks_exact(dv).enumerate() {
+                for (c, &x) in row.iter().enumerate() {
+                    vt[c * nk + j] = x;
+                }
+            }
+            if let (Some(k), Some(vt)) = (
+                PackedBf16::pack(kh, nk, d, None),
+                PackedBf16::pack(&vt, dv, nk, None),
+            ) {
+                return HeadProducts::Bf16 { k, vt };
+            }
+        }
+        HeadProducts::F32 { kh, vh, dims }
+    }
+
+    /// `s [m, nk] = q [m, d] · kᵀ` on this thread.
+    fn scores(&self, q: &[f32], m: usize, s: &mut [f32], scratch: &mut Vec<u32>) {
+        match self {
+            HeadProducts::Bf16 { k, .. } => k.matmul_serial_into(q, m, s, scratch),
+            &HeadProducts::F32 {
+                kh,
+                dims: (nk, d, _),
+                ..
+            } => {
+                // k's rows as the columns of the right operand.
+                let (q, kt) = (Mat::new(q, d, 1), Mat::new(kh, 1, d));
+                gemm_f32(m, nk, d, s, nk, q, kt);
+            }
         }
     }
-    Some((
-        PackedBf16::pack(kh, nk, d, None)?,
-        PackedBf16::pack(&vt, dv, nk, None)?,
-    ))
+
+    /// `out [m, dv] = p [m, nk] · v` on this thread.
+    fn values(&self, p: &[f32], m: usize, out: &mut [f32], scratch: &mut Vec<u32>) {
+        match self {
+            HeadProducts::Bf16 { vt, .. } => vt.matmul_serial_into(p, m, out, scratch),
+            &HeadProducts::F32 {
+                vh,
+                dims: (nk, _, dv),
+                ..
+            } => {
+                let (p, v) = (Mat::new(p, nk, 1), Mat::new(vh, dv, 1));
+                gemm_f32(m, dv, nk, out, dv, p, v);
+            }
+        }
+    }
 }
 
 #[cfg(test)]

@@ -21,6 +21,13 @@ pub(super) struct Mat<'a> {
     pub(super) cs: usize,
 }
 
+impl<'a> Mat<'a> {
+    /// `data` viewed with row stride `rs` and column stride `cs`.
+    pub(super) fn new(data: &'a [f32], rs: usize, cs: usize) -> Self {
+        Self { data, rs, cs }
+    }
+}
+
 /// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]` over the machine's threads into a fresh (or, with
 /// `init`, pre-filled) m·n buffer; nothing is zero-filled first.
 pub(super) fn gemm_into(
