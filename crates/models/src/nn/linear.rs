@@ -17,18 +17,25 @@ use super::{cpu_bf16_products, fused_norms, is_cpu_f32, tracked};
 /// batch entry against a broadcast weight).
 #[derive(Debug, Clone)]
 pub struct Linear {
-    weight: Tensor,
-    bias: Option<Tensor>,
-    /// The weight and bias packed for bf16 products ([`Linear::with_bf16_products`]).
-    bf16: Option<Arc<PackedBf16>>,
+    params: Params,
+}
+
+#[derive(Debug, Clone)]
+enum Params {
+    /// The weight `[out, in]` and bias `[out]` as loaded.
+    Tensors {
+        weight: Tensor,
+        bias: Option<Tensor>,
+    },
+    /// Both rounded to bf16 and packed ([`Linear::with_bf16_products`]); the f32 tensors are
+    /// dropped, so the layer holds half the weight bytes.
+    Bf16(Arc<PackedBf16>),
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Self {
-            weight,
-            bias,
-            bf16: None,
+            params: Params::Tensors { weight, bias },
         }
     }
 
@@ -49,20 +56,28 @@ impl Linear {
         }
     }
 
-    /// This layer with its weight rounded to bf16 and packed once, so that inference on f32 CPU
-    /// inputs multiplies in bf16 with f32 sums (`LinearBf16`). Unchanged where that cannot apply:
-    /// a trained weight (a variable: it changes every update), one off the CPU or not f32, or a
-    /// CPU without AVX512-BF16. Inputs that take part in a backward pass still run in f32.
-    pub fn with_bf16_products(mut self) -> Result<Self> {
+    /// This layer with its weight and bias rounded to bf16 and packed once, in place of the f32
+    /// tensors: inference on f32 CPU inputs then multiplies in bf16 with f32 sums (`LinearBf16`),
+    /// and any other input is an error naming why. Unchanged where that cannot apply: a trained
+    /// weight (a variable: it changes every update), one off the CPU or not f32, or a CPU
+    /// without AVX512-BF16.
+    pub fn with_bf16_products(self) -> Result<Self> {
+        let Params::Tensors { weight, bias } = &self.params else {
+            return Ok(self);
+        };
         let constant_f32 = |t: &Tensor| !t.track_op() && is_cpu_f32(t);
-        if !constant_f32(&self.weight) || !self.bias.as_ref().is_none_or(constant_f32) {
+        if !constant_f32(weight) || !bias.as_ref().is_none_or(constant_f32) {
             return Ok(self);
         }
-        let (n, k) = self.weight.dims2()?;
-        let w = self.weight.flatten_all()?.to_vec1::<f32>()?;
-        let b = self.bias.as_ref().map(Tensor::to_vec1::<f32>).transpose()?;
-        self.bf16 = PackedBf16::pack(&w, n, k, b.as_deref()).map(Arc::new);
-        Ok(self)
+        let (n, k) = weight.dims2()?;
+        let w = weight.flatten_all()?.to_vec1::<f32>()?;
+        let b = bias.as_ref().map(Tensor::to_vec1::<f32>).transpose()?;
+        Ok(match PackedBf16::pack(&w, n, k, b.as_deref()) {
+            Some(packed) => Self {
+                params: Params::Bf16(Arc::new(packed)),
+            },
+            None => self,
+        })
     }
 }
 
@@ -72,48 +87,52 @@ impl Module for Linear {
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
-        let bf16 = self
-            .bf16
-            .as_ref()
-            .filter(|_| is_cpu_f32(x) && !x.track_op());
-        let y = if let Some(packed) = bf16 {
-            x2.contiguous()?
-                .apply_op1_no_bwd(&LinearBf16(Arc::clone(packed)))?
-        } else if self.cpu_f32(x) {
-            let train =
-                tracked(&[x, &self.weight]) || self.bias.as_ref().is_some_and(|b| b.track_op());
-            match (&self.bias, train) {
-                (Some(b), false) => x2.apply_op3_no_bwd(&self.weight, b, &LinearCpu)?,
-                (None, false) => x2.apply_op2_no_bwd(&self.weight, &LinearCpu)?,
-                (Some(b), true) => x2.apply_op3(&self.weight, b, LinearCpu)?,
-                (None, true) => x2.apply_op2(&self.weight, LinearCpu)?,
+        let (y, out_dim) = match &self.params {
+            Params::Bf16(packed) => {
+                if !is_cpu_f32(x) || x.track_op() {
+                    candle_core::bail!(
+                        "linear: packed for bf16 products (--dtype bf16 on the CPU), which take \
+                         f32 CPU inputs outside a backward pass; got {:?} on {:?}{}",
+                        x.dtype(),
+                        x.device().location(),
+                        if x.track_op() { " with a gradient" } else { "" }
+                    );
+                }
+                let y = x2
+                    .contiguous()?
+                    .apply_op1_no_bwd(&LinearBf16(Arc::clone(packed)))?;
+                (y, packed.n())
             }
-        } else {
-            let y = x2.matmul(&self.weight.t()?)?;
-            match &self.bias {
-                Some(b) => y.broadcast_add(b)?,
-                None => y,
+            Params::Tensors { weight, bias } => {
+                (forward_tensors(&x2, weight, bias.as_ref())?, weight.dim(0)?)
             }
         };
         let mut out = dims.to_vec();
-        *out.last_mut().unwrap() = self.weight.dim(0)?;
+        *out.last_mut().unwrap() = out_dim;
         y.reshape(out)
     }
 }
 
-impl Linear {
-    /// Whether [`LinearCpu`] applies: f32 on the CPU with a contiguous weight and bias. It
-    /// replaces a zero-filled matmul output and a second pass adding the bias, and in training
-    /// its backward writes `dW` in the weight's layout (candle's matmul backward produces `dWᵀ`,
-    /// added to the gradient through a strided copy) and sums `db` in parallel.
-    fn cpu_f32(&self, x: &Tensor) -> bool {
-        is_cpu_f32(x)
-            && is_cpu_f32(&self.weight)
-            && self.weight.is_contiguous()
-            && self
-                .bias
-                .as_ref()
-                .is_none_or(|b| is_cpu_f32(b) && b.is_contiguous())
+/// `x2 [rows, in] · weightᵀ (+ bias)`: [`LinearCpu`] for f32 on the CPU with a contiguous
+/// weight and bias (it replaces a zero-filled matmul output and a second pass adding the bias,
+/// and in training its backward writes `dW` in the weight's layout — candle's matmul backward
+/// produces `dWᵀ`, added to the gradient through a strided copy — and sums `db` in parallel),
+/// candle's matmul elsewhere.
+fn forward_tensors(x2: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let cpu_f32 = |t: &Tensor| is_cpu_f32(t) && t.is_contiguous();
+    if is_cpu_f32(x2) && cpu_f32(weight) && bias.is_none_or(cpu_f32) {
+        let train = tracked(&[x2, weight]) || bias.is_some_and(|b| b.track_op());
+        return match (bias, train) {
+            (Some(b), false) => x2.apply_op3_no_bwd(weight, b, &LinearCpu),
+            (None, false) => x2.apply_op2_no_bwd(weight, &LinearCpu),
+            (Some(b), true) => x2.apply_op3(weight, b, LinearCpu),
+            (None, true) => x2.apply_op2(weight, LinearCpu),
+        };
+    }
+    let y = x2.matmul(&weight.t()?)?;
+    match bias {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
     }
 }
 
@@ -404,8 +423,8 @@ mod tests {
             .unwrap();
         let f32_layer = Linear::new(w.clone(), Some(b.clone()));
         let want = f32_layer.forward(&x).unwrap();
-        let bf16_layer = f32_layer.with_bf16_products().unwrap();
-        assert!(bf16_layer.bf16.is_some());
+        let bf16_layer = f32_layer.clone().with_bf16_products().unwrap();
+        assert!(matches!(bf16_layer.params, Params::Bf16(_)));
         let got = bf16_layer.forward(&x).unwrap();
         assert_eq!(got.dims(), [2, 13, n]);
         let rel = max_abs(&got, &want) / (k as f64).sqrt();
@@ -414,7 +433,15 @@ mod tests {
         let trained = Linear::new(var.as_tensor().clone(), Some(b))
             .with_bf16_products()
             .unwrap();
-        assert!(trained.bf16.is_none(), "a variable's weight must stay f32");
+        assert!(
+            matches!(trained.params, Params::Tensors { .. }),
+            "a variable's weight must stay f32"
+        );
+        // A packed layer names what it cannot take.
+        let e = bf16_layer
+            .forward(&x.to_dtype(DType::F16).unwrap())
+            .unwrap_err();
+        assert!(e.to_string().contains("packed for bf16 products"), "{e}");
     }
 
     #[test]
