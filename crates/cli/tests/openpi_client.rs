@@ -47,3 +47,14 @@ fn real_openpi_client_survives_a_pause_beyond_the_idle_timeout() {
     // 2-core machine (at 1 s a concurrent build starved it once).
     client_check(&["--idle-timeout-s", "2"], &["5"]);
 }
+
+/// The same round trip served with `--dtype bf16` on the CPU (bf16 products in every Linear and
+/// attention, f32 tensors), where the CPU has AVX512-BF16; elsewhere `cli.rs` checks the refusal.
+#[test]
+fn real_openpi_client_round_trip_with_bf16_products() {
+    if !strata_models::nn::bf16_gemm::available() {
+        eprintln!("skipped: this CPU has no AVX512-BF16 (--dtype bf16 is refused here)");
+        return;
+    }
+    client_check(&["--dtype", "bf16"], &[]);
+}
