@@ -209,7 +209,7 @@ fn golden(
     device: device::DeviceArgs,
     tolerance: Option<f64>,
 ) -> anyhow::Result<ExitCode> {
-    // bf16 on the CPU loads f32 tensors and rounds the dense layers' products to bf16: held
+    // bf16 on the CPU loads f32 tensors and rounds the matrix products to bf16: held
     // to bf16's low-precision tolerance, which a f32 model dtype would not raise to.
     let cpu_bf16 = device.model_dtype() != device.dtype;
     let bf16_default = cpu_bf16 && tolerance.is_none();

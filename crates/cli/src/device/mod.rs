@@ -11,8 +11,8 @@ pub struct DeviceArgs {
     #[arg(long, default_value = "cpu", value_parser = parse_device)]
     pub device: DeviceSpec,
     /// Weights and activations (norms, softmax and RoPE run in f32 whatever is chosen). bf16 on
-    /// the CPU (AVX512-BF16 needed) keeps f32 tensors and rounds only the dense layers' products
-    /// to bf16, summed in f32 (candle's CPU matmul has no bf16 kernel; strata's own does it).
+    /// the CPU (AVX512-BF16 needed) keeps f32 tensors and rounds only the products (dense layers,
+    /// attention) to bf16, summed in f32 (candle's CPU matmul has no bf16 kernel; strata's own does it).
     /// Training and `strata gain` take f32 only (training's per-module precision is its config's
     /// `precision`).
     #[arg(long, default_value = "f32", value_parser = dtype_parser())]

@@ -8,8 +8,9 @@
 //! laid out as the kernel reads them (pairs of consecutive k in one 32-bit lane). Each call rounds
 //! the f32 activations to bf16 (round to nearest even, the instruction's own conversion, which
 //! also flushes subnormals), then runs an `MR × NR` micro-kernel over the whole K per tile,
-//! tiles spread over rayon's threads. Only the products are bf16: the result, norms, softmax,
-//! RoPE and attention stay f32 (what `torch.autocast("cpu", torch.bfloat16)` rounds too).
+//! tiles spread over rayon's threads. Only the products are bf16 (the dense layers' and
+//! attention's): the result, norms, softmax, RoPE and attention's scores stay f32 (what
+//! `torch.autocast("cpu", torch.bfloat16)` rounds too).
 
 use rayon::prelude::*;
 
@@ -122,7 +123,7 @@ impl PackedBf16 {
     fn round_input(&self, x: &[f32], m: usize, a: &mut Vec<u32>, parallel: bool) {
         assert_eq!(x.len(), m * self.k, "PackedBf16: input is not m·k");
         let kp = self.kp;
-        a.clear();
+        // Every lane is written below; only a grown buffer's new lanes are zero-filled.
         a.resize(m * kp, 0);
         if kp == 0 {
             return;

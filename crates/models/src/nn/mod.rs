@@ -50,13 +50,14 @@ pub use norms::{layer_norm, rms_norm, LayerNorm};
 pub use rope::rope;
 pub use softmax::{masked_softmax, softmax_last_dim, softmax_last_dim_inplace};
 
-/// Whether [`Linear::load`] packs weights for bf16 products ([`set_cpu_bf16_products`]).
+/// Whether [`Linear::load`] packs weights, and [`attention_cpu`] packs k and v, for bf16
+/// products ([`set_cpu_bf16_products`]).
 static CPU_BF16_PRODUCTS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Makes every [`Linear`] loaded from now on multiply in bf16 (f32 sums) on the CPU
-/// ([`Linear::with_bf16_products`]): the CPU's `--dtype bf16` (issue 16 §2), where the model keeps
-/// f32 activations, norms, softmax, RoPE and attention, and only the dense layers' products round
-/// their operands to bf16. A process-wide setting, like the thread count: the commands set it
+/// ([`Linear::with_bf16_products`]), and [`attention_cpu`]'s two products too: the CPU's `--dtype
+/// bf16` (issue 16 §2), where the model keeps f32 activations, norms, softmax, RoPE and attention
+/// scores, and only the dense layers' and attention's products round their operands to bf16. A process-wide setting, like the thread count: the commands set it
 /// once, before loading. Refused (naming why) on a CPU without AVX512-BF16.
 pub fn set_cpu_bf16_products(on: bool) -> std::result::Result<(), String> {
     if on && !bf16_gemm::available() {
