@@ -33,6 +33,10 @@ physics only and re-runs only the successful ones with cameras on, from the same
 episode is checked again).
 
 Usage: python lerobot_dataset.py --out DIR [--tasks 0,1] [--episodes-per-task 1] [--render-size 256]
+
+Side by side: recorders with --parts-only on disjoint --tasks and one --parts fill it at once (each
+attempt seeds itself from (--seed, task, trial), so the parts are those one recorder would keep);
+the same command without --parts-only, over all the tasks, then writes the dataset from them.
 """
 
 from __future__ import annotations
@@ -447,7 +451,7 @@ def write_dataset(root: pathlib.Path, demos: list[Demo], fps: int, size: int, vc
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=pathlib.Path, required=True, help="dataset folder (replaced)")
+    ap.add_argument("--out", type=pathlib.Path, default=None, help="dataset folder (replaced; required but with --parts-only)")
     ap.add_argument("--suite", default="libero_spatial")
     ap.add_argument("--tasks", default=None, help="comma-separated task ids (default: all)")
     ap.add_argument("--episodes-per-task", type=int, default=1)
@@ -472,7 +476,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parts", type=pathlib.Path, default=None,
                     help="keep every finished attempt here (an npz per kept demo, attempts.jsonl) and resume from "
                          "what is there; the dataset is written from all kept demos at the end")
+    ap.add_argument("--parts-only", action="store_true",
+                    help="only fill --parts and write no dataset: several recorders on disjoint --tasks share one "
+                         "--parts side by side, then one run over all the tasks writes the dataset from it")
     args = ap.parse_args(argv)
+    if args.parts_only and not args.parts:
+        raise SystemExit("--parts-only needs --parts (where the attempts are kept)")
+    if args.out is None and not args.parts_only:
+        raise SystemExit("--out is required (the dataset folder), unless --parts-only")
     if args.parts and args.replay:
         raise SystemExit("--parts records live attempts; it cannot be combined with --replay")
     if args.action_noise < 0:
@@ -551,6 +562,10 @@ def main(argv: list[str] | None = None) -> int:
         demos.extend(kept)
         report_tasks.append({"task_id": task_id, "task": task.language, "attempts": len(tried), "kept": len(kept),
                              "success_rate": len(kept) / len(tried) if tried else 0.0, "attempt_log": tried})
+    if args.parts_only:
+        for t in report_tasks:
+            log(f"task {t['task_id']}: {t['kept']} kept of {t['attempts']} attempts in {args.parts}")
+        return 0
     if not demos:
         raise SystemExit("no successful episode: nothing to write")
     info = write_dataset(args.out, demos, args.fps, args.render_size, args.vcodec)

@@ -7,11 +7,12 @@
 #   1. demos: EPISODES oracle demonstrations per task of all 10 tasks, with depth, at RENDER px.
 #      Init states are taken from the last backwards (49, 48, ...); evaluation uses 0 .. TRIALS-1,
 #      so the two stay apart. Every attempt after each task's first runs with DART noise NOISE.
-#      Attempts are kept one by one in WORK/parts, so a stopped recording resumes where it was.
-#      The 10-task dataset and the task-0 dataset are then written from the parts.
+#      Attempts are kept one by one in WORK/parts, so a stopped recording resumes where it was;
+#      RECORDERS recorders fill it side by side. The 10-task dataset and the task-0 dataset are
+#      then written from the parts.
 #   2. base: tiny π0 (Gemma 128x4, expert 64x4, SigLIP 64x2 at 112 px, chunk 10) from scratch,
 #      without geometry, BASE_UPDATES updates at batch BATCH.
-#   3. from the base checkpoint, MORE updates each, same seed and data:
+#   3. from the base checkpoint, MORE updates each, same seed and data, side by side:
 #      (a) base-continued: Stage II without geometry;
 #      (b) strata-depth: StrataVLA with the depth expert, Stage I STAGE1 updates (adapters and
 #          router only), then Stage II for MORE - STAGE1.
@@ -19,7 +20,8 @@
 #      only task 0's demonstrations, so it trains in the background (WORK/single-task.log) from
 #      as soon as they are recorded, beside the recording and the 10-task models.
 #   5. evaluation: each model on every task (single-task: task 0) x TRIALS, openpi protocol at
-#      RENDER px. There is one result file per model and task, so a stopped evaluation resumes.
+#      RENDER px, each branch as soon as it is trained and the base after base-continued. There
+#      is one result file per model and task, so a stopped evaluation resumes.
 #      Videos are written for the tasks in VIDEO_TASKS. Open loop, each model's action chunks
 #      against the demonstrations its run held out of training (its split.json dev episodes).
 #   6. report: spatial_report.py writes the tables and the JSON.
@@ -37,12 +39,14 @@
 #   then branches it as the 10-task base is branched)
 #   SINGLE_TASK (1; 0: no single-task model, e.g. when its result is already committed and
 #   the cores are wanted for the 10-task models)
-#   STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
-# Wall time on the 2-core development VM (one thread per job, ~1.2 s per update at batch 8):
-# recording ~60 s per kept demo (~3.3 h for 200), training ~7 h for the base and ~1.7 h for each
-# branch, ~8 h for the single-task model (beside the others, on the second core), evaluation
-# ~1 min per episode (~5 h for the 310 episodes). It is meant to run in the background across
-# sessions: rerun the same command and every stage continues.
+#   RECORDERS (2: recorders side by side)  RAYON_NUM_THREADS (1: threads per job, see
+#   spatial_lib.sh)  STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
+# Wall time on the 2-core VM, one thread per job. On the AVX-512 EPYC of 2026-12-25: recording
+# 79 min for the 200 demos on two recorders (26-75 s per attempt), writing the dataset 451 s, the
+# base 0.27 s per update (~1.5 h). On the AVX2 EPYC before it (~1.2 s per update): ~3.3 h of
+# recording on one recorder, ~7 h for the base, ~1.7 h per branch, ~1 min per evaluation
+# episode. It is meant to run in the background across sessions: rerun the same command and
+# every stage continues.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}
@@ -55,6 +59,7 @@ ONLY_SINGLE_TASK=${ONLY_SINGLE_TASK:-0}
 SINGLE_TASK=${SINGLE_TASK:-1}
 mkdir -p "$WORK"
 . tools/libero/spatial_lib.sh
+one_thread_per_job
 
 step "demonstrations of task 0 (the single-task model's data)"
 record "$WORK/demos_task0" 0
@@ -68,27 +73,26 @@ if [ "$SINGLE_TASK" = 1 ]; then
     >> "$WORK/single-task.log" 2>&1 &
   single=$!
 fi
-TEN_TASK_MODELS=(base base-continued strata-depth)
-if [ "$ONLY_SINGLE_TASK" = 1 ]; then
-  TEN_TASK_MODELS=()
-else
+if [ "$ONLY_SINGLE_TASK" != 1 ]; then
   step "demonstrations: $EPISODES per task, tasks $TASKS, $RENDER px, depth, noise $NOISE"
   record "$WORK/demos" "$TASKS"
   train base "$WORK/pi0" "$WORK/demos" 0 "$BASE_UPDATES" --no-geometry
   base=$(latest "$WORK/base")
-  train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry
-  train strata-depth "$base" "$WORK/demos" "$STAGE1" $((MORE - STAGE1)) --geometry-expert depth
+  # 3 and 5: the two branches side by side, each evaluated as soon as it is trained; the base is
+  # evaluated on the core of the branch without geometry, which finishes first.
+  step "branches of $base: $MORE updates each, side by side (logs: $WORK/base-continued.log, $WORK/strata-depth.log)"
+  (train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry \
+    && evaluate base-continued ${TASKS//,/ } && open_loop base-continued "$WORK/demos" \
+    && evaluate base ${TASKS//,/ } && open_loop base "$WORK/demos") >> "$WORK/base-continued.log" 2>&1 &
+  continued=$!
+  (train strata-depth "$base" "$WORK/demos" "$STAGE1" $((MORE - STAGE1)) --geometry-expert depth \
+    && evaluate strata-depth ${TASKS//,/ } && open_loop strata-depth "$WORK/demos") >> "$WORK/strata-depth.log" 2>&1 &
+  depth=$!
+  wait "$continued" || { echo "base-continued or the base's evaluation failed: see $WORK/base-continued.log" >&2; exit 1; }
+  wait "$depth" || { echo "strata-depth failed: see $WORK/strata-depth.log" >&2; exit 1; }
 fi
 if [ -n "$single" ]; then
   wait "$single" || { echo "single-task training failed: see $WORK/single-task.log" >&2; exit 1; }
-fi
-
-# 5. Evaluation.
-for model in "${TEN_TASK_MODELS[@]}"; do
-  evaluate "$model" ${TASKS//,/ }
-  open_loop "$model" "$WORK/demos"
-done
-if [ "$SINGLE_TASK" = 1 ]; then
   evaluate single-task 0
   open_loop single-task "$WORK/demos_task0"
 fi

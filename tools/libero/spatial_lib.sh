@@ -9,6 +9,7 @@ BATCH=${BATCH:-8}
 LR=${LR:-1e-3}
 TRIALS=${TRIALS:-10}
 VIDEO_TASKS=${VIDEO_TASKS:-0}
+RECORDERS=${RECORDERS:-2}
 MAX_STEPS=${MAX_STEPS:-}
 REPORT=${REPORT:-bench/results/libero_spatial}
 STRATA=${STRATA:-target/release/strata}
@@ -18,14 +19,36 @@ PY=${PY:-target/libero-venv/bin/python}
 [ -z "${MORE:-}" ] || [ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
 root=$(pwd)
 step() { echo "== $(date +%T) $*" >&2; }
+# Scripts that run jobs side by side call this first: one thread per job, one core each. The tiny
+# π0 at batch 8 trains at 0.27–0.30 s per update on one thread and 0.355 s on two (AVX-512 EPYC,
+# 2026-12-25; the same losses bit for bit), so a second thread buys nothing a second job does not.
+# RAYON_NUM_THREADS also sizes candle's own pool; one set by the caller wins.
+one_thread_per_job() { export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-1}; }
 
 # Demonstrations, kept attempt by attempt in WORK/parts; the dataset is written once all are done.
+# RECORDERS recorders (one core each) share the tasks round robin and fill the parts side by side;
+# every attempt seeds itself, so the parts are those one recorder would keep.
 record() {  # record OUT TASKS
-  if [ ! -f "$1/meta/info.json" ]; then
-    (cd tools/libero && "$root/$PY" lerobot_dataset.py --out "$root/$1" --tasks "$2" \
-       --episodes-per-task "$EPISODES" --render-size "$RENDER" --action-noise "$NOISE" --depth \
-       --parts "$root/$WORK/parts" --report "$root/$1.report.json")
+  [ -f "$1/meta/info.json" ] && return
+  local ids=(${2//,/ }) r i group pids=()
+  local args=(--episodes-per-task "$EPISODES" --render-size "$RENDER" --action-noise "$NOISE" --depth
+    --parts "$root/$WORK/parts")
+  if [ "$RECORDERS" -gt 1 ] && [ "${#ids[@]}" -gt 1 ]; then
+    step "recording tasks $2 with $RECORDERS recorders (logs: $WORK/recorder*.log)"
+    for ((r = 0; r < RECORDERS; r++)); do
+      group=
+      for ((i = r; i < ${#ids[@]}; i += RECORDERS)); do group+=${group:+,}${ids[i]}; done
+      [ -n "$group" ] || continue
+      (cd tools/libero && "$root/$PY" lerobot_dataset.py --parts-only --tasks "$group" "${args[@]}") \
+        >> "$WORK/recorder$r.log" 2>&1 &
+      pids+=($!)
+    done
+    for i in "${pids[@]}"; do
+      wait "$i" || { echo "a recorder failed: see $WORK/recorder*.log" >&2; exit 1; }
+    done
   fi
+  (cd tools/libero && "$root/$PY" lerobot_dataset.py --out "$root/$1" --tasks "$2" "${args[@]}" \
+     --report "$root/$1.report.json")
 }
 
 # Training configs: the tiny preset (of base policy BASE, π0 by default), from-scratch rates for
@@ -84,6 +107,10 @@ evaluate() {  # evaluate MODEL TASKS...
 open_loop() {  # open_loop MODEL DATASET
   local out="$WORK/eval/$1/open_loop.json"
   [ -f "$out" ] && return
+  if [ "$("$PY" -c 'import json,sys; print(len(json.load(open(sys.argv[1]))["dev"]))' "$WORK/$1/split.json")" = 0 ]; then
+    step "open loop: $1 held out no demonstrations (too few episodes), so it has no open-loop numbers"
+    return
+  fi
   step "open loop: $1 on the demonstrations its run held out"
   "$STRATA" eval open-loop --checkpoint "$(latest "$WORK/$1")" --dataset "$2" --dev-of "$WORK/$1" \
     --out "$out.tmp" > /dev/null

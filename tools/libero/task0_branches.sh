@@ -19,6 +19,7 @@ MORE=${MORE:-1200}
 STAGE1=${STAGE1:-300}
 [ -f "$WORK/single-task/latest.json" ] || { echo "no single-task run in $WORK (tools/libero/spatial.sh with ONLY_SINGLE_TASK=1 first)" >&2; exit 1; }
 . tools/libero/spatial_lib.sh
+one_thread_per_job
 
 base=$(latest "$WORK/single-task")
 step "branches of $base: $MORE updates each, side by side"

@@ -19,6 +19,7 @@ STAGE1=${STAGE1:-300}
 ADAPTER_LAYERS=${ADAPTER_LAYERS:-2}
 [ -f "$WORK/oft-single-task/latest.json" ] || { echo "no oft-single-task run in $WORK (tools/libero/task0_oft.sh first)" >&2; exit 1; }
 . tools/libero/spatial_lib.sh
+one_thread_per_job
 export BASE=oft
 
 base=$(latest "$WORK/oft-single-task")
