@@ -430,6 +430,112 @@ fn oracle_demo_round_trips_through_the_lerobot_reader() {
     }
 }
 
+/// `lerobot_dataset.py --parts-only` as `tools/libero/spatial.sh` runs it: two recorders on
+/// disjoint tasks fill one `--parts` folder side by side and write no dataset; the run over both
+/// tasks then writes the dataset from the parts without recording anything again.
+#[test]
+fn side_by_side_recorders_share_one_parts_folder() {
+    let py = python();
+    let dir = tempfile::tempdir().unwrap();
+    let parts = dir.path().join("parts");
+    let script = Path::new(REPO).join("tools/libero/lerobot_dataset.py");
+    let recorder = |extra: &[&str]| {
+        let mut c = Command::new(&py);
+        c.arg(&script)
+            .args(["--episodes-per-task", "1", "--max-attempts", "1"])
+            .args(["--render-size", "128", "--parts"])
+            .arg(&parts)
+            .args(extra);
+        c
+    };
+    let out = Command::new(&py)
+        .arg(&script)
+        .args(["--parts-only", "--tasks", "0"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--parts-only needs --parts"),
+        "{err}"
+    );
+
+    let spawned: Vec<_> = ["0", "1"]
+        .iter()
+        .map(|t| {
+            recorder(&["--parts-only", "--tasks", t])
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for child in spawned {
+        let out = child.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "recorder failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let attempts = || -> Vec<Value> {
+        std::fs::read_to_string(parts.join("attempts.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let recorded = attempts();
+    let mut tasks: Vec<u64> = recorded
+        .iter()
+        .map(|a| a["task_id"].as_u64().unwrap())
+        .collect();
+    tasks.sort();
+    assert_eq!(tasks, [0, 1], "{recorded:?}");
+    // The first attempt of a task runs without action noise; LIBERO-Spatial's oracle succeeds
+    // there on both tasks.
+    assert!(
+        recorded.iter().all(|a| a["success"] == true),
+        "{recorded:?}"
+    );
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["parts"], "--parts-only wrote more than its parts");
+
+    let (ds, report) = (dir.path().join("ds"), dir.path().join("report.json"));
+    let out = recorder(&["--tasks", "0,1", "--out"])
+        .arg(&ds)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "writing from the parts failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(attempts(), recorded, "the writer recorded again");
+    let rep = read_json(&report);
+    let lengths: Vec<u64> = rep["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["length"].as_u64().unwrap())
+        .collect();
+    let steps: Vec<u64> = [0, 1]
+        .iter()
+        .map(|t| {
+            let a = recorded.iter().find(|a| a["task_id"] == *t).unwrap();
+            a["steps"].as_u64().unwrap()
+        })
+        .collect();
+    assert_eq!(lengths, steps, "{rep}");
+    let data = strata_data::lerobot::LeRobotDataset::open(&ds).unwrap();
+    assert_eq!(data.num_episodes(), 2);
+    assert_eq!(data.num_frames() as u64, steps.iter().sum::<u64>());
+}
+
 /// The privileged depth expert end to end: trained on the recorded depth
 /// (`--geometry-expert depth`), named in the checkpoint, served, and fed depth by the LIBERO
 /// client rendering it.
