@@ -266,6 +266,23 @@ fn progress_milestones_follow_the_oracle() {
     );
 }
 
+/// The comparison statistics of `spatial_report.py` (Newcombe's interval, Fisher's and McNemar's
+/// exact tests) against published values, and its pairing of episodes by task and init state.
+#[test]
+fn spatial_report_statistics_match_published_values() {
+    let out = Command::new(python())
+        .args(["spatial_report.py", "--self-check"])
+        .current_dir(Path::new(REPO).join("tools/libero"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("ok: Newcombe, Fisher and McNemar"),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// One oracle demonstration of task 0 at 128 px with depth, recorded once for the tests that
 /// read it: (dataset, report).
 fn depth_demo() -> &'static (PathBuf, PathBuf) {
