@@ -123,6 +123,16 @@ def compare(work: pathlib.Path, model: str, against: str) -> dict[str, Any] | No
             "mcnemar_exact_p": mcnemar_exact(only_a, only_b), "fisher_exact_p": fisher_exact(a, n, b, n)}
 
 
+def furthest(episodes: list[dict[str, Any]]) -> dict[str, int]:
+    """Where the failures stopped: how many failed episodes got furthest to each milestone (progress.py)."""
+    stopped: dict[str, int] = {}
+    for e in episodes:
+        p = e.get("progress")
+        if p and not e["success"]:
+            stopped[p["furthest"]] = stopped.get(p["furthest"], 0) + 1
+    return stopped
+
+
 def model_result(work: pathlib.Path, model: str) -> dict[str, Any] | None:
     episodes = episodes_of(work, model)
     if not episodes:
@@ -132,7 +142,8 @@ def model_result(work: pathlib.Path, model: str) -> dict[str, Any] | None:
         eps = [e for e in episodes if e["task_id"] == t]
         tasks.append({"task_id": t, "task": eps[0]["task"], **rate(sum(e["success"] for e in eps), len(eps)),
                       "mean_steps": sum(e["steps"] for e in eps) / len(eps),
-                      "init_states": sorted(e["init_state"] for e in eps)})
+                      "init_states": sorted(e["init_state"] for e in eps),
+                      "failures_furthest_milestone": furthest(eps)})
     routes: dict[str, int] = {}
     for e in episodes:
         for k, v in (e.get("routes") or {}).items():
@@ -141,12 +152,7 @@ def model_result(work: pathlib.Path, model: str) -> dict[str, Any] | None:
     cache["peak_entries"] = max(((e.get("cache") or {}).get("peak_entries", 0) for e in episodes), default=0)
     queries = sum(e["queries"] for e in episodes)
     policy_ms = sum(e["policy_ms"] for e in episodes)
-    # Where the failures stopped: the furthest milestone of each failed episode (progress.py).
-    stopped: dict[str, int] = {}
-    for e in episodes:
-        p = e.get("progress")
-        if p and not e["success"]:
-            stopped[p["furthest"]] = stopped.get(p["furthest"], 0) + 1
+    stopped = furthest(episodes)
     return {
         "model": model,
         "overall": {**rate(sum(e["success"] for e in episodes), len(episodes)),
