@@ -1,26 +1,31 @@
 #!/usr/bin/env bash
 # Issue 15 §4: success with and without the geometry cache, and with each cache key option, on
-# a trained StrataVLA's own evaluation episodes (the single-task models with the privileged depth
-# expert: tools/libero/task0_branches.sh and task0_oft_branches.sh must have run in WORK).
+# a trained StrataVLA's own evaluation episodes (by default the single-task models with the
+# privileged depth expert: tools/libero/task0_branches.sh and task0_oft_branches.sh must have run
+# in WORK; MODELS=strata-depth TASKS=0,...,9 for the 10-task one of spatial.sh).
 #
 # For each model in MODELS and each variant below, the model's last checkpoint is evaluated on
-# task 0 from the held-out init states 0 .. TRIALS-1, as the model itself was:
+# TASKS from the held-out init states 0 .. TRIALS-1, as the model itself was:
 #   no-cache        `--no-cache`: the expert runs on every geometry-active query (paper's SR−C)
 #   exact-all       the default key (both cameras, exact): the model's own evaluation, reused
 #   fixed-r0        the fixed camera's dHash only, exact
 #   fixed-r4 / r8   the fixed camera's dHash only, within 4 / 8 bits
 # A variant is a folder WORK/cache/MODEL/VARIANT/checkpoints/step_N whose files link to the
 # checkpoint's, with `cache_key` set in its own strata_config.json. Each variant's eval file is
-# kept, so a stopped run resumes; the report is bench/results/libero_cache_success_task0.json.
+# kept, so a stopped run resumes; the report is OUT. Each variant is compared with no-cache on
+# the same (task, init state) pairs (spatial_report.compare: McNemar, Fisher, Newcombe).
 #
 # Usage: tools/libero/cache_success.sh [WORK_DIR]   (default target/spatial)
 #   MODELS ("oft-single-task-depth single-task-depth")  VARIANTS (all five)  TRIALS (10)
+#   TASKS (0)  OUT (bench/results/libero_cache_success_task0.json)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}
 MODELS=${MODELS:-oft-single-task-depth single-task-depth}
 VARIANTS=${VARIANTS:-no-cache exact-all fixed-r0 fixed-r4 fixed-r8}
 VIDEO_TASKS=${VIDEO_TASKS:-none} # no videos unless asked for
+TASKS=${TASKS:-0}
+OUT=${OUT:-bench/results/libero_cache_success_task0.json}
 . tools/libero/spatial_lib.sh
 
 key_of() {  # key_of VARIANT -> the cache_key JSON (empty: the default key)
@@ -56,28 +61,36 @@ for model in $MODELS; do
   [ -f "$WORK/$model/latest.json" ] || { echo "no $model run in $WORK" >&2; exit 1; }
   for variant in $VARIANTS; do
     name="cache/$model/$variant"
-    out="$WORK/eval/$name/task0.json"
-    [ -f "$out" ] && continue
-    if [ "$variant" = exact-all ] && [ -f "$WORK/eval/$model/task0.json" ]; then
-      mkdir -p "$(dirname "$out")"
-      cp "$WORK/eval/$model/task0.json" "$out"
-      continue
-    fi
+    todo=()
+    for t in ${TASKS//,/ }; do
+      out="$WORK/eval/$name/task$t.json"
+      [ -f "$out" ] && continue
+      # The default key is the model's own evaluation: reused, not run again.
+      if [ "$variant" = exact-all ] && [ -f "$WORK/eval/$model/task$t.json" ]; then
+        mkdir -p "$(dirname "$out")"
+        cp "$WORK/eval/$model/task$t.json" "$out"
+      else
+        todo+=("$t")
+      fi
+    done
+    [ ${#todo[@]} -gt 0 ] || continue
     variant_run "$model" "$variant" > /dev/null
     flags=()
     [ "$variant" = no-cache ] && flags=(--no-cache)
-    EVAL_FLAGS="${flags[*]:-}" evaluate "$name" 0
+    EVAL_FLAGS="${flags[*]:-}" evaluate "$name" "${todo[@]}"
   done
 done
 
 step "report"
-MODELS="$MODELS" VARIANTS="$VARIANTS" "$PY" - "$WORK" <<'PY'
+MODELS="$MODELS" VARIANTS="$VARIANTS" TASKS="$TASKS" TRIALS="$TRIALS" "$PY" - "$WORK" "$OUT" <<'PY'
 import json, os, pathlib, sys
 sys.path.insert(0, "tools/libero")
-from spatial_report import model_result  # success with its Wilson interval, routes, cache counts
+# success with its Wilson interval, routes, cache counts; paired comparisons
+from spatial_report import compare, model_result
 work = pathlib.Path(sys.argv[1])
-out = {"what": "success and geometry-cache use of the single-task StrataVLA models (depth expert) "
-               "on task 0, init states 0..9, per cache key option (tools/libero/cache_success.sh)",
+out = {"what": f"success and geometry-cache use of the StrataVLA models {os.environ['MODELS']} (depth expert) "
+               f"on tasks {os.environ['TASKS']}, init states 0..{int(os.environ['TRIALS']) - 1}, per cache key "
+               "option (tools/libero/cache_success.sh)",
        "models": {}}
 for model in os.environ["MODELS"].split():
     rows = {}
@@ -100,8 +113,10 @@ for model in os.environ["MODELS"].split():
             "failures_furthest_milestone": r["failures_furthest_milestone"],
             "routes": routes,
         }
+        if variant != "no-cache" and "no-cache" in os.environ["VARIANTS"].split():
+            rows[variant]["against_no_cache"] = compare(work, f"cache/{model}/{variant}", f"cache/{model}/no-cache")
     out["models"][model] = rows
-path = pathlib.Path("bench/results/libero_cache_success_task0.json")
+path = pathlib.Path(sys.argv[2])
 path.write_text(json.dumps(out, indent=1) + "\n")
 for model, rows in out["models"].items():
     print(model)
