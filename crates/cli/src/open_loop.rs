@@ -17,7 +17,7 @@ use serde_json::{json, Value as Json};
 use strata_data::lerobot::{depth_key_of, LeRobotDataset};
 use strata_models::processing::resize_with_pad_u8;
 use strata_serve::msgpack::{NdArray, Value};
-use strata_serve::server::{RobotProfile, Runner};
+use strata_serve::server::{EpisodeKey, RobotProfile, Runner};
 
 #[derive(Args)]
 pub struct OpenLoopArgs {
@@ -109,13 +109,14 @@ pub fn run(a: OpenLoopArgs) -> anyhow::Result<()> {
             "--episodes {ep}: the dataset has {}",
             ds.num_episodes()
         );
-        let mut cache = runner.new_cache();
+        // One served episode per recorded one: a fresh cache, and noise of its own.
+        let mut episode = runner.new_episode(EpisodeKey::Unnamed(ep as u64));
         let len = ds.episodes()[ep].length;
         let mut errs = Vec::new();
         for t in (0..len).step_by(a.stride) {
             let obs = observation(&ds, &profile, ep, t, a.resize)?;
             let reply = runner
-                .infer(&mut cache, &obs)
+                .infer(&mut episode, &obs)
                 .map_err(|e| anyhow::anyhow!("episode {ep} frame {t}: {e}"))?;
             let actions = reply
                 .get("actions")

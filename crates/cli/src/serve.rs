@@ -85,6 +85,11 @@ pub struct ServeArgs {
     /// No geometry cache: VGGT runs on every geometry-active step (the paper's SR−C setting).
     #[arg(long)]
     no_cache: bool,
+    /// Seed of π0's noise. Each episode (an `episode_id`, or a `{"reset": true}`) draws from its
+    /// own generator seeded from this and the episode, so the same episode gets the same noise
+    /// whatever else the server answers (openpi's server draws from one generator for all).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
     #[command(flatten)]
     device: crate::device::DeviceArgs,
 }
@@ -141,6 +146,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
             unnorm_key: a.unnorm_key.clone(),
             dtype: a.device.model_dtype(),
             device: dev,
+            seed: a.seed,
         },
     )?;
     let runner = if a.no_cache {

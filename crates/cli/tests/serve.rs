@@ -305,7 +305,8 @@ fn ints(v: &Value, key: &str) -> Vec<i64> {
         .collect()
 }
 
-/// The first reply of a fresh server to `o` (every server draws the same first noise).
+/// The first reply of a fresh server to `o` (a connection's first unnamed episode draws the
+/// noise of `--seed` itself, on every server).
 async fn first_reply(server: &server::Server, o: &Value) -> (Value, Value) {
     let (mut ws, meta) = connect(server.port, None).await.unwrap();
     (meta, infer(&mut ws, o).await)
@@ -588,6 +589,64 @@ async fn strata_trained_checkpoints_record_their_pipeline() {
     let plain = start_with(&["--pi0-only"], &[]);
     let (meta, _) = first_reply(&plain, &obs(90, 0.5)).await;
     assert_eq!(meta.get("max_token_len").unwrap().as_i64(), Some(48));
+}
+
+/// Each episode draws π0's noise from a generator of its own (`--seed` and the episode): the same
+/// episode gets the same actions whatever else the server answers between its requests, other
+/// clients' included; another episode, a reset and another seed draw other noise.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_episode_draws_its_own_noise() {
+    let named = |id: &str| {
+        let mut o = obs(90, 0.0);
+        if let Value::Map(m) = &mut o {
+            m.push(("episode_id".into(), Value::String(id.into())));
+        }
+        o
+    };
+    let server = start_with(&["--pi0-only"], &[]);
+    let port = server.port;
+    let (mut ws, meta) = connect(port, None).await.unwrap();
+    assert_eq!(meta.get("noise_seed").unwrap().as_i64(), Some(0));
+    let alone = [
+        actions_of(&infer(&mut ws, &named("libero_spatial/0/3")).await),
+        actions_of(&infer(&mut ws, &named("libero_spatial/0/3")).await),
+    ];
+    assert_ne!(alone[0], alone[1], "an episode's requests draw fresh noise");
+
+    // The same episode on another connection, with a third client's requests in between.
+    let (mut again, _) = connect(port, None).await.unwrap();
+    let (mut other, _) = connect(port, None).await.unwrap();
+    let first = actions_of(&infer(&mut again, &named("libero_spatial/0/3")).await);
+    let b = actions_of(&infer(&mut other, &named("libero_spatial/0/4")).await);
+    infer(&mut other, &obs(90, 0.0)).await;
+    let second = actions_of(&infer(&mut again, &named("libero_spatial/0/3")).await);
+    assert_eq!(
+        [first, second],
+        alone,
+        "the episode's noise depends on nothing else"
+    );
+    assert_ne!(b, alone[0], "another episode draws other noise");
+
+    // Unnamed episodes: a connection's first draws the seed's own noise, a reset starts another.
+    let (mut ws, _) = connect(port, None).await.unwrap();
+    let unnamed = actions_of(&infer(&mut ws, &obs(90, 0.0)).await);
+    infer(&mut ws, &Value::map([("reset", Value::Bool(true))])).await;
+    let after_reset = actions_of(&infer(&mut ws, &obs(90, 0.0)).await);
+    assert_ne!(unnamed, after_reset);
+    let (_, fresh) = first_reply(&server, &obs(90, 0.0)).await;
+    assert_eq!(actions_of(&fresh), unnamed);
+
+    // Another seed, other noise for the same episode.
+    let dir = tempfile::tempdir().unwrap();
+    let seeded = serve_checkpoint(
+        &init_checkpoint(dir.path(), &["--pi0-only"]),
+        &["--seed", "1"],
+        &[],
+    );
+    let (mut ws, meta) = connect(seeded.port, None).await.unwrap();
+    assert_eq!(meta.get("noise_seed").unwrap().as_i64(), Some(1));
+    let one = actions_of(&infer(&mut ws, &named("libero_spatial/0/3")).await);
+    assert_ne!(one, alone[0]);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

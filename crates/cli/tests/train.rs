@@ -458,7 +458,7 @@ fn the_baseline_trains_from_a_pi0_only_checkpoint_and_serves_as_pi0() {
 #[test]
 fn oft_folders_train_resume_and_serve() {
     use strata_serve::msgpack::{NdArray, Value};
-    use strata_serve::server::{CheckpointOptions, RobotProfile, Runner};
+    use strata_serve::server::{CheckpointOptions, EpisodeKey, RobotProfile, Runner};
     let dir = tempfile::tempdir().unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();
     let (oft, plain, data) = (
@@ -631,8 +631,8 @@ fn oft_folders_train_resume_and_serve() {
             .and_then(Value::as_str)
             .unwrap()
             .to_string();
-        let mut cache = r.new_cache();
-        let reply = r.infer(&mut cache, &obs).unwrap();
+        let mut episode = r.new_episode(EpisodeKey::Unnamed(0));
+        let reply = r.infer(&mut episode, &obs).unwrap();
         let actions = reply
             .get("actions")
             .and_then(Value::as_ndarray)

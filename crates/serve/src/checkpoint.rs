@@ -30,6 +30,9 @@ pub struct CheckpointOptions {
     pub unnorm_key: Option<String>,
     pub dtype: DType,
     pub device: Device,
+    /// π0's noise: every episode's generator is seeded from this and the episode
+    /// ([`crate::episode`]).
+    pub seed: u64,
 }
 
 impl Default for CheckpointOptions {
@@ -41,6 +44,7 @@ impl Default for CheckpointOptions {
             unnorm_key: None,
             dtype: DType::F32,
             device: Device::Cpu,
+            seed: 0,
         }
     }
 }

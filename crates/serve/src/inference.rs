@@ -1,7 +1,7 @@
 //! The model runs on one dedicated thread, never on the async workers (issue 13: a model lock
 //! taken on a worker made `/healthz` wait ~570 ms behind a long request).
 //!
-//! Connections hand their decoded request and geometry cache to [`InferenceThread::submit`]
+//! Connections hand their decoded request and episode to [`InferenceThread::submit`]
 //! and await the reply; at most `max_queued` requests wait behind the one running, and a
 //! request beyond that is refused at once ([`Busy`]) instead of growing a queue without bound.
 
@@ -10,20 +10,20 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
 use std::sync::Arc;
 
-use strata_vla::GeometryCache;
 use tokio::sync::oneshot;
 
+use crate::episode::{Episode, EpisodeKey};
 use crate::error::RequestError;
 use crate::msgpack::Value;
-use crate::server::Runner;
+use crate::server::{new_cache, Runner};
 
 /// What one request gives back: the reply (or an error message for the client) and the
-/// connection's cache (a fresh one when inference panicked).
-pub type Outcome = (Result<Value, RequestError>, GeometryCache);
+/// connection's episode (with a fresh cache when inference panicked).
+pub type Outcome = (Result<Value, RequestError>, Episode);
 
 struct Job {
     obs: Value,
-    cache: GeometryCache,
+    episode: Episode,
     reply: oneshot::Sender<Outcome>,
 }
 
@@ -38,15 +38,17 @@ pub struct InferenceThread {
     jobs: SyncSender<Job>,
     waiting: Arc<AtomicUsize>,
     max_queued: usize,
-    /// Each connection's geometry cache (`None`: `--no-cache`).
+    /// Each episode's geometry cache (`None`: `--no-cache`).
     cache: Option<crate::server::CacheSpec>,
+    /// `--seed` of each episode's noise.
+    seed: u64,
 }
 
 impl InferenceThread {
     /// Moves `runner` onto its own thread; `max_queued` requests may wait behind the running
     /// one.
     pub fn spawn(runner: Runner, max_queued: usize) -> std::io::Result<Self> {
-        let spec = runner.cache_spec();
+        let (spec, seed) = (runner.cache_spec(), runner.noise_seed());
         let (jobs, rx) = sync_channel::<Job>(max_queued);
         let waiting = Arc::new(AtomicUsize::new(0));
         let w = waiting.clone();
@@ -56,16 +58,16 @@ impl InferenceThread {
                 let mut runner = runner;
                 while let Ok(Job {
                     obs,
-                    mut cache,
+                    mut episode,
                     reply,
                 }) = rx.recv()
                 {
                     w.fetch_sub(1, Ordering::AcqRel);
                     // The runner keeps no per-request state a panic could leave half-updated
-                    // (caches belong to connections), so the thread keeps serving.
-                    let out = catch_unwind(AssertUnwindSafe(|| runner.infer(&mut cache, &obs)));
+                    // (episodes belong to connections), so the thread keeps serving.
+                    let out = catch_unwind(AssertUnwindSafe(|| runner.infer(&mut episode, &obs)));
                     let outcome = match out {
-                        Ok(r) => (r, cache),
+                        Ok(r) => (r, episode),
                         Err(panic) => {
                             let what = panic
                                 .downcast_ref::<String>()
@@ -73,9 +75,11 @@ impl InferenceThread {
                                 .or_else(|| panic.downcast_ref::<&str>().copied())
                                 .unwrap_or("a panic");
                             tracing::error!(event = "inference panicked", error = %what);
+                            // The cache may be half-updated; the noise generator is one word.
+                            episode.cache = new_cache(spec);
                             (
                                 Err(RequestError::Internal(format!("inference failed: {what}"))),
-                                crate::server::new_cache(spec),
+                                episode,
                             )
                         }
                     };
@@ -88,12 +92,13 @@ impl InferenceThread {
             waiting,
             max_queued,
             cache: spec,
+            seed,
         })
     }
 
-    /// A fresh geometry cache for a connection or an episode (no model access).
-    pub fn new_cache(&self) -> GeometryCache {
-        crate::server::new_cache(self.cache)
+    /// A fresh episode for a connection (no model access).
+    pub fn new_episode(&self, key: EpisodeKey) -> Episode {
+        Episode::new(self.cache, self.seed, key)
     }
 
     /// Requests waiting for the model now (not counting the one running).
@@ -102,15 +107,19 @@ impl InferenceThread {
     }
 
     /// Queues one request; the receiver yields its outcome. Refused when the queue is full
-    /// (the cache comes back with the error).
+    /// (the episode comes back with the error).
     pub fn submit(
         &self,
         obs: Value,
-        cache: GeometryCache,
-    ) -> Result<oneshot::Receiver<Outcome>, (Busy, GeometryCache)> {
+        episode: Episode,
+    ) -> Result<oneshot::Receiver<Outcome>, (Busy, Episode)> {
         let (reply, rx) = oneshot::channel();
         self.waiting.fetch_add(1, Ordering::AcqRel);
-        match self.jobs.try_send(Job { obs, cache, reply }) {
+        match self.jobs.try_send(Job {
+            obs,
+            episode,
+            reply,
+        }) {
             Ok(()) => Ok(rx),
             Err(TrySendError::Full(job) | TrySendError::Disconnected(job)) => {
                 self.waiting.fetch_sub(1, Ordering::AcqRel);
@@ -118,7 +127,7 @@ impl InferenceThread {
                     Busy {
                         max_queued: self.max_queued,
                     },
-                    job.cache,
+                    job.episode,
                 ))
             }
         }

@@ -9,6 +9,7 @@
 //! folder holds besides the weights; [`oft`] serves OpenVLA-OFT folders through the same protocol.
 
 pub mod checkpoint;
+pub mod episode;
 pub mod error;
 pub mod inference;
 pub mod limits;

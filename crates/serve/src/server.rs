@@ -12,8 +12,9 @@
 //! Unlike openpi, a bad request does not end the connection: the client gets a text frame that
 //! says what is wrong (openpi-client raises it as `RuntimeError`) and can send the next request.
 //! Model calls run one at a time on a dedicated thread ([`crate::inference`]); each connection
-//! keeps its own geometry cache, reset when the connection opens, on an explicit
-//! `{"reset": true}` message and when the observation's `episode_id` changes. Limits on
+//! keeps its own episode ([`crate::episode`]: geometry cache and π0's noise), made anew when the
+//! connection opens, on an explicit `{"reset": true}` message and when the observation's
+//! `episode_id` changes. Limits on
 //! connections, buffered bytes, queued requests and time are [`ServeOptions`]; how they are
 //! enforced is [`crate::transport`], [`crate::limits`] and `session.rs`.
 
@@ -21,7 +22,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
-use strata_models::pi0::{FlowMatchingSampler, Pi0};
+use strata_models::pi0::Pi0;
 use strata_models::processing::{
     preprocess_cameras, CameraFrames, DeltaActions, Pi0Images, ProcessingRecord, PromptTokenizer,
     StateActionProcessor,
@@ -33,6 +34,7 @@ use strata_vla::{GeometryCache, GeometryExpert, StrataPolicy};
 
 pub use crate::checkpoint::CheckpointOptions;
 use crate::checkpoint::{find_tokenizer, load_stats, prompt_limit, resolve_delta};
+pub use crate::episode::{Episode, EpisodeKey};
 pub use crate::error::{RequestError, NON_FINITE_ACTIONS};
 use crate::msgpack::{DType as NpType, NdArray, Value};
 use crate::oft::OftRunner;
@@ -121,8 +123,17 @@ impl Runner {
         }
     }
 
-    pub fn new_cache(&self) -> GeometryCache {
-        new_cache(self.cache_spec())
+    /// A fresh episode: its geometry cache and its noise (see [`crate::episode`]).
+    pub fn new_episode(&self, key: EpisodeKey) -> Episode {
+        Episode::new(self.cache_spec(), self.noise_seed(), key)
+    }
+
+    /// `--seed`: what every episode's noise is seeded from, with the episode's identity.
+    pub fn noise_seed(&self) -> u64 {
+        match &self.0 {
+            Engine::Pi0(r) => r.seed,
+            Engine::Oft(_) => 0,
+        }
     }
 
     /// A connection's geometry cache (the config's capacity and key radius; 1 entry for a
@@ -143,10 +154,10 @@ impl Runner {
     }
 
     /// One request: observation map → reply map (without the server timing).
-    pub fn infer(&mut self, cache: &mut GeometryCache, obs: &Value) -> Result<Value, RequestError> {
+    pub fn infer(&mut self, episode: &mut Episode, obs: &Value) -> Result<Value, RequestError> {
         match &mut self.0 {
-            Engine::Pi0(r) => r.infer(cache, obs),
-            Engine::Oft(r) => r.infer(cache, obs),
+            Engine::Pi0(r) => r.infer(episode, obs),
+            Engine::Oft(r) => r.infer(&mut episode.cache, obs),
         }
     }
 }
@@ -156,7 +167,8 @@ pub(crate) struct Pi0Runner {
     policy: Served,
     tokenizer: PromptTokenizer,
     processor: StateActionProcessor,
-    sampler: FlowMatchingSampler,
+    /// `--seed` of every episode's noise.
+    seed: u64,
     profile: RobotProfile,
     default_prompt: Option<String>,
     /// `false`: `--no-cache`, geometry computed on every geometry-active step.
@@ -215,7 +227,7 @@ impl Pi0Runner {
             policy,
             tokenizer,
             processor,
-            sampler: FlowMatchingSampler::new(0),
+            seed: options.seed,
             profile,
             default_prompt: options.default_prompt.clone(),
             geometry_cache: true,
@@ -276,6 +288,8 @@ impl Pi0Runner {
             ),
             ("max_token_len", Value::Int(self.tokenizer.max_len() as i64)),
             ("geometry_cache", Value::Bool(self.geometry_cache)),
+            // Every episode's noise is seeded from this and the episode (crate::episode).
+            ("noise_seed", Value::Int(self.seed as i64)),
             (
                 // Action dims the server adds the observation's state to (openpi AbsoluteActions).
                 "delta_action_indices",
@@ -293,7 +307,7 @@ impl Pi0Runner {
     }
 
     /// One request: observation map → reply map (without the server timing).
-    pub fn infer(&mut self, cache: &mut GeometryCache, obs: &Value) -> Result<Value, RequestError> {
+    pub fn infer(&mut self, episode: &mut Episode, obs: &Value) -> Result<Value, RequestError> {
         if obs.as_map().is_none() {
             return Err(RequestError::NotAMap(obs.type_name()));
         }
@@ -307,7 +321,7 @@ impl Pi0Runner {
             _ => Vec::new(),
         };
         let (actions, telemetry) = self
-            .sample(cache, prepared, &cameras.views, &depth, &raw_state)
+            .sample(episode, prepared, &cameras.views, &depth, &raw_state)
             .map_err(RequestError::policy)?;
         let actions = finite_actions(&actions)?;
         let mut reply = vec![
@@ -318,7 +332,10 @@ impl Pi0Runner {
             ),
         ];
         if let Some(tel) = telemetry {
-            reply.push(("strata".into(), strata_telemetry(&tel, cache.stats())));
+            reply.push((
+                "strata".into(),
+                strata_telemetry(&tel, episode.cache.stats()),
+            ));
         }
         Ok(Value::Map(reply))
     }
@@ -432,7 +449,7 @@ impl Pi0Runner {
     /// back where the actions are deltas), and StrataVLA's telemetry.
     fn sample(
         &mut self,
-        cache: &mut GeometryCache,
+        episode: &mut Episode,
         prepared: Prepared,
         raw: &[Option<Tensor>; 3],
         depth: &[Option<DepthView>],
@@ -451,12 +468,12 @@ impl Pi0Runner {
             .iter()
             .map(|f| f.clone().unwrap_or_else(|| black.clone()))
             .collect();
-        let noise = self
-            .sampler
+        let noise = episode
+            .noise
             .noise(&[1, cfg.chunk_size, cfg.max_action_dim], &Device::Cpu)?;
         let (actions, telemetry) = match &self.policy {
             Served::Strata(p) => {
-                let out = p.step_with_depth(cache, &inputs, &views, depth, &noise)?;
+                let out = p.step_with_depth(&mut episode.cache, &inputs, &views, depth, &noise)?;
                 (out.actions, Some(out.telemetry))
             }
             Served::Pi0(p) => (p.sample_actions(&inputs, &noise, None)?.actions, None),

@@ -13,9 +13,10 @@ use axum::http::{HeaderMap, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Extension, Router};
-use strata_vla::{GeometryCache, Route};
+use strata_vla::Route;
 use tokio::sync::watch;
 
+use crate::episode::{Episode, EpisodeKey};
 use crate::error::RequestError;
 use crate::inference::{Busy, InferenceThread};
 use crate::limits::{BufferBudget, ConnMeter};
@@ -172,8 +173,12 @@ struct Session<'a> {
     socket: WebSocket,
     state: &'a AppState,
     meter: &'a ConnMeter,
-    cache: Option<GeometryCache>,
-    episode: Option<Value>,
+    /// The episode being served (taken while its request runs).
+    episode: Option<Episode>,
+    /// Its `episode_id`, when the client names episodes.
+    episode_id: Option<Value>,
+    /// Episode boundaries on this connection without an id (`{"reset": true}`).
+    resets: u64,
     prev_total_ms: Option<f64>,
     last_ping: Instant,
 }
@@ -184,8 +189,9 @@ impl<'a> Session<'a> {
             socket,
             state,
             meter,
-            cache: Some(state.inference.new_cache()),
-            episode: None,
+            episode: Some(state.inference.new_episode(EpisodeKey::Unnamed(0))),
+            episode_id: None,
+            resets: 0,
             prev_total_ms: None,
             last_ping: Instant::now(),
         }
@@ -319,48 +325,59 @@ impl<'a> Session<'a> {
     }
 
     /// Episode boundaries: an explicit `{"reset": true}` (answered by itself: returns true), or
-    /// a new `episode_id` (a fresh cache, and the request goes on). Both reset the cache.
+    /// a new `episode_id` (a fresh episode, and the request goes on). Both start a new episode:
+    /// a fresh cache, and noise seeded from the id or from the count of resets.
     fn episode_boundary(&mut self, obs: &Value) -> bool {
         if obs.get("reset").and_then(Value::as_bool) == Some(true) {
-            self.cache = Some(self.state.inference.new_cache());
-            self.episode = None;
+            self.resets += 1;
+            let key = EpisodeKey::Unnamed(self.resets);
+            self.episode = Some(self.state.inference.new_episode(key));
+            self.episode_id = None;
             return true;
         }
         if let Some(id) = obs.get("episode_id") {
-            if self.episode.as_ref() != Some(id) {
-                self.cache = Some(self.state.inference.new_cache());
-                self.episode = Some(id.clone());
+            if self.episode_id.as_ref() != Some(id) {
+                self.episode = Some(self.state.inference.new_episode(EpisodeKey::Id(id)));
+                self.episode_id = Some(id.clone());
             }
         }
         false
     }
 
-    /// Runs the policy on the inference thread with this connection's cache (refused at once
+    /// The key the current episode was made with (also what replaces a lost one).
+    fn episode_key(&self) -> EpisodeKey<'_> {
+        match &self.episode_id {
+            Some(id) => EpisodeKey::Id(id),
+            None => EpisodeKey::Unnamed(self.resets),
+        }
+    }
+
+    /// Runs the policy on the inference thread with this connection's episode (refused at once
     /// when the queue is full); the reply's entries and the milliseconds it took.
     async fn infer(&mut self, obs: Value) -> Result<(Vec<(String, Value)>, f64), RequestError> {
-        let cache = self
-            .cache
-            .take()
-            .unwrap_or_else(|| self.state.inference.new_cache());
+        let episode = match self.episode.take() {
+            Some(e) => e,
+            None => self.state.inference.new_episode(self.episode_key()),
+        };
         let infer_start = Instant::now();
-        let rx = match self.state.inference.submit(obs, cache) {
+        let rx = match self.state.inference.submit(obs, episode) {
             Ok(rx) => rx,
-            Err((Busy { max_queued }, cache)) => {
-                self.cache = Some(cache);
+            Err((Busy { max_queued }, episode)) => {
+                self.episode = Some(episode);
                 self.state.metrics().busy_requests += 1;
                 return Err(RequestError::Busy { max_queued });
             }
         };
-        let (result, cache) = match rx.await {
+        let (result, episode) = match rx.await {
             Ok(outcome) => outcome,
             Err(_) => (
                 Err(RequestError::Internal(
                     "the inference thread stopped".into(),
                 )),
-                self.state.inference.new_cache(),
+                self.state.inference.new_episode(self.episode_key()),
             ),
         };
-        self.cache = Some(cache);
+        self.episode = Some(episode);
         let infer_ms = infer_start.elapsed().as_secs_f64() * 1e3;
         match result {
             Ok(Value::Map(entries)) => Ok((entries, infer_ms)),

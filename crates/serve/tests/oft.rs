@@ -5,7 +5,7 @@ use candle_core::{DType, Device, Tensor};
 use strata_models::oft::{pixel_values, Oft, OftPromptTokenizer};
 use strata_serve::msgpack::{NdArray, Value};
 use strata_serve::oft::{center_crop, policy_image};
-use strata_serve::server::{CheckpointOptions, RobotProfile, Runner};
+use strata_serve::server::{CheckpointOptions, EpisodeKey, RobotProfile, Runner};
 
 #[path = "../../../tests/support/oft_folder.rs"]
 mod oft_folder;
@@ -105,9 +105,9 @@ fn an_oft_folder_answers_as_the_libero_eval_would() {
         meta.get("unnorm_key").and_then(Value::as_str),
         Some("tiny_libero_synthetic")
     );
-    let mut cache = runner.new_cache();
+    let mut episode = runner.new_episode(EpisodeKey::Unnamed(0));
     let reply = runner
-        .infer(&mut cache, &observation(&STATE, "Pick up the black bowl"))
+        .infer(&mut episode, &observation(&STATE, "Pick up the black bowl"))
         .unwrap();
     let actions = reply.get("actions").and_then(Value::as_ndarray).unwrap();
     assert_eq!(actions.shape(), [8, 7]);
@@ -149,14 +149,18 @@ fn bad_oft_requests_get_named_errors() {
         &CheckpointOptions::default(),
     )
     .unwrap();
-    let mut cache = runner.new_cache();
-    fn err(obs: &Value, runner: &mut Runner, cache: &mut strata_vla::GeometryCache) -> String {
-        runner.infer(cache, obs).unwrap_err().to_string()
+    let mut episode = runner.new_episode(EpisodeKey::Unnamed(0));
+    fn err(
+        obs: &Value,
+        runner: &mut Runner,
+        episode: &mut strata_serve::server::Episode,
+    ) -> String {
+        runner.infer(episode, obs).unwrap_err().to_string()
     }
     let e = err(
         &observation(&STATE[..7], "pick up"),
         &mut runner,
-        &mut cache,
+        &mut episode,
     );
     assert!(
         e.contains("observation/state") && e.contains("8 values"),
@@ -164,19 +168,19 @@ fn bad_oft_requests_get_named_errors() {
     );
     let mut nan = STATE;
     nan[2] = f32::NAN;
-    let e = err(&observation(&nan, "pick up"), &mut runner, &mut cache);
+    let e = err(&observation(&nan, "pick up"), &mut runner, &mut episode);
     assert!(e.contains("observation/state") && e.contains("NaN"), "{e}");
-    let e = err(&observation(&STATE, "  "), &mut runner, &mut cache);
+    let e = err(&observation(&STATE, "  "), &mut runner, &mut episode);
     assert!(e.contains("empty"), "{e}");
     let Value::Map(mut entries) = observation(&STATE, "pick up") else {
         unreachable!()
     };
     entries.retain(|(k, _)| k != "observation/wrist_image");
-    let e = err(&Value::Map(entries), &mut runner, &mut cache);
+    let e = err(&Value::Map(entries), &mut runner, &mut episode);
     assert!(e.contains("observation/wrist_image"), "{e}");
     // The server stays usable after errors.
     assert!(runner
-        .infer(&mut cache, &observation(&STATE, "pick up"))
+        .infer(&mut episode, &observation(&STATE, "pick up"))
         .is_ok());
 
     // A profile with one image for a two-image model is refused at open.
@@ -276,9 +280,9 @@ fn a_strata_oft_folder_gives_its_expert_the_received_frames() {
         &CheckpointOptions::default(),
     )
     .unwrap();
-    let mut cache = runner.new_cache();
+    let mut episode = runner.new_episode(EpisodeKey::Unnamed(0));
     let reply = runner
-        .infer(&mut cache, &observation(&STATE, "Pick up the black bowl"))
+        .infer(&mut episode, &observation(&STATE, "Pick up the black bowl"))
         .unwrap();
     let served = reply
         .get("actions")

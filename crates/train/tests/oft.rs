@@ -328,7 +328,7 @@ fn stage_two_lowers_the_l1_loss() {
 #[test]
 fn a_trained_model_is_saved_and_served() {
     use strata_serve::msgpack::{NdArray, Value};
-    use strata_serve::server::{CheckpointOptions, RobotProfile, Runner};
+    use strata_serve::server::{CheckpointOptions, EpisodeKey, RobotProfile, Runner};
     let (w, io) = fixture();
     let store = fixture_store(&w, true);
     let b = batch(&io, DType::F32);
@@ -394,8 +394,8 @@ fn a_trained_model_is_saved_and_served() {
             r.metadata().get("policy").and_then(Value::as_str),
             Some("strata-oft")
         );
-        let mut cache = r.new_cache();
-        let reply = r.infer(&mut cache, &obs).unwrap();
+        let mut episode = r.new_episode(EpisodeKey::Unnamed(0));
+        let reply = r.infer(&mut episode, &obs).unwrap();
         assert!(reply.get("strata").is_some(), "StrataVLA telemetry");
         reply
             .get("actions")

@@ -9,8 +9,9 @@ use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
 use clap::Args;
 use serde_json::{json, Value as Json};
+use strata_models::pi0::FlowMatchingSampler;
 use strata_serve::msgpack::{NdArray, Value};
-use strata_serve::server::{RobotProfile, Runner};
+use strata_serve::server::{Episode, EpisodeKey, RobotProfile, Runner};
 use strata_vla::{dhash, CacheStats, GeometryCache, GeometryExpert, Route, RouteCounts};
 
 #[derive(Args)]
@@ -322,9 +323,13 @@ fn replay_episode(
     expert: Option<&dyn GeometryExpert>,
     libero: &RobotProfile,
 ) -> anyhow::Result<EpisodeStats> {
-    let mut cache = match &runner {
-        Some(r) => r.new_cache(),
-        None => GeometryCache::new(a.capacity).with_hamming_radius(a.hamming_radius),
+    // The checkpoint's own cache, or the bare one the flags describe (its noise is unused).
+    let mut episode = match &runner {
+        Some(r) => r.new_episode(EpisodeKey::Unnamed(0)),
+        None => Episode {
+            cache: GeometryCache::new(a.capacity).with_hamming_radius(a.hamming_radius),
+            noise: FlowMatchingSampler::new(0),
+        },
     };
     let mut out = EpisodeStats {
         distances: vec![Vec::new(); ep.cameras.len()],
@@ -337,14 +342,14 @@ fn replay_episode(
         let s = RecordedStep::load(ep, i, *step)?;
         let hashes = s.hashes(&mut prev, &mut out.distances)?;
         match runner.as_deref_mut() {
-            Some(r) => policy_step(r, &mut cache, &s, libero, &mut out)?,
+            Some(r) => policy_step(r, &mut episode, &s, libero, &mut out)?,
             None => {
                 let key: Vec<u64> = chosen.iter().map(|&c| hashes[c]).collect();
-                cache_step(&mut cache, &s, key, expert, &mut out)?;
+                cache_step(&mut episode.cache, &s, key, expert, &mut out)?;
             }
         }
     }
-    out.stats = cache.stats().clone();
+    out.stats = episode.cache.stats().clone();
     Ok(out)
 }
 
@@ -465,11 +470,11 @@ impl<'a> RecordedStep<'a> {
     }
 }
 
-/// Runs the checkpoint's StrataVLA step on this step's observation with `cache`, counting its
+/// Runs the checkpoint's StrataVLA step on this step's observation in `episode`, counting its
 /// route and time.
 fn policy_step(
     r: &mut Runner,
-    cache: &mut GeometryCache,
+    episode: &mut Episode,
     s: &RecordedStep,
     libero: &RobotProfile,
     out: &mut EpisodeStats,
@@ -477,7 +482,7 @@ fn policy_step(
     let obs = s.observation(libero)?;
     let t = Instant::now();
     let reply = r
-        .infer(cache, &obs)
+        .infer(episode, &obs)
         .map_err(|e| anyhow::anyhow!("{}: step {}: {e}", s.ep.name, s.step))?;
     out.policy_ms += t.elapsed().as_secs_f64() * 1e3;
     if let Some(route) = reply
