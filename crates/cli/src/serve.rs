@@ -89,7 +89,7 @@ pub struct ServeArgs {
     /// own generator seeded from this and the episode, so the same episode gets the same noise
     /// whatever else the server answers (openpi's server draws from one generator for all).
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    noise_seed: u64,
     #[command(flatten)]
     device: crate::device::DeviceArgs,
 }
@@ -146,7 +146,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
             unnorm_key: a.unnorm_key.clone(),
             dtype: a.device.model_dtype(),
             device: dev,
-            seed: a.seed,
+            seed: a.noise_seed,
         },
     )?;
     let runner = if a.no_cache {

@@ -113,6 +113,7 @@ fn eval_libero_smoke_and_cache_stats() {
     assert_eq!(r["settings"]["resize"], 224);
     assert_eq!(r["settings"]["max_steps"], 20);
     assert_eq!(r["settings"]["geometry_cache"], true);
+    assert_eq!(r["settings"]["noise_seed"], 0);
     let eps = r["episodes"].as_array().unwrap();
     assert_eq!(eps.len(), 1);
     let ep = &eps[0];
@@ -230,7 +231,8 @@ fn eval_libero_smoke_and_cache_stats() {
     ]);
     assert!(err.contains("recorded without depth"), "{err}");
 
-    // `--no-cache` (the paper's SR−C): geometry on every active step, recorded as such. The
+    // `--no-cache` (the paper's SR−C): geometry on every active step, recorded as such, as is
+    // the noise seed passed on to the server. The
     // checkpoint now records the 96 px frames it was (say) trained on, so without
     // `--render-size` the simulator renders at 96.
     std::fs::write(
@@ -239,9 +241,13 @@ fn eval_libero_smoke_and_cache_stats() {
     )
     .unwrap();
     let no_cache = dir.path().join("no_cache.json");
-    eval("10", &["--no-cache", "--out", &s(&no_cache)]);
+    eval(
+        "10",
+        &["--no-cache", "--noise-seed", "3", "--out", &s(&no_cache)],
+    );
     let r = read_json(&no_cache);
     assert_eq!(r["settings"]["geometry_cache"], false, "{r}");
+    assert_eq!(r["settings"]["noise_seed"], 3, "{r}");
     assert_eq!(r["settings"]["render_size"], 96, "{r}");
     let ep = &r["episodes"][0];
     assert_eq!(ep["cache"]["hits"], 0, "{ep}");
@@ -249,37 +255,36 @@ fn eval_libero_smoke_and_cache_stats() {
     assert!(ep["routes"].get("hit").is_none_or(|h| h == 0), "{ep}");
 }
 
-/// The milestones `eval_libero.py` reports follow the scripted oracle's phases when it is stopped
-/// after 20, 45, 60, 80 and 220 steps: none, reached, held, over_plate, placed.
-#[test]
-fn progress_milestones_follow_the_oracle() {
+/// Runs a self-check of a tool in tools/libero (`python ARGS...` there) and asserts it passed,
+/// printing `ok`.
+fn tool_self_check(args: &[&str], ok: &str) {
     let out = Command::new(python())
-        .arg("progress.py")
+        .args(args)
         .current_dir(Path::new(REPO).join("tools/libero"))
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
-        out.status.success() && stdout.contains("ok: the milestones follow"),
+        out.status.success() && stdout.contains(ok),
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// The milestones `eval_libero.py` reports follow the scripted oracle's phases when it is stopped
+/// after 20, 45, 60, 80 and 220 steps: none, reached, held, over_plate, placed.
+#[test]
+fn progress_milestones_follow_the_oracle() {
+    tool_self_check(&["progress.py"], "ok: the milestones follow");
 }
 
 /// The comparison statistics of `spatial_report.py` (Newcombe's interval, Fisher's and McNemar's
 /// exact tests) against published values, and its pairing of episodes by task and init state.
 #[test]
 fn spatial_report_statistics_match_published_values() {
-    let out = Command::new(python())
-        .args(["spatial_report.py", "--self-check"])
-        .current_dir(Path::new(REPO).join("tools/libero"))
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success() && stdout.contains("ok: Newcombe, Fisher and McNemar"),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+    tool_self_check(
+        &["spatial_report.py", "--self-check"],
+        "ok: Newcombe, Fisher and McNemar",
     );
 }
 

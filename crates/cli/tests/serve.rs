@@ -591,7 +591,7 @@ async fn strata_trained_checkpoints_record_their_pipeline() {
     assert_eq!(meta.get("max_token_len").unwrap().as_i64(), Some(48));
 }
 
-/// Each episode draws π0's noise from a generator of its own (`--seed` and the episode): the same
+/// Each episode draws π0's noise from a generator of its own (`--noise-seed` and the episode): the same
 /// episode gets the same actions whatever else the server answers between its requests, other
 /// clients' included; another episode, a reset and another seed draw other noise.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -640,7 +640,7 @@ async fn every_episode_draws_its_own_noise() {
     let dir = tempfile::tempdir().unwrap();
     let seeded = serve_checkpoint(
         &init_checkpoint(dir.path(), &["--pi0-only"]),
-        &["--seed", "1"],
+        &["--noise-seed", "1"],
         &[],
     );
     let (mut ws, meta) = connect(seeded.port, None).await.unwrap();

@@ -4,7 +4,7 @@
 //! π0 samples a chunk by integrating from Gaussian noise (openpi `Pi0.sample_actions`). openpi's
 //! server draws that noise from one generator split on every call, so an episode's actions
 //! depend on every request answered before it, other clients' included. Here each episode has
-//! its own generator, seeded from `--seed` and the episode's identity: the same model on the same
+//! its own generator, seeded from `--noise-seed` and the episode's identity: the same model on the same
 //! episode draws the same noise whatever else the server answers, so an evaluation repeats
 //! exactly, and two models evaluated on the same episodes share their noise (common random
 //! numbers, which a paired comparison of the two needs).

@@ -40,7 +40,7 @@ pub struct InferenceThread {
     max_queued: usize,
     /// Each episode's geometry cache (`None`: `--no-cache`).
     cache: Option<crate::server::CacheSpec>,
-    /// `--seed` of each episode's noise.
+    /// `--noise-seed` of each episode's noise.
     seed: u64,
 }
 

@@ -128,7 +128,7 @@ impl Runner {
         Episode::new(self.cache_spec(), self.noise_seed(), key)
     }
 
-    /// `--seed`: what every episode's noise is seeded from, with the episode's identity.
+    /// `--noise-seed`: what every episode's noise is seeded from, with the episode's identity.
     pub fn noise_seed(&self) -> u64 {
         match &self.0 {
             Engine::Pi0(r) => r.seed,
@@ -167,7 +167,7 @@ pub(crate) struct Pi0Runner {
     policy: Served,
     tokenizer: PromptTokenizer,
     processor: StateActionProcessor,
-    /// `--seed` of every episode's noise.
+    /// `--noise-seed` of every episode's noise.
     seed: u64,
     profile: RobotProfile,
     default_prompt: Option<String>,

@@ -135,6 +135,10 @@ pub struct LiberoArgs {
     /// `settings.geometry_cache`.
     #[arg(long)]
     no_cache: bool,
+    /// Seed of π0's noise (`strata serve --noise-seed`; each episode's noise comes from it and
+    /// the episode's `suite/task/trial`); the results JSON records `settings.noise_seed`.
+    #[arg(long, default_value_t = 0)]
+    noise_seed: u64,
     /// Where the server runs the policy (passed on to `strata serve`).
     #[command(flatten)]
     device: crate::device::DeviceArgs,
@@ -304,6 +308,7 @@ impl Server {
         if a.no_cache {
             serve.arg("--no-cache");
         }
+        serve.args(["--noise-seed", &a.noise_seed.to_string()]);
         serve.args(a.device.to_args());
         let child = ChildGuard {
             child: serve
@@ -446,13 +451,14 @@ fn start_client(
 }
 
 /// Reads the client's results and rewrites them with what the server did with geometry
-/// memories (`settings.geometry_cache`) beside the client's own settings.
+/// memories (`settings.geometry_cache`) and its noise seed beside the client's own settings.
 fn complete_results(a: &LiberoArgs, out: &Path) -> anyhow::Result<Json> {
     let text = std::fs::read_to_string(out)
         .with_context(|| format!("reading the client's results {}", out.display()))?;
     let mut results: Json = serde_json::from_str(&text)
         .with_context(|| format!("parsing the client's results {}", out.display()))?;
     results["settings"]["geometry_cache"] = Json::Bool(!a.no_cache);
+    results["settings"]["noise_seed"] = Json::from(a.noise_seed);
     std::fs::write(out, serde_json::to_string_pretty(&results)?)
         .with_context(|| format!("writing {}", out.display()))?;
     Ok(results)
