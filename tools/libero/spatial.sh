@@ -43,7 +43,7 @@
 #   spatial_lib.sh)  STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
 # Wall time on the 2-core VM, one thread per job. On the AVX-512 EPYC of 2026-12-25: recording
 # 79 min for the 200 demos on two recorders (26-75 s per attempt), writing the dataset 451 s, the
-# base 0.27 s per update (~1.5 h). On the AVX2 EPYC before it (~1.2 s per update): ~3.3 h of
+# base ~0.37 s per update (~2 h), evaluation ~14 s per failed episode (~25 min per model). On the AVX2 EPYC before it (~1.2 s per update): ~3.3 h of
 # recording on one recorder, ~7 h for the base, ~1.7 h per branch, ~1 min per evaluation
 # episode. It is meant to run in the background across sessions: rerun the same command and
 # every stage continues.

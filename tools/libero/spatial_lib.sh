@@ -20,8 +20,9 @@ PY=${PY:-target/libero-venv/bin/python}
 root=$(pwd)
 step() { echo "== $(date +%T) $*" >&2; }
 # Scripts that run jobs side by side call this first: one thread per job, one core each. The tiny
-# π0 at batch 8 trains at 0.27–0.30 s per update on one thread and 0.355 s on two (AVX-512 EPYC,
-# 2026-12-25; the same losses bit for bit), so a second thread buys nothing a second job does not.
+# π0's update at batch 8 takes 0.27–0.30 s on one thread and 0.355 s on two (AVX-512 EPYC,
+# 2026-12-25; the same losses bit for bit), ~0.37 s of wall time either way with data loading, so
+# a second thread buys nothing and a second job doubles the work done.
 # RAYON_NUM_THREADS also sizes candle's own pool; one set by the caller wins.
 one_thread_per_job() { export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-1}; }
 
