@@ -263,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
                if m not in results and (f := pathlib.Path(f"{args.out_prefix}_{m}.json")).exists()}
     summary: dict[str, Any] = {m: {"overall": r["overall"],
                                    "per_task": {t["task_id"]: t["success_rate"] for t in r["tasks"]}}
-                               for m, r in {**earlier, **results}.items() if m in MODELS}
+                               for m, r in {**earlier, **results}.items()}
     comparisons = [c for m, o in COMPARISONS if m in results and o in results
                    and (c := compare(args.work, m, o)) is not None]
     summary = {"models": {m: summary[m] for m in MODELS if m in summary}, "comparisons": comparisons}

@@ -306,7 +306,7 @@ fn ints(v: &Value, key: &str) -> Vec<i64> {
 }
 
 /// The first reply of a fresh server to `o` (a connection's first unnamed episode draws the
-/// noise of `--seed` itself, on every server).
+/// noise of `--noise-seed` itself, on every server).
 async fn first_reply(server: &server::Server, o: &Value) -> (Value, Value) {
     let (mut ws, meta) = connect(server.port, None).await.unwrap();
     (meta, infer(&mut ws, o).await)
