@@ -23,12 +23,19 @@ mod server;
 
 use server::{init_checkpoint, obs, serve_checkpoint, start};
 
-/// One tiny StrataVLA checkpoint for the tests that need long requests.
+/// One tiny StrataVLA checkpoint for the tests that need long requests: 100 flow steps instead
+/// of 10, so that a request takes a few hundred ms on any CPU (at 10, a geometry miss took
+/// 51-71 ms on an AVX-512 EPYC, around the 60 ms the health-check test needs).
 fn long_checkpoint() -> &'static Path {
     static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
     let (_, ckpt) = DIR.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let ckpt = init_checkpoint(dir.path(), &[]);
+        let path = ckpt.join("config.json");
+        let mut config: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        config["num_inference_steps"] = 100.into();
+        std::fs::write(&path, config.to_string()).unwrap();
         (dir, ckpt)
     });
     ckpt
@@ -442,8 +449,8 @@ async fn health_checks_stay_fast_beside_a_long_request() {
     let one = t0.elapsed();
     eprintln!("one geometry miss: {:.0} ms", one.as_secs_f64() * 1e3);
     // Longer than the 50 ms /healthz bound below, so that a health check waiting for the model
-    // would fail it (a geometry miss took over the former 150 ms bound before the blocked CPU
-    // attention, 107 ms after).
+    // would fail it (`long_checkpoint`'s 100 flow steps: 0.66-0.76 s on an AVX-512 EPYC beside the
+    // other tests).
     assert!(
         one > Duration::from_millis(60),
         "the request is too short to test with"
