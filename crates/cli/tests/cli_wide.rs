@@ -358,16 +358,18 @@ fn printing_into_a_closed_pipe_ends_quietly() {
     use std::os::unix::process::ExitStatusExt;
     use std::process::Stdio;
     let dir = tempfile::tempdir().unwrap();
-    let mut child = strata_in(
+    // The read end is closed before the child starts, so its first write meets no reader
+    // (dropping a piped stdout after `spawn` raced the child's write into the pipe buffer).
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = strata_in(
         dir.path(),
         &["train", "--print-config", "--preset", "libero"],
     )
-    .stdout(Stdio::piped())
+    .stdout(writer)
     .stderr(Stdio::piped())
-    .spawn()
+    .output()
     .unwrap();
-    drop(child.stdout.take()); // the reader leaves before the first write
-    let out = child.wait_with_output().unwrap();
     let (_, stderr) = text(&out);
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert_eq!(

@@ -447,7 +447,7 @@ async fn health_checks_stay_fast_beside_a_long_request() {
     let t0 = Instant::now();
     infer(&mut long, &obs(90, 0.1)).await.unwrap();
     let one = t0.elapsed();
-    eprintln!("one geometry miss: {:.0} ms", one.as_secs_f64() * 1e3);
+    eprintln!("one long request: {:.0} ms", one.as_secs_f64() * 1e3);
     // Longer than the 50 ms /healthz bound below, so that a health check waiting for the model
     // would fail it (`long_checkpoint`'s 100 flow steps: 0.66-0.76 s on an AVX-512 EPYC beside the
     // other tests).
