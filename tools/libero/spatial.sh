@@ -28,10 +28,13 @@
 #
 # Usage: tools/libero/spatial.sh [WORK_DIR]   (default target/spatial)
 # Settings (environment variables), with their defaults:
-#   EPISODES (20)  NOISE (0.1)  RENDER (128)  BATCH (8)  LR (1e-3)  BASE_UPDATES (20000)
-#   MORE (5000)  STAGE1 (1000)  TRIALS (10)  VIDEO_TASKS (0)  TASKS (0,...,9)  MAX_STEPS (the
+#   EPISODES (20)  NOISE (0.1)  RENDER (128)  BATCH (8)  LR (1e-3)  BASE_UPDATES (6000)
+#   MORE (1500)  STAGE1 (300)  TRIALS (10)  VIDEO_TASKS (0)  TASKS (0,...,9)  MAX_STEPS (the
 #   protocol's: 220)   A quick check of the whole path: TASKS=0,1 EPISODES=1 BASE_UPDATES=4 MORE=4
-#   STAGE1=2 TRIALS=1 MAX_STEPS=10 REPORT=target/spatial-smoke/report tools/libero/spatial.sh target/spatial-smoke
+#   STAGE1=2 TRIALS=1 MAX_STEPS=10 REPORT=target/spatial-smoke/report KEEP=target/spatial-smoke/keep
+#   tools/libero/spatial.sh target/spatial-smoke
+#   KEEP (bench/runs/libero_spatial: where trained 10-task runs and their evaluation files are
+#   kept for the next session, committed; see `keep` in spatial_lib.sh)
 #   REPORT (bench/results/libero_spatial: the prefix of the result files)
 #   SINGLE_UPDATES (BASE_UPDATES + MORE: the single-task model's updates)
 #   ONLY_SINGLE_TASK (0; 1: only the single-task model: its 20 demos, training, evaluation and
@@ -42,17 +45,18 @@
 #   RECORDERS (2: recorders side by side)  RAYON_NUM_THREADS (1: threads per job, see
 #   spatial_lib.sh)  STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
 # Wall time on the 2-core VM, one thread per job. On the AVX-512 EPYC of 2026-12-25: recording
-# 79 min for the 200 demos on two recorders (26-75 s per attempt), writing the dataset 451 s, the
-# base ~0.37 s per update (~2 h), evaluation ~14 s per failed episode (~25 min per model). On the AVX2 EPYC before it (~1.2 s per update): ~3.3 h of
-# recording on one recorder, ~7 h for the base, ~1.7 h per branch, ~1 min per evaluation
-# episode. It is meant to run in the background across sessions: rerun the same command and
-# every stage continues.
+# ~75 min for the 200 demos on two recorders (26-75 s per attempt), writing the dataset 451 s, the
+# base ~0.37 s per update (~37 min for 6,000), the branches side by side ~0.35-0.7 s per update
+# (~16 min for 1,500), evaluation ~14 s per failed episode (~25 min per model on one core).
+# That is two ~3 h sessions: one records, trains and keeps the three 10-task runs (KEEP, committed,
+# since every session here starts on a fresh machine), the next restores them and evaluates.
+# Rerun the same command and every stage continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${1:-target/spatial}
-BASE_UPDATES=${BASE_UPDATES:-20000}
-MORE=${MORE:-5000}
-STAGE1=${STAGE1:-1000}
+BASE_UPDATES=${BASE_UPDATES:-6000}
+MORE=${MORE:-1500}
+STAGE1=${STAGE1:-300}
 TASKS=${TASKS:-0,1,2,3,4,5,6,7,8,9}
 SINGLE_UPDATES=${SINGLE_UPDATES:-$((BASE_UPDATES + MORE))}
 ONLY_SINGLE_TASK=${ONLY_SINGLE_TASK:-0}
@@ -61,8 +65,10 @@ mkdir -p "$WORK"
 . tools/libero/spatial_lib.sh
 one_thread_per_job
 
-step "demonstrations of task 0 (the single-task model's data)"
-record "$WORK/demos_task0" 0
+if [ "$SINGLE_TASK" = 1 ]; then
+  step "demonstrations of task 0 (the single-task model's data)"
+  record "$WORK/demos_task0" 0
+fi
 
 # 2-4. Models; the single-task one in the background from here on.
 [ -f "$WORK/pi0/model.safetensors" ] || "$STRATA" checkpoint init --preset tiny --pi0-only --seed 0 "$WORK/pi0"
@@ -74,19 +80,31 @@ if [ "$SINGLE_TASK" = 1 ]; then
   single=$!
 fi
 if [ "$ONLY_SINGLE_TASK" != 1 ]; then
-  step "demonstrations: $EPISODES per task, tasks $TASKS, $RENDER px, depth, noise $NOISE"
-  record "$WORK/demos" "$TASKS"
+  for run in base base-continued strata-depth; do restore "$run"; done
+  if trained base "$BASE_UPDATES" && trained base-continued "$MORE" && trained strata-depth "$MORE"; then
+    # All three were trained in an earlier session (kept in KEEP): only their evaluation is
+    # left, and it needs no demonstrations.
+    step "the 10-task runs are trained (kept in $KEEP): evaluation only"
+    train() { :; }
+    open_loop() { :; }
+  else
+    step "demonstrations: $EPISODES per task, tasks $TASKS, $RENDER px, depth, noise $NOISE"
+    record "$WORK/demos" "$TASKS"
+  fi
   train base "$WORK/pi0" "$WORK/demos" 0 "$BASE_UPDATES" --no-geometry
+  keep base
   base=$(latest "$WORK/base")
-  # 3 and 5: the two branches side by side, each evaluated as soon as it is trained; the base is
-  # evaluated on the core of the branch without geometry, which finishes first.
+  # 3 and 5: the two branches side by side, each kept, measured open loop (while the
+  # demonstrations are here) and evaluated as soon as it is trained; the base is evaluated on
+  # the core of the branch without geometry, which finishes first.
   step "branches of $base: $MORE updates each, side by side (logs: $WORK/base-continued.log, $WORK/strata-depth.log)"
-  (train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry \
-    && evaluate base-continued ${TASKS//,/ } && open_loop base-continued "$WORK/demos" \
-    && evaluate base ${TASKS//,/ } && open_loop base "$WORK/demos") >> "$WORK/base-continued.log" 2>&1 &
+  (train base-continued "$base" "$WORK/demos" 0 "$MORE" --no-geometry && keep base-continued \
+    && open_loop base-continued "$WORK/demos" && open_loop base "$WORK/demos" \
+    && evaluate base-continued ${TASKS//,/ } && evaluate base ${TASKS//,/ }) >> "$WORK/base-continued.log" 2>&1 &
   continued=$!
   (train strata-depth "$base" "$WORK/demos" "$STAGE1" $((MORE - STAGE1)) --geometry-expert depth \
-    && evaluate strata-depth ${TASKS//,/ } && open_loop strata-depth "$WORK/demos") >> "$WORK/strata-depth.log" 2>&1 &
+    && keep strata-depth && open_loop strata-depth "$WORK/demos" \
+    && evaluate strata-depth ${TASKS//,/ }) >> "$WORK/strata-depth.log" 2>&1 &
   depth=$!
   wait "$continued" || { echo "base-continued or the base's evaluation failed: see $WORK/base-continued.log" >&2; exit 1; }
   wait "$depth" || { echo "strata-depth failed: see $WORK/strata-depth.log" >&2; exit 1; }

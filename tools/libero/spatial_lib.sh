@@ -12,6 +12,7 @@ VIDEO_TASKS=${VIDEO_TASKS:-0}
 RECORDERS=${RECORDERS:-2}
 MAX_STEPS=${MAX_STEPS:-}
 REPORT=${REPORT:-bench/results/libero_spatial}
+KEEP=${KEEP:-bench/runs/libero_spatial}
 STRATA=${STRATA:-target/release/strata}
 PY=${PY:-target/libero-venv/bin/python}
 [ -x "$STRATA" ] || { echo "no strata binary at $STRATA (cargo build --release -p strata-cli)" >&2; exit 1; }
@@ -84,6 +85,56 @@ train() {  # train NAME INIT DATASET STAGE1 STAGE2 FLAGS...
     "$@" "${resume[@]}"
 }
 
+# Every session here starts from a fresh checkout, so a trained run outlives its machine only as
+# a commit. `keep` copies a finished run into KEEP/RUN: its final checkpoint (the weights and
+# configs; a stage's last save holds no optimizer moments), latest.json, split, config, summary,
+# metrics and loss curve, and its evaluation files (WORK/eval/RUN/*.json) as they are written.
+# `restore` copies a kept run back into WORK where WORK lacks it, so a later session evaluates
+# the models without recording the demonstrations or training again.
+keep() {  # keep RUN
+  local run="$WORK/$1" dest="$KEEP/$1" ckpt rel f
+  ckpt=$(latest "$run")
+  rel=${ckpt#"$run"/}
+  rm -rf "$dest.tmp"
+  mkdir -p "$dest.tmp/$rel"
+  for f in latest.json split.json config.json summary.json metrics.jsonl loss.svg; do
+    cp "$run/$f" "$dest.tmp/" || return 1
+  done
+  for f in "$ckpt"/*; do
+    case $(basename "$f") in
+      optimizer.safetensors) ;;
+      *) if [ -L "$f" ]; then
+           echo "keep: $f is a link (to $(readlink "$f")), which would not outlive this machine" >&2
+           return 1
+         fi
+         cp "$f" "$dest.tmp/$rel/" || return 1 ;;
+    esac
+  done
+  if [ -d "$WORK/eval/$1" ]; then cp -r "$WORK/eval/$1" "$dest.tmp/eval" || return 1; fi
+  rm -rf "$dest" && mv "$dest.tmp" "$dest"
+}
+keep_eval() {  # keep_eval RUN: the run's evaluation files so far, into its kept copy
+  [ -d "$KEEP/$1" ] || return 0
+  mkdir -p "$KEEP/$1/eval"
+  cp "$WORK/eval/$1"/*.json "$KEEP/$1/eval/" 2>/dev/null || true
+}
+restore() {  # restore RUN
+  local dest="$KEEP/$1"
+  if [ -f "$WORK/$1/latest.json" ] || [ ! -f "$dest/latest.json" ]; then return 0; fi
+  step "restoring $1 from $dest (trained in an earlier session)"
+  mkdir -p "$WORK/$1"
+  cp -r "$dest"/. "$WORK/$1/"
+  rm -rf "$WORK/$1/eval"
+  if [ -d "$dest/eval" ]; then
+    mkdir -p "$WORK/eval/$1"
+    cp -n "$dest/eval"/*.json "$WORK/eval/$1/" 2>/dev/null || true
+  fi
+}
+trained() {  # trained RUN UPDATES: whether the run's newest checkpoint is its last
+  [ -f "$WORK/$1/latest.json" ] &&
+    [ "$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$WORK/$1/latest.json")" = "$2" ]
+}
+
 # Evaluation, one file per model and task, so a stopped evaluation resumes. EVAL_FLAGS: more
 # `strata eval libero` flags (e.g. --no-cache).
 evaluate() {  # evaluate MODEL TASKS...
@@ -103,6 +154,7 @@ evaluate() {  # evaluate MODEL TASKS...
     "$STRATA" eval libero --checkpoint "$ckpt" --suite libero_spatial --tasks "$t" --trials "$TRIALS" \
       --render-size "$RENDER" "${extra[@]}" --out "$out.tmp"
     mv "$out.tmp" "$out"
+    keep_eval "$model"
   done
 }
 open_loop() {  # open_loop MODEL DATASET
@@ -116,4 +168,5 @@ open_loop() {  # open_loop MODEL DATASET
   "$STRATA" eval open-loop --checkpoint "$(latest "$WORK/$1")" --dataset "$2" --dev-of "$WORK/$1" \
     --out "$out.tmp" > /dev/null
   mv "$out.tmp" "$out"
+  keep_eval "$1"
 }
