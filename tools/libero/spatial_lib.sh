@@ -20,6 +20,8 @@ PY=${PY:-target/libero-venv/bin/python}
 [ -z "${MORE:-}" ] || [ "$STAGE1" -lt "$MORE" ] || { echo "STAGE1 ($STAGE1) must be below MORE ($MORE)" >&2; exit 1; }
 root=$(pwd)
 step() { echo "== $(date +%T) $*" >&2; }
+# The stages run inside `a && b &&` chains (the side-by-side jobs), where bash ignores errexit,
+# so every function below returns its own failure (`|| return 1`) instead of carrying on.
 # Scripts that run jobs side by side call this first: one thread per job, one core each. The tiny
 # π0's update at batch 8 takes 0.27–0.30 s on one thread and 0.355 s on two (AVX-512 EPYC,
 # 2026-12-25; the same losses bit for bit), ~0.37 s of wall time either way with data loading, so
@@ -77,7 +79,7 @@ train() {  # train NAME INIT DATASET STAGE1 STAGE2 FLAGS...
   local name=$1 init=$2 data=$3 s1=$4 s2=$5
   shift 5
   local run="$WORK/$name"
-  config "$WORK/$name.config.json" "$s1" "$s2"
+  config "$WORK/$name.config.json" "$s1" "$s2" || return 1
   local resume=()
   [ -f "$run/latest.json" ] && resume=(--resume)
   step "training $name: $s1 + $s2 updates from $init ${resume[*]:-}"
@@ -96,7 +98,7 @@ keep() {  # keep RUN
   ckpt=$(latest "$run")
   rel=${ckpt#"$run"/}
   rm -rf "$dest.tmp"
-  mkdir -p "$dest.tmp/$rel"
+  mkdir -p "$dest.tmp/$rel" || return 1
   for f in latest.json split.json config.json summary.json metrics.jsonl loss.svg; do
     cp "$run/$f" "$dest.tmp/" || return 1
   done
@@ -152,9 +154,8 @@ evaluate() {  # evaluate MODEL TASKS...
     [ -n "${EVAL_FLAGS:-}" ] && read -ra more <<< "$EVAL_FLAGS" && extra+=("${more[@]}")
     step "evaluating $model on task $t ($TRIALS trials)"
     "$STRATA" eval libero --checkpoint "$ckpt" --suite libero_spatial --tasks "$t" --trials "$TRIALS" \
-      --render-size "$RENDER" "${extra[@]}" --out "$out.tmp"
-    mv "$out.tmp" "$out"
-    keep_eval "$model"
+      --render-size "$RENDER" "${extra[@]}" --out "$out.tmp" || return 1
+    mv "$out.tmp" "$out" && keep_eval "$model" || return 1
   done
 }
 open_loop() {  # open_loop MODEL DATASET
@@ -165,8 +166,8 @@ open_loop() {  # open_loop MODEL DATASET
     return
   fi
   step "open loop: $1 on the demonstrations its run held out"
+  mkdir -p "$WORK/eval/$1"
   "$STRATA" eval open-loop --checkpoint "$(latest "$WORK/$1")" --dataset "$2" --dev-of "$WORK/$1" \
-    --out "$out.tmp" > /dev/null
-  mv "$out.tmp" "$out"
-  keep_eval "$1"
+    --out "$out.tmp" > /dev/null || return 1
+  mv "$out.tmp" "$out" && keep_eval "$1" || return 1
 }
