@@ -45,9 +45,11 @@
 #   RECORDERS (2: recorders side by side)  RAYON_NUM_THREADS (1: threads per job, see
 #   spatial_lib.sh)  STRATA (target/release/strata)  PY (target/libero-venv/bin/python)
 # Wall time on the 2-core VM, one thread per job. On the AVX-512 EPYC of 2026-12-25: recording
-# ~75 min for the 200 demos on two recorders (26-75 s per attempt), writing the dataset 451 s, the
-# base ~0.37 s per update (~37 min for 6,000), the branches side by side ~0.35-0.7 s per update
-# (~16 min for 1,500), evaluation ~14 s per failed episode (~25 min per model on one core).
+# 75-79 min for the 200 demos on two recorders (26-75 s per attempt), writing the dataset
+# 451-559 s, the base 0.37-0.39 s per update (39 min for 6,000), the branches side by side 0.46 s
+# (base-continued) and 1.07 s (strata-depth) per update beside a test-suite run (12 and 27 min
+# for 1,500), evaluation ~14 s per failed episode alone (~25 min per model on one core; 80-110 s
+# on the video task beside the other jobs).
 # That is two ~3 h sessions: one records, trains and keeps the three 10-task runs (KEEP, committed,
 # since every session here starts on a fresh machine), the next restores them and evaluates.
 # Rerun the same command and every stage continues where it stopped.

@@ -71,8 +71,11 @@ c.update(eval_every=500, save_every=500, log_every=10)
 json.dump(c, sys.stdout, indent=1)' > "$1"
 }
 
+latest_field() {  # latest_field RUN KEY -> KEY of RUN/latest.json (path, step)
+  "$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))[sys.argv[2]])' "$1/latest.json" "$2"
+}
 latest() {  # latest RUN -> its newest checkpoint folder
-  echo "$1/$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["path"])' "$1/latest.json")"
+  echo "$1/$(latest_field "$1" path)"
 }
 
 train() {  # train NAME INIT DATASET STAGE1 STAGE2 FLAGS...
@@ -112,11 +115,10 @@ keep() {  # keep RUN
          cp "$f" "$dest.tmp/$rel/" || return 1 ;;
     esac
   done
-  if [ -d "$WORK/eval/$1" ]; then cp -r "$WORK/eval/$1" "$dest.tmp/eval" || return 1; fi
-  rm -rf "$dest" && mv "$dest.tmp" "$dest"
+  rm -rf "$dest" && mv "$dest.tmp" "$dest" && keep_eval "$1"
 }
 keep_eval() {  # keep_eval RUN: the run's evaluation files so far, into its kept copy
-  [ -d "$KEEP/$1" ] || return 0
+  [ -d "$KEEP/$1" ] && [ -d "$WORK/eval/$1" ] || return 0
   mkdir -p "$KEEP/$1/eval"
   cp "$WORK/eval/$1"/*.json "$KEEP/$1/eval/" 2>/dev/null || true
 }
@@ -133,8 +135,7 @@ restore() {  # restore RUN
   fi
 }
 trained() {  # trained RUN UPDATES: whether the run's newest checkpoint is its last
-  [ -f "$WORK/$1/latest.json" ] &&
-    [ "$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$WORK/$1/latest.json")" = "$2" ]
+  [ -f "$WORK/$1/latest.json" ] && [ "$(latest_field "$WORK/$1" step)" = "$2" ]
 }
 
 # Evaluation, one file per model and task, so a stopped evaluation resumes. EVAL_FLAGS: more
